@@ -1,0 +1,60 @@
+"""Pre-train an encoder with any method: ``python -m experiments.pretrain --config=FILE:VARIANT --workdir=DIR``.
+
+The config file's ``get_config(variant)`` names the method (``config.method`` -> the module
+``vipro_jax.methods.<method>``); flags override single values (``--config.batch_size=8``; a key the
+config lacks is an error). The resolved config is written to ``DIR/config.json``; re-running with
+the same ``--workdir`` resumes from the last checkpoint. Multi-host: start one process per host as
+your cluster does (SLURM, a TPU pod, or ``JAX_COORDINATOR_ADDRESS``/``--num_processes``/
+``--process_id``); ``jax.distributed.initialize()`` is then called before anything touches a device.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file, FILE.py:VARIANT.", lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics, the resolved config and the encoder.")
+_COORD = flags.DEFINE_string("coordinator_address", None, "Multi-host: address of process 0 (host:port).")
+_NPROC = flags.DEFINE_integer("num_processes", None, "Multi-host: number of processes.")
+_PID = flags.DEFINE_integer("process_id", None, "Multi-host: this process's index.")
+_NO_PROGRESS = flags.DEFINE_bool("no_progress", False, "Disable the progress bar (log files).")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def load_method(name: str):
+    try:
+        return importlib.import_module(f"vipro_jax.methods.{name}")
+    except ModuleNotFoundError as e:
+        import pkgutil
+
+        import vipro_jax.methods as m
+
+        valid = sorted(i.name for i in pkgutil.iter_modules(m.__path__) if not i.name.startswith("_"))
+        raise ValueError(f"config.method={name!r} is not a method; valid: {valid}") from e
+
+
+def main(argv):
+    del argv
+    import jax
+
+    from vipro_jax.train import loop, sharding
+
+    if _COORD.value:
+        jax.distributed.initialize(_COORD.value, _NPROC.value, _PID.value)
+    else:
+        sharding.maybe_initialize_distributed()
+    config = _CONFIG.value
+    if "method" not in config:
+        raise ValueError("the config must name its method (config.method)")
+    method = load_method(config.method)
+    logging.info("method %s, %d devices over %d processes", config.method, jax.device_count(), jax.process_count())
+    final = loop.train(method, config, _WORKDIR.value, progress=not _NO_PROGRESS.value)
+    print("final metrics: " + json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in final.items()}))
+
+
+if __name__ == "__main__":
+    app.run(main)

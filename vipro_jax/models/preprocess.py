@@ -1,0 +1,34 @@
+"""Image preprocessing shared by training and evaluation.
+
+- ``normalize(images)``: uint8 (or float in [0, 255]) NHWC -> float32 normalised with the ImageNet
+  mean/std, the input every torchvision-layout encoder here expects.
+- ``resize_center_crop(images, resize=256, crop=224)``: R3M's evaluation transform (resize the short
+  side... here the square rendered frame, to ``resize``, then centre-crop ``crop``), bilinear with
+  antialiasing, done with ``jax.image`` so it runs inside the jitted embed function.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def normalize(images, mean=IMAGENET_MEAN, std=IMAGENET_STD, value_range: float = 255.0):
+    """Scale ``images`` (values in [0, value_range]) to [0, 1] then standardise per channel."""
+    x = jnp.asarray(images).astype(jnp.float32) / value_range
+    return (x - jnp.asarray(mean, jnp.float32)) / jnp.asarray(std, jnp.float32)
+
+
+def resize_center_crop(images, resize: int = 256, crop: int = 224):
+    """Resize the shorter side to ``resize`` keeping aspect, then centre-crop ``crop`` x ``crop``."""
+    x = jnp.asarray(images).astype(jnp.float32)
+    b, h, w, c = x.shape
+    scale = resize / min(h, w)
+    nh, nw = max(crop, round(h * scale)), max(crop, round(w * scale))
+    if (nh, nw) != (h, w):
+        x = jax.image.resize(x, (b, nh, nw, c), method="bilinear", antialias=True)
+    top, left = (nh - crop) // 2, (nw - crop) // 2
+    return x[:, top:top + crop, left:left + crop, :]

@@ -1,0 +1,66 @@
+"""Device mesh and placement: batch sharded on the ``data`` axis, state replicated.
+
+- ``make_mesh(devices=None)``: a 1-D ``Mesh`` named ``("data",)`` over all (global) devices.
+- ``replicate(tree, mesh)``: put every leaf on every device.
+- ``shard_batch(batch, mesh)``: this process's slice of the global batch -> global arrays sharded
+  along the leading axis (``jax.make_array_from_process_local_data``, so multi-host needs nothing
+  else). Under ``jit`` BatchNorm statistics and MoCo-v3's keys then span the global batch.
+- ``maybe_initialize_distributed()``: ``jax.distributed.initialize()`` when a multi-host launch is
+  detected (coordinator env vars, SLURM or a TPU pod), a no-op otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Sequence
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+DATA_AXIS = "data"
+
+
+def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    devices = list(jax.devices() if devices is None else devices)
+    return Mesh(np.array(devices), (DATA_AXIS,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def data_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P(DATA_AXIS))
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    return jax.device_put(tree, replicated(mesh))
+
+
+def shard_batch(batch: Any, mesh: Mesh) -> Any:
+    sharding = data_sharding(mesh)
+    n_local = len([d for d in mesh.devices.flat if d.process_index == jax.process_index()])
+
+    def put(x):
+        x = np.asarray(x)
+        if x.ndim == 0 or x.shape[0] % n_local:
+            raise ValueError(
+                f"batch leaf of shape {x.shape} cannot be split over {n_local} local devices: the "
+                "per-process batch size must be a multiple of the local device count"
+            )
+        return jax.make_array_from_process_local_data(sharding, x)
+
+    return jax.tree_util.tree_map(put, batch)
+
+
+def maybe_initialize_distributed() -> bool:
+    """Initialise multi-host JAX when launched as one process of many; return whether it did."""
+    if jax.distributed.is_initialized() if hasattr(jax.distributed, "is_initialized") else False:
+        return True
+    markers = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
+    multi_slurm = int(os.environ.get("SLURM_NTASKS", "1")) > 1
+    if any(m in os.environ for m in markers) or multi_slurm or os.environ.get("TPU_WORKER_HOSTNAMES"):
+        jax.distributed.initialize()
+        return True
+    return False
