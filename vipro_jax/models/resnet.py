@@ -34,6 +34,29 @@ STAGE_SIZES = {
 BOTTLENECK = {18: False, 34: False, 50: True, 101: True}
 
 
+class PointwiseConv(nn.Module):
+    """A 1x1 convolution computed as a matrix product (stride by subsampling first).
+
+    Same parameter (``kernel [1, 1, in, out]``) and the same numbers as ``nn.Conv`` with a 1x1
+    kernel, but XLA on CPU runs the product through its fast matmul path: measured 2-3x faster
+    than its convolution emitter for the forward and backward of ResNet-50's 1x1 layers
+    (BUILD_NOTES.md). On GPUs both lower to the same GEMMs.
+    """
+
+    features: int
+    strides: tuple[int, int] = (1, 1)
+    dtype: Any = jnp.float32
+    kernel_init: Callable = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", self.kernel_init, (1, 1, x.shape[-1], self.features), jnp.float32)
+        sh, sw = self.strides
+        if (sh, sw) != (1, 1):
+            x = x[:, ::sh, ::sw, :]
+        return jnp.einsum("bhwc,co->bhwo", x.astype(self.dtype), kernel[0, 0].astype(self.dtype))
+
+
 def _pad(k: int) -> tuple[tuple[int, int], tuple[int, int]]:
     p = k // 2
     return ((p, p), (p, p))
@@ -97,6 +120,7 @@ class ResNet(nn.Module):
     zero_init_last_bn: bool = False
     bn_axis_name: str | None = None
     bn_momentum: float = 0.9
+    pointwise_as_matmul: bool = True
 
     def __post_init__(self):
         if self.depth not in STAGE_SIZES:
@@ -112,10 +136,14 @@ class ResNet(nn.Module):
     def __call__(self, x, train: bool = False):
         if x.ndim != 4 or x.shape[-1] != 3:
             raise ValueError(f"ResNet expects NHWC images with 3 channels, got shape {x.shape}")
-        conv = functools.partial(
-            nn.Conv, use_bias=False, dtype=self.dtype,
-            kernel_init=nn.initializers.variance_scaling(2.0, "fan_out", "normal"),
-        )
+        kernel_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+        spatial_conv = functools.partial(nn.Conv, use_bias=False, dtype=self.dtype, kernel_init=kernel_init)
+
+        def conv(features, kernel_size, strides=(1, 1), padding="VALID", name=None):
+            if tuple(kernel_size) == (1, 1) and self.pointwise_as_matmul:
+                return PointwiseConv(features, tuple(strides), self.dtype, kernel_init, name=name)
+            return spatial_conv(features, kernel_size, strides, padding=padding, name=name)
+
         norm = functools.partial(
             nn.BatchNorm, use_running_average=not train, momentum=self.bn_momentum, epsilon=1e-5,
             dtype=self.dtype, axis_name=self.bn_axis_name,
