@@ -16,10 +16,7 @@ def register(name: str, builder: Callable) -> None:
 def _lazy_registrations() -> None:
     # Architectures living in optional modules register on first use so that importing
     # vipro_jax.models stays cheap.
-    try:
-        from vipro_jax.models import vit  # noqa: F401
-    except ImportError:
-        pass
+    from vipro_jax.models import clip_resnet, vit  # noqa: F401
 
 
 def get_model(arch: str, **kwargs):

@@ -1,0 +1,69 @@
+"""timm-layout ViT state dicts (MAE, MVP) -> ``vipro_jax.models.vit.VisionTransformer`` variables.
+
+Contract:
+- ``vit_config_from_state_dict(sd) -> dict`` infers ``embed_dim``, ``depth``, ``num_heads`` (from
+  the standard variants: head_dim 64, ViT-H 80), ``patch_size`` and the image size the positional
+  table was trained for.
+- ``load_timm_vit(sd, img_size=None, global_pool="token", where=...) -> (model, variables)``:
+  keys as timm's ``VisionTransformer.state_dict()`` (``patch_embed.proj.weight``, ``cls_token``,
+  ``pos_embed``, ``blocks.{i}.{norm1,attn.qkv,attn.proj,norm2,mlp.fc1,mlp.fc2}.*``, ``norm.*``).
+  The MAE decoder (``decoder_*``, ``mask_token``) and classification heads (``head.*``) are
+  ignored; anything else unknown is an error naming the missing and unexpected keys. A different
+  ``img_size`` resamples the positional table bicubically (timm's ``resample_abs_pos_embed``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vipro_jax.convert.common import CheckpointMismatchError, convert_by_rules, flax_leaf_to_torch, to_numpy
+from vipro_jax.models.vit import VIT_VARIANTS, VisionTransformer, resample_pos_embed
+
+VIT_IGNORE = (r"^decoder", r"^mask_token$", r"^head\.", r"^head_dist\.", r".*num_batches_tracked$")
+
+
+def _vit_rule(path: tuple[str, ...]) -> str:
+    if path[1] == "patch_embed":
+        return f"patch_embed.proj.{'weight' if path[-1] == 'kernel' else 'bias'}"
+    return flax_leaf_to_torch(path)
+
+
+def vit_config_from_state_dict(sd: Mapping[str, Any], where: str = "timm ViT") -> dict:
+    need = ["patch_embed.proj.weight", "pos_embed", "cls_token"]
+    missing = [k for k in need if k not in sd]
+    if missing:
+        raise CheckpointMismatchError(where, missing, [k for k in list(sd)[:20] if k not in need])
+    w = sd["patch_embed.proj.weight"]
+    embed_dim, patch = int(w.shape[0]), int(w.shape[-1])
+    depth = 1 + max((int(k.split(".")[1]) for k in sd if k.startswith("blocks.")), default=-1)
+    heads = {d: h for d, _, h in VIT_VARIANTS.values()}.get(embed_dim, max(1, embed_dim // 64))
+    n = int(sd["pos_embed"].shape[1]) - 1
+    grid = int(round(n**0.5))
+    if grid * grid != n:
+        raise CheckpointMismatchError(where, shape_errors=[f"pos_embed has {n} patch rows, not a square grid"])
+    mlp_ratio = float(sd["blocks.0.mlp.fc1.weight"].shape[0]) / embed_dim if "blocks.0.mlp.fc1.weight" in sd else 4.0
+    return dict(embed_dim=embed_dim, depth=depth, num_heads=heads, patch_size=patch, img_size=grid * patch, mlp_ratio=mlp_ratio)
+
+
+def load_timm_vit(
+    sd: Mapping[str, Any],
+    img_size: int | None = None,
+    global_pool: str = "token",
+    dtype: Any = jnp.float32,
+    where: str = "timm ViT",
+) -> tuple[VisionTransformer, dict]:
+    cfg = vit_config_from_state_dict(sd, where)
+    native = cfg["img_size"]
+    cfg["img_size"] = img_size or native
+    model = VisionTransformer(global_pool=global_pool, pos_embed_init="learned", dtype=dtype, **cfg)
+    sd = dict(sd)
+    if cfg["img_size"] != native:
+        sd["pos_embed"] = np.asarray(resample_pos_embed(to_numpy(sd["pos_embed"]), model.grid_size))
+    x = jnp.zeros((1, model.img_size, model.img_size, 3), jnp.float32)
+    template = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), x))
+    variables = convert_by_rules(sd, template, _vit_rule, where, ignore=VIT_IGNORE)
+    return model, variables
