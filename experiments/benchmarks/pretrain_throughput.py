@@ -1,0 +1,105 @@
+"""Images/s of one pre-training step per method (the jitted `train_step` of vipro_jax.methods,
+augmentation included, data already on device).
+
+  python -m experiments.benchmarks.pretrain_throughput --methods=mocov3,vipro,mae,r3m,supervised \\
+      --arch=resnet50 --image_size=224 --batch_size=32 --steps=5 [--dtype=bfloat16] [--json=OUT]
+
+"Images" are input images per step: MoCo-v3 counts each image once (it makes two views and runs
+four encoder passes: base and momentum on both views); Vi-PRoM counts clip frames (B x N); R3M
+counts B x 5 frames; MAE and supervised count B. Each method uses its `paper` config with the
+architecture, batch, image size and dtype overridden, synthetic uint8 data, and all local devices
+(batch sharded on "data", state replicated, as the trainer does). Timing: compile + warm-up step
+excluded, then `--steps` steps with `block_until_ready`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import time
+
+import jax
+import numpy as np
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("methods", ["mocov3", "vipro", "mae", "r3m", "supervised"], "Methods to time.")
+flags.DEFINE_string("arch", "resnet50", "Backbone for the ResNet methods.")
+flags.DEFINE_string("vit_arch", "vit_base_patch16", "Backbone for MAE.")
+flags.DEFINE_integer("image_size", 224, "Crop size fed to the network (stored frames are 1.15x).")
+flags.DEFINE_integer("batch_size", 32, "Global batch (images; clips for vipro / r3m: see docstring).")
+flags.DEFINE_integer("steps", 5, "Timed steps after warm-up.")
+flags.DEFINE_string("dtype", "float32", "Compute dtype: float32 | bfloat16.")
+flags.DEFINE_integer("width", 64, "ResNet width (64 = the real model).")
+flags.DEFINE_string("json", "", "Write the results to this JSON file.")
+
+
+def _config(method: str):
+  cfg = importlib.import_module(f"experiments.configs.{method}").get_config("paper")
+  cfg.batch_size = FLAGS.batch_size
+  cfg.num_steps = 1000
+  cfg.optim.warmup_steps = 10
+  cfg.data.source = "synthetic"
+  cfg.data.image_size = int(round(FLAGS.image_size * 1.15))
+  cfg.aug.out_size = FLAGS.image_size
+  cfg.model.dtype = FLAGS.dtype
+  if method == "mae":
+    cfg.model.arch = FLAGS.vit_arch
+  else:
+    cfg.model.arch, cfg.model.width = FLAGS.arch, FLAGS.width
+  if method == "vipro":
+    cfg.data.num_classes = cfg.vipro.num_classes
+  if method == "r3m":
+    cfg.data.lang_dim = cfg.r3m.lang_dim
+  if method == "supervised":
+    cfg.data.num_classes = cfg.supervised.num_classes
+  return cfg
+
+
+def images_per_batch(method: str, batch: dict) -> int:
+  if method in ("vipro", "r3m"):
+    return int(np.prod(batch["frames"].shape[:2]))
+  return int(batch["image"].shape[0])
+
+
+def time_method(method: str) -> dict:
+  from vipro_jax.train import loop, sharding
+  mod = importlib.import_module(f"vipro_jax.methods.{method}")
+  cfg = _config(method)
+  mesh = sharding.make_mesh()
+  data = mod.make_data(cfg)
+  batch = next(data)
+  mod.validate(cfg, batch)
+  state = loop.init_state(mod, cfg, batch, mesh)
+  step = loop.make_train_step(mod, cfg, mesh)
+  sb = sharding.shard_batch(batch, mesh)
+  t0 = time.perf_counter()
+  state, metrics, _ = step(state, sb)
+  jax.block_until_ready(metrics)
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  for _ in range(FLAGS.steps):
+    state, metrics, _ = step(state, sb)
+  jax.block_until_ready((state, metrics))
+  dt = (time.perf_counter() - t0) / FLAGS.steps
+  n = images_per_batch(method, batch)
+  return {"method": method, "arch": cfg.model.arch, "image_size": FLAGS.image_size,
+          "batch_images": n, "dtype": FLAGS.dtype, "step_s": dt, "images_per_s": n / dt,
+          "compile_s": compile_s, "loss": float(metrics["loss"]),
+          "device": jax.devices()[0].device_kind, "num_devices": jax.device_count()}
+
+
+def main(argv):
+  del argv
+  rows = []
+  for m in FLAGS.methods:
+    r = time_method(m)
+    rows.append(r)
+    print(json.dumps(r), flush=True)
+  if FLAGS.json:
+    with open(FLAGS.json, "w") as f:
+      json.dump(rows, f, indent=2)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,64 @@
+"""MoCo-v3 pre-training (Vi-PRoM stage 1). `--config=experiments/configs/mocov3.py:VARIANT`.
+
+Variants:
+- `tiny`: ResNet-18 at width 8, 32-px crops of 40-px synthetic images, batch 16, 60 steps (about
+  a minute on 2 CPU cores, most of it compiling); the loss falls below chance (4T log B).
+- `quickstart`: `tiny`'s recipe on EgoNet records, ResNet-18 width 16 at 48 px, 150 steps.
+- `paper`: PROTOCOL.md 3 / MoCo-v3 R50 100-epoch recipe on EgoNet records: batch 4096, LARS
+  base lr 0.6 x batch/256, wd 1e-6, 10 warm-up epochs then cosine, T = 1.0, m 0.99 -> 1, crops 224
+  scale (0.2, 1), zero-init last BN, bf16 compute. `data.num_examples` (frames in EgoNet, ~1.5 M)
+  sets the steps per epoch; override `--config.data.data_dir`.
+"""
+
+import ml_collections
+
+from vipro_jax.methods.common import base_config
+
+
+def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  c = base_config()
+  c.method = "mocov3"
+  c.mocov3 = ml_collections.ConfigDict(dict(proj_hidden=4096, dim=256, pred_hidden=4096,
+                                            temperature=1.0, momentum=0.99))
+  c.optim.update(name="lars", base_lr=0.6, weight_decay=1e-6, momentum=0.9,
+                 trust_coefficient=0.001)
+  if variant == "tiny":
+    # Tiny: visible learning within 60 steps needs a faster recipe than 100 epochs' worth:
+    # T = 0.2, m0 = 0.9, LARS lr 20 (LARS moves each tensor by ~lr x 0.001 of its norm per step).
+    c.batch_size = 16
+    c.num_steps = 60
+    c.log_every = 5
+    c.checkpoint_every = 60
+    c.model.update(arch="resnet18", width=8)
+    c.mocov3.update(proj_hidden=64, dim=32, pred_hidden=64, temperature=0.2, momentum=0.9)
+    c.data.update(source="synthetic", image_size=40)
+    c.aug.update(out_size=32)
+    c.optim.update(base_lr=320.0, warmup_steps=5)   # lr 20 at batch 16
+  elif variant == "quickstart":
+    # The quick-start's stage 1: EgoNet records built from the offline corpus, a small ResNet-18
+    # at 48 px, a few hundred steps (minutes on 2 CPU cores); `--config.data.data_dir` is set by
+    # experiments.quickstart. Same fast tiny recipe as `tiny` (see above).
+    c.batch_size = 32
+    c.num_steps = 150
+    c.log_every = 10
+    c.checkpoint_every = 50
+    c.model.update(arch="resnet18", width=16)
+    c.mocov3.update(proj_hidden=128, dim=64, pred_hidden=128, temperature=0.2, momentum=0.9)
+    c.data.update(source="records", data_dir="", image_size=64, num_workers=0)
+    c.aug.update(out_size=48)
+    c.optim.update(base_lr=160.0, warmup_steps=10)   # lr 20 at batch 32
+  elif variant == "paper":
+    epochs, warmup_epochs, num_examples = 100, 10, 1_500_000
+    c.batch_size = 4096
+    steps_per_epoch = num_examples // c.batch_size
+    c.num_steps = epochs * steps_per_epoch
+    c.log_every = 50
+    c.checkpoint_every = 2000
+    c.model.update(arch="resnet50", width=64, zero_init_last_bn=True, dtype="bfloat16")
+    c.data.update(source="records", data_dir="", image_size=224, resize_size=256, num_workers=16,
+                  num_examples=num_examples)
+    c.aug.update(out_size=224, crop_scale=(0.2, 1.0))
+    c.optim.update(warmup_steps=warmup_epochs * steps_per_epoch)
+  else:
+    raise ValueError(f"unknown variant {variant!r}: expected tiny, quickstart or paper")
+  return c

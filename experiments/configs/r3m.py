@@ -1,0 +1,46 @@
+"""R3M pre-training. `--config=experiments/configs/r3m.py:VARIANT`.
+
+Variants:
+- `tiny`: ResNet-18 width 8, 5-frame synthetic clips (40 px -> 32-px crops), 16-d "narrations"
+  (one random vector per synthetic class), batch 8, score MLP (32, 32).
+- `paper`: PROTOCOL.md 3 / R3M: ResNet-50, Adam 1e-4 constant, batch 16 clips x 5 frames (R3M's
+  default), 1.5 M steps... here 200 k steps (R3M's released checkpoints trained 1.5 M on Ego4D),
+  l1 = l2 = 1e-5, tcn and language weights 1, 3 cross-clip negatives, MiniLM (384-d) narration
+  embeddings from the EgoNet records (`vipro_jax.data.text`).
+"""
+
+import ml_collections
+
+from vipro_jax.methods.common import base_config
+
+
+def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  c = base_config()
+  c.method = "r3m"
+  c.r3m = ml_collections.ConfigDict(dict(lang_dim=384, score_hidden=(1024, 1024), num_negatives=3,
+                                         tcn_weight=1.0, lang_weight=1.0, l1_weight=1e-5,
+                                         l2_weight=1e-5))
+  c.optim.update(name="adam", base_lr=1e-4, lr_batch_divisor=0, schedule="constant",
+                 weight_decay=0.0)
+  c.aug.update(crop_scale=(0.2, 1.0))
+  if variant == "tiny":
+    c.batch_size = 8
+    c.num_steps = 40
+    c.log_every = 5
+    c.checkpoint_every = 40
+    c.model.update(arch="resnet18", width=8)
+    c.r3m.update(lang_dim=16, score_hidden=(32, 32))
+    c.data.update(source="synthetic", image_size=40, lang_dim=16)
+    c.aug.update(out_size=32)
+    c.optim.update(base_lr=1e-3)
+  elif variant == "paper":
+    c.batch_size = 16
+    c.num_steps = 200_000
+    c.log_every = 100
+    c.checkpoint_every = 5000
+    c.model.update(arch="resnet50", width=64, dtype="bfloat16")
+    c.data.update(source="records", image_size=224, resize_size=256, num_workers=8)
+    c.aug.update(out_size=224)
+  else:
+    raise ValueError(f"unknown variant {variant!r}: expected tiny or paper")
+  return c

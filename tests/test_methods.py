@@ -1,0 +1,271 @@
+"""Every method's tiny config trains through the trainer core (2-device mesh) and its loss falls;
+Vi-PRoM stage 2 starts from a stage-1 (MoCo-v3) export; bad inputs fail before training."""
+
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from jax.sharding import Mesh
+
+from experiments.configs import mae as mae_cfg
+from experiments.configs import mocov3 as mocov3_cfg
+from experiments.configs import r3m as r3m_cfg
+from experiments.configs import supervised as sup_cfg
+from experiments.configs import vipro as vipro_cfg
+from vipro_jax.methods import common, mae, mocov3, r3m, supervised, vipro
+from vipro_jax.train import loop
+from vipro_jax.train.export import load_exported_encoder
+from vipro_jax.train.metrics import read_metrics
+
+
+@pytest.fixture(scope="module")
+def mesh():
+  return Mesh(np.array(jax.devices()[:2]), ("data",))
+
+
+def _losses(workdir):
+  return [r["loss"] for r in read_metrics(workdir)]
+
+
+def _assert_falls(workdir, frac=0.9):
+  ls = _losses(workdir)
+  assert len(ls) >= 4, ls
+  n = max(2, len(ls) // 5)
+  first, last = np.mean(ls[:n]), np.mean(ls[-n:])
+  assert np.all(np.isfinite(ls)), ls
+  assert last < frac * first, f"loss did not fall: {np.round(ls, 3)}"
+
+
+@pytest.fixture(scope="module")
+def mocov3_run(tmp_path_factory, mesh):
+  wd = str(tmp_path_factory.mktemp("mocov3"))
+  config = mocov3_cfg.get_config("tiny")
+  final = loop.train(mocov3, config, wd, mesh=mesh, progress=False)
+  return wd, config, final
+
+
+@pytest.mark.slow
+def test_mocov3_tiny_trains_and_beats_chance(mocov3_run):
+  wd, config, final = mocov3_run
+  _assert_falls(wd)
+  # Below the loss of uniform predictions, 2 terms x 2T x log(B).
+  chance = 2 * 2 * config.mocov3.temperature * math.log(config.batch_size)
+  assert np.mean(_losses(wd)[-2:]) < chance
+  assert final["moco_momentum"] > 0.999   # half-cosine reaches ~1 at the end
+  model, variables, meta = load_exported_encoder(os.path.join(wd, "encoder"))
+  assert meta["arch"] == "resnet18" and meta["model_kwargs"]["width"] == 8
+  feats = model.apply(variables, jnp.zeros((2, 32, 32, 3)), train=False)
+  assert feats.shape == (2, model.num_features)
+
+
+@pytest.mark.slow
+def test_mocov3_momentum_is_ema_of_base(mocov3_run, mesh):
+  _, config, _ = mocov3_run
+  batch = next(mocov3.make_data(config))
+  state = loop.init_state(mocov3, config, batch, mesh)
+  step = loop.make_train_step(mocov3, config, mesh)   # the cached, already compiled step
+  from vipro_jax.train import sharding
+  p0 = jax.device_get(state.params["backbone"])
+  m0_before = jax.device_get(state.extra["momentum_params"]["backbone"])
+  jax.tree_util.tree_map(np.testing.assert_array_equal, p0, m0_before)   # init: copy
+  sb = sharding.shard_batch(batch, mesh)
+  state, _, _ = step(state, sb)   # lr(0) = 0 (warm-up): params unchanged, momentum = params
+  state, _, _ = step(state, sb)
+  p2 = jax.device_get(state.params["backbone"])
+  mp2 = jax.device_get(state.extra["momentum_params"]["backbone"])
+  assert not np.allclose(p2["conv1"]["kernel"], p0["conv1"]["kernel"])
+  state, _, _ = step(state, sb)
+  mp3 = jax.device_get(state.extra["momentum_params"]["backbone"])
+  # MoCo-v3 updates the momentum encoder with the current (pre-step) parameters.
+  m = float(common.mocov3_momentum(2, config.num_steps, config.mocov3.momentum))
+  want = jax.tree_util.tree_map(lambda a, b: m * a + (1 - m) * b, mp2, p2)
+  jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+                         mp3, want)
+  assert not np.allclose(mp3["conv1"]["kernel"], mp2["conv1"]["kernel"])
+
+
+def test_momentum_schedule_and_lars_masks():
+  np.testing.assert_allclose(common.mocov3_momentum(0, 100), 0.99, rtol=1e-7)
+  np.testing.assert_allclose(common.mocov3_momentum(50, 100), 0.995, rtol=1e-7)
+  np.testing.assert_allclose(common.mocov3_momentum(100, 100), 1.0, rtol=1e-7)
+  config = mocov3_cfg.get_config("tiny")
+  config.optim.warmup_steps = 0
+  config.optim.weight_decay = 0.1
+  params = {"w": jnp.full((2, 2), 2.0), "b": jnp.ones((2,))}
+  grads = {"w": jnp.ones((2, 2)), "b": jnp.full((2,), 0.5)}
+  tx = common.make_optimizer(config, params)
+  upd, _ = tx.update(grads, tx.init(params), params)
+  lr = common.learning_rate(config)
+  np.testing.assert_allclose(upd["b"], -lr * grads["b"], rtol=1e-6)   # no wd, no trust ratio
+  g = grads["w"] + 0.1 * params["w"]
+  ratio = 0.001 * float(jnp.linalg.norm(params["w"]) / jnp.linalg.norm(g))
+  np.testing.assert_allclose(upd["w"], -lr * ratio * g, rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def stage1_export(tmp_path_factory):
+  """A stage-1 export in the trainer's format (random ResNet-18 w8 with non-trivial BN stats);
+  the slow test below uses a real tiny MoCo-v3 run instead."""
+  from vipro_jax.models import get_model
+  from vipro_jax.train.export import save_encoder
+  model = get_model("resnet18", width=8)
+  v = jax.jit(model.init)(jax.random.PRNGKey(7), jnp.zeros((1, 32, 32, 3)))
+  v = {"params": v["params"],
+       "batch_stats": jax.tree_util.tree_map(lambda a: a + 0.25, v["batch_stats"])}
+  d = str(tmp_path_factory.mktemp("stage1") / "encoder")
+  save_encoder(d, "resnet18", {"width": 8, "zero_init_last_bn": False}, v, {"method": "mocov3"})
+  return d
+
+
+@pytest.mark.slow
+def test_vipro_stage2_from_real_mocov3_run(mocov3_run, mesh, tmp_path):
+  _check_vipro_from(os.path.join(mocov3_run[0], "encoder"), mesh, tmp_path)
+
+
+def test_vipro_stage2_from_stage1_and_loss_falls(stage1_export, mesh, tmp_path):
+  _check_vipro_from(stage1_export, mesh, tmp_path)
+
+
+def _check_vipro_from(stage1, mesh, tmp_path):
+  config = vipro_cfg.get_config("tiny")
+  config.log_every = 1
+  config.num_steps = 60
+  config.vipro.init_from = stage1
+  batch = next(vipro.make_data(config))
+  state = vipro.init(jax.random.PRNGKey(0), config, batch)
+  _, exported, _ = load_exported_encoder(stage1)
+  jax.tree_util.tree_map(np.testing.assert_array_equal, jax.device_get(state.params["backbone"]),
+                         exported["params"])
+  jax.tree_util.tree_map(np.testing.assert_array_equal,
+                         jax.device_get(state.batch_stats["backbone"]), exported["batch_stats"])
+  wd = str(tmp_path / "vipro")
+  final = loop.train(vipro, config, wd, mesh=mesh, progress=False)
+  _assert_falls(wd)
+  rows = read_metrics(wd)
+  assert rows[-1]["loss_td"] < rows[0]["loss_td"] and rows[-1]["loss_vs"] < rows[0]["loss_vs"]
+  assert final["order_acc"] > 1 / 3
+  np.testing.assert_allclose(rows[-1]["loss"], rows[-1]["loss_vs"] + 0.33 * rows[-1]["loss_td"],
+                             rtol=1e-4)
+
+
+def test_vipro_bad_checkpoint_and_bad_frames(stage1_export, mesh, tmp_path):
+  stage1 = stage1_export
+  config = vipro_cfg.get_config("tiny")
+  config.vipro.init_from = stage1
+  batch = next(vipro.make_data(config))
+  wrong = vipro_cfg.get_config("tiny")
+  wrong.vipro.init_from = stage1
+  wrong.model.arch = "resnet34"
+  with pytest.raises(ValueError, match="holds a 'resnet18' encoder"):
+    loop.train(vipro, wrong, str(tmp_path / "w1"), mesh=mesh, progress=False)
+  assert not os.path.exists(tmp_path / "w1" / "checkpoints" / "1")
+  wrong.model.arch, wrong.model.width = "resnet18", 16
+  with pytest.raises(ValueError, match="width=8"):
+    vipro.init(jax.random.PRNGKey(0), wrong, batch)
+  missing = vipro_cfg.get_config("tiny")
+  missing.vipro.init_from = str(tmp_path / "nothing_here")
+  with pytest.raises(FileNotFoundError, match="init_from"):
+    vipro.init(jax.random.PRNGKey(0), missing, batch)
+  n4 = vipro_cfg.get_config("tiny")
+  n4.vipro.num_frames = 4
+  with pytest.raises(ValueError, match=r"num_frames=4 .* N=3"):
+    vipro.validate(n4, batch)
+  bad = dict(batch, order=batch["order"][:, ::-1] * 0)
+  with pytest.raises(ValueError, match="permutations"):
+    vipro.validate(config, bad)
+  bad = dict(batch, pseudo_label=batch["pseudo_label"] + 100)
+  with pytest.raises(ValueError, match="num_classes"):
+    vipro.validate(config, bad)
+  off = vipro_cfg.get_config("tiny")
+  off.vipro.use_vs = off.vipro.use_td = False
+  with pytest.raises(ValueError, match="both off"):
+    vipro.validate(off, batch)
+
+
+def test_supervised_tiny_trains(mesh, tmp_path):
+  config = sup_cfg.get_config("tiny")
+  final = loop.train(supervised, config, str(tmp_path), mesh=mesh, progress=False)
+  _assert_falls(str(tmp_path), 0.8)
+  assert final["accuracy"] > 1 / 6
+  batch = next(supervised.make_data(config))
+  with pytest.raises(ValueError, match="'label'"):
+    supervised.validate(config, dict(batch, label=batch["label"] + 6))
+  with pytest.raises(ValueError, match="dtype uint8"):
+    supervised.validate(config, dict(batch, image=batch["image"].astype(np.float32)))
+  with pytest.raises(ValueError, match="4 dims"):
+    supervised.validate(config, dict(batch, image=batch["image"][0]))
+
+
+@pytest.mark.slow
+def test_mae_tiny_trains(mesh, tmp_path):
+  config = mae_cfg.get_config("tiny")
+  loop.train(mae, config, str(tmp_path), mesh=mesh, progress=False)
+  _assert_falls(str(tmp_path))
+  model, variables, meta = load_exported_encoder(os.path.join(tmp_path, "encoder"))
+  assert meta["arch"] == "vit_tiny_patch16" and meta["model_kwargs"]["patch_size"] == 8
+  assert model.apply(variables, jnp.zeros((1, 32, 32, 3))).shape == (1, 192)
+  wrong = mae_cfg.get_config("tiny")
+  wrong.model.arch = "resnet18"
+  with pytest.raises(ValueError, match="ViT"):
+    mae.validate(wrong, next(mae.make_data(config)))
+
+
+@pytest.mark.slow
+def test_r3m_tiny_trains(mesh, tmp_path):
+  config = r3m_cfg.get_config("tiny")
+  loop.train(r3m, config, str(tmp_path), mesh=mesh, progress=False)
+  _assert_falls(str(tmp_path))
+  batch = next(r3m.make_data(config))
+  with pytest.raises(ValueError, match="5"):
+    r3m.validate(config, dict(batch, frames=batch["frames"][:, :3]))
+  with pytest.raises(ValueError, match="lang_dim"):
+    r3m.validate(config, dict(batch, lang=np.zeros((8, 7), np.float32)))
+
+
+def test_bad_batches_fail_validation():
+  mc = mocov3_cfg.get_config("tiny")
+  b = next(mocov3.make_data(mc))
+  with pytest.raises(ValueError, match="missing key 'image'"):
+    mocov3.validate(mc, {"frames": b["image"]})
+  with pytest.raises(ValueError, match="dtype uint8"):
+    mocov3.validate(mc, {"image": b["image"].astype(np.float32)})
+  with pytest.raises(ValueError, match="RGB"):
+    mocov3.validate(mc, {"image": b["image"][..., :1]})
+  rc = r3m_cfg.get_config("tiny")
+  rb = next(r3m.make_data(rc))
+  assert rb["frames"].shape[1] == 5
+  r3m.validate(rc, rb)
+  with pytest.raises(ValueError, match="R3M needs 5"):
+    r3m.validate(rc, dict(rb, frames=rb["frames"][:, :3]))
+  with pytest.raises(ValueError, match="lang_dim"):
+    r3m.validate(rc, dict(rb, lang=np.zeros((8, 7), np.float32)))
+  ac = mae_cfg.get_config("tiny")
+  ab = next(mae.make_data(ac))
+  mae.validate(ac, ab)
+  ac.model.arch = "resnet18"
+  with pytest.raises(ValueError, match="ViT"):
+    mae.validate(ac, ab)
+
+
+def test_paper_configs_follow_protocol():
+  c = mocov3_cfg.get_config("paper")
+  assert (c.batch_size, c.model.arch, c.mocov3.temperature, c.mocov3.momentum) == (4096, "resnet50", 1.0, 0.99)
+  assert (c.optim.name, c.optim.base_lr, c.optim.weight_decay) == ("lars", 0.6, 1e-6)
+  assert (c.mocov3.proj_hidden, c.mocov3.dim, c.mocov3.pred_hidden) == (4096, 256, 4096)
+  assert common.learning_rate(c) == pytest.approx(0.6 * 16)
+  assert c.optim.warmup_steps * 10 == c.num_steps and c.model.zero_init_last_bn
+  m = mae_cfg.get_config("paper")
+  assert (m.mae.mask_ratio, m.mae.decoder_dim, m.mae.decoder_depth, m.mae.decoder_heads) == (0.75, 512, 8, 16)
+  assert (m.optim.name, m.optim.b2, m.optim.weight_decay, m.optim.base_lr) == ("adamw", 0.95, 0.05, 1.5e-4)
+  v = vipro_cfg.get_config("paper")
+  assert (v.vipro.td_weight, v.vipro.num_frames, v.vipro.num_classes) == (0.33, 3, 1000)
+  r = r3m_cfg.get_config("paper")
+  assert (r.optim.name, r.optim.base_lr, r.r3m.l1_weight, r.r3m.l2_weight) == ("adam", 1e-4, 1e-5, 1e-5)
+  assert common.learning_rate(r) == 1e-4
+  for mod in (mocov3_cfg, mae_cfg, r3m_cfg, sup_cfg, vipro_cfg):
+    with pytest.raises(ValueError, match="unknown variant"):
+      mod.get_config("huge")

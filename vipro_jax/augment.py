@@ -1,0 +1,272 @@
+"""Per-example image augmentations on device, driven by explicit PRNG keys.
+
+Contract:
+- Every op takes `(key, image)` for ONE image float32 [H, W, 3] with values in [0, 1] and returns an
+  image of the same kind; the same key gives the same output. Batches: `jax.vmap` over
+  `jax.random.split(key, B)` (`augment_batch`, `mocov3_two_views` do it for you).
+- `dm_pix` supplies flips, grayscale, contrast, saturation, hue, Gaussian blur and solarisation;
+  written here: the torchvision-style random resized crop (crop + resize in one
+  `jax.image.scale_and_translate`), multiplicative brightness, the random order of the colour-jitter
+  ops and apply-with-probability.
+- Colour jitter follows torchvision's `ColorJitter(b, c, s, h)`: factors uniform in [1-b, 1+b] etc.,
+  hue shift uniform in [-h, h] (fraction of the hue circle), the four ops in random order. Contrast and
+  saturation use dm-pix's (TF-style) definitions: contrast around the per-channel mean, saturation in
+  HSV space, which differ slightly from torchvision's grayscale blends.
+- `mocov3_two_views(key, images_uint8, out_size)`: MoCo-v3's asymmetric recipe (PROTOCOL.md 3;
+  MoCo-v3 `main_moco.py`, BYOL's augmentations): both views RandomResizedCrop(scale 0.2-1) ->
+  ColorJitter(0.4, 0.4, 0.2, 0.1) p 0.8 -> grayscale p 0.2 -> blur (sigma in [0.1, 2] pixels at
+  224 px, scaled by out_size / 224 for other sizes) p 1.0 (view 1)
+  / p 0.1 (view 2) -> solarise p 0 / 0.2 -> flip p 0.5 -> ImageNet normalisation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import dm_pix as pix
+import jax
+import jax.numpy as jnp
+
+from vipro_jax.models.preprocess import IMAGENET_MEAN, IMAGENET_STD
+
+
+# ------------------------------------------------------------------------------------------ crops
+def sample_crop_box(key: jax.Array, height: int, width: int, scale=(0.08, 1.0),
+                    ratio=(3 / 4, 4 / 3), attempts: int = 10) -> jax.Array:
+  """torchvision `RandomResizedCrop.get_params`: box (top, left, h, w) as float32[4].
+
+  Draw `attempts` (area fraction ~ U(scale), log aspect ~ U(log ratio)) candidates at once, keep
+  the first that fits inside the image; if none fits, fall back to the centre crop with the aspect
+  ratio clamped to `ratio`. Returns float pixel units (sub-pixel boxes are fine for the resampler).
+  """
+  k_area, k_ratio, k_top, k_left = jax.random.split(key, 4)
+  area = height * width
+  target = area * jax.random.uniform(k_area, (attempts,), minval=scale[0], maxval=scale[1])
+  log_r = jax.random.uniform(k_ratio, (attempts,), minval=math.log(ratio[0]),
+                             maxval=math.log(ratio[1]))
+  aspect = jnp.exp(log_r)
+  w = jnp.round(jnp.sqrt(target * aspect))
+  h = jnp.round(jnp.sqrt(target / aspect))
+  ok = (w > 0) & (h > 0) & (w <= width) & (h <= height)
+  first = jnp.argmax(ok)
+  any_ok = jnp.any(ok)
+  h_i, w_i = h[first], w[first]
+  top = jnp.floor(jax.random.uniform(k_top) * (height - h_i + 1))
+  left = jnp.floor(jax.random.uniform(k_left) * (width - w_i + 1))
+  # Fallback: centre crop with the aspect clamped to the ratio range.
+  in_ratio = width / height
+  if in_ratio < ratio[0]:
+    fw, fh = float(width), float(round(width / ratio[0]))
+  elif in_ratio > ratio[1]:
+    fh, fw = float(height), float(round(height * ratio[1]))
+  else:
+    fw, fh = float(width), float(height)
+  ftop, fleft = float((height - fh) // 2), float((width - fw) // 2)
+  return jnp.where(any_ok, jnp.stack([top, left, h_i, w_i]),
+                   jnp.array([ftop, fleft, fh, fw], jnp.float32)).astype(jnp.float32)
+
+
+def crop_and_resize(image: jax.Array, box: jax.Array, out_size: int | tuple[int, int],
+                    antialias: bool = True) -> jax.Array:
+  """Crop `box` = (top, left, h, w) of image [H, W, C] and resize it to `out_size` (bilinear).
+
+  One `jax.image.scale_and_translate` call (static output shape, traced box), which maps input
+  coordinate y to y * s + t with s = out / h, t = -top * s. When downscaling, the antialiasing
+  kernel of the border output pixels also sees the input pixels just outside the box (torchvision
+  crops first, so there those pixels are clamped instead): a one-pixel border difference.
+  """
+  oh, ow = (out_size, out_size) if isinstance(out_size, int) else out_size
+  top, left, h, w = box[0], box[1], box[2], box[3]
+  scale = jnp.stack([oh / h, ow / w])
+  translation = jnp.stack([-top * oh / h, -left * ow / w])
+  out = jax.image.scale_and_translate(image.astype(jnp.float32), (oh, ow, image.shape[-1]),
+                                      (0, 1), scale, translation, method="linear",
+                                      antialias=antialias)
+  return out
+
+
+def random_resized_crop(key: jax.Array, image: jax.Array, out_size: int, scale=(0.08, 1.0),
+                        ratio=(3 / 4, 4 / 3)) -> jax.Array:
+  """torchvision `RandomResizedCrop(out_size, scale, ratio)` for one image [H, W, C]."""
+  box = sample_crop_box(key, image.shape[0], image.shape[1], scale, ratio)
+  return crop_and_resize(image, box, out_size)
+
+
+# ------------------------------------------------------------------------------------ photometric
+def adjust_brightness(image: jax.Array, factor: jax.Array) -> jax.Array:
+  """torchvision brightness: image * factor (dm-pix's `adjust_brightness` is additive)."""
+  return image * factor
+
+
+def color_jitter(key: jax.Array, image: jax.Array, brightness: float = 0.4, contrast: float = 0.4,
+                 saturation: float = 0.2, hue: float = 0.1) -> jax.Array:
+  """torchvision `ColorJitter(brightness, contrast, saturation, hue)` with ops in random order;
+  values clipped to [0, 1] after each op."""
+  k_perm, k_b, k_c, k_s, k_h = jax.random.split(key, 5)
+  fb = jax.random.uniform(k_b, minval=max(0.0, 1 - brightness), maxval=1 + brightness)
+  fc = jax.random.uniform(k_c, minval=max(0.0, 1 - contrast), maxval=1 + contrast)
+  fs = jax.random.uniform(k_s, minval=max(0.0, 1 - saturation), maxval=1 + saturation)
+  dh = jax.random.uniform(k_h, minval=-hue, maxval=hue)
+  ops = [
+      lambda x: adjust_brightness(x, fb),
+      lambda x: pix.adjust_contrast(x, fc),
+      lambda x: pix.adjust_saturation(x, fs),
+      lambda x: pix.adjust_hue(x, dh),
+  ]
+  order = jax.random.permutation(k_perm, 4)
+  x = image
+  for i in range(4):
+    x = jnp.clip(jax.lax.switch(order[i], ops, x), 0.0, 1.0)
+  return x
+
+
+def to_grayscale(image: jax.Array) -> jax.Array:
+  """Luma 0.2989 R + 0.587 G + 0.114 B (as torchvision / TF) replicated over 3 channels (torchvision `RandomGrayscale` output)."""
+  return jnp.broadcast_to(pix.rgb_to_grayscale(image, keep_dims=True), image.shape)
+
+
+def gaussian_blur(key: jax.Array, image: jax.Array, sigma=(0.1, 2.0), kernel_size: int | None = None
+                  ) -> jax.Array:
+  """Gaussian blur with sigma ~ U(sigma) pixels (MoCo-v3 / SimCLR `GaussianBlur([.1, 2.])`).
+
+  kernel_size defaults to the odd size covering +-3 sigma_max (13 for sigma_max = 2); borders are
+  reflect-padded (as torchvision's `gaussian_blur`), so a constant image stays constant."""
+  s = jax.random.uniform(key, minval=sigma[0], maxval=sigma[1])
+  if kernel_size is None:
+    kernel_size = 2 * math.ceil(3 * sigma[1]) + 1
+  # Reflect-pad then blur VALID: dm-pix's SAME padding is zeros, which darkens the borders.
+  r = int(kernel_size / 2)
+  padded = jnp.pad(image, ((r, r), (r, r), (0, 0)), mode="reflect")
+  return pix.gaussian_blur(padded, s, kernel_size, padding="VALID")
+
+
+def solarize(image: jax.Array, threshold: float = 0.5) -> jax.Array:
+  """Invert pixels >= threshold (torchvision `RandomSolarize(threshold=128)` on [0, 1] images)."""
+  return pix.solarize(image, threshold)
+
+
+def apply_with_probability(key: jax.Array, p: float, fn, image: jax.Array) -> jax.Array:
+  """fn(image) with probability p, else image. Python p == 0 / 1 are resolved statically; p may
+  also be a traced scalar."""
+  if isinstance(p, (int, float)):
+    if p <= 0.0:
+      return image
+    if p >= 1.0:
+      return fn(image)
+  return jnp.where(jax.random.uniform(key) < p, fn(image), image)
+
+
+def random_flip(key: jax.Array, image: jax.Array, p: float = 0.5) -> jax.Array:
+  """Horizontal flip with probability p (dm-pix)."""
+  return pix.random_flip_left_right(key, image, probability=p)
+
+
+def normalize(image: jax.Array, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> jax.Array:
+  """[0, 1] image -> (image - mean) / std per channel (ImageNet statistics by default)."""
+  return (image - jnp.asarray(mean, jnp.float32)) / jnp.asarray(std, jnp.float32)
+
+
+# ----------------------------------------------------------------------------------------- recipes
+@dataclasses.dataclass(frozen=True)
+class ViewConfig:
+  """One augmented view. Probabilities 0 switch an op off at trace time."""
+  out_size: int = 224
+  crop_scale: tuple[float, float] = (0.2, 1.0)
+  crop_ratio: tuple[float, float] = (3 / 4, 4 / 3)
+  jitter: tuple[float, float, float, float] = (0.4, 0.4, 0.2, 0.1)
+  jitter_p: float = 0.8
+  grayscale_p: float = 0.2
+  blur_p: float = 0.0
+  blur_sigma: tuple[float, float] = (0.1, 2.0)   # pixels at out_size 224, scaled with out_size
+  solarize_p: float = 0.0
+  flip_p: float = 0.5
+  normalize: bool = True
+
+
+def mocov3_view_configs(out_size: int = 224, crop_scale=(0.2, 1.0)) -> tuple[ViewConfig, ViewConfig]:
+  """MoCo-v3's asymmetric pair (PROTOCOL.md 3): blur 1.0 / 0.1, solarise 0 / 0.2."""
+  v1 = ViewConfig(out_size=out_size, crop_scale=tuple(crop_scale), blur_p=1.0, solarize_p=0.0)
+  v2 = ViewConfig(out_size=out_size, crop_scale=tuple(crop_scale), blur_p=0.1, solarize_p=0.2)
+  return v1, v2
+
+
+def to_unit_float(image: jax.Array) -> jax.Array:
+  """uint8 [0, 255] -> float32 [0, 1]; float inputs are assumed already in [0, 1]."""
+  if image.dtype == jnp.uint8:
+    return image.astype(jnp.float32) / 255.0
+  return image.astype(jnp.float32)
+
+
+def augment_view(key: jax.Array, image: jax.Array, cfg: ViewConfig, *, blur_p=None,
+                 solarize_p=None) -> jax.Array:
+  """One image (uint8 or [0,1] float, [H, W, 3]) -> augmented float32 [out, out, 3].
+
+  `blur_p` / `solarize_p` override the config's probabilities with (possibly traced) values, so
+  that views differing only in them can be vmapped through one trace (`mocov3_two_views`)."""
+  if image.ndim != 3 or image.shape[-1] != 3:
+    raise ValueError(f"augment_view expects one [H, W, 3] image, got {image.shape}")
+  blur_p = cfg.blur_p if blur_p is None else blur_p
+  solarize_p = cfg.solarize_p if solarize_p is None else solarize_p
+  k_crop, k_jit_p, k_jit, k_gray, k_blur_p, k_blur, k_sol, k_flip = jax.random.split(key, 8)
+  x = to_unit_float(image)
+  x = random_resized_crop(k_crop, x, cfg.out_size, cfg.crop_scale, cfg.crop_ratio)
+  x = jnp.clip(x, 0.0, 1.0)
+  x = apply_with_probability(k_jit_p, cfg.jitter_p, lambda y: color_jitter(k_jit, y, *cfg.jitter), x)
+  x = apply_with_probability(k_gray, cfg.grayscale_p, to_grayscale, x)
+  # sigma is given in pixels of a 224-px view (MoCo-v3 / BYOL); scaled to the view's size.
+  sig = tuple(float(s_) * cfg.out_size / 224.0 for s_ in cfg.blur_sigma)
+  x = apply_with_probability(k_blur_p, blur_p, lambda y: gaussian_blur(k_blur, y, sig), x)
+  x = apply_with_probability(k_sol, solarize_p, solarize, x)
+  x = random_flip(k_flip, x, cfg.flip_p) if cfg.flip_p > 0 else x
+  return normalize(x) if cfg.normalize else x
+
+
+def augment_batch(key: jax.Array, images: jax.Array, cfg: ViewConfig) -> jax.Array:
+  """[B, H, W, 3] -> [B, out, out, 3], one independent key per example."""
+  if images.ndim != 4:
+    raise ValueError(f"augment_batch expects [B, H, W, 3] images, got {images.shape}")
+  keys = jax.random.split(key, images.shape[0])
+  return jax.vmap(lambda k, im: augment_view(k, im, cfg))(keys, images)
+
+
+def mocov3_two_views(key: jax.Array, images_uint8: jax.Array, out_size: int = 224,
+                     crop_scale=(0.2, 1.0)) -> tuple[jax.Array, jax.Array]:
+  """MoCo-v3's two asymmetric views of a uint8 batch [B, H, W, 3] -> two float32
+  [B, out_size, out_size, 3] normalised batches (module docstring)."""
+  if images_uint8.ndim != 4 or images_uint8.shape[-1] != 3:
+    raise ValueError(f"mocov3_two_views expects uint8 [B, H, W, 3], got {images_uint8.shape}")
+  c1, c2 = mocov3_view_configs(out_size, crop_scale)
+  base = dataclasses.replace(c1, blur_p=0.5, solarize_p=0.5)   # p's below are per view
+  blur_p = jnp.array([c1.blur_p, c2.blur_p], jnp.float32)
+  sol_p = jnp.array([c1.solarize_p, c2.solarize_p], jnp.float32)
+  b = images_uint8.shape[0]
+  keys = jax.random.split(key, 2 * b)
+  keys = keys.reshape((2, b) + keys.shape[1:])   # [view, example] (raw or typed keys)
+
+  def one_view(kv, bp, sp):
+    return jax.vmap(lambda k, im: augment_view(k, im, base, blur_p=bp, solarize_p=sp))(
+        kv, images_uint8)
+
+  views = jax.vmap(one_view)(keys, blur_p, sol_p)   # one trace for both views
+  return views[0], views[1]
+
+
+def clip_crop_flip(key: jax.Array, frames: jax.Array, out_size: int, crop_scale=(0.35, 1.0),
+                   flip_p: float = 0.5, normalize_output: bool = True) -> jax.Array:
+  """Clips [B, N, H, W, 3]: one random resized crop + flip per clip, shared by its N frames (so the
+  frames keep their relative motion, the signal of frame-order prediction) -> [B, N, out, out, 3]."""
+  if frames.ndim != 5:
+    raise ValueError(f"clip_crop_flip expects [B, N, H, W, 3] frames, got {frames.shape}")
+  b, n, h, w, _ = frames.shape
+
+  def one_clip(k, clip):
+    k_crop, k_flip = jax.random.split(k)
+    box = sample_crop_box(k_crop, h, w, crop_scale)
+    x = jax.vmap(lambda im: crop_and_resize(to_unit_float(im), box, out_size))(clip)
+    x = jnp.clip(x, 0.0, 1.0)
+    flip = jax.random.uniform(k_flip) < flip_p
+    x = jnp.where(flip, x[:, :, ::-1, :], x)
+    return normalize(x) if normalize_output else x
+
+  return jax.vmap(one_clip)(jax.random.split(key, b), frames)

@@ -1,0 +1,85 @@
+"""Contrastive objectives: InfoNCE and the symmetrised MoCo-v3 loss.
+
+Contract: pure functions of arrays, no Flax state. Shapes are [B, D] embeddings; the returned loss
+is a float32 scalar (mean over the queries of the batch).
+
+Global batch under data parallelism: call these inside `jax.jit` on arrays sharded over a mesh axis
+(`NamedSharding(mesh, P("data"))`). The arrays are *global* arrays, so `q @ k.T` already spans every
+key on every device and `arange(B)` is the global label `arange(N) + N * rank` of MoCo-v3's
+`concat_all_gather` implementation; the mean over the global batch equals the mean of the per-device
+losses. No collective is written by hand.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-12) -> jax.Array:
+  """x / max(||x||_2, eps) along `axis` (torch.nn.functional.normalize semantics)."""
+  norm = jnp.sqrt(jnp.sum(jnp.square(x), axis=axis, keepdims=True))
+  return x / jnp.maximum(norm, eps)
+
+
+def _check_pair(name_q: str, q: jax.Array, name_k: str, k: jax.Array) -> None:
+  if q.ndim != 2 or k.ndim != 2:
+    raise ValueError(f"{name_q} and {name_k} must be [B, D] embeddings; got shapes {q.shape} and "
+                     f"{k.shape}")
+  if q.shape[1] != k.shape[1]:
+    raise ValueError(f"{name_q} and {name_k} must share the embedding width D; got {q.shape} and "
+                     f"{k.shape}")
+
+
+def info_nce(query: jax.Array, keys: jax.Array, temperature: float = 1.0, *,
+             labels: jax.Array | None = None, normalize: bool = True,
+             stop_gradient_keys: bool = True) -> jax.Array:
+  """InfoNCE (van den Oord et al. 2018; SimCLR / MoCo form) with in-batch negatives.
+
+    L = mean_i  -log( exp(q_i . k_{y_i} / T) / sum_j exp(q_i . k_j / T) )
+
+  query: [B, D]; keys: [M, D]; labels: int[B] index of the positive key of each query (default
+  `arange(B)`, i.e. the positive of query i is key i and every other key is a negative).
+  `normalize` L2-normalises both sides first (cosine similarity); `stop_gradient_keys` treats the keys
+  as constants (MoCo's momentum keys). Computed in float32 whatever the input dtype.
+  """
+  _check_pair("query", query, "keys", keys)
+  q = query.astype(jnp.float32)
+  k = keys.astype(jnp.float32)
+  if normalize:
+    q, k = l2_normalize(q), l2_normalize(k)
+  if stop_gradient_keys:
+    k = jax.lax.stop_gradient(k)
+  if labels is None:
+    if q.shape[0] > k.shape[0]:
+      raise ValueError(f"info_nce: default labels arange(B) need at least B={q.shape[0]} keys, got "
+                       f"{k.shape[0]}")
+    labels = jnp.arange(q.shape[0])
+  logits = q @ k.T / temperature
+  logz = jax.nn.logsumexp(logits, axis=-1)
+  pos = jnp.take_along_axis(logits, labels[:, None].astype(jnp.int32), axis=-1)[:, 0]
+  return jnp.mean(logz - pos)
+
+
+def moco_v3_contrastive(q: jax.Array, k: jax.Array, temperature: float = 1.0) -> jax.Array:
+  """One MoCo-v3 term `ctr(q, k)` (Chen, Xie & He 2021, Alg. 1; PROTOCOL.md 3).
+
+    ctr(q, k) = CE(normalize(q) . normalize(k)^T / T, arange(N)) * 2T,  k a constant.
+
+  The 2T factor is MoCo-v3's (it makes the gradient scale independent of T).
+  """
+  return info_nce(q, k, temperature, normalize=True, stop_gradient_keys=True) * (2.0 * temperature)
+
+
+def moco_v3_loss(q1: jax.Array, q2: jax.Array, k1: jax.Array, k2: jax.Array,
+                 temperature: float = 1.0) -> jax.Array:
+  """Symmetrised MoCo-v3 loss `ctr(q1, k2) + ctr(q2, k1)` (MoCo-v3 Alg. 1; PROTOCOL.md 3).
+
+  q1, q2: predictor outputs of the base encoder on views 1 and 2, [B, D];
+  k1, k2: momentum-encoder projector outputs on views 1 and 2, [B, D] (gradient stopped here).
+  Under jit over a batch sharded on a mesh the keys span the global batch (module docstring).
+  """
+  for name, x in (("q2", q2), ("k1", k1), ("k2", k2)):
+    if x.shape != q1.shape:
+      raise ValueError(f"moco_v3_loss: {name} has shape {x.shape}, expected q1's {q1.shape}")
+  return moco_v3_contrastive(q1, k2, temperature) + moco_v3_contrastive(q2, k1, temperature)

@@ -1,0 +1,277 @@
+"""Pieces every pre-training method shares: backbone from config, optimisers and schedules (optax),
+batch validation, the data source switch (synthetic / records) and the encoder export.
+
+Config keys read here (each method's config file sets them):
+  config.model.{arch, width, dtype ("float32"|"bfloat16"), zero_init_last_bn}
+  config.optim.{name ("lars"|"sgd"|"adamw"|"adam"), base_lr, lr_batch_divisor (256: lr = base_lr x
+                batch / 256; 0 = use base_lr as is), warmup_steps, schedule ("cosine"|"constant"),
+                weight_decay, momentum, b1, b2, trust_coefficient}
+  config.data.{source ("synthetic"|"records"), data_dir, image_size, resize_size, num_workers}
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any, Iterator
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from vipro_jax.models import get_model
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+
+
+def compute_dtype(config) -> Any:
+  name = config.model.get("dtype", "float32")
+  if name not in _DTYPES:
+    raise ValueError(f"config.model.dtype={name!r}: expected one of {sorted(_DTYPES)}")
+  return _DTYPES[name]
+
+
+def backbone_kwargs(config) -> dict:
+  """Keyword arguments of `get_model(config.model.arch, ...)` for the backbone (no head)."""
+  arch = config.model.arch
+  kw: dict[str, Any] = {}
+  if arch.startswith("resnet"):
+    kw["width"] = int(config.model.get("width", 64))
+    kw["zero_init_last_bn"] = bool(config.model.get("zero_init_last_bn", False))
+  elif arch.startswith("vit"):
+    kw["img_size"] = int(config.aug.out_size)
+    if config.model.get("patch_size", None):
+      kw["patch_size"] = int(config.model.patch_size)
+    for k in ("global_pool", "pos_embed_init", "freeze_pos_embed"):
+      if k in config.model:
+        kw[k] = config.model[k]
+  return kw
+
+
+def make_backbone(config):
+  """(module, model_kwargs) for the backbone; the export stores model_kwargs without dtype."""
+  kw = backbone_kwargs(config)
+  return get_model(config.model.arch, dtype=compute_dtype(config), **kw), kw
+
+
+def weight_decay_mask(params) -> Any:
+  """True on tensors with ndim > 1 (conv/linear kernels): no decay and no LARS trust ratio on
+  biases and BatchNorm/LayerNorm parameters (MoCo-v3 `exclude_bias_and_bn`, MAE's param groups)."""
+  return jax.tree_util.tree_map(lambda p: p.ndim > 1, params)
+
+
+def learning_rate(config) -> float:
+  o = config.optim
+  div = o.get("lr_batch_divisor", 256)
+  return float(o.base_lr) * (config.batch_size / div if div else 1.0)
+
+
+def make_schedule(config) -> optax.Schedule:
+  """Linear warm-up from 0 to the peak lr, then half-cosine to 0 (MoCo-v3 / MAE `adjust_learning_rate`)."""
+  lr = learning_rate(config)
+  o = config.optim
+  warmup = int(o.get("warmup_steps", 0))
+  if o.get("schedule", "cosine") == "constant":
+    if warmup:
+      return optax.join_schedules([optax.linear_schedule(0.0, lr, warmup), optax.constant_schedule(lr)],
+                                  [warmup])
+    return optax.constant_schedule(lr)
+  if warmup >= config.num_steps:
+    raise ValueError(f"config.optim.warmup_steps={warmup} must be < config.num_steps={config.num_steps}")
+  return optax.warmup_cosine_decay_schedule(0.0, lr, warmup, config.num_steps, 0.0)
+
+
+_TX_CACHE: dict = {}
+
+
+def make_optimizer(config, params) -> optax.GradientTransformation:
+  """The optax transformation of config.optim for `params`.
+
+  Memoised on (config, parameter tree): `TrainState.tx` is a static pytree field compared by
+  identity, so two states built from one config must share one `tx` object for a jitted step to be
+  reused rather than recompiled (resume in-process, tests, benchmarks)."""
+  key = (config.to_json_best_effort(sort_keys=True), jax.tree_util.tree_structure(params),
+         tuple(np.shape(p) for p in jax.tree_util.tree_leaves(params)))
+  if key not in _TX_CACHE:
+    _TX_CACHE[key] = _build_optimizer(config, params)
+  return _TX_CACHE[key]
+
+
+def _build_optimizer(config, params) -> optax.GradientTransformation:
+  o = config.optim
+  sched = make_schedule(config)
+  mask = weight_decay_mask(params)
+  name = o.name
+  if name == "lars":
+    # optax.lars = decayed weights -> trust ratio -> lr -> momentum (PyTorch MoCo-v3 applies the
+    # momentum before the lr; identical up to the lr changing between steps).
+    return optax.lars(sched, weight_decay=o.weight_decay, weight_decay_mask=mask,
+                      trust_coefficient=o.get("trust_coefficient", 0.001), trust_ratio_mask=mask,
+                      momentum=o.get("momentum", 0.9))
+  if name == "sgd":
+    return optax.chain(optax.add_decayed_weights(o.weight_decay, mask),
+                       optax.sgd(sched, momentum=o.get("momentum", 0.9)))
+  if name == "adamw":
+    return optax.adamw(sched, b1=o.get("b1", 0.9), b2=o.get("b2", 0.999),
+                       weight_decay=o.weight_decay, mask=mask)
+  if name == "adam":
+    return optax.adam(sched, b1=o.get("b1", 0.9), b2=o.get("b2", 0.999))
+  raise ValueError(f"config.optim.name={name!r}: expected lars|sgd|adamw|adam")
+
+
+# ------------------------------------------------------------------------------------ validation
+def check_array(batch: dict, key: str, *, ndim: int | None = None, dtype=None, shape=None,
+                where: str = "batch") -> np.ndarray:
+  """Raise ValueError naming `key` when it is missing or has the wrong rank/dtype/shape.
+
+  `shape` entries of None are free."""
+  if key not in batch:
+    raise ValueError(f"{where}: missing key {key!r} (has {sorted(batch)})")
+  x = batch[key]
+  if ndim is not None and np.ndim(x) != ndim:
+    raise ValueError(f"{where}[{key!r}] must have {ndim} dims, got shape {np.shape(x)}")
+  if dtype is not None:
+    kinds = dtype if isinstance(dtype, tuple) else (dtype,)
+    if not any(np.dtype(x.dtype) == np.dtype(d) or (d == "int" and np.issubdtype(x.dtype, np.integer))
+               or (d == "float" and np.issubdtype(x.dtype, np.floating)) for d in kinds):
+      names = [d if isinstance(d, str) else np.dtype(d).name for d in kinds]
+      raise ValueError(f"{where}[{key!r}] must have dtype {' or '.join(names)}, got {x.dtype}")
+  if shape is not None:
+    got = np.shape(x)
+    if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
+      want = "[" + ", ".join("?" if s is None else str(s) for s in shape) + "]"
+      raise ValueError(f"{where}[{key!r}] must have shape {want}, got {list(got)}")
+  return x
+
+
+def check_images(batch: dict, key: str, ndim: int, image_size: int | None, where: str) -> None:
+  x = check_array(batch, key, ndim=ndim, dtype=np.uint8, where=where)
+  if x.shape[-1] != 3:
+    raise ValueError(f"{where}[{key!r}] must be RGB (last axis 3), got shape {x.shape}")
+  if image_size is not None and (x.shape[-3] < 8 or x.shape[-2] < 8):
+    raise ValueError(f"{where}[{key!r}] images of {x.shape[-3]}x{x.shape[-2]} are too small")
+
+
+def check_leading(batch: dict, keys, size: int, where: str) -> None:
+  for k in keys:
+    if k in batch and np.shape(batch[k])[0] != size:
+      raise ValueError(f"{where}[{k!r}] has leading size {np.shape(batch[k])[0]}, expected {size}")
+
+
+# ------------------------------------------------------------------------------------------- data
+def per_process_batch(config, process_count: int) -> int:
+  if config.batch_size % process_count:
+    raise ValueError(f"config.batch_size={config.batch_size} not divisible by {process_count} processes")
+  return config.batch_size // process_count
+
+
+def _skip(it: Iterator, n: int) -> Iterator:
+  return itertools.islice(it, n, None) if n else it
+
+
+def make_data(config, kind: str, *, start_step: int = 0, process_index: int = 0,
+              process_count: int = 1, num_frames: int | None = None) -> Iterator[dict]:
+  """Batch iterator for one method: `kind` in {"frames", "clips", "r3m"}.
+
+  synthetic: `vipro_jax.data.synthetic.batches` (seekable, exact on resume);
+  records: `vipro_jax.data.{frame,clip,r3m}_loader` over config.data.data_dir, skipped forward to
+  `start_step` on resume (the grain pipeline's order is deterministic in the seed).
+  """
+  d = config.data
+  bsz = per_process_batch(config, process_count)
+  seed = int(config.seed)
+  if d.source == "synthetic":
+    from vipro_jax.data import synthetic
+    kw = {}
+    if num_frames is not None:
+      kw["num_frames"] = num_frames
+    if "num_classes" in d:
+      kw["num_classes"] = int(d.num_classes)
+    if "lang_dim" in d:
+      kw["lang_dim"] = int(d.lang_dim)
+    return synthetic.batches(kind, bsz, int(d.image_size), seed=seed, start_step=start_step,
+                             process_index=process_index, **kw)
+  if d.source != "records":
+    raise ValueError(f"config.data.source={d.source!r}: expected 'synthetic' or 'records'")
+  if not d.get("data_dir"):
+    raise ValueError("config.data.source='records' needs config.data.data_dir")
+  from vipro_jax.data import loaders
+  common = dict(resize_size=d.get("resize_size", None) or None, process_index=process_index,
+                process_count=process_count, num_workers=int(d.get("num_workers", 0)))
+  if kind == "frames":
+    it = loaders.frame_loader(d.data_dir, bsz, int(d.image_size), seed, **common)
+  elif kind == "clips":
+    it = loaders.clip_loader(d.data_dir, bsz, int(d.image_size), int(num_frames), seed,
+                             pseudo_labels=d.get("pseudo_labels", None) or None,
+                             pseudo_mode=d.get("pseudo_mode", "hard"), **common)
+  elif kind == "r3m":
+    it = loaders.r3m_loader(d.data_dir, bsz, int(d.image_size), seed, num_frames=int(num_frames),
+                            **common)
+  else:
+    raise ValueError(f"unknown data kind {kind!r}")
+  return _skip(it, start_step)
+
+
+# --------------------------------------------------------------------------------------- schedule
+def mocov3_momentum(step, total_steps: int, base: float = 0.99):
+  """MoCo-v3 `adjust_moco_momentum`: m = 1 - (1 - m0) * (1 + cos(pi * step / total)) / 2."""
+  frac = jnp.asarray(step, jnp.float32) / max(int(total_steps), 1)
+  return 1.0 - 0.5 * (1.0 + jnp.cos(jnp.pi * frac)) * (1.0 - base)
+
+
+def base_config() -> ml_collections.ConfigDict:
+  """Keys shared by every method config (the trainer's and ours)."""
+  c = ml_collections.ConfigDict()
+  c.method = ""
+  c.seed = 0
+  c.batch_size = 32
+  c.num_steps = 100
+  c.log_every = 10
+  c.checkpoint_every = 1000
+  c.keep_checkpoints = 2
+  c.model = ml_collections.ConfigDict(dict(arch="resnet18", width=64, dtype="float32",
+                                           zero_init_last_bn=False))
+  c.data = ml_collections.ConfigDict(dict(source="synthetic", data_dir="", image_size=64,
+                                          resize_size=0, num_workers=0))
+  c.aug = ml_collections.ConfigDict(dict(out_size=224, crop_scale=(0.2, 1.0)))
+  c.optim = ml_collections.ConfigDict(dict(name="sgd", base_lr=0.1, lr_batch_divisor=256,
+                                           warmup_steps=0, schedule="cosine", weight_decay=0.0,
+                                           momentum=0.9, b1=0.9, b2=0.999, trust_coefficient=0.001))
+  return c
+
+
+# ----------------------------------------------------------------------------------------- export
+class ApplyFn:
+  """`TrainState.apply_fn` that also remembers the backbone's (arch, model_kwargs), so that
+  `encoder_variables(state)` can name the exported architecture without the config. A static field
+  of the state pytree: equal (and hashed) by value, so that states built twice from one config
+  share a jit cache entry (Flax modules compare by their fields)."""
+
+  def __init__(self, module, arch: str, model_kwargs: dict):
+    self.module, self.arch, self.model_kwargs = module, arch, dict(model_kwargs)
+
+  def __call__(self, *args, **kwargs):
+    return self.module.apply(*args, **kwargs)
+
+  def _key(self):
+    return (self.module, self.arch, tuple(sorted((k, repr(v)) for k, v in self.model_kwargs.items())))
+
+  def __eq__(self, other):
+    return isinstance(other, ApplyFn) and self._key() == other._key()
+
+  def __hash__(self):
+    return hash(self._key())
+
+  def __repr__(self):
+    return f"ApplyFn({type(self.module).__name__}, arch={self.arch!r})"
+
+
+def backbone_export(state) -> tuple[str, dict, dict]:
+  """(arch, model_kwargs, {"params", "batch_stats"}) of `state.params["backbone"]`."""
+  fn = state.apply_fn
+  if not isinstance(fn, ApplyFn):
+    raise ValueError("encoder_variables: state.apply_fn does not carry the backbone arch (state "
+                     "not built by a vipro_jax.methods init)")
+  return fn.arch, fn.model_kwargs, {"params": state.params["backbone"],
+                                    "batch_stats": state.batch_stats.get("backbone", {})}

@@ -1,0 +1,89 @@
+"""MAE pre-training (He et al. 2022; PROTOCOL.md 3): ViT-S/B/L patch 16, mask ratio 0.75
+(per-sample random masking), decoder 512 wide, 8 blocks, 16 heads, loss = MSE on the masked patches
+against per-patch normalised pixels (norm_pix_loss), AdamW (0.9, 0.95), wd 0.05,
+lr = blr 1.5e-4 x batch / 256 with warm-up + cosine. Augmentation: RandomResizedCrop (0.2, 1) +
+flip (MAE `main_pretrain.py`), ImageNet normalisation.
+
+Batches: {"image": uint8[B, H, W, 3]}. The reconstruction target is the *normalised* crop
+patchified (MAE patchifies the network input). Exported encoder: the ViT (class-token pooling).
+State: params {"encoder", "decoder"}; `encoder_variables` exports params["encoder"] as the backbone.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from vipro_jax import augment, losses
+from vipro_jax.methods import common
+from vipro_jax.models.mae import MAE, MAEDecoder, patchify, random_masking
+from vipro_jax.train.state import TrainState
+
+
+def make_model(config) -> dict:
+  if not config.model.arch.startswith("vit"):
+    raise ValueError(f"mae needs a ViT backbone (config.model.arch=vit_*), got {config.model.arch!r}")
+  encoder, _ = common.make_backbone(config)
+  m = config.mae
+  decoder = MAEDecoder(num_patches=encoder.num_patches, patch_size=encoder.patch_size,
+                       embed_dim=m.decoder_dim, depth=m.decoder_depth, num_heads=m.decoder_heads,
+                       dtype=common.compute_dtype(config))
+  return {"net": MAE(encoder, decoder), "encoder": encoder}
+
+
+def validate(config, batch) -> None:
+  where = "mae batch"
+  common.check_images(batch, "image", 4, config.data.image_size, where)
+  enc = make_model(config)["encoder"]
+  if config.aug.out_size % enc.patch_size:
+    raise ValueError(f"config.aug.out_size={config.aug.out_size} is not a multiple of the patch size "
+                     f"{enc.patch_size}")
+  if not 0 < config.mae.mask_ratio < 1:
+    raise ValueError(f"config.mae.mask_ratio must be in (0, 1), got {config.mae.mask_ratio}")
+
+
+def init(rng, config, batch) -> TrainState:
+  models = make_model(config)
+  net, enc = models["net"], models["encoder"]
+  k_init, k_mask, k_state = jax.random.split(rng, 3)
+  s = config.aug.out_size
+  keep, _, restore = random_masking(k_mask, 2, enc.num_patches, config.mae.mask_ratio)
+  variables = net.init(k_init, jnp.zeros((2, s, s, 3), jnp.float32), keep, restore)
+  params = variables["params"]
+  tx = common.make_optimizer(config, params)
+  _, kw = common.make_backbone(config)
+  return TrainState.create(apply_fn=common.ApplyFn(net, config.model.arch, kw), params=params,
+                           tx=tx, rng=k_state, batch_stats={})
+
+
+def train_step(state: TrainState, batch, config):
+  models = make_model(config)
+  net, enc = models["net"], models["encoder"]
+  rng = state.step_rng()
+  k_aug, k_mask = jax.random.split(rng)
+  s = config.aug.out_size
+  view = augment.ViewConfig(out_size=s, crop_scale=tuple(config.aug.crop_scale), jitter_p=0.0,
+                            grayscale_p=0.0, blur_p=0.0, solarize_p=0.0, flip_p=0.5)
+  x = augment.augment_batch(k_aug, batch["image"], view)
+  b = x.shape[0]
+  keep, mask, restore = random_masking(k_mask, b, enc.num_patches, config.mae.mask_ratio)
+  target = patchify(x, enc.patch_size)
+
+  def loss_fn(params):
+    pred = net.apply({"params": params}, x.astype(common.compute_dtype(config)), keep, restore)
+    return losses.mae_loss(pred, target, mask, norm_pix=config.mae.norm_pix)
+
+  loss, grads = jax.value_and_grad(loss_fn)(state.params)
+  lr = common.make_schedule(config)(state.step)
+  state = state.apply_gradients(grads)
+  return state, {"loss": loss, "lr": lr}
+
+
+def encoder_variables(state: TrainState):
+  fn = state.apply_fn
+  return fn.arch, fn.model_kwargs, {"params": state.params["encoder"], "batch_stats": {}}
+
+
+def make_data(config, *, start_step=0, process_index=0, process_count=1):
+  return common.make_data(config, "frames", start_step=start_step, process_index=process_index,
+                          process_count=process_count)

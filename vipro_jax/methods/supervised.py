@@ -1,0 +1,85 @@
+"""Supervised classification pre-training (the ImageNet-supervised baseline): backbone + a linear
+classifier, softmax cross-entropy, SGD momentum 0.9 + cosine (torchvision's ResNet recipe: lr 0.1 x
+batch/256, wd 1e-4, 90 epochs), RandomResizedCrop (0.08, 1) + flip.
+
+Batches: {"image": uint8[B, H, W, 3], "label": int32[B]} (image-folder records or synthetic frames).
+Exported encoder: the backbone without the classifier.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vipro_jax import augment, losses
+from vipro_jax.methods import common
+from vipro_jax.models.heads import LinearHead
+from vipro_jax.train.state import TrainState
+
+
+class Classifier(nn.Module):
+  backbone: nn.Module
+  num_classes: int
+
+  def setup(self):
+    self.head = LinearHead(self.num_classes)
+
+  def __call__(self, x, train: bool = True):
+    return self.head(self.backbone(x, train=train))
+
+
+def make_model(config) -> dict:
+  backbone, _ = common.make_backbone(config)
+  return {"net": Classifier(backbone, int(config.supervised.num_classes))}
+
+
+def validate(config, batch) -> None:
+  where = "supervised batch"
+  common.check_images(batch, "image", 4, config.data.image_size, where)
+  b = batch["image"].shape[0]
+  lab = common.check_array(batch, "label", dtype="int", shape=(b,), where=where)
+  if np.any(lab < 0) or np.any(lab >= config.supervised.num_classes):
+    raise ValueError(f"{where}['label'] outside [0, config.supervised.num_classes="
+                     f"{config.supervised.num_classes})")
+
+
+def init(rng, config, batch) -> TrainState:
+  net = make_model(config)["net"]
+  k_init, k_state = jax.random.split(rng)
+  s = config.aug.out_size
+  variables = net.init(k_init, jnp.zeros((2, s, s, 3), jnp.float32), train=True)
+  params, bs = variables["params"], variables["batch_stats"]
+  tx = common.make_optimizer(config, params)
+  _, kw = common.make_backbone(config)
+  return TrainState.create(apply_fn=common.ApplyFn(net, config.model.arch, kw), params=params, tx=tx,
+                           rng=k_state, batch_stats=bs)
+
+
+def train_step(state: TrainState, batch, config):
+  net = make_model(config)["net"]
+  view = augment.ViewConfig(out_size=config.aug.out_size, crop_scale=tuple(config.aug.crop_scale),
+                            jitter_p=0.0, grayscale_p=0.0)
+  x = augment.augment_batch(state.step_rng(), batch["image"], view).astype(common.compute_dtype(config))
+  labels = batch["label"].astype(jnp.int32)
+
+  def loss_fn(params):
+    logits, upd = net.apply({"params": params, "batch_stats": state.batch_stats}, x, train=True,
+                            mutable=["batch_stats"])
+    loss = losses.cross_entropy(logits, labels, label_smoothing=config.supervised.label_smoothing)
+    return loss, (upd["batch_stats"], jnp.mean((jnp.argmax(logits, -1) == labels).astype(jnp.float32)))
+
+  (loss, (new_bs, acc)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+  lr = common.make_schedule(config)(state.step)
+  state = state.apply_gradients(grads, batch_stats=new_bs)
+  return state, {"loss": loss, "accuracy": acc, "lr": lr}
+
+
+def encoder_variables(state: TrainState):
+  return common.backbone_export(state)
+
+
+def make_data(config, *, start_step=0, process_index=0, process_count=1):
+  return common.make_data(config, "frames", start_step=start_step, process_index=process_index,
+                          process_count=process_count)

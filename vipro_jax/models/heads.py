@@ -1,0 +1,70 @@
+"""Projection / prediction / classification heads of the pre-training methods.
+
+Contract: Flax Linen modules on pooled features f32[B, D] -> f32[B, out]; `train=True` uses batch
+statistics and needs `mutable=["batch_stats"]` (under jit over a sharded batch the BatchNorm
+statistics span the global batch: MoCo-v3's SyncBN for free).
+
+- `MLPHead(hidden_dim, out_dim, num_layers=2, last_bn=True)`: MoCo-v3's `_build_mlp` (Chen, Xie & He
+  2021, `moco/builder.py`): every Linear without bias; BN + ReLU after each hidden Linear; the last
+  Linear followed by BN without affine parameters when `last_bn` (projector), nothing (predictor).
+  ResNet-50: projector 2048 -> 4096 -> 256 (last_bn), predictor 256 -> 4096 -> 256 (no last BN).
+- `LinearHead(num_classes)`: a Dense classifier (Vi-PRoM's h1 / h2, the supervised classifier).
+- `ScoreMLP(hidden=(1024, 1024))`: R3M's language reward G([e_0; e_t; l]) -> scalar score.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+BN_MOMENTUM = 0.9   # Flax convention (= PyTorch momentum 0.1)
+BN_EPS = 1e-5
+
+
+class MLPHead(nn.Module):
+  hidden_dim: int
+  out_dim: int
+  num_layers: int = 2
+  last_bn: bool = True
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, train: bool = False):
+    norm = lambda **kw: nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM,
+                                     epsilon=BN_EPS, dtype=jnp.float32, **kw)
+    x = x.astype(self.dtype)
+    for i in range(self.num_layers - 1):
+      x = nn.Dense(self.hidden_dim, use_bias=False, dtype=self.dtype, name=f"linear{i}")(x)
+      x = nn.relu(norm(name=f"bn{i}")(x)).astype(self.dtype)
+    last = self.num_layers - 1
+    x = nn.Dense(self.out_dim, use_bias=False, dtype=self.dtype, name=f"linear{last}")(x)
+    if self.last_bn:
+      x = norm(use_bias=False, use_scale=False, name=f"bn{last}")(x)
+    return x.astype(jnp.float32)
+
+
+class LinearHead(nn.Module):
+  num_classes: int
+  zero_init: bool = False
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, train: bool = False):
+    del train
+    init = nn.initializers.zeros if self.zero_init else nn.initializers.lecun_normal()
+    return nn.Dense(self.num_classes, kernel_init=init, dtype=self.dtype, name="fc")(
+        x.astype(self.dtype)).astype(jnp.float32)
+
+
+class ScoreMLP(nn.Module):
+  hidden: Sequence[int] = (1024, 1024)
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, e0, et, lang):
+    x = jnp.concatenate([e0, et, lang], axis=-1).astype(self.dtype)
+    for i, h in enumerate(self.hidden):
+      x = nn.relu(nn.Dense(h, dtype=self.dtype, name=f"fc{i}")(x))
+    return nn.Dense(1, dtype=self.dtype, name="out")(x)[..., 0].astype(jnp.float32)
