@@ -1,0 +1,68 @@
+"""Scripted kitchen expert (vipro_jax.envs.kitchen_expert): it solves its tasks from fixed seeds
+(native MuJoCo, no rendering; a 50-step episode = 2000 mj_steps), is deterministic, and its
+actions are valid for KitchenTask.set_action. The success rates over 50 starts are measured by
+``python -m vipro_jax.envs.kitchen_expert --task=all --episodes=50`` (notes/kitchen.md)."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from vipro_jax.envs import kitchen as K
+from vipro_jax.envs import kitchen_expert as E
+
+# tasks the expert solves at >= 90 % over 50 starts, with two seeds each
+SOLVED = [("light_on", 1), ("light_on", 2), ("sdoor_open", 0), ("sdoor_open", 1),
+          ("ldoor_open", 0), ("ldoor_open", 1), ("knob1_on", 1), ("knob1_on", 2)]
+
+
+@pytest.fixture(scope="module")
+def models():
+  return {}
+
+
+def _model(models, task):
+  if task not in models:
+    core = K.KitchenTask(task)
+    model = core.build_spec().compile()
+    models[task] = (core, model, mujoco.MjData(model))
+  return models[task]
+
+
+@pytest.mark.parametrize("task,seed", SOLVED)
+def test_expert_solves(task, seed, models):
+  core, model, data = _model(models, task)
+  success, solved, q = E.run_episode(task, seed, core, model, data)
+  assert success, (task, seed, q, solved.sum())
+  goal = K.TASK_SPECS[task].goal
+  assert abs(q - goal) <= 0.15 * core.tracked_range[core.task_index]
+
+
+def test_expert_actions_valid_and_deterministic(models):
+  core, model, data = _model(models, "light_on")
+  runs = []
+  for _ in range(2):
+    core.reset(model, data, 5)
+    ex = E.make_kitchen_expert("light_on")
+    ex.reset(model, data, 5)
+    acts = []
+    for _ in range(8):
+      a = ex.act(model, data)
+      assert a.shape == (9,) and a.dtype == np.float32
+      assert np.all(np.abs(a) <= 1.0)
+      core.set_action(model, data, a)
+      mujoco.mj_step(model, data, nstep=core.frame_skip)
+      acts.append(a)
+    runs.append(np.stack(acts))
+  np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_microwave_expert_pulls_the_door(models):
+  # below the 90 % bar (notes/kitchen.md): it grasps the handle and pulls, but too slowly
+  core, model, data = _model(models, "micro_open")
+  _, _, q = E.run_episode("micro_open", 0, core, model, data)
+  assert q < -0.3
+
+
+def test_expert_errors():
+  with pytest.raises(ValueError, match="valid tasks"):
+    E.make_kitchen_expert("open_fridge")

@@ -1,0 +1,129 @@
+"""MJX backend vs native MuJoCo on the same (MJX-adapted) model, same starts and same actions.
+
+MJX compiles slowly on CPU (drawer-open: ~6 min on this shared 2-core machine with the default
+XLA options), so every test here is marked slow; run them with
+`pytest tests/test_envs_mjx.py -m slow -q`. The tests that do not compile MJX (model adaptation,
+loading) stay in the default run.
+"""
+
+import mujoco
+import numpy as np
+import pytest
+
+import vipro_jax.envs as E
+from vipro_jax.envs import experts
+from vipro_jax.envs import metaworld as M
+
+# Tolerances measured on drawer-open / hammer (notes/envs.md): MJX's convex-mesh collisions and
+# solver differ from native MuJoCo at ~1e-5 per step; errors grow through contacts.
+SHORT_ATOL = 1e-3     # state after a few steps
+EPISODE_ATOL = 5e-2   # positions in the state over a whole expert episode
+
+
+@pytest.mark.parametrize("task", ["assembly", "button-press-topdown", "hammer"])
+def test_cylinders_become_capsules(task):
+  spec = M.build_spec(task, for_mjx=False)
+  n_cyl = sum(g.type == mujoco.mjtGeom.mjGEOM_CYLINDER for g in spec.geoms)
+  assert n_cyl > 0
+  spec2 = M.build_spec(task, for_mjx=True)
+  assert sum(g.type == mujoco.mjtGeom.mjGEOM_CYLINDER for g in spec2.geoms) == 0
+  # Same sizes, so the capsule's radius and half-length equal the cylinder's.
+  sizes = [tuple(g.size) for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_CYLINDER]
+  caps = {tuple(g.size) for g in spec2.geoms if g.type == mujoco.mjtGeom.mjGEOM_CAPSULE}
+  assert set(sizes) <= caps
+
+
+def test_unadapted_hammer_is_rejected_by_mjx():
+  from mujoco import mjx
+  with pytest.raises(NotImplementedError, match="CYLINDER"):
+    mjx.put_model(M.build_spec("hammer", for_mjx=False).compile())
+
+
+@pytest.mark.parametrize("task", M.TASKS)
+def test_mjx_loads_adapted_models(task):
+  from mujoco import mjx
+  m = M.build_spec(task, for_mjx=True).compile()
+  mjx.put_model(m)   # raises NotImplementedError on unsupported collision pairs
+
+
+def test_mjx_reset_matches_native_and_batches_model_fields():
+  """Reset needs no MJX compile: host task logic, per-env model fields, bad inputs."""
+  seeds = [3, 4]
+  nat = E.make("metaworld", "drawer-open", num_envs=2, render=False,
+               core_kwargs={"for_mjx": True})
+  env = E.make("metaworld", "drawer-open", num_envs=2, render=False, backend="mjx")
+  assert env.spec.backend == "mjx" and env.horizon == 500 and env.state_dim == 39
+  o_n, o_m = nat.reset(seeds), env.reset(seeds)
+  np.testing.assert_allclose(o_m["state"], o_n["state"], atol=1e-6)
+  np.testing.assert_array_equal(o_m["proprio"], o_n["proprio"])
+  # The drawer pose is per-env model data: it differs between the two envs and equals native's.
+  bp = np.asarray(env._dev_fields[env.model_fields.index("body_pos")])  # pylint: disable=protected-access
+  np.testing.assert_allclose(bp[0], nat.models[0].body_pos, atol=1e-6)
+  np.testing.assert_allclose(bp[1], nat.models[1].body_pos, atol=1e-6)
+  assert np.abs(bp[0] - bp[1]).max() > 1e-3
+  np.testing.assert_allclose(np.asarray(env._dev.qpos), np.stack([d.qpos for d in nat.datas]),  # pylint: disable=protected-access
+                             atol=1e-6)
+  with pytest.raises(ValueError, match="action_dim=4"):
+    env.step(np.zeros((2, 5)))
+  nat.close()
+  env.close()
+
+
+def _native_vs_mjx(task, seeds, n_steps, actions_fn):
+  nat = E.make("metaworld", task, num_envs=len(seeds), render=False,
+               core_kwargs={"for_mjx": True})
+  mjx_env = E.make("metaworld", task, num_envs=len(seeds), render=False, backend="mjx")
+  o_n = nat.reset(seeds)
+  o_m = mjx_env.reset(seeds)
+  np.testing.assert_allclose(o_m["state"], o_n["state"], atol=1e-6)
+  errs, flags_n, flags_m = [], [], []
+  for t in range(n_steps):
+    a = actions_fn(t, o_n)
+    o_n, r_n, _, i_n = nat.step(a)
+    o_m, r_m, _, i_m = mjx_env.step(a)
+    errs.append(np.abs(o_n["state"] - o_m["state"]).max())
+    flags_n.append(i_n["success"])
+    flags_m.append(i_m["success"])
+  nat.close()
+  mjx_env.close()
+  return np.array(errs), np.array(flags_n), np.array(flags_m)
+
+
+@pytest.mark.slow
+def test_mjx_matches_native_short_drawer_open():
+  """Two envs (different drawer poses -> batched model fields), 4 random steps."""
+  rng = np.random.default_rng(0)
+  acts = rng.uniform(-1, 1, (4, 2, 4)).astype(np.float32)
+  errs, fn, fm = _native_vs_mjx("drawer-open", [3, 4], 4, lambda t, o: acts[t])
+  assert errs.max() < SHORT_ATOL, errs
+  np.testing.assert_array_equal(fn, fm)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", M.TASKS)
+def test_mjx_matches_native_expert_episode(task):
+  """Whole expert episode (500 steps): the native expert's actions replayed open loop in MJX."""
+  ex = experts.make_expert("metaworld", task)
+  errs, fn, fm = _native_vs_mjx(task, [21], 500, lambda t, o: ex(o))
+  assert fn[-1].all(), "expert failed natively"
+  assert errs.max() < EPISODE_ATOL, (errs.max(), int(errs.argmax()))
+  np.testing.assert_array_equal(fn[-1], fm[-1])
+  assert (fn == fm).mean() > 0.98
+
+
+@pytest.mark.slow
+def test_kitchen_mjx_matches_native_short():
+  """Kitchen (B2's core, MJX-adapted geometry on both backends): 3 random steps, 1 env."""
+  rng = np.random.default_rng(0)
+  acts = rng.uniform(-1, 1, (3, 1, 9)).astype(np.float32)
+  nat = E.make("kitchen", "light_on", num_envs=1, render=False)
+  mj = E.make("kitchen", "light_on", num_envs=1, render=False, backend="mjx")
+  o_n, o_m = nat.reset([5]), mj.reset([5])
+  np.testing.assert_allclose(o_m["state"], o_n["state"], atol=1e-6)
+  for t in range(3):
+    o_n, _, _, i_n = nat.step(acts[t])
+    o_m, _, _, i_m = mj.step(acts[t])
+    np.testing.assert_allclose(o_m["state"], o_n["state"], atol=SHORT_ATOL)
+    np.testing.assert_array_equal(i_n["success"], i_m["success"])
+  nat.close()
+  mj.close()

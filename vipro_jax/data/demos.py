@@ -1,0 +1,155 @@
+"""Expert demonstrations on disk: format, resumable writer and `load_demos`.
+
+Format (CONTRACTS.tmp.md), per task, under ``DIR/<suite>/<task>/``:
+
+* ``episode_<k>.npz`` (k = 0, 1, ... in the order the successful attempts occurred), keys
+  ``pixels_<camera>`` uint8[T, H, W, 3] (observation BEFORE action t; absent with --no_pixels),
+  ``proprio`` f32[T, P], ``state`` f32[T, S], ``actions`` f32[T, A], ``rewards`` f32[T],
+  ``success`` bool[T] (the env's per-step flag AFTER action t).
+* ``manifest.json``: {"suite", "task", "seed", "num_demos", "attempts", "failures",
+  "failed_seeds", "cameras", "image_size", "pixels", "horizon", "complete", "episodes":
+  [{"file", "seed", "attempt", "length", "success"}]}. It is rewritten atomically after every
+  attempt, so an interrupted job resumes from the next attempt and skips episodes already written.
+
+Attempt a of (seed, task) starts from `episode_seed(seed, suite, task, a)`; an attempt becomes a
+demo only if the episode succeeds (the suite's episode rule), so the same seed always yields the
+same demos regardless of batch size or interruptions.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zlib
+from typing import Any, Sequence
+
+import numpy as np
+
+MANIFEST = "manifest.json"
+ARRAY_KEYS = ("proprio", "state", "actions", "rewards", "success")
+_SEED_TAG = 0xDE305  # keeps demo seeds apart from evaluation-rollout seed streams
+
+
+def episode_seed(seed: int, suite: str, task: str, attempt: int) -> int:
+  """Deterministic start seed (uint32) of attempt `attempt` of (suite, task) under `seed`."""
+  ss = np.random.SeedSequence([int(seed), zlib.crc32(f"{suite}/{task}".encode()), int(attempt),
+                               _SEED_TAG])
+  return int(ss.generate_state(1, np.uint32)[0])
+
+
+def task_dir(root: str, suite: str, task: str) -> str:
+  return os.path.join(root, suite, task)
+
+
+def episode_file(k: int) -> str:
+  return f"episode_{k}.npz"
+
+
+def _atomic_write(path: str, write_fn, suffix: str) -> None:
+  d = os.path.dirname(path)
+  os.makedirs(d, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=d, suffix=suffix + ".tmp")
+  os.close(fd)
+  try:
+    write_fn(tmp)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+
+
+def write_manifest(path: str, manifest: dict) -> None:
+  def w(tmp):
+    with open(tmp, "w") as f:
+      json.dump(manifest, f, indent=1)
+  _atomic_write(path, w, ".json")
+
+
+def read_manifest(tdir: str) -> dict | None:
+  p = os.path.join(tdir, MANIFEST)
+  if not os.path.exists(p):
+    return None
+  with open(p) as f:
+    return json.load(f)
+
+
+def write_episode(path: str, episode: dict[str, np.ndarray], compress: bool = True) -> None:
+  """Writes one episode npz atomically (np.savez_compressed by default)."""
+  def w(tmp):
+    with open(tmp, "wb") as f:
+      (np.savez_compressed if compress else np.savez)(f, **episode)
+  _atomic_write(path, w, ".npz")
+
+
+def new_manifest(suite: str, task: str, seed: int, num_demos: int, cameras: Sequence[str],
+                 image_size: int, pixels: bool, horizon: int) -> dict[str, Any]:
+  return {"suite": suite, "task": task, "seed": int(seed), "num_demos": int(num_demos),
+          "attempts": 0, "failures": 0, "failed_seeds": [], "cameras": list(cameras),
+          "image_size": int(image_size), "pixels": bool(pixels), "horizon": int(horizon),
+          "complete": False, "episodes": []}
+
+
+def check_resume(manifest: dict, **expected) -> None:
+  """Raises ValueError when an existing manifest was written with different settings."""
+  for k, v in expected.items():
+    have = manifest.get(k)
+    if isinstance(v, (list, tuple)):
+      have, v = list(have or []), list(v)
+    if have != v:
+      raise ValueError(f"demos in this directory were made with {k}={have!r}, not {v!r}: use "
+                       "another --output_dir or the same settings to resume")
+
+
+def load_demos(root: str, suite: str, task: str, cameras: Sequence[str] = (),
+               num_demos: int | None = None, load_pixels: bool = True) -> dict[str, Any]:
+  """Loads the first `num_demos` demos of (suite, task) from `root`, stacked over episodes.
+
+  Returns {"pixels": {camera: uint8[K, T, H, W, 3]} (only the requested cameras), "proprio":
+  f32[K, T, P], "state": f32[K, T, S], "actions": f32[K, T, A], "rewards": f32[K, T], "success":
+  bool[K, T], "seeds": int64[K], "lengths": int32[K], "manifest": dict}. Raises FileNotFoundError
+  when there are no demos, ValueError when fewer than `num_demos` exist or a camera is missing.
+  """
+  tdir = task_dir(root, suite, task)
+  man = read_manifest(tdir)
+  if man is None:
+    raise FileNotFoundError(f"no demos for {suite}/{task}: {os.path.join(tdir, MANIFEST)} "
+                            "missing (make them with `python -m data_prep.make_demos`)")
+  eps = man["episodes"]
+  k = len(eps) if num_demos is None else int(num_demos)
+  if k < 1 or len(eps) < k:
+    raise ValueError(f"{suite}/{task}: asked for {k} demos, {tdir} has {len(eps)} "
+                     f"(of {man['num_demos']} requested when made)")
+  cameras = [cameras] if isinstance(cameras, str) else list(cameras)
+  if cameras and load_pixels:
+    if not man.get("pixels", True):
+      raise ValueError(f"{suite}/{task}: demos in {tdir} were made with --no_pixels; "
+                       f"camera(s) {cameras} unavailable")
+    missing = [c for c in cameras if c not in man["cameras"]]
+    if missing:
+      raise ValueError(f"{suite}/{task}: camera(s) {missing} not in the demos of {tdir}; "
+                       f"available: {man['cameras']}")
+  out: dict[str, list] = {key: [] for key in ARRAY_KEYS}
+  pix: dict[str, list] = {c: [] for c in cameras} if load_pixels else {}
+  for e in eps[:k]:
+    path = os.path.join(tdir, e["file"])
+    if not os.path.exists(path):
+      raise FileNotFoundError(f"{suite}/{task}: manifest lists {path}, which is missing")
+    with np.load(path) as z:
+      for key in ARRAY_KEYS:
+        out[key].append(z[key])
+      for c in pix:
+        name = f"pixels_{c}"
+        if name not in z.files:
+          raise ValueError(f"{path} has no {name}; keys: {sorted(z.files)}")
+        pix[c].append(z[name])
+  lengths = np.array([len(a) for a in out["actions"]], np.int32)
+  if np.any(lengths != lengths[0]):
+    raise ValueError(f"{suite}/{task}: episodes have different lengths {sorted(set(lengths))}")
+  res: dict[str, Any] = {key: np.stack(v) for key, v in out.items()}
+  res["pixels"] = {c: np.stack(v) for c, v in pix.items()}
+  res["seeds"] = np.array([e["seed"] for e in eps[:k]], np.int64)
+  res["lengths"] = lengths
+  res["manifest"] = man
+  return res

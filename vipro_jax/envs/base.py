@@ -1,0 +1,245 @@
+"""Backend-independent task protocol (`TaskCore`) and the batched-environment API (`BatchedEnv`).
+
+Contract (shared with the kitchen task core and the evaluation code; see CONTRACTS.tmp.md):
+
+* A `TaskCore` is ONE environment of one (suite, task): it builds the MuJoCo model (as an
+  `mujoco.MjSpec`, cameras included) and owns the task logic - randomised start, action mapping,
+  observation, reward, per-step "solved" and the episode success rule. It never steps physics
+  itself; a backend does, in this order for every environment step::
+
+      core.set_action(model, data, action)        # clip as the suite defines + write ctrl/mocap
+      mujoco.mj_step(model, data, nstep=core.frame_skip)   # (native)  /  mjx.step x frame_skip (MJX)
+      core.post_step(model, data)                  # bookkeeping after physics (default: nothing)
+      proprio, state = core.observe(model, data)
+      reward = core.reward(model, data); solved = core.solved(model, data)
+
+  `reset(model, data, seed)` must be a deterministic function of `seed` (same seed -> same start)
+  and must leave `data` forward-computed (`mj_forward`). A core whose reset writes into the MODEL
+  (MetaWorld moves bodies and sites through `model.body_pos` / `model.site_pos`) lists those
+  fields in `per_episode_model_fields`; backends then give every env its own copy of the model
+  (native) or batch those fields over envs (MJX). Cores with `()` share one model across envs. A core may keep per-episode Python state
+  (goal positions, the last action); backends that multiplex one core over many MJX environments
+  save and restore it with `get_task_state()` / `set_task_state()` (default: no such state).
+  `episode_success(solved_history)` turns the per-step flags of one episode into the episode's
+  success (MetaWorld: flag at the last step; kitchen: solved on more than 5 steps, PROTOCOL.md 2).
+
+* `BatchedEnv` is what users get from `vipro_jax.envs.make(...)`: N environments of one task,
+  stepped together. `reset(seeds) -> obs`, `step(actions f32[N, A]) -> (obs, reward f32[N],
+  done bool[N], info)` with `obs = {"pixels": {camera: uint8[N, H, W, 3]}, "proprio": f32[N, P],
+  "state": f32[N, S]}` (no "pixels" key when `render=False`) and `info = {"success": bool[N]
+  (the episode rule applied to the episode so far: MetaWorld -> this step's flag, kitchen ->
+  solved on more than 5 steps so far), "solved": bool[N] (this step's flag), "episode_success":
+  bool[N] (same as "success"), "t": int32[N] (steps taken)}`. Episode success = info["success"]
+  at the last step.
+  `done` is True at the horizon. Stepping past the horizon without `reset` is an error.
+
+Actions of the wrong shape raise ValueError; out-of-range values are clipped by the core as the
+suite defines (MetaWorld and the kitchen both clip to [-1, 1]).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class TaskCore(Protocol):
+  """One environment of one (suite, task), independent of the physics backend (see module doc)."""
+
+  suite: str
+  task: str
+  horizon: int
+  action_dim: int
+  proprio_dim: int
+  frame_skip: int
+  cameras: tuple[str, ...]
+  per_episode_model_fields: tuple[str, ...]   # model fields reset() writes (per env), may be ()
+
+  def build_spec(self, for_mjx: bool = False) -> Any:
+    """Returns a fresh `mujoco.MjSpec` of the task's model with its cameras added.
+
+    `for_mjx=True` applies the geometry adaptation MJX needs (e.g. cylinders -> capsules). A suite
+    that uses one model for both backends returns the adapted model in both cases.
+    """
+
+  def bind(self, model: Any, data: Any) -> None:
+    """Attaches the core to a compiled (model, data) pair before first use (may be a no-op)."""
+
+  def reset(self, model: Any, data: Any, seed: int) -> None:
+    """Deterministic randomised start from `seed`; leaves `data` forward-computed."""
+
+  def set_action(self, model: Any, data: Any, action: np.ndarray) -> None:
+    """Clips `action` f[A] as the suite defines and writes it into data.ctrl / data.mocap_*."""
+
+  def post_step(self, model: Any, data: Any) -> None:
+    """Bookkeeping after the physics of one environment step (default: nothing)."""
+
+  def observe(self, model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (proprio f32[P], state f32[S])."""
+
+  def reward(self, model: Any, data: Any) -> float:
+    """Dense reward of the current step."""
+
+  def solved(self, model: Any, data: Any) -> bool:
+    """This step's success flag (MetaWorld: env's success; kitchen: all joints near goal)."""
+
+  def episode_success(self, solved_history: np.ndarray) -> bool:
+    """Episode success from the per-step flags bool[T] of the episode so far."""
+
+  def get_task_state(self) -> Any:
+    """Snapshot of the per-episode Python-side task state (for multiplexing one core)."""
+
+  def set_task_state(self, task_state: Any) -> None:
+    """Restores a snapshot taken by `get_task_state`."""
+
+
+class TaskCoreBase(abc.ABC):
+  """Convenience base class giving the optional `TaskCore` methods their defaults."""
+
+  suite: str = ""
+  task: str = ""
+  horizon: int = 0
+  action_dim: int = 0
+  proprio_dim: int = 0
+  frame_skip: int = 1
+  cameras: tuple[str, ...] = ()
+  per_episode_model_fields: tuple[str, ...] = ()
+
+  @abc.abstractmethod
+  def build_spec(self, for_mjx: bool = False) -> Any: ...
+
+  def bind(self, model: Any, data: Any) -> None:
+    del model, data
+
+  @abc.abstractmethod
+  def reset(self, model: Any, data: Any, seed: int) -> None: ...
+
+  @abc.abstractmethod
+  def set_action(self, model: Any, data: Any, action: np.ndarray) -> None: ...
+
+  def post_step(self, model: Any, data: Any) -> None:
+    del model, data
+
+  @abc.abstractmethod
+  def observe(self, model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]: ...
+
+  @abc.abstractmethod
+  def reward(self, model: Any, data: Any) -> float: ...
+
+  @abc.abstractmethod
+  def solved(self, model: Any, data: Any) -> bool: ...
+
+  @abc.abstractmethod
+  def episode_success(self, solved_history: np.ndarray) -> bool: ...
+
+  def get_task_state(self) -> Any:
+    return None
+
+  def set_task_state(self, task_state: Any) -> None:
+    del task_state
+
+
+def check_actions(actions: Any, num_envs: int, action_dim: int, where: str) -> np.ndarray:
+  """Returns actions as f64[N, A] or raises ValueError naming the expected shape."""
+  a = np.asarray(actions, dtype=np.float64)
+  if a.shape != (num_envs, action_dim):
+    raise ValueError(
+        f"{where}: actions must have shape (num_envs={num_envs}, action_dim={action_dim}), "
+        f"got {a.shape}")
+  if not np.all(np.isfinite(a)):
+    raise ValueError(f"{where}: actions contain NaN or inf")
+  return a
+
+
+def check_seeds(seeds: Sequence[int] | None, num_envs: int, where: str) -> list[int]:
+  """Returns the per-env seeds as a list of python ints or raises ValueError."""
+  if seeds is None:
+    raise ValueError(f"{where}: reset needs one seed per env ({num_envs})")
+  s = [int(x) for x in np.asarray(seeds).reshape(-1)]
+  if len(s) != num_envs:
+    raise ValueError(f"{where}: got {len(s)} seeds for {num_envs} envs")
+  return s
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSpec:
+  """Static description of a batched env (what a policy needs to know)."""
+
+  suite: str
+  task: str
+  num_envs: int
+  horizon: int
+  action_dim: int
+  proprio_dim: int
+  state_dim: int
+  cameras: tuple[str, ...]
+  image_size: int
+  render: bool
+  backend: str
+
+
+class BatchedEnv(abc.ABC):
+  """N environments of one task stepped together (see the module docstring for the contract)."""
+
+  spec: EnvSpec
+
+  @property
+  def suite(self) -> str:
+    return self.spec.suite
+
+  @property
+  def task(self) -> str:
+    return self.spec.task
+
+  @property
+  def num_envs(self) -> int:
+    return self.spec.num_envs
+
+  @property
+  def horizon(self) -> int:
+    return self.spec.horizon
+
+  @property
+  def action_dim(self) -> int:
+    return self.spec.action_dim
+
+  @property
+  def proprio_dim(self) -> int:
+    return self.spec.proprio_dim
+
+  @property
+  def state_dim(self) -> int:
+    return self.spec.state_dim
+
+  @property
+  def cameras(self) -> tuple[str, ...]:
+    return self.spec.cameras
+
+  @property
+  def image_size(self) -> int:
+    return self.spec.image_size
+
+  @abc.abstractmethod
+  def reset(self, seeds: Sequence[int]) -> dict[str, Any]:
+    """Resets every env from its seed; returns obs."""
+
+  @abc.abstractmethod
+  def step(self, actions: np.ndarray) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
+    """Steps every env once; returns (obs, reward f32[N], done bool[N], info)."""
+
+  def render(self) -> dict[str, np.ndarray]:
+    """Pixels of the current state {camera: uint8[N, H, W, 3]} (even when render=False)."""
+    raise NotImplementedError
+
+  def close(self) -> None:
+    """Frees renderers and worker threads."""
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()

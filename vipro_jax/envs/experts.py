@@ -1,0 +1,126 @@
+"""Scripted experts for demonstrations: `make_expert(suite, task, env=None) -> Expert`.
+
+Contract: an `Expert` maps a batched observation (the dict `BatchedEnv.reset/step` return) to
+actions f32[N, A] in the suite's action range: `expert.reset(obs)` at the start of every episode,
+then `actions = expert(obs)` every step. Experts are deterministic functions of the observation
+(and of their own per-episode memory), so demos are reproducible from the episode seeds.
+
+* metaworld: metaworld's own scripted policies (`metaworld.policies.ENV_POLICY_MAP["<task>-v3"]`)
+  applied per env to the goal-observable state obs["state"] f[39], actions clipped to [-1, 1]
+  (PROTOCOL.md 2).
+* kitchen: `vipro_jax.envs.kitchen_expert.make_kitchen_expert` (per-env scripted controller on
+  the true state, by the kitchen's owner), batched over the native env's (model, data) pairs, so
+  `env` (a native BatchedEnv) is required.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Protocol
+
+import numpy as np
+
+from vipro_jax.envs import registry
+
+
+class Expert(Protocol):
+
+  def reset(self, obs: dict[str, Any]) -> None:
+    ...
+
+  def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+    ...
+
+
+class MetaWorldExpert:
+  """metaworld.policies expert for one task, applied per env (see module docstring)."""
+
+  def __init__(self, task: str):
+    registry.check_task("metaworld", task)
+    from metaworld.policies import ENV_POLICY_MAP  # pylint: disable=import-outside-toplevel
+    self.task = task
+    self.policy = ENV_POLICY_MAP[f"{task}-v3"]()
+
+  def reset(self, obs: dict[str, Any]) -> None:
+    del obs  # metaworld's policies are memoryless
+
+  def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+    state = np.asarray(obs["state"], np.float64)
+    if state.ndim != 2 or state.shape[1] != 39:
+      raise ValueError(f"metaworld expert {self.task}: obs['state'] must be [N, 39], "
+                       f"got {state.shape}")
+    acts = np.stack([np.asarray(self.policy.get_action(s), np.float64) for s in state])
+    return np.clip(acts, -1.0, 1.0).astype(np.float32)
+
+
+class KitchenBatchExpert:
+  """Batches B2's per-env kitchen controller (`kitchen_expert.make_kitchen_expert`) over a native
+  BatchedEnv: it reads each env's TRUE state from the env's (model, data) pairs."""
+
+  def __init__(self, task: str, env: Any):
+    try:
+      mod = importlib.import_module("vipro_jax.envs.kitchen_expert")
+    except ImportError as e:
+      raise NotImplementedError(
+          f"kitchen expert unavailable: cannot import vipro_jax.envs.kitchen_expert ({e})") from e
+    if env is None or not hasattr(env, "datas"):
+      raise ValueError("the kitchen expert reads the true state: pass the native BatchedEnv it "
+                       "drives (make_expert('kitchen', task, env=env), backend='native')")
+    self.task = task
+    self.env = env
+    self.experts = [mod.make_kitchen_expert(task) for _ in range(env.num_envs)]
+
+  def reset(self, obs: dict[str, Any]) -> None:
+    del obs
+    seeds = getattr(self.env, "last_seeds", [0] * self.env.num_envs)
+    for ex, m, d, s in zip(self.experts, self.env.models, self.env.datas, seeds):
+      ex.reset(m, d, s)
+
+  def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+    del obs
+    acts = [ex.act(m, d) for ex, m, d in zip(self.experts, self.env.models, self.env.datas)]
+    return np.clip(np.stack(acts).astype(np.float32), -1.0, 1.0)
+
+
+def make_expert(suite: str, task: str, env: Any = None) -> Expert:
+  """The scripted expert of (suite, task); `env` is the BatchedEnv it will drive (kitchen)."""
+  registry.check_task(suite, task)
+  if suite == "metaworld":
+    return MetaWorldExpert(task)
+  if suite == "kitchen":
+    return KitchenBatchExpert(task, env)
+  raise ValueError(f"no expert for suite {suite!r}; valid suites: {list(registry.SUITES)}")
+
+
+def rollout(env, expert: Expert, seeds, record_pixels: bool = True) -> dict[str, np.ndarray]:
+  """Runs one full episode (horizon steps) in every env of `env` from `seeds` with `expert`.
+
+  Returns per-env trajectories, time-major inside each env: pixels_<camera> uint8[N, T, H, W, 3]
+  (observation BEFORE action t), proprio f32[N, T, P], state f32[N, T, S], actions f32[N, T, A],
+  rewards f32[N, T] and success bool[N, T] (flags AFTER action t), episode_success bool[N].
+  """
+  obs = env.reset(seeds)
+  expert.reset(obs)
+  n, horizon = env.num_envs, env.horizon
+  keys = ("proprio", "state", "actions", "rewards", "success")
+  buf: dict[str, list] = {k: [] for k in keys}
+  pix: dict[str, list] = {c: [] for c in env.cameras} if record_pixels else {}
+  ep = np.zeros(n, bool)
+  for _ in range(horizon):
+    act = np.asarray(expert(obs), np.float32)
+    buf["proprio"].append(obs["proprio"])
+    buf["state"].append(obs["state"])
+    for c in pix:
+      pix[c].append(obs["pixels"][c])
+    obs, rew, done, info = env.step(act)
+    buf["actions"].append(act)
+    buf["rewards"].append(rew)
+    buf["success"].append(info["success"])
+    ep = info["episode_success"]
+    if np.all(done):
+      break
+  out = {k: np.stack(v, axis=1) for k, v in buf.items()}
+  for c, v in pix.items():
+    out[f"pixels_{c}"] = np.stack(v, axis=1)
+  out["episode_success"] = np.asarray(ep, bool)
+  return out

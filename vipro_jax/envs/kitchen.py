@@ -1,0 +1,322 @@
+"""Franka Kitchen task core: R3M's five kitchen tasks on gymnasium-robotics' kitchen model.
+
+Contract (`vipro_jax.envs.base.TaskCore`, PROTOCOL.md 2; every number below is a module constant):
+
+* Model: ``kitchen_env_model.xml`` of the INSTALLED gymnasium-robotics 1.4.2 package, loaded with
+  `mujoco.MjSpec.from_file` (never copied), timestep 0.002, plus
+  - cameras ``left_cap2`` / ``right_cap2`` (world-fixed side views left and right behind the robot,
+    poses in `CAMERA_POSES`: pos + look-at point; the shipped ``left_cap`` / ``right_cap`` sit at
+    counter height and mostly see the counter top, they stay available),
+  - the ``desk`` body (counters, oven, wall, cabinets, microwave) made a mocap body so the kitchen
+    pose relative to the robot is per-episode DATA (``data.mocap_pos``), not model: one compiled
+    model serves every env of a batch, on either backend.
+* Geometry adaptation (`adapt_geometry_for_mjx`, applied by default on BOTH backends so a result
+  means the same on either, PROTOCOL.md 5): every collidable cylinder with half-height >= radius
+  becomes a capsule of the same radius and the same axial extent (half-length h - r); every
+  collidable flat cylinder (h < r: the four oven knob discs and one counter disc) becomes a box
+  with half-sizes (0.886 r, 0.886 r, h) (same face area and thickness); every geom's ``margin`` and
+  ``gap`` are set to 0 (capsule-mesh pairs reject a margin in MJX 3.11). Visual-only geoms (contype
+  = conaffinity = 0) are untouched. ``KitchenTask(task, adapt_geometry=False)`` gives the shipped
+  geometry (native only).
+* Tasks (`TASKS`): task joint -> goal: knob1_on knob_Joint_1 -> -1.57, light_on light_switch -> -0.7,
+  sdoor_open slide_cabinet -> 0.44, ldoor_open left_hinge_cabinet -> -1.25, micro_open microwave
+  -> -1.25. Tracked joints (`TRACKED_JOINTS`): the nine hinge/slide articulations; the goal of
+  every untouched one is its initial (keyframe) value.
+* Solved (per step): every tracked joint within ``SOLVE_TOLERANCE`` (0.15) x its joint range of its
+  goal. Episode success: solved on MORE than ``MIN_SOLVED_STEPS`` (5) steps.
+* Action: f[9] joint velocities (7 arm + 2 fingers), clipped to [-1, 1], scaled by
+  ``MAX_JOINT_VELOCITY`` (2 rad/s, m/s for the fingers; gymnasium-robotics' ``act_rng``) and
+  integrated into the model's POSITION actuators as in D4RL / gymnasium-robotics
+  (`FrankaRobot._ctrl_velocity_limits`): ``ctrl = clip(qpos[:9] + 2 * a * dt, ctrlrange)`` with
+  dt = frame_skip x timestep = 40 x 0.002 = 0.08 s; the true (noise-free) qpos is used.
+  `velocity_action_to_ctrl` is the same map as a pure array function (numpy or jax.numpy).
+* Horizon 50, frame skip 40. proprio = qpos[:9] (robot joints) f32[9]; state = [qpos (30), qvel
+  (29), desk offset from its default pose (3)] f32[62].
+* Randomised start (`reset`, deterministic in the seed via `np.random.default_rng(seed)`): keyframe
+  0 of the model for the objects, the arm in the ready pose `START_ARM_QPOS` (fingers open) +
+  U(-ROBOT_JOINT_NOISE, +ROBOT_JOINT_NOISE) per arm joint (clipped to joint ranges), the desk (and
+  the kettle standing on it) shifted by DESK_OFFSET_CENTER (0.2, -0.1) m + U(-DESK_OFFSET_RANGE,
+  +DESK_OFFSET_RANGE) (0.05 m) in x and y (R3M randomised the desk pose and the robot joints; the
+  centre shift puts the left hinge door within the arm's reach), zero velocities, ctrl = current
+  robot qpos (the servos hold the pose), then `mj_forward`. Deviations from the XML's keyframe pose
+  and desk placement are explained next to the constants and in notes/kitchen.md.
+* Reward (dense): ``-|q_task - g_task| / range_task - 0.5 * ||p_grip - p_handle||`` (m), with
+  p_grip the ``end_effector`` site (between the fingers) and p_handle the task's handle site.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import os
+from typing import Any
+
+import mujoco
+import numpy as np
+
+SUITE = "kitchen"
+HORIZON = 50
+FRAME_SKIP = 40
+TIMESTEP = 0.002
+ACTION_DIM = 9
+PROPRIO_DIM = 9
+NUM_ROBOT_JOINTS = 9
+MAX_JOINT_VELOCITY = 2.0          # rad/s (m/s fingers) at |action| = 1 (gymnasium-robotics act_rng)
+SOLVE_TOLERANCE = 0.15            # x joint range (PROTOCOL.md 2)
+MIN_SOLVED_STEPS = 5              # episode succeeds when solved on MORE than this many steps
+ROBOT_JOINT_NOISE = 0.1           # rad, uniform, on the 7 arm joints
+DESK_OFFSET_CENTER = (0.2, -0.1)   # m, x y shift of the desk toward the robot's right-front (reach)
+DESK_OFFSET_RANGE = (0.05, 0.05)  # m, half-width of the uniform x y shift
+REACH_WEIGHT = 0.5
+# Arm start pose (7 joints, rad): a "ready" pose facing the kitchen, the rounded mean of the expert's
+# five pre-grasp configurations. The model's keyframe pose (folded to the left) is NOT used: at the
+# arm's joint-speed limit (about 0.87 rad/s: damping 100, force limit 87 Nm) unfolding from it takes
+# 15-25 of the 50 steps. Fingers start open (0.04 m), objects at the keyframe values.
+START_ARM_QPOS = (-0.48, -1.03, 0.8, -2.34, -0.09, 1.57, 0.79)
+START_FINGER_QPOS = (0.04, 0.04)
+
+ROBOT_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8)) + (
+    "robot:panda0_finger_joint1", "robot:panda0_finger_joint2")
+TRACKED_JOINTS = ("knob_Joint_1", "knob_Joint_2", "knob_Joint_3", "knob_Joint_4", "light_switch",
+                  "slide_cabinet", "left_hinge_cabinet", "right_hinge_cabinet", "microwave")
+
+
+@dataclasses.dataclass(frozen=True)
+class KitchenTaskSpec:
+  joint: str         # task joint (in TRACKED_JOINTS)
+  goal: float        # goal value of the task joint
+  handle_site: str   # site the robot has to reach (reward)
+
+
+TASK_SPECS = {
+    "knob1_on": KitchenTaskSpec("knob_Joint_1", -1.57, "knob1_site"),
+    "light_on": KitchenTaskSpec("light_switch", -0.7, "light_site"),
+    "sdoor_open": KitchenTaskSpec("slide_cabinet", 0.44, "slide_site"),
+    "ldoor_open": KitchenTaskSpec("left_hinge_cabinet", -1.25, "hinge_site1"),
+    "micro_open": KitchenTaskSpec("microwave", -1.25, "microhandle_site"),
+}
+TASKS = tuple(TASK_SPECS)
+
+# name -> (position, look-at point), world frame (m). The desk's default pose puts the knobs at
+# (-0.13, 0.64, 2.23), the hinge cabinet handles at y 0.58 z 2.6, the microwave handle at z 1.79.
+CAMERA_POSES = {
+    "left_cap2": ((-1.1, -0.55, 2.85), (-0.45, 0.55, 2.15)),
+    "right_cap2": ((0.7, -0.6, 2.85), (-0.35, 0.55, 2.15)),
+}
+CAMERAS = tuple(CAMERA_POSES)
+SHIPPED_CAMERAS = ("left_cap", "right_cap")
+CAMERA_FOVY = 60.0
+
+
+def kitchen_model_path() -> str:
+  """Path of the installed gymnasium-robotics kitchen XML (found without importing the package)."""
+  spec = importlib.util.find_spec("gymnasium_robotics")
+  if spec is None or not spec.submodule_search_locations:
+    raise ImportError("kitchen: gymnasium-robotics is not installed (pip install "
+                      "gymnasium-robotics==1.4.2); its kitchen model is needed")
+  path = os.path.join(spec.submodule_search_locations[0], "envs", "assets", "kitchen_franka",
+                      "kitchen_assets", "kitchen_env_model.xml")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"kitchen: model XML not found at {path} (gymnasium-robotics 1.4.2 "
+                            "expected)")
+  return path
+
+
+def lookat_quat(pos, target) -> np.ndarray:
+  """Quaternion (w x y z) of a MuJoCo camera at `pos` looking at `target` with world z up.
+
+  A MuJoCo camera looks along its -z axis with +y up: z = -(target - pos)/|.|, x = f x up.
+  """
+  f = np.asarray(target, float) - np.asarray(pos, float)
+  f /= np.linalg.norm(f)
+  x = np.cross(f, [0.0, 0.0, 1.0])
+  x /= np.linalg.norm(x)
+  y = np.cross(x, f)
+  mat = np.stack([x, y, -f], axis=1)  # columns = camera axes in world
+  quat = np.zeros(4)
+  mujoco.mju_mat2Quat(quat, mat.reshape(-1))
+  return quat
+
+
+def adapt_geometry_for_mjx(spec: mujoco.MjSpec) -> dict[str, int]:
+  """Edits `spec` in place so MJX 3.11 can collide it (see module docstring); returns counts."""
+  counts = {"cylinder_to_capsule": 0, "cylinder_to_box": 0, "margin_gap_zeroed": 0}
+  for g in spec.geoms:
+    collidable = g.contype != 0 or g.conaffinity != 0
+    if collidable and g.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+      r, h = float(g.size[0]), float(g.size[1])
+      if h >= r:
+        g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+        g.size = [r, max(h - r, 1e-4), 0.0]
+        counts["cylinder_to_capsule"] += 1
+      else:
+        half = r * np.sqrt(np.pi) / 2.0  # square of the disc's area
+        g.type = mujoco.mjtGeom.mjGEOM_BOX
+        g.size = [half, half, h]
+        counts["cylinder_to_box"] += 1
+    if g.margin != 0.0 or g.gap != 0.0:
+      counts["margin_gap_zeroed"] += 1
+    g.margin = 0.0
+    g.gap = 0.0
+  return counts
+
+
+def velocity_action_to_ctrl(robot_qpos, action, ctrl_low, ctrl_high, dt: float, xp=np):
+  """D4RL / gymnasium-robotics velocity action -> position-actuator targets (pure; np or jnp).
+
+  ctrl = clip(q + MAX_JOINT_VELOCITY * clip(a, -1, 1) * dt, ctrl_low, ctrl_high).
+  """
+  a = xp.clip(action, -1.0, 1.0)
+  return xp.clip(robot_qpos + MAX_JOINT_VELOCITY * a * dt, ctrl_low, ctrl_high)
+
+
+def solved_from_qpos(tracked_q, goal, tolerance, xp=np):
+  """Per-step solved flag: all |q - goal| <= tolerance (tolerance = 0.15 x range; np or jnp)."""
+  return xp.all(xp.abs(tracked_q - goal) <= tolerance, axis=-1)
+
+
+def episode_success_rule(solved_history) -> bool:
+  """Kitchen episode success: solved on more than MIN_SOLVED_STEPS steps (PROTOCOL.md 2)."""
+  return bool(np.sum(np.asarray(solved_history, dtype=bool)) > MIN_SOLVED_STEPS)
+
+
+class KitchenTask:
+  """`TaskCore` of one kitchen task (see module docstring for every rule)."""
+
+  suite = SUITE
+  horizon = HORIZON
+  action_dim = ACTION_DIM
+  proprio_dim = PROPRIO_DIM
+  frame_skip = FRAME_SKIP
+  cameras = CAMERAS + SHIPPED_CAMERAS
+
+  def __init__(self, task: str, adapt_geometry: bool = True):
+    if task not in TASK_SPECS:
+      raise ValueError(f"kitchen: unknown task {task!r}; valid tasks: {list(TASKS)}")
+    self.task = task
+    self.spec = TASK_SPECS[task]
+    self.adapt_geometry = adapt_geometry
+    self._bound_model = None
+
+  # ---------------------------------------------------------------- model
+  def build_spec(self, for_mjx: bool = False) -> mujoco.MjSpec:
+    if for_mjx and not self.adapt_geometry:
+      raise ValueError("kitchen: for_mjx=True needs the adapted geometry (KitchenTask(task, "
+                       "adapt_geometry=True)); MJX 3.11 cannot collide the shipped cylinders")
+    spec = mujoco.MjSpec.from_file(kitchen_model_path())
+    spec.option.timestep = TIMESTEP
+    for name, (pos, target) in CAMERA_POSES.items():
+      spec.worldbody.add_camera(name=name, pos=list(pos), quat=list(lookat_quat(pos, target)),
+                                fovy=CAMERA_FOVY)
+    spec.body("desk").mocap = True
+    if self.adapt_geometry:
+      adapt_geometry_for_mjx(spec)
+    return spec
+
+  def bind(self, model: mujoco.MjModel, data: Any = None) -> None:
+    """Caches ids and the derived arrays (goal, tolerance) of a compiled model."""
+    del data
+    if self._bound_model is model:
+      return
+    def jid(name):
+      i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+      if i < 0:
+        raise ValueError(f"kitchen: joint {name!r} not in the model")
+      return i
+    robot = [jid(n) for n in ROBOT_JOINTS]
+    self.robot_qpos_adr = np.array([model.jnt_qposadr[j] for j in robot])
+    if not np.array_equal(self.robot_qpos_adr, np.arange(NUM_ROBOT_JOINTS)):
+      raise ValueError(f"kitchen: robot joints expected at qpos[:9], got {self.robot_qpos_adr}")
+    self.robot_ranges = model.jnt_range[robot].copy()
+    tracked = [jid(n) for n in TRACKED_JOINTS]
+    self.tracked_qpos_adr = np.array([model.jnt_qposadr[j] for j in tracked])
+    ranges = model.jnt_range[tracked]
+    self.tracked_range = ranges[:, 1] - ranges[:, 0]
+    self.tolerance = SOLVE_TOLERANCE * self.tracked_range
+    self.init_qpos = model.key_qpos[0].copy()
+    goal = self.init_qpos[self.tracked_qpos_adr].copy()
+    self.task_index = TRACKED_JOINTS.index(self.spec.joint)
+    goal[self.task_index] = self.spec.goal
+    self.goal = goal
+    self.ctrl_low = model.actuator_ctrlrange[:, 0].copy()
+    self.ctrl_high = model.actuator_ctrlrange[:, 1].copy()
+    desk = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "desk")
+    self.desk_mocap = int(model.body_mocapid[desk])
+    if self.desk_mocap < 0:
+      raise ValueError("kitchen: the desk is not a mocap body; build the model with build_spec()")
+    self.desk_pos0 = model.body_pos[desk].copy()
+    kettle = jid("kettle")
+    self.kettle_qpos_adr = int(model.jnt_qposadr[kettle])
+    self.grip_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
+    self.handle_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, self.spec.handle_site)
+    self.dt = model.opt.timestep * FRAME_SKIP
+    self._bound_model = model
+
+  # ---------------------------------------------------------------- episode
+  def reset(self, model, data, seed: int) -> None:
+    self.bind(model)
+    rng = np.random.default_rng(seed)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    qpos = self.init_qpos.copy()
+    qpos[:7] = START_ARM_QPOS
+    qpos[7:9] = START_FINGER_QPOS
+    qpos[:7] += rng.uniform(-ROBOT_JOINT_NOISE, ROBOT_JOINT_NOISE, size=7)
+    qpos[:9] = np.clip(qpos[:9], self.robot_ranges[:, 0], self.robot_ranges[:, 1])
+    offset = np.asarray(DESK_OFFSET_CENTER) + rng.uniform(-1.0, 1.0, 2) * np.asarray(
+        DESK_OFFSET_RANGE)
+    data.mocap_pos[self.desk_mocap] = self.desk_pos0 + np.array([offset[0], offset[1], 0.0])
+    data.mocap_quat[self.desk_mocap] = model.body_quat[mujoco.mj_name2id(
+        model, mujoco.mjtObj.mjOBJ_BODY, "desk")]
+    qpos[self.kettle_qpos_adr:self.kettle_qpos_adr + 2] += offset
+    data.qpos[:] = qpos
+    data.qvel[:] = 0.0
+    data.act[:] = 0.0
+    data.ctrl[:] = np.clip(qpos[:9], self.ctrl_low, self.ctrl_high)
+    mujoco.mj_forward(model, data)
+
+  def set_action(self, model, data, action) -> None:
+    self.bind(model)
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (ACTION_DIM,):
+      raise ValueError(f"kitchen.set_action: action must have shape ({ACTION_DIM},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+      raise ValueError("kitchen.set_action: action contains NaN or inf")
+    data.ctrl[:] = velocity_action_to_ctrl(data.qpos[:9], a, self.ctrl_low, self.ctrl_high,
+                                           self.dt)
+
+  def post_step(self, model, data) -> None:
+    del model, data
+
+  # ---------------------------------------------------------------- readouts
+  def desk_offset(self, model, data) -> np.ndarray:
+    self.bind(model)
+    return np.asarray(data.mocap_pos[self.desk_mocap]) - self.desk_pos0
+
+  def observe(self, model, data) -> tuple[np.ndarray, np.ndarray]:
+    self.bind(model)
+    proprio = np.asarray(data.qpos[:PROPRIO_DIM], dtype=np.float32).copy()
+    state = np.concatenate([data.qpos, data.qvel, self.desk_offset(model, data)]).astype(np.float32)
+    return proprio, state
+
+  def tracked_qpos(self, model, data) -> np.ndarray:
+    self.bind(model)
+    return np.asarray(data.qpos)[self.tracked_qpos_adr]
+
+  def reward(self, model, data) -> float:
+    self.bind(model)
+    q = float(data.qpos[self.tracked_qpos_adr[self.task_index]])
+    joint_term = abs(q - self.goal[self.task_index]) / self.tracked_range[self.task_index]
+    reach = float(np.linalg.norm(data.site_xpos[self.grip_site] - data.site_xpos[self.handle_site]))
+    return float(-joint_term - REACH_WEIGHT * reach)
+
+  def solved(self, model, data) -> bool:
+    return bool(solved_from_qpos(self.tracked_qpos(model, data), self.goal, self.tolerance))
+
+  def episode_success(self, solved_history) -> bool:
+    return episode_success_rule(solved_history)
+
+  def get_task_state(self) -> Any:
+    return None
+
+  def set_task_state(self, task_state: Any) -> None:
+    del task_state
