@@ -4,8 +4,10 @@
 ``model.apply(variables, preprocess(uint8 NHWC), train=False) -> f32[B, D]``. Specs:
 
 ====================================  ===================================================================
-``scratch:ARCH``                      random initialisation from ``PRNGKey(seed)`` of any registered arch
-                                      (``resnet50``, ``vit_base_patch16``, ``clip_rn50``...) (Scratch row)
+``scratch:ARCH[:K=V,...]``            random initialisation from ``PRNGKey(seed)`` of any registered arch
+                                      (``resnet50``, ``vit_base_patch16``, ``clip_rn50``...) (Scratch row);
+                                      optional model keywords, e.g. ``scratch:resnet18:width=16,image_size=48``
+                                      (``image_size`` sets the preprocessing; ints are parsed)
 ``vipro:DIR``                         this project's export (``vipro_jax.train.export``), any method
 ``torchvision:ARCH:FILE``             torchvision ResNet state dict (ImageNet-supervised row). A
                                       DETR/MDETR checkpoint (``{"model": ...}``, backbone under
@@ -269,6 +271,23 @@ def _jitted_init(model, size: int):
     return jax.jit(lambda key: model.init(key, jnp.zeros((1, size, size, 3), jnp.float32), train=False))
 
 
+def _parse_model_options(spec: str, text: str) -> dict:
+    """``"width=16,image_size=48"`` -> ``{"width": 16, "image_size": 48}`` (ints and floats parsed)."""
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise _bad_spec(spec, f"scratch options must be KEY=VALUE, got {item!r}")
+        for cast in (int, float):
+            try:
+                value = cast(value)
+                break
+            except ValueError:
+                pass
+        out[key.strip()] = value
+    return out
+
+
 def _scratch(arch: str, seed: int, **kw):
     from vipro_jax import models
     from vipro_jax.models.clip_resnet import CLIP_MEAN, CLIP_STD
@@ -276,13 +295,14 @@ def _scratch(arch: str, seed: int, **kw):
     models._lazy_registrations()
     import vipro_jax.models.clip_resnet  # noqa: F401  (registers clip_rn*)
 
-    model_kwargs = {k: v for k, v in kw.items() if k in ("image_size",) and v is not None}
-    if arch.startswith("vit") and "image_size" in model_kwargs:
-        model_kwargs["img_size"] = model_kwargs.pop("image_size")
+    size_opt = kw.pop("image_size", None)
+    model_kwargs = {k: v for k, v in kw.items() if k not in ("dtype", "global_pool", "pool") and v is not None}
+    if arch.startswith("vit") and size_opt is not None:
+        model_kwargs["img_size"] = size_opt
     if kw.get("dtype") is not None:
         model_kwargs["dtype"] = kw["dtype"]
     model = models.get_model(arch, **model_kwargs)
-    size = getattr(model, "img_size", None) or getattr(model, "image_size", None) or 224
+    size = getattr(model, "img_size", None) or getattr(model, "image_size", None) or size_opt or 224
     variables = _jitted_init(model, size)(jax.random.PRNGKey(seed))
     variables = jax.tree_util.tree_map(np.asarray, dict(variables))
     if arch.startswith("clip_"):
@@ -318,7 +338,12 @@ def parse_spec(spec: str) -> tuple[str, tuple[str, ...]]:
         if not arch or not path:
             raise _bad_spec(spec, "torchvision needs an arch and a file")
         return kind, (arch, path)
-    if kind in ("scratch", "vipro", *_FILE_LOADERS):
+    if kind == "scratch":
+        arch, _, opts = rest.partition(":")
+        if not arch:
+            raise _bad_spec(spec, "scratch: needs an arch")
+        return kind, (arch, opts)
+    if kind in ("vipro", *_FILE_LOADERS):
         if not rest:
             raise _bad_spec(spec, f"{kind}: needs an argument")
         return kind, (rest,)
@@ -343,7 +368,8 @@ def load_encoder(spec: str, *, seed: int = 0, allow_torchscript: bool = False, *
     if options.get("num_classes") is not None and kind != "torchvision":
         raise ValueError(f"load_encoder({spec!r}): num_classes (a classifier head) is only read from torchvision files")
     if kind == "scratch":
-        return _scratch(args[0], seed, **options)
+        extra = _parse_model_options(spec, args[1])
+        return _scratch(args[0], seed, **{**options, **extra})
     if kind == "vipro":
         if not os.path.isdir(args[0]):
             raise FileNotFoundError(f"encoder spec {spec!r}: {args[0]!r} is not a directory")
