@@ -15,6 +15,11 @@ Contract:
   renaming plus transposes.
 - ``width`` scales every stage (64 is the real model); small widths exist for fast tests.
 - ``dtype`` is the compute dtype (bfloat16 on accelerators); parameters and the outputs stay float32.
+- Performance options (defaults on; same variables and the same numbers up to float rounding as
+  plain ``nn.Conv``/``nn.BatchNorm``, measured in notes/perf.md): ``pointwise_as_matmul`` (1x1
+  convs as 2-D matrix products), ``stem_as_matmul`` (7x7 stem as im2col + one product),
+  ``fused_batchnorm`` (BatchNorm with a closed-form backward; ``nn.BatchNorm`` is used whenever
+  ``bn_axis_name`` is set).
 """
 
 from __future__ import annotations
@@ -23,7 +28,9 @@ import functools
 from typing import Any, Callable, Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
+from jax import lax
 
 STAGE_SIZES = {
     18: (2, 2, 2, 2),
@@ -54,7 +61,128 @@ class PointwiseConv(nn.Module):
         sh, sw = self.strides
         if (sh, sw) != (1, 1):
             x = x[:, ::sh, ::sw, :]
-        return jnp.einsum("bhwc,co->bhwo", x.astype(self.dtype), kernel[0, 0].astype(self.dtype))
+        b, h, w, c = x.shape
+        # A 2-D product (one contracting dimension): the kernel gradient is then a plain
+        # dot with lhs_contracting_dims={0}; with "bhwc,co->bhwo" XLA CPU canonicalises the
+        # three contracting dimensions of that gradient by materialising a transposed copy
+        # of the activation gradient, which cost ~1/3 of the ResNet-50 train step.
+        y = jnp.dot(x.astype(self.dtype).reshape(b * h * w, c), kernel[0, 0].astype(self.dtype))
+        return y.reshape(b, h, w, self.features)
+
+
+class PatchConv(nn.Module):
+    """A k x k convolution computed as im2col + one 2-D matrix product (used for the 7x7 stem).
+
+    Same parameter (``kernel [k, k, in, out]``, HWIO) and the same numbers as ``nn.Conv`` with
+    symmetric padding ``k // 2``. With 3 input channels the convolution emitters of XLA CPU
+    (YNNPACK/Eigen) run the stem, and above all its kernel gradient, far below matmul speed;
+    the patch matrix ``[B*H'*W', k*k*in]`` (147 columns for the stem) is a well-shaped product
+    instead (notes/perf.md).
+    """
+
+    features: int
+    kernel_size: int
+    strides: int = 1
+    dtype: Any = jnp.float32
+    kernel_init: Callable = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+    @nn.compact
+    def __call__(self, x):
+        k, s = self.kernel_size, self.strides
+        kernel = self.param("kernel", self.kernel_init, (k, k, x.shape[-1], self.features), jnp.float32)
+        b, h, w, c = x.shape
+        p = k // 2
+        x = jnp.pad(x.astype(self.dtype), ((0, 0), (p, p), (p, p), (0, 0)))
+        ho, wo = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
+        # columns in (i, j, c) order, which is kernel.reshape(k * k * c, out)'s row order
+        cols = jnp.concatenate(
+            [x[:, i : i + (ho - 1) * s + 1 : s, j : j + (wo - 1) * s + 1 : s, :] for i in range(k) for j in range(k)],
+            axis=-1,
+        )
+        y = jnp.dot(cols.reshape(b * ho * wo, k * k * c), kernel.reshape(k * k * c, self.features).astype(self.dtype))
+        return y.reshape(b, ho, wo, self.features)
+
+
+def _moments(x):
+    """Per-channel mean and biased variance over all but the last axis, E[x^2] - E[x]^2 clipped
+    at 0 (flax.linen.BatchNorm's ``use_fast_variance``), reduced in float32."""
+    axes = tuple(range(x.ndim - 1))
+    xf = x.astype(jnp.float32)
+    mean = jnp.mean(xf, axes)
+    var = jnp.maximum(0.0, jnp.mean(jnp.square(xf), axes) - jnp.square(mean))
+    return mean, var
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _batch_norm_train(x, scale, bias, epsilon):
+    """Train-mode BN ``y = (x - mean) * (scale * rsqrt(var + eps)) + bias`` -> (y, mean, var)."""
+    return _batch_norm_train_fwd(x, scale, bias, epsilon)[0]
+
+
+def _batch_norm_train_fwd(x, scale, bias, epsilon):
+    mean, var = _moments(x)
+    inv = lax.rsqrt(var + epsilon)
+    y = (x.astype(jnp.float32) - mean) * (inv * scale) + bias
+    return (y.astype(x.dtype), mean, var), (x, mean, inv, scale)
+
+
+def _batch_norm_train_bwd(epsilon, res, cts):
+    """Closed-form BN backward (Ioffe & Szegedy 2015, sec. 3) in one reduction + one elementwise pass:
+    with xhat = (x - mean) * inv and N values per channel,
+    dbias = sum(dy), dscale = sum(dy * xhat),
+    dx = scale * inv / N * (N dy - dbias - xhat * dscale) + dmean / N + 2 dvar (x - mean) / N.
+    """
+    del epsilon
+    x, mean, inv, scale = res
+    dy, dmean, dvar = cts
+    axes = tuple(range(x.ndim - 1))
+    n = x.size // x.shape[-1]
+    xc = x.astype(jnp.float32) - mean
+    dyf = dy.astype(jnp.float32)
+    dbias = jnp.sum(dyf, axes)
+    dscale = jnp.sum(dyf * xc, axes) * inv
+    dx = (scale * inv) * (dyf - (dbias + xc * (inv * dscale)) / n)
+    dx = dx + (dmean + 2.0 * dvar * xc) / n
+    return dx.astype(x.dtype), dscale, dbias
+
+
+_batch_norm_train.defvjp(_batch_norm_train_fwd, _batch_norm_train_bwd)
+
+
+class BatchNorm(nn.Module):
+    """BatchNorm over the last axis with the same variables and numbers as ``flax.linen.BatchNorm``.
+
+    Params ``scale``/``bias`` and batch stats ``mean``/``var`` (biased batch variance in the
+    running average, ``ra = momentum * ra + (1 - momentum) * batch``) as in Flax. In train mode the
+    gradient is the closed form of ``_batch_norm_train_bwd`` (one reduction and one elementwise
+    pass) instead of autodiff through the statistics, which XLA CPU ran as several extra passes
+    over each activation (notes/perf.md). Single-program only: ``ResNet`` uses ``nn.BatchNorm``
+    when ``bn_axis_name`` is set.
+    """
+
+    use_running_average: bool = False
+    momentum: float = 0.9
+    epsilon: float = 1e-5
+    dtype: Any = jnp.float32
+    scale_init: Callable = nn.initializers.ones
+    bias_init: Callable = nn.initializers.zeros
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        ra_mean = self.variable("batch_stats", "mean", lambda s: jnp.zeros(s, jnp.float32), (c,))
+        ra_var = self.variable("batch_stats", "var", lambda s: jnp.ones(s, jnp.float32), (c,))
+        scale = self.param("scale", self.scale_init, (c,), jnp.float32)
+        bias = self.param("bias", self.bias_init, (c,), jnp.float32)
+        x = x.astype(self.dtype)
+        if self.use_running_average:
+            y = (x.astype(jnp.float32) - ra_mean.value) * (lax.rsqrt(ra_var.value + self.epsilon) * scale) + bias
+            return y.astype(self.dtype)
+        y, mean, var = _batch_norm_train(x, scale, bias, self.epsilon)
+        if not self.is_initializing():
+            ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
+            ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
+        return y
 
 
 def _pad(k: int) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -121,6 +249,8 @@ class ResNet(nn.Module):
     bn_axis_name: str | None = None
     bn_momentum: float = 0.9
     pointwise_as_matmul: bool = True
+    stem_as_matmul: bool = True
+    fused_batchnorm: bool = True
 
     def __post_init__(self):
         if self.depth not in STAGE_SIZES:
@@ -144,13 +274,21 @@ class ResNet(nn.Module):
                 return PointwiseConv(features, tuple(strides), self.dtype, kernel_init, name=name)
             return spatial_conv(features, kernel_size, strides, padding=padding, name=name)
 
-        norm = functools.partial(
-            nn.BatchNorm, use_running_average=not train, momentum=self.bn_momentum, epsilon=1e-5,
-            dtype=self.dtype, axis_name=self.bn_axis_name,
-        )
+        if self.fused_batchnorm and self.bn_axis_name is None:
+            norm = functools.partial(
+                BatchNorm, use_running_average=not train, momentum=self.bn_momentum, epsilon=1e-5, dtype=self.dtype,
+            )
+        else:
+            norm = functools.partial(
+                nn.BatchNorm, use_running_average=not train, momentum=self.bn_momentum, epsilon=1e-5,
+                dtype=self.dtype, axis_name=self.bn_axis_name,
+            )
         block_cls = Bottleneck if BOTTLENECK[self.depth] else BasicBlock
         x = x.astype(self.dtype)
-        x = conv(self.width, (7, 7), (2, 2), padding=_pad(7), name="conv1")(x)
+        if self.stem_as_matmul:
+            x = PatchConv(self.width, 7, 2, self.dtype, kernel_init, name="conv1")(x)
+        else:
+            x = conv(self.width, (7, 7), (2, 2), padding=_pad(7), name="conv1")(x)
         x = nn.relu(norm(name="bn1")(x))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         for stage, num_blocks in enumerate(STAGE_SIZES[self.depth]):
