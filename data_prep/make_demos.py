@@ -134,7 +134,8 @@ def main(argv):
     print(f"{FLAGS.suite}/{task}: {n} demos, {man['attempts']} attempts, "
           f"{man['failures']} failures, expert success {n / max(man['attempts'], 1):.2%}, "
           f"{man.get('seconds')} s")
-  return summary
+  # absl's app.run exits with main's return value: return nothing (0), the summary is printed.
+  del summary
 
 
 if __name__ == "__main__":

@@ -131,6 +131,16 @@ def init_state(method, config, batch, mesh):
     return sh.replicate(state, mesh)
 
 
+def export_preprocess(config) -> dict | None:
+    """The evaluation transform matching the training resolution: the protocol's resize 256 /
+    crop 224 scaled to the crop the encoder was trained on (``config.aug.out_size``)."""
+    if "aug" not in config or "out_size" not in config.aug:
+        return None
+    size = int(config.aug.out_size)
+    return {"image_size": size, "resize_size": int(round(size * 256 / 224)), "mean": [0.485, 0.456, 0.406],
+            "std": [0.229, 0.224, 0.225], "value_range": 255.0}
+
+
 def train(method, config: ml_collections.ConfigDict, workdir: str, *, mesh=None, progress: bool = True,
           stop_after: int | None = None) -> dict[str, float]:
     """Run (or resume) ``method`` for ``config.num_steps`` steps in ``workdir``.
@@ -208,8 +218,11 @@ def train(method, config: ml_collections.ConfigDict, workdir: str, *, mesh=None,
             writer.close()
     if end == num_steps and jax.process_index() == 0:
         arch, model_kwargs, variables = method.encoder_variables(state)
-        save_encoder(os.path.join(workdir, "encoder"), arch, model_kwargs, variables,
-                     meta={"method": config.get("method", ""), "steps": num_steps, "workdir": os.path.abspath(workdir)})
+        meta = {"method": config.get("method", ""), "steps": num_steps, "workdir": os.path.abspath(workdir)}
+        pre = export_preprocess(config)
+        if pre:
+            meta["preprocess"] = pre
+        save_encoder(os.path.join(workdir, "encoder"), arch, model_kwargs, variables, meta=meta)
     ckpt.close()
     final = {"step": end, **last_metrics}
     if jax.process_index() == 0:
