@@ -1,7 +1,7 @@
 """Scripted kitchen expert (vipro_jax.envs.kitchen_expert): it solves its tasks from fixed seeds
 (native MuJoCo, no rendering; a 50-step episode = 2000 mj_steps), is deterministic, and its
 actions are valid for KitchenTask.set_action. The success rates over 50 starts are measured by
-``python -m vipro_jax.envs.kitchen_expert --task=all --episodes=50`` (notes/kitchen.md)."""
+``python -m vipro_jax.envs.kitchen_expert --task=all --episodes=50`` (BUILD_NOTES.md)."""
 
 import mujoco
 import numpy as np
@@ -57,7 +57,7 @@ def test_expert_actions_valid_and_deterministic(models):
 
 
 def test_microwave_expert_pulls_the_door(models):
-  # below the 90 % bar (notes/kitchen.md): it grasps the handle and pulls, but too slowly
+  # below the 90 % bar (BUILD_NOTES.md): it grasps the handle and pulls, but too slowly
   core, model, data = _model(models, "micro_open")
   _, _, q = E.run_episode("micro_open", 0, core, model, data)
   assert q < -0.3

@@ -14,7 +14,7 @@ import vipro_jax.envs as E
 from vipro_jax.envs import experts
 from vipro_jax.envs import metaworld as M
 
-# Tolerances measured on drawer-open / hammer (notes/envs.md): MJX's convex-mesh collisions and
+# Tolerances measured on drawer-open / hammer (BUILD_NOTES.md): MJX's convex-mesh collisions and
 # solver differ from native MuJoCo at ~1e-5 per step; errors grow through contacts.
 SHORT_ATOL = 1e-3     # state after a few steps
 EPISODE_ATOL = 5e-2   # positions in the state over a whole expert episode

@@ -1,4 +1,4 @@
-"""The ResNet's fast formulations (notes/perf.md) equal the plain Flax layers they replace.
+"""The ResNet's fast formulations (BUILD_NOTES.md) equal the plain Flax layers they replace.
 
 PointwiseConv / PatchConv vs ``nn.Conv`` (forward and both gradients), the closed-form-backward
 BatchNorm vs ``nn.BatchNorm`` (train forward, gradients, running statistics, eval output), all with

@@ -7,7 +7,7 @@ Variants:
   3 / MAE recipe: mask 0.75, decoder 512 x 8 x 16 heads, norm_pix, AdamW (0.9, 0.95), wd 0.05,
   blr 1.5e-4 x batch/256, batch 4096, 40 warm-up epochs then cosine, crops 224 scale (0.2, 1),
   bf16. Epochs: 400 over the ~1.5 M EgoNet frames (MAE's paper trains 400-1600 on ImageNet; the
-  Vi-PRoM paper does not say; our choice, notes/methods.md).
+  Vi-PRoM paper does not say; our choice, BUILD_NOTES.md).
 """
 
 import ml_collections

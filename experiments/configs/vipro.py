@@ -10,7 +10,7 @@ Variants:
   1000 ImageNet pseudo-classes from the ResNet-101 teacher (`experiments.pseudo_labels`), lambda =
   0.33. The paper gives no optimiser for this stage: SGD momentum 0.9, base lr 0.05 x batch/256,
   wd 1e-4, cosine, 20 epochs over the ~0.5 M clips, batch 512 clips (1536 frames) is our choice
-  (notes/methods.md).
+  (BUILD_NOTES.md).
 - Table V ablation: `--config.vipro.use_vs=False` or `--config.vipro.use_td=False`.
 """
 

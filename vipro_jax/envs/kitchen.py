@@ -39,7 +39,7 @@ Contract (`vipro_jax.envs.base.TaskCore`, PROTOCOL.md 2; every number below is a
   +DESK_OFFSET_RANGE) (0.05 m) in x and y (R3M randomised the desk pose and the robot joints; the
   centre shift puts the left hinge door within the arm's reach), zero velocities, ctrl = current
   robot qpos (the servos hold the pose), then `mj_forward`. Deviations from the XML's keyframe pose
-  and desk placement are explained next to the constants and in notes/kitchen.md.
+  and desk placement are explained next to the constants and in BUILD_NOTES.md.
 * Reward (dense): ``-|q_task - g_task| / range_task - 0.5 * ||p_grip - p_handle||`` (m), with
   p_grip the ``end_effector`` site (between the fingers) and p_handle the task's handle site.
 """

@@ -31,7 +31,7 @@ limit and pushed outward drop out of the solve. Action = GAIN x dq / (MAX_JOINT_
 scaled uniformly so that max |a| <= 1; fingers: +1 open, -1 close.
 
 Measure: ``python -m vipro_jax.envs.kitchen_expert --task=all --episodes=50`` (numbers in
-notes/kitchen.md).
+BUILD_NOTES.md).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ Batches (vipro_jax.data.r3m_loader / synthetic "r3m"): {"frames": uint8[B, 5, H,
 order (frames[:, 0] = clip start I_0, frames[:, -1] = clip end / goal I_g, frames[:, 1:4] the sorted
 draws s0 <= s1 <= s2), "lang": f32[B, D] narration embeddings computed once at data time by a frozen
 text encoder (vipro_jax.data.text: sentence-transformers all-MiniLM-L6-v2, 384-d, mean-pooled; R3M
-used DistilBERT's 768-d CLS... see notes/methods.md), optional "video_index": int32[B] (clips of the
+used DistilBERT's 768-d CLS... see BUILD_NOTES.md), optional "video_index": int32[B] (clips of the
 same video are never negatives of each other)}.
 
 Losses (vipro_jax.losses.r3m):

@@ -16,7 +16,7 @@ Contract:
 - ``width`` scales every stage (64 is the real model); small widths exist for fast tests.
 - ``dtype`` is the compute dtype (bfloat16 on accelerators); parameters and the outputs stay float32.
 - Performance options (defaults on; same variables and the same numbers up to float rounding as
-  plain ``nn.Conv``/``nn.BatchNorm``, measured in notes/perf.md): ``pointwise_as_matmul`` (1x1
+  plain ``nn.Conv``/``nn.BatchNorm``, measured in BUILD_NOTES.md): ``pointwise_as_matmul`` (1x1
   convs as 2-D matrix products), ``stem_as_matmul`` (7x7 stem as im2col + one product),
   ``fused_batchnorm`` (BatchNorm with a closed-form backward; ``nn.BatchNorm`` is used whenever
   ``bn_axis_name`` is set).
@@ -77,7 +77,7 @@ class PatchConv(nn.Module):
     symmetric padding ``k // 2``. With 3 input channels the convolution emitters of XLA CPU
     (YNNPACK/Eigen) run the stem, and above all its kernel gradient, far below matmul speed;
     the patch matrix ``[B*H'*W', k*k*in]`` (147 columns for the stem) is a well-shaped product
-    instead (notes/perf.md).
+    instead (BUILD_NOTES.md).
     """
 
     features: int
@@ -156,7 +156,7 @@ class BatchNorm(nn.Module):
     running average, ``ra = momentum * ra + (1 - momentum) * batch``) as in Flax. In train mode the
     gradient is the closed form of ``_batch_norm_train_bwd`` (one reduction and one elementwise
     pass) instead of autodiff through the statistics, which XLA CPU ran as several extra passes
-    over each activation (notes/perf.md). Single-program only: ``ResNet`` uses ``nn.BatchNorm``
+    over each activation (BUILD_NOTES.md). Single-program only: ``ResNet`` uses ``nn.BatchNorm``
     when ``bn_axis_name`` is set.
     """
 
