@@ -33,7 +33,8 @@ Contract (`vipro_jax.envs.base.TaskCore`, PROTOCOL.md 2; every number below is a
 * Horizon 50, frame skip 40. proprio = qpos[:9] (robot joints) f32[9]; state = [qpos (30), qvel
   (29), desk offset from its default pose (3)] f32[62].
 * Randomised start (`reset`, deterministic in the seed via `np.random.default_rng(seed)`): keyframe
-  0 of the model for the objects, the arm in the ready pose `START_ARM_QPOS` (fingers open) +
+  0 of the model for the objects, the arm in the ready pose `START_ARM_QPOS` (micro_open: its own
+  pose turned toward the microwave, `START_ARM_QPOS_BY_TASK`) (fingers open) +
   U(-ROBOT_JOINT_NOISE, +ROBOT_JOINT_NOISE) per arm joint (clipped to joint ranges), the desk (and
   the kettle standing on it) shifted by DESK_OFFSET_CENTER (0.2, -0.1) m + U(-DESK_OFFSET_RANGE,
   +DESK_OFFSET_RANGE) (0.05 m) in x and y (R3M randomised the desk pose and the robot joints; the
@@ -73,6 +74,15 @@ REACH_WEIGHT = 0.5
 # arm's joint-speed limit (about 0.87 rad/s: damping 100, force limit 87 Nm) unfolding from it takes
 # 15-25 of the 50 steps. Fingers start open (0.04 m), objects at the keyframe values.
 START_ARM_QPOS = (-0.48, -1.03, 0.8, -2.34, -0.09, 1.57, 0.79)
+# Per-task exceptions to the ready pose. micro_open: the arm starts turned toward the microwave,
+# the gripper 0.2 m in front of the handle (IK at the desk's centre pose; no start of 50 seeds
+# touches the microwave). The handle sits low and far left (z 1.79 m, 0.75 m from the gripper in
+# the ready pose); at the arm's joint-speed limit the move from the ready pose takes 18-23 of the
+# 50 steps and the door then needs 30+ steps on its 0.49 m arc, so from the ready pose no
+# controller of ours opened it in time (0/50, BUILD_NOTES.md).
+START_ARM_QPOS_BY_TASK = {
+    "micro_open": (-0.87, -0.77, 2.34, -2.62, 0.2, 1.61, 1.43),
+}
 START_FINGER_QPOS = (0.04, 0.04)
 
 ROBOT_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8)) + (
@@ -258,7 +268,7 @@ class KitchenTask:
     rng = np.random.default_rng(seed)
     mujoco.mj_resetDataKeyframe(model, data, 0)
     qpos = self.init_qpos.copy()
-    qpos[:7] = START_ARM_QPOS
+    qpos[:7] = START_ARM_QPOS_BY_TASK.get(self.task, START_ARM_QPOS)
     qpos[7:9] = START_FINGER_QPOS
     qpos[:7] += rng.uniform(-ROBOT_JOINT_NOISE, ROBOT_JOINT_NOISE, size=7)
     qpos[:9] = np.clip(qpos[:9], self.robot_ranges[:, 0], self.robot_ranges[:, 1])

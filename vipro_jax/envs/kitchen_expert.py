@@ -24,6 +24,10 @@ deterministic). Per task (`PLANS[task]`, a `Stage`) the phases are:
    fingers (knob: left side of the handle bar's upper half; switch: right side of the lever tip).
    Every task has one `Stage` in `PLANS`.
 
+Planning (`VARIANTS`, micro_open only): at reset the expert simulates a few variants of its Stage
+on a copy of the episode's MjData and follows the first that succeeds in simulation (deterministic
+physics: the real episode replays it) -- a shooting planner over controller settings.
+
 Cartesian steps: weighted damped least squares on the 6 x 7 Jacobian of the grasp point
 (`mujoco.mj_jac`), ``dq = (Jᵀ W J + (λ + μ) I)⁻¹ (Jᵀ W e + μ (q_pre - q))`` with e = [position error
 (capped at MAX_POS_STEP), orientation error (capped)], W = diag(1, 1, 1, w, w, w); joints at a
@@ -89,9 +93,23 @@ PLANS = {
     # hinged doors: pull the handle (friction grasp) along its arc
     "ldoor_open": Stage(body="hingeleftdoor", target=-1.35, rot_follow=0.5, pre_distance=0.15,
                         **_FRONT),
-    # microwave: same pull; measured too slow to reach the goal within 50 steps (notes)
-    "micro_open": Stage(body="microdoorroot", target=-1.35, rot_follow=1.0, rot_weight=0.5,
+    # microwave: same pull; the hand turns 1.3x the door angle (the handle is a low bump near the
+    # door's edge: the fingers keep it only while the hand leads the door slightly), orientation
+    # weighted lightly so the wrist does not saturate (a sweep over rot_follow x rot_weight:
+    # BUILD_NOTES.md). Alone it opens the door on 60 % of starts; with `VARIANTS` planned, more.
+    "micro_open": Stage(body="microdoorroot", target=-1.35, rot_follow=1.3, rot_weight=0.08,
                         drive_gain=2.0, **_FRONT),
+}
+# Controller variants the expert may plan over (overrides of the task's Stage, tried in this
+# order): at reset it simulates each on a copy of the episode's MjData and follows the first whose
+# simulated episode succeeds (the physics is deterministic, so the real episode then replays it),
+# else the one ending nearest the goal. A shooting planner over a few controller settings: tasks
+# absent here run their single Stage unplanned.
+VARIANTS = {
+    "micro_open": (dict(), dict(rot_weight=0.05, drive_gain=4.0),
+                   dict(rot_follow=1.5, rot_weight=0.05), dict(rot_follow=1.2, rot_weight=0.12),
+                   dict(rot_follow=1.4), dict(rot_follow=1.2), dict(rot_weight=0.12),
+                   dict(rot_follow=1.0, rot_weight=0.1)),
 }
 PUSH_CLOSED = 0.008  # m: a push stage moves in only once the fingers are closed
 
@@ -209,13 +227,16 @@ class KitchenExpert:
   DLS on the handle path); the episode ends in phase 3.
   """
 
-  def __init__(self, task: str):
+  def __init__(self, task: str, plan: bool = True, stage: Stage | None = None):
     if task not in PLANS:
       raise ValueError(f"kitchen expert: unknown task {task!r}; valid tasks: {list(PLANS)}")
     self.task = task
-    self.stages = (PLANS[task],)
+    self.base_stage = stage or PLANS[task]
+    self.stages = (self.base_stage,)
+    self.variants = VARIANTS.get(task, ()) if plan else ()
     self.core = K.KitchenTask(task)
     self._model = None
+    self.chosen_variant = None
 
   def _bind(self, model):
     if self._model is model:
@@ -239,8 +260,29 @@ class KitchenExpert:
   def reset(self, model, data, seed: int = 0) -> None:
     del seed  # deterministic controller
     self._bind(model)
+    if self.variants:
+      self.stages = (self._plan(model, data),)
     self.t = 0
     self._start_stage(model, data, 0)
+
+  def _plan(self, model, data) -> Stage:
+    """The first variant whose simulated episode (from a copy of `data`) succeeds, else the one
+    ending nearest the goal; records its index in `chosen_variant`."""
+    best = None
+    sim = mujoco.MjData(model)
+    for i, overrides in enumerate(self.variants):
+      stage = dataclasses.replace(self.base_stage, **overrides)
+      mujoco.mj_copyData(sim, model, data)
+      success, _, q = run_episode(self.task, None, self.core, model, sim,
+                                  KitchenExpert(self.task, plan=False, stage=stage))
+      err = abs(q - self.core.spec.goal)
+      if success:
+        self.chosen_variant = i
+        return stage
+      if best is None or err < best[0]:
+        best = (err, i, stage)
+    self.chosen_variant = best[1]
+    return best[2]
 
   def _start_stage(self, model, data, k: int) -> None:
     st = self.plan = self.stages[k]
@@ -357,16 +399,20 @@ def make_kitchen_expert(task: str) -> KitchenExpert:
 
 
 # ---------------------------------------------------------------------------- measurement
-def run_episode(task: str, seed: int, core: K.KitchenTask | None = None, model=None, data=None,
-                expert: KitchenExpert | None = None):
-  """One native episode of the expert; returns (success, solved bool[T], final task-joint q)."""
+def run_episode(task: str, seed: int | None, core: K.KitchenTask | None = None, model=None,
+                data=None, expert: KitchenExpert | None = None):
+  """One native episode of the expert; returns (success, solved bool[T], final task-joint q).
+
+  `seed` None: the episode starts from `data` as given (no `core.reset`; the planner's rollouts).
+  """
   core = core or K.KitchenTask(task)
   if model is None:
     model = core.build_spec().compile()
     data = mujoco.MjData(model)
   expert = expert or make_kitchen_expert(task)
-  core.reset(model, data, seed)
-  expert.reset(model, data, seed)
+  if seed is not None:
+    core.reset(model, data, seed)
+  expert.reset(model, data, 0 if seed is None else seed)
   solved = np.zeros(core.horizon, bool)
   for t in range(core.horizon):
     core.set_action(model, data, expert.act(model, data))
