@@ -81,3 +81,17 @@ def test_wrong_suffix_and_missing_file(tmp_path):
     bad.write_bytes(b"x")
     with pytest.raises(ValueError, match="unknown checkpoint format"):
         tv.load_resnet(bad)
+
+
+def test_to_numpy_dtype_rules():
+    import torch
+
+    from vipro_jax.convert.checkpoint_io import to_numpy
+
+    half = torch.ones(3, dtype=torch.float16)
+    assert to_numpy(half).dtype == np.float16  # reading keeps the file's dtype
+    assert to_numpy(half, float32=True).dtype == np.float32  # importers cast floats to f32
+    assert to_numpy(torch.ones(2, dtype=torch.bfloat16)).dtype == np.float32  # numpy has no bf16
+    assert to_numpy(torch.arange(3), float32=True).dtype == np.int64  # integers untouched
+    a = np.zeros(2, np.float64)
+    assert to_numpy(a, float32=True) is a

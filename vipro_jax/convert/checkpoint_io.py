@@ -19,12 +19,17 @@ TORCH_SUFFIXES = (".pth", ".pt", ".tar", ".bin", ".ckpt", ".pkl")
 DEFAULT_UNWRAP = ("state_dict", "model", "model_state_dict")
 
 
-def _to_numpy(value: Any) -> np.ndarray:
+def to_numpy(value: Any, float32: bool = False) -> np.ndarray:
+    """A tensor (torch, numpy or array-like) as a numpy array, on the host.
+
+    torch bfloat16 (which numpy lacks) becomes float32; ``float32=True`` casts every floating torch
+    tensor to float32 (the importers' rule: Flax parameters are float32).
+    """
     if isinstance(value, np.ndarray):
         return value
     if hasattr(value, "detach"):  # torch.Tensor
         t = value.detach().cpu()
-        if str(t.dtype) == "torch.bfloat16":
+        if t.is_floating_point() and (float32 or str(t.dtype) == "torch.bfloat16"):
             t = t.float()
         return t.numpy()
     return np.asarray(value)
@@ -73,7 +78,7 @@ def to_state_dict(obj: Any, unwrap: Iterable[str] = DEFAULT_UNWRAP) -> dict[str,
     out = {}
     for k, v in obj.items():
         if hasattr(v, "shape"):
-            out[str(k)] = _to_numpy(v)
+            out[str(k)] = to_numpy(v)
     if not out:
         raise ValueError(f"no tensors found in the checkpoint (top-level keys: {sorted(map(str, obj))[:20]})")
     return out

@@ -31,6 +31,7 @@ import numpy as np
 from flax import traverse_util
 
 from vipro_jax.convert import checkpoint_io
+from vipro_jax.convert.checkpoint_io import to_numpy
 
 TORCHSCRIPT_FLAG = "allow_torchscript"
 
@@ -98,7 +99,7 @@ def to_safetensors(src: str, dst: str, allow_torchscript: bool = False) -> str:
 
     def walk(prefix, o):
         if hasattr(o, "shape"):
-            flat[prefix] = np.ascontiguousarray(to_numpy(o))
+            flat[prefix] = np.ascontiguousarray(to_numpy(o, float32=True))
         elif isinstance(o, Mapping):
             for k, v in o.items():
                 walk(f"{prefix}.{k}" if prefix else str(k), v)
@@ -116,15 +117,6 @@ def load_foreign_state_dict(path_or_state_dict: Any, unwrap: Iterable[str], allo
     if isinstance(path_or_state_dict, (str, os.PathLike)):
         path_or_state_dict = read_checkpoint(path_or_state_dict, allow_torchscript)
     return checkpoint_io.to_state_dict(path_or_state_dict, tuple(unwrap))
-
-
-def to_numpy(t: Any) -> np.ndarray:
-    if hasattr(t, "detach"):
-        t = t.detach().cpu()
-        if hasattr(t, "float") and t.is_floating_point():
-            t = t.float()
-        t = t.numpy()
-    return np.asarray(t)
 
 
 def torch_to_flax_array(leaf_name: str, value: np.ndarray) -> np.ndarray:
@@ -154,7 +146,7 @@ def convert_by_rules(
             missing.append(key)
             continue
         used.add(key)
-        value = torch_to_flax_array(path[-1], to_numpy(state_dict[key]))
+        value = torch_to_flax_array(path[-1], to_numpy(state_dict[key], float32=True))
         if tuple(value.shape) != tuple(leaf.shape):
             shape_errors.append(f"{key}: file {tuple(value.shape)} vs model {tuple(leaf.shape)} ({'/'.join(path)})")
             continue

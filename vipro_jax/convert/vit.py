@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vipro_jax.convert.common import CheckpointMismatchError, convert_by_rules, flax_leaf_to_torch, to_numpy
+from vipro_jax.convert.checkpoint_io import to_numpy
+from vipro_jax.convert.common import CheckpointMismatchError, convert_by_rules, flax_leaf_to_torch
 from vipro_jax.models.vit import VIT_VARIANTS, VisionTransformer, resample_pos_embed
 
 VIT_IGNORE = (r"^decoder", r"^mask_token$", r"^head\.", r"^head_dist\.", r".*num_batches_tracked$")
@@ -62,7 +63,7 @@ def load_timm_vit(
     model = VisionTransformer(global_pool=global_pool, pos_embed_init="learned", dtype=dtype, **cfg)
     sd = dict(sd)
     if cfg["img_size"] != native:
-        sd["pos_embed"] = np.asarray(resample_pos_embed(to_numpy(sd["pos_embed"]), model.grid_size))
+        sd["pos_embed"] = np.asarray(resample_pos_embed(to_numpy(sd["pos_embed"], float32=True), model.grid_size))
     x = jnp.zeros((1, model.img_size, model.img_size, 3), jnp.float32)
     template = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), x))
     variables = convert_by_rules(sd, template, _vit_rule, where, ignore=VIT_IGNORE)
