@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tests import toy_reach
 from vipro_jax.policies import ppo
 
 
@@ -94,34 +95,7 @@ def test_train_ppo_learns_a_1d_reach():
     """Episodes of 8 steps: x_{t+1} = x_t + 0.25 a, reward -|x - 1|; success = end within 0.25 of 1."""
     hyper = ppo.PPOHyper(num_iterations=12, num_epochs=4, num_minibatches=2, learning_rate=3e-3,
                          hidden=(16, 16), init_std=0.5)
-    horizon, n_env = 8, 32
-
-    def run(policy, key, stochastic):
-        x = jnp.zeros((n_env, 1))
-        rec = {k: [] for k in ("x", "action", "logp", "value", "reward", "done")}
-        for t in range(horizon):
-            if stochastic:
-                out = policy(x, jax.random.fold_in(key, t))
-                a = out["action"]
-                for k in ("logp", "value"):
-                    rec[k].append(out[k])
-            else:
-                a = policy(x)
-            rec["x"].append(x)
-            rec["action"].append(a)
-            x = x + 0.25 * jnp.clip(a, -1, 1)
-            rec["reward"].append(-jnp.abs(x[:, 0] - 1.0))
-            rec["done"].append(jnp.full((n_env,), t == horizon - 1))
-        return {k: jnp.stack(v) for k, v in rec.items() if v}, x
-
-    def collect(it, policy, key):
-        data, _ = run(policy, key, True)
-        data["last_value"] = jnp.zeros(n_env)
-        return data
-
-    def evaluate(it, mean_fn):
-        _, x = run(mean_fn, None, False)
-        return float(jnp.mean(jnp.abs(x[:, 0] - 1.0) < 0.25))
+    collect, evaluate = toy_reach.reach_1d(n_env=32, horizon=8)
 
     res = ppo.train_ppo(collect, evaluate, 1, 1, jax.random.key(0), hyper)
     assert res.success.shape == (12,)

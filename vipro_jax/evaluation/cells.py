@@ -313,7 +313,7 @@ def run_ppo_cell(cell, bundle: EncoderBundle, config, cache: FeatureCache | None
 
         r = run_episodes(env_groups, actor, rollout_seeds(cell.seed, it, episodes), horizon=horizon,
                          progress=progress, desc=f"ppo eval {it}")
-        return float(r.success.mean())
+        return {"success": float(r.success.mean()), "return": float(r.returns.mean())}
 
     try:
         res = ppo_lib.train_ppo(collect, evaluate, input_dim, action_dim, jax.random.key(int(cell.seed)),
@@ -324,6 +324,9 @@ def run_ppo_cell(cell, bundle: EncoderBundle, config, cache: FeatureCache | None
     return {"cell": cell.to_dict(), "cell_id": cell.cell_id, "method": "ppo",
             "best_success": res.best_success, "best_iteration": res.best_iteration,
             "success_curve": res.success.tolist(), "metrics": res.metrics,
+            "train_return_curve": [m["mean_return"] for m in res.metrics],
+            "eval_return_curve": [m.get("eval_return") for m in res.metrics],
+            "lr_curve": [m["learning_rate"] for m in res.metrics],
             "encoder_spec": bundle.spec, "encoder_fingerprint": bundle.fingerprint,
             "num_eval_episodes": episodes, "eval_horizon": horizon,
             "timing": {"total_s": time.perf_counter() - t0}}

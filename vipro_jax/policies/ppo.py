@@ -12,14 +12,37 @@ Contract
 - ``ActorCritic``: separate policy and value MLPs over the same input ([embedding, proprio],
   normalised by running mean/std of the collected inputs); diagonal Gaussian policy with a
   state-independent log-std (init log 1.0, MVP's ``init_noise_std``); the evaluation uses the mean.
+- ``gaussian_kl(mean_old, log_std_old, mean_new, log_std_new)``: KL(old || new) of diagonal
+  Gaussians, summed over the last axis.
+- Learning-rate schedules (``PPOHyper.schedule``), the lr entering optax through
+  ``optax.inject_hyperparams`` (it lives in the optimizer state, changing it does not recompile):
+  * ``"fixed"``: ``learning_rate`` throughout.
+  * ``"adaptive"``: ``adaptive_kl_lr(lr, kl, desired_kl)`` before every minibatch step, ``kl`` the
+    mean over the minibatch of ``gaussian_kl(collection policy, current policy)``: lr / 1.5 (floor
+    1e-5) when kl > 2 desired_kl, lr * 1.5 (cap 1e-2) when 0 < kl < desired_kl / 2, else unchanged;
+    the lr carries over between iterations. This is the rule of rsl_rl's PPO
+    (leggedrobotics/rsl_rl, rsl_rl/algorithms/ppo.py, ``schedule == "adaptive"``; default
+    desired_kl 0.01) and of the Isaac-Gym PPO MVP's PPO was written from (PKU-MARL/DexterousHands,
+    bidexhands/algorithms/rl/ppo/ppo.py; its configs use desired_kl 0.016). MVP's own public PPO
+    (ir413/mvp, mvp/ppo/ppo.py) does NOT have it: it offers ``"fixed"`` and ``"cos"`` and all its
+    PPO configs (configs/ppo/train/*.yaml) say ``schedule: cos``.
+  * ``"cos"``: MVP's ``adjust_learning_rate_cos``: at epoch e of iteration i,
+    lr = learning_rate * 0.5 * (1 + cos(pi * (i + e / num_epochs) / num_iterations)).
 - ``train_ppo(collect, evaluate, input_dim, action_dim, key, hyper)``: ``num_iterations`` x
   (collect rollouts -> GAE -> ``num_epochs`` x minibatch Adam steps, jitted + ``lax.scan``) with a
-  deterministic evaluation after each iteration; best success kept (as for BC).
+  deterministic evaluation after each iteration; best success kept (as for BC). Per-iteration
+  metrics include ``learning_rate`` (after the update), ``kl`` (mean minibatch Gaussian KL) and
+  ``mean_return`` (mean dense return of the collected episodes).
 
-Settings (``PPOHyper`` defaults, "MVP-style": clip 0.2, 10 epochs, 4 minibatches, Adam 3e-4, grad
-norm 1.0, gamma 0.99, lambda 0.95, value coef 1.0 with clipping, no entropy bonus, init std 1.0,
-advantages normalised over the iteration's batch, MLPs (256, 128, 64) ELU). The horizon ends an
-episode as a terminal state (fixed-horizon tasks; the policy does not see time).
+Settings (``PPOHyper`` defaults: clip 0.2, 10 epochs, 4 minibatches, Adam 3e-4 fixed, grad norm 1.0,
+gamma 0.99, lambda 0.95, value coef 1.0 with clipping, no entropy bonus, init std 1.0, advantages
+normalised over the iteration's batch, MLPs (256, 128, 64) ELU). MVP's published PPO settings
+(ir413/mvp configs/ppo/train/*.yaml: cliprange 0.1, optim_stepsize 1e-3, schedule cos, 10 epochs,
+4 minibatches, max_grad_norm 1, gamma 0.99, lam 0.95, init_noise_std 1.0, pi/vf (256, 128, 64);
+mvp/ppo/actor_critic.py: SELU, orthogonal init with gain sqrt(2), last layers 0.01 (policy) and 1.0
+(value); value loss mean(max(...)) without the 1/2, i.e. value_coef 2 here) are what
+experiments/configs/eval_ppo.py selects (``activation="selu"``, ``orthogonal_init=True``). The
+horizon ends an episode as a terminal state (fixed-horizon tasks; the policy does not see time).
 """
 
 from __future__ import annotations
@@ -63,6 +86,54 @@ def gaussian_entropy(log_std):
     return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
 
 
+def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new):
+    """KL(old || new) of diagonal Gaussians, summed over the last axis.
+
+    sum_i log(s_new / s_old) + (s_old^2 + (m_old - m_new)^2) / (2 s_new^2) - 1/2 (the estimate
+    rsl_rl and MVP's Isaac-Gym ancestor compute per minibatch for the adaptive schedule).
+    """
+    var_old = jnp.exp(2.0 * jnp.asarray(log_std_old))
+    var_new = jnp.exp(2.0 * jnp.asarray(log_std_new))
+    return jnp.sum(jnp.asarray(log_std_new) - jnp.asarray(log_std_old)
+                   + (var_old + jnp.square(jnp.asarray(mean_old) - jnp.asarray(mean_new))) / (2.0 * var_new)
+                   - 0.5, axis=-1)
+
+
+SCHEDULES = ("fixed", "adaptive", "cos")
+
+
+def adaptive_kl_lr(lr, kl, desired_kl: float, factor: float = 1.5, min_lr: float = 1e-5,
+                   max_lr: float = 1e-2):
+    """rsl_rl's KL-adaptive step size (module docstring); pure, works on floats and traced arrays.
+
+    kl > 2 desired_kl -> max(lr / factor, min_lr); 0 < kl < desired_kl / 2 -> min(lr * factor,
+    max_lr); otherwise lr. (kl == 0, e.g. the first minibatch after collection, leaves lr alone.)
+    """
+    lr = jnp.asarray(lr, jnp.float32)
+    kl = jnp.asarray(kl, jnp.float32)
+    down = jnp.maximum(lr / factor, min_lr)
+    up = jnp.minimum(lr * factor, max_lr)
+    return jnp.where(kl > 2.0 * desired_kl, down,
+                     jnp.where((kl < 0.5 * desired_kl) & (kl > 0.0), up, lr))
+
+
+def cosine_lr(lr0, iteration, epoch, num_epochs: int, num_iterations: int):
+    """MVP's ``adjust_learning_rate_cos``: lr0 * (1 + cos(pi * (i + e / E) / N)) / 2."""
+    frac = (jnp.asarray(iteration, jnp.float32) + jnp.asarray(epoch, jnp.float32) / num_epochs) / num_iterations
+    return jnp.asarray(lr0, jnp.float32) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+
+
+def _set_lr(opt_state, lr):
+    """Optimizer state of ``optax.inject_hyperparams`` with its learning rate replaced."""
+    hp = dict(opt_state.hyperparams)
+    hp["learning_rate"] = jnp.asarray(lr, hp["learning_rate"].dtype)
+    return opt_state._replace(hyperparams=hp)
+
+
+def current_lr(opt_state) -> float:
+    return float(opt_state.hyperparams["learning_rate"])
+
+
 @dataclasses.dataclass(frozen=True)
 class PPOHyper:
     num_iterations: int = 20
@@ -78,10 +149,20 @@ class PPOHyper:
     init_std: float = 1.0
     hidden: tuple = (256, 128, 64)
     normalize_advantages: bool = True
+    schedule: str = "fixed"  # "fixed" | "adaptive" | "cos" (module docstring)
+    desired_kl: float = 0.016
+    lr_factor: float = 1.5
+    min_lr: float = 1e-5
+    max_lr: float = 1e-2
+    activation: str = "elu"  # "elu" | "selu" (MVP) | "tanh"
+    orthogonal_init: bool = False  # MVP: orthogonal, gain sqrt(2); last layers 0.01 / 1.0
 
     @classmethod
     def from_config(cls, cfg) -> "PPOHyper":
         names = {f.name for f in dataclasses.fields(cls)}
+        sched = dict(cfg).get("schedule", "fixed")
+        if sched not in SCHEDULES:
+            raise ValueError(f"PPO schedule {sched!r} unknown; valid: {', '.join(SCHEDULES)}")
         return cls(**{k: (tuple(v) if k == "hidden" else v) for k, v in dict(cfg).items() if k in names})
 
 
@@ -100,27 +181,50 @@ def ppo_loss(params, apply_fn: Callable, batch: dict, hyper: PPOHyper):
     metrics = {"loss": loss, "policy_loss": pg, "value_loss": v_loss, "entropy": ent,
                "approx_kl": jnp.mean(batch["logp"] - logp),
                "clip_frac": jnp.mean((jnp.abs(ratio - 1) > eps).astype(jnp.float32))}
+    if "old_mean" in batch:  # the collection policy's Gaussian: exact KL(old || new) per sample
+        metrics["kl"] = jnp.mean(gaussian_kl(batch["old_mean"], batch["old_log_std"],
+                                             jax.lax.stop_gradient(mean),
+                                             jax.lax.stop_gradient(jnp.broadcast_to(log_std, mean.shape))))
     return loss, metrics
 
 
+_ACTIVATIONS = {"elu": nn.elu, "selu": nn.selu, "tanh": jnp.tanh, "relu": nn.relu}
+
+
 class ActorCritic(nn.Module):
-    """(x f[B, D]) -> (mean f[B, A], log_std f[A], value f[B]); x normalised by ``obs_stats``."""
+    """(x f[B, D]) -> (mean f[B, A], log_std f[A], value f[B]); x normalised by ``obs_stats``.
+
+    ``orthogonal_init``: MVP's (stable-baselines) init: orthogonal weights, gain sqrt(2) on hidden
+    layers, 0.01 on the policy output, 1.0 on the value output, zero biases. Otherwise flax's
+    default init with the policy output drawn from N(0, 1e-2).
+    """
 
     action_dim: int
     hidden: Sequence[int] = (256, 128, 64)
     init_std: float = 1.0
+    activation: str = "elu"
+    orthogonal_init: bool = False
 
     @nn.compact
     def __call__(self, x, obs_mean, obs_std):
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"ActorCritic: activation {self.activation!r}; valid: {sorted(_ACTIVATIONS)}")
+        act = _ACTIVATIONS[self.activation]
+        if self.orthogonal_init:
+            hid_init = nn.initializers.orthogonal(math.sqrt(2.0))
+            pi_init, vf_init = nn.initializers.orthogonal(0.01), nn.initializers.orthogonal(1.0)
+        else:
+            hid_init = vf_init = nn.linear.default_kernel_init
+            pi_init = nn.initializers.normal(1e-2)
         x = (x - obs_mean) / obs_std
         h = x
         for i, w in enumerate(self.hidden):
-            h = nn.elu(nn.Dense(w, name=f"pi_{i}")(h))
-        mean = nn.Dense(self.action_dim, name="pi_out", kernel_init=nn.initializers.normal(1e-2))(h)
+            h = act(nn.Dense(w, name=f"pi_{i}", kernel_init=hid_init)(h))
+        mean = nn.Dense(self.action_dim, name="pi_out", kernel_init=pi_init)(h)
         v = x
         for i, w in enumerate(self.hidden):
-            v = nn.elu(nn.Dense(w, name=f"vf_{i}")(v))
-        value = nn.Dense(1, name="vf_out")(v)[..., 0]
+            v = act(nn.Dense(w, name=f"vf_{i}", kernel_init=hid_init)(v))
+        value = nn.Dense(1, name="vf_out", kernel_init=vf_init)(v)[..., 0]
         log_std = self.param("log_std", lambda k, s: jnp.full(s, math.log(self.init_std)), (self.action_dim,))
         return mean, log_std, value
 
@@ -169,14 +273,22 @@ def train_ppo(collect: Callable, evaluate: Callable, input_dim: int, action_dim:
     collect(iteration, policy_fn, key) -> dict of time-major arrays [T, E, ...]: "x" (inputs),
       "action", "logp", "value", "reward", "done"; plus "last_value" f[E] (0 at a terminal end).
     policy_fn(x f[B, D], key) -> dict(action, logp, value) (sampling; jitted, non-blocking).
-    evaluate(iteration, mean_fn) -> success rate in [0, 1]; mean_fn(x) -> mean action.
+    evaluate(iteration, mean_fn) -> success rate in [0, 1], or a dict with "success" and other
+      numbers (stored as ``eval_<name>`` in the metrics); mean_fn(x) -> mean action.
     """
     from tqdm.auto import tqdm
 
-    model = ActorCritic(action_dim=action_dim, hidden=tuple(hyper.hidden), init_std=hyper.init_std)
+    if hyper.schedule not in SCHEDULES:
+        raise ValueError(f"train_ppo: schedule {hyper.schedule!r} unknown; valid: {', '.join(SCHEDULES)}")
+    model = ActorCritic(action_dim=action_dim, hidden=tuple(hyper.hidden), init_std=hyper.init_std,
+                        activation=hyper.activation, orthogonal_init=hyper.orthogonal_init)
     k_init, k_loop = jax.random.split(key)
     params = model.init(k_init, jnp.zeros((1, input_dim)), jnp.zeros((input_dim,)), jnp.ones((input_dim,)))["params"]
-    tx = optax.chain(optax.clip_by_global_norm(hyper.max_grad_norm), optax.adam(hyper.learning_rate))
+    # The lr is a hyperparameter in the optimizer state (inject_hyperparams): the schedules below
+    # change it inside the jitted update without recompiling.
+    tx = optax.inject_hyperparams(
+        lambda learning_rate: optax.chain(optax.clip_by_global_norm(hyper.max_grad_norm),
+                                          optax.adam(learning_rate)))(learning_rate=hyper.learning_rate)
     state = PPOState(params=params, opt_state=tx.init(params), obs_mean=jnp.zeros((input_dim,)),
                      obs_var=jnp.ones((input_dim,)), obs_count=jnp.zeros(()) + 1e-4)
     apply = make_apply(model)
@@ -192,12 +304,16 @@ def train_ppo(collect: Callable, evaluate: Callable, input_dim: int, action_dim:
         return apply(state.params, x, state.obs_mean, state.obs_var)[0]
 
     @jax.jit
-    def update(state, data, k):
+    def update(state, data, k, iteration):
         adv, ret = compute_gae(data["reward"], data["value"], data["done"], data["last_value"],
                                hyper.gamma, hyper.lam)
         flat = {n: jnp.reshape(v, (-1,) + v.shape[2:]) for n, v in
                 dict(x=data["x"], action=data["action"], logp=data["logp"], value=data["value"],
                      adv=adv, ret=ret).items()}
+        # The collection policy's Gaussian (params and input statistics are those it sampled with).
+        old_mean, old_log_std, _ = apply(state.params, flat["x"], state.obs_mean, state.obs_var)
+        flat["old_mean"] = old_mean
+        flat["old_log_std"] = jnp.broadcast_to(old_log_std, old_mean.shape)
         if hyper.normalize_advantages:
             flat["adv"] = (flat["adv"] - flat["adv"].mean()) / (flat["adv"].std() + 1e-8)
         m = flat["x"].shape[0]
@@ -207,23 +323,36 @@ def train_ppo(collect: Callable, evaluate: Callable, input_dim: int, action_dim:
             fn = lambda pp, x: apply(pp, x, state.obs_mean, state.obs_var)
             return ppo_loss(p, fn, b, hyper)
 
-        def epoch(carry, ek):
+        def epoch(carry, xs):
             params, opt_state = carry
+            ek, e = xs
+            if hyper.schedule == "cos":
+                opt_state = _set_lr(opt_state, cosine_lr(hyper.learning_rate, iteration, e,
+                                                         hyper.num_epochs, hyper.num_iterations))
             perm = jax.random.permutation(ek, m)[: mb * hyper.num_minibatches]
             batches = jax.tree.map(lambda v: v[perm].reshape((hyper.num_minibatches, mb) + v.shape[1:]), flat)
 
             def step(c, b):
                 p, o = c
                 (_, met), g = jax.value_and_grad(loss_fn, has_aux=True)(p, b)
+                if hyper.schedule == "adaptive":  # before this minibatch's step, as rsl_rl
+                    o = _set_lr(o, adaptive_kl_lr(o.hyperparams["learning_rate"], met["kl"],
+                                                  hyper.desired_kl, hyper.lr_factor, hyper.min_lr,
+                                                  hyper.max_lr))
+                met["learning_rate"] = o.hyperparams["learning_rate"]
                 u, o = tx.update(g, o, p)
                 return (optax.apply_updates(p, u), o), met
 
             (params, opt_state), mets = jax.lax.scan(step, (params, opt_state), batches)
             return (params, opt_state), mets
 
-        (params, opt_state), mets = jax.lax.scan(epoch, (state.params, state.opt_state),
-                                                 jax.random.split(k, hyper.num_epochs))
-        return state.replace(params=params, opt_state=opt_state), jax.tree.map(jnp.mean, mets)
+        (params, opt_state), mets = jax.lax.scan(
+            epoch, (state.params, state.opt_state),
+            (jax.random.split(k, hyper.num_epochs), jnp.arange(hyper.num_epochs)))
+        met = jax.tree.map(jnp.mean, mets)
+        met["learning_rate"] = opt_state.hyperparams["learning_rate"]  # after the last step
+        met["lr_mean"] = jnp.mean(mets["learning_rate"])
+        return state.replace(params=params, opt_state=opt_state), met
 
     success = np.zeros(hyper.num_iterations, np.float32)
     metrics = []
@@ -233,13 +362,17 @@ def train_ppo(collect: Callable, evaluate: Callable, input_dim: int, action_dim:
         data = {n: jnp.asarray(v) for n, v in data.items()}
         # The update uses the normalisation the data were collected with (so the ratio starts at 1);
         # the running statistics then absorb this iteration's inputs for the next collection.
-        state, met = update(state, data, k_u)
+        state, met = update(state, data, k_u, jnp.asarray(it, jnp.int32))
         state = update_obs_stats(state, data["x"])
         met = {n: float(v) for n, v in met.items()}
         met["mean_return"] = float(jnp.mean(jnp.sum(data["reward"], 0)))
         if not all(np.isfinite(v) for v in met.values()):
             raise FloatingPointError(f"train_ppo ({desc}): non-finite metrics at iteration {it}: {met}")
-        success[it] = float(evaluate(it, lambda x, _s=state: mean_action(_s, x)))
+        ev = evaluate(it, lambda x, _s=state: mean_action(_s, x))
+        if isinstance(ev, dict):  # {"success": rate, ...}: the rest lands in the metrics as eval_*
+            met.update({f"eval_{n}": float(v) for n, v in ev.items() if n != "success"})
+            ev = ev["success"]
+        success[it] = float(ev)
         met["success"] = float(success[it])
         metrics.append(met)
     best_it = int(np.argmax(success))
