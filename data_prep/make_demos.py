@@ -3,6 +3,7 @@ r"""Writes expert demonstrations (format: vipro_jax/data/demos.py).
   python -m data_prep.make_demos --suite=metaworld --tasks=drawer-open,hammer \
       --cameras=top_cap2,left_cap2,right_cap2 --num_demos=25 --seed=0 --output_dir=DIR \
       [--image_size=256] [--no_pixels] [--num_envs=4] [--max_attempts=0] [--workers=processes]
+      [--action_noise=0.0]
 
 Per task: attempts a = 0, 1, ... start from `episode_seed(seed, suite, task, a)` and run the suite's
 scripted expert (`vipro_jax.envs.experts.make_expert`) for the whole horizon; successful episodes
@@ -10,6 +11,15 @@ scripted expert (`vipro_jax.envs.experts.make_expert`) for the whole horizon; su
 Attempts run `num_envs` at a time but are accounted in attempt order, so the demos depend only on
 the seed. Re-running resumes (attempts already in the manifest are skipped); a manifest written
 with other settings is an error.
+
+`--action_noise=SIGMA` (default 0: off, the demos are the expert's own noise-free episodes):
+DART-style noise injection (Laskey et al. 2017). The env EXECUTES clip(a + N(0, SIGMA^2), -1, 1)
+on the arm's action dims (`NOISE_DIMS`: kitchen the 7 arm joints, MetaWorld the 3 hand xyz; never
+the gripper) while the demo RECORDS the expert's clean action a for the state it saw, so the
+demos cover the states a slightly-off policy visits, labelled with the expert's correction. The
+noise of an attempt comes from its own generator seeded by the attempt's start seed, so the demos
+still depend only on (seed, action_noise). Only successful episodes are kept, as always; SIGMA is
+stored in the manifest (`action_noise`; missing = 0 in manifests of older runs).
 """
 
 from __future__ import annotations
@@ -19,6 +29,7 @@ import time
 from typing import Sequence
 
 from absl import app, flags, logging
+import numpy as np
 import tqdm
 
 from vipro_jax.data import demos as demo_io
@@ -38,13 +49,47 @@ flags.DEFINE_enum("backend", "native", ["native", "mjx"], "physics backend")
 flags.DEFINE_enum("workers", "threads", ["threads", "processes"],
                   "native parallelism (processes: render in parallel; metaworld only, the "
                   "kitchen expert reads the true state in-process)")
+flags.DEFINE_float("action_noise", 0.0,
+                   "DART noise: std of N(0, s^2) added to the EXECUTED arm actions while the clean "
+                   "expert action is recorded (0: off; see the module docstring)")
+
+# Action dims that get the noise of --action_noise (the arm; the gripper dims after them do not).
+NOISE_DIMS = {"metaworld": 3, "kitchen": 7}
+_NOISE_TAG = 0xDA27
+
+
+class NoisyActionEnv:
+  """A BatchedEnv whose `step` executes clip(a + N(0, sigma^2), -1, 1) on the first `dims` action
+  dims; everything else (reset, spec, the native env's models/datas the kitchen expert reads) is
+  the wrapped env's. Per env, the noise generator is seeded by that env's reset seed."""
+
+  def __init__(self, env, sigma: float, dims: int):
+    if sigma < 0:
+      raise ValueError(f"action_noise must be >= 0, got {sigma}")
+    self._env, self._sigma, self._dims = env, float(sigma), int(dims)
+    self._rngs = None
+
+  def __getattr__(self, name):
+    return getattr(self._env, name)
+
+  def reset(self, seeds):
+    self._rngs = [np.random.default_rng([int(s), _NOISE_TAG]) for s in seeds]
+    return self._env.reset(seeds)
+
+  def step(self, actions):
+    if self._rngs is None:
+      raise RuntimeError("NoisyActionEnv: call reset(seeds) before step")
+    a = np.array(actions, np.float32, copy=True)
+    for i, rng in enumerate(self._rngs):
+      a[i, :self._dims] += self._sigma * rng.standard_normal(self._dims).astype(np.float32)
+    return self._env.step(np.clip(a, -1.0, 1.0))
 
 
 def make_task_demos(suite: str, task: str, output_dir: str, num_demos: int = 25, seed: int = 0,
                     cameras: Sequence[str] | None = None, image_size: int = 256,
                     pixels: bool = True, num_envs: int = 4, max_attempts: int = 0,
                     backend: str = "native", workers: str = "threads",
-                    progress: bool = True) -> dict:
+                    progress: bool = True, action_noise: float = 0.0) -> dict:
   """Makes (or resumes) the demos of one task; returns the final manifest."""
   from vipro_jax import envs  # pylint: disable=import-outside-toplevel
   from vipro_jax.envs import experts  # pylint: disable=import-outside-toplevel
@@ -57,9 +102,11 @@ def make_task_demos(suite: str, task: str, output_dir: str, num_demos: int = 25,
   tdir = demo_io.task_dir(output_dir, suite, task)
   man_path = os.path.join(tdir, demo_io.MANIFEST)
   settings = dict(suite=suite, task=task, seed=int(seed), cameras=list(cams),
-                  image_size=int(image_size), pixels=bool(pixels))
+                  image_size=int(image_size), pixels=bool(pixels),
+                  action_noise=float(action_noise))
   man = demo_io.read_manifest(tdir)
   if man is not None:
+    man.setdefault("action_noise", 0.0)  # manifests written before the option existed
     demo_io.check_resume(man, **settings)
     man["num_demos"] = max(int(man["num_demos"]), int(num_demos))
   have = 0 if man is None else len(man["episodes"])
@@ -74,14 +121,16 @@ def make_task_demos(suite: str, task: str, output_dir: str, num_demos: int = 25,
     if man is None:
       man = demo_io.new_manifest(suite, task, seed, num_demos, cams, image_size, pixels,
                                  env.horizon)
+      man["action_noise"] = float(action_noise)
     expert = experts.make_expert(suite, task, env=env)
+    run_env = NoisyActionEnv(env, action_noise, NOISE_DIMS[suite]) if action_noise > 0 else env
     bar = tqdm.tqdm(total=num_demos, initial=len(man["episodes"]), desc=f"{suite}/{task}",
                     disable=not progress, unit="demo")
     t0 = time.time()
     while len(man["episodes"]) < num_demos and man["attempts"] < max_attempts:
       first = int(man["attempts"])
       seeds = [demo_io.episode_seed(seed, suite, task, first + j) for j in range(batch)]
-      traj = experts.rollout(env, expert, seeds, record_pixels=pixels and bool(cams))
+      traj = experts.rollout(run_env, expert, seeds, record_pixels=pixels and bool(cams))
       for j in range(batch):
         if len(man["episodes"]) >= num_demos or man["attempts"] >= max_attempts:
           break  # results past the last needed attempt are dropped (batch-size independent)
@@ -128,7 +177,7 @@ def main(argv):
                           seed=FLAGS.seed, cameras=FLAGS.cameras, image_size=FLAGS.image_size,
                           pixels=not FLAGS.no_pixels, num_envs=FLAGS.num_envs,
                           max_attempts=FLAGS.max_attempts, backend=FLAGS.backend,
-                          workers=FLAGS.workers)
+                          workers=FLAGS.workers, action_noise=FLAGS.action_noise)
     n = len(man["episodes"])
     summary[task] = (n, man["attempts"], man["failures"], man.get("seconds"))
     print(f"{FLAGS.suite}/{task}: {n} demos, {man['attempts']} attempts, "

@@ -104,3 +104,61 @@ def test_kitchen_demos_through_the_batched_expert(tmp_path):
   assert np.abs(d["actions"]).max() <= 1.0
   assert d["success"][0, -1]          # kitchen info["success"]: solved on > 5 steps so far
   assert d["success"][0].sum() >= 1 and not d["success"][0, :5].any()
+
+
+def test_action_noise_records_clean_actions_and_executes_noisy_ones(tmp_path):
+  """--action_noise (DART): the env executes clip(a + noise) on the 7 arm dims, the demo records a.
+
+  Replaying the recorded actions WITH the attempt's noise stream reproduces the recorded states
+  exactly; replaying them without noise does not. Old manifests (no key) resume as noise 0; another
+  noise level is refused."""
+  from vipro_jax import envs
+
+  task, root = "knob1_on", str(tmp_path / "noisy")
+  man = make_demos.make_task_demos("kitchen", task, root, num_demos=1, seed=0,
+                                   cameras=["left_cap2"], pixels=False, num_envs=2,
+                                   max_attempts=6, progress=False, action_noise=0.3)
+  assert man["action_noise"] == 0.3 and len(man["episodes"]) == 1
+  d = demo_io.load_demos(root, "kitchen", task, num_demos=1, load_pixels=False)
+  seed = int(d["seeds"][0])
+  env = envs.make("kitchen", task, cameras=["left_cap2"], num_envs=1, render=False)
+  try:
+    noisy = make_demos.NoisyActionEnv(env, 0.3, make_demos.NOISE_DIMS["kitchen"])
+    for replay_env, same in ((noisy, True), (env, False)):
+      obs = replay_env.reset([seed])
+      states = [obs["state"][0]]
+      for t in range(49):
+        obs, _, _, _ = replay_env.step(d["actions"][:, t])
+        states.append(obs["state"][0])
+      states = np.stack(states)
+      if same:
+        np.testing.assert_array_equal(states, d["state"][0])
+      else:
+        assert np.abs(states - d["state"][0]).max() > 1e-3
+  finally:
+    env.close()
+  # The gripper dims were not perturbed: the recorded finger actions are the expert's +-1.
+  assert set(np.unique(d["actions"][0, :, 7:])) <= {-1.0, 1.0}
+  with pytest.raises(ValueError, match="action_noise"):
+    make_demos.make_task_demos("kitchen", task, root, num_demos=2, seed=0, cameras=["left_cap2"],
+                               pixels=False, num_envs=2, max_attempts=6, progress=False,
+                               action_noise=0.1)
+  # A manifest from before the option (no "action_noise" key) resumes with the default 0.
+  clean = str(tmp_path / "clean")
+  make_demos.make_task_demos("kitchen", task, clean, num_demos=1, seed=0, cameras=["left_cap2"],
+                             pixels=False, num_envs=1, max_attempts=3, progress=False)
+  path = os.path.join(demo_io.task_dir(clean, "kitchen", task), demo_io.MANIFEST)
+  old = demo_io.read_manifest(demo_io.task_dir(clean, "kitchen", task))
+  assert old["action_noise"] == 0.0
+  del old["action_noise"]
+  demo_io.write_manifest(path, old)
+  man2 = make_demos.make_task_demos("kitchen", task, clean, num_demos=2, seed=0,
+                                    cameras=["left_cap2"], pixels=False, num_envs=1,
+                                    max_attempts=4, progress=False)
+  assert len(man2["episodes"]) == 2 and man2["episodes"][0] == old["episodes"][0]
+  # Noise-free and noisy demos of the same start seed share the start, then differ.
+  c = demo_io.load_demos(clean, "kitchen", task, num_demos=2, load_pixels=False)
+  k = [int(s) for s in c["seeds"]].index(seed) if seed in [int(s) for s in c["seeds"]] else None
+  if k is not None:
+    np.testing.assert_array_equal(c["state"][k, 0], d["state"][0, 0])
+    assert np.abs(c["state"][k] - d["state"][0]).max() > 1e-3
