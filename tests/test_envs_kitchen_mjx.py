@@ -43,3 +43,40 @@ def test_mjx_matches_native_on_adapted_model():
     np.testing.assert_allclose(np.asarray(dx.qpos), data.qpos, atol=1e-3)
     tracked = np.asarray(dx.qpos)[core.tracked_qpos_adr]
     assert bool(K.solved_from_qpos(tracked, core.goal, core.tolerance)) == core.solved(model, data)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "measured 2026-12-14 (BUILD_NOTES.md, MJX parity): replayed open loop in MJX the slide-door "
+    "grasp fails, qpos error 0.44 by step 38, native succeeds and MJX does not"))
+def test_kitchen_mjx_matches_native_expert_episode():
+  """Whole expert episode (50 steps x 40 substeps) through the env API: the native expert's
+  actions (it reads the native state) replayed open loop in MJX; states stay close and the
+  success flags agree (BUILD_NOTES.md records the measured errors and wall time)."""
+  import time
+
+  import vipro_jax.envs as E
+  from vipro_jax.envs import experts
+
+  t0 = time.time()
+  nat = E.make("kitchen", "sdoor_open", num_envs=1, render=False)
+  mj = E.make("kitchen", "sdoor_open", num_envs=1, render=False, backend="mjx")
+  expert = experts.make_expert("kitchen", "sdoor_open", env=nat)
+  o_n, o_m = nat.reset([0]), mj.reset([0])
+  expert.reset(o_n)
+  np.testing.assert_allclose(o_m["state"], o_n["state"], atol=1e-6)
+  errs, flags = [], []
+  for _ in range(K.HORIZON):
+    a = expert(o_n)
+    o_n, _, _, i_n = nat.step(a)
+    o_m, _, _, i_m = mj.step(a)
+    errs.append(np.abs(o_n["state"][:, :30] - o_m["state"][:, :30]).max())  # qpos part
+    flags.append((bool(i_n["success"][0]), bool(i_m["success"][0])))
+  nat.close()
+  mj.close()
+  errs = np.array(errs)
+  print(f"kitchen sdoor_open MJX vs native: max qpos error {errs.max():.2e} (step "
+        f"{int(errs.argmax())}), final {errs[-1]:.2e}; {time.time() - t0:.0f} s")
+  assert flags[-1] == (True, True), flags
+  assert errs.max() < 5e-2, errs
+  assert np.mean([n == m for n, m in flags]) > 0.95

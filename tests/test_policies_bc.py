@@ -132,6 +132,11 @@ def test_vmap_cells_equal_separate_runs_and_padding():
     both = bc.train_bc(xp, yp, keys, hyper, num_valid=64)
     np.testing.assert_allclose(both.loss_curve[1], one.loss_curve[0], rtol=1e-5)
     assert not np.allclose(both.loss_curve[0], both.loss_curve[1])
+    # One cell takes the un-vmapped path: per-cell data [1, N, D] and padding give the same run.
+    own = bc.train_bc(xp[None], yp[None], keys[1:], hyper, num_valid=64)
+    np.testing.assert_allclose(own.loss_curve[0], one.loss_curve[0], rtol=1e-5)
+    np.testing.assert_allclose(own.state.params["dense_0_kernel"], both.state.params["dense_0_kernel"][1:],
+                               rtol=1e-4, atol=1e-6)
 
 
 def test_bad_inputs():

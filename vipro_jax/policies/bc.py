@@ -256,12 +256,24 @@ class BCResult:
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(action_dim: int, input_dim: int, hyper: BCHyper, shared: bool):
-    """Jitted (vmapped init, vmapped chunk) per model/hyper, reused across cells (jit caches shapes)."""
+def _compiled(action_dim: int, input_dim: int, hyper: BCHyper, shared: bool, single: bool = False):
+    """Jitted (vmapped init, vmapped chunk) per model/hyper, reused across cells (jit caches shapes).
+
+    ``single``: one cell, same K=1-stacked interface but no vmap inside: XLA's CPU backend runs the
+    batch-1 dot_generals and gathers of a vmapped step about 2x slower than the plain ones
+    (3.5 vs 1.7 ms per step at D 2,052, BUILD_NOTES.md).
+    """
     model = make_model(action_dim, hyper)
     tx = make_optimizer(hyper)
     init_fn = jax.jit(jax.vmap(lambda kk: init_state(kk, model, tx, input_dim)))
     chunk = make_train_chunk(model, tx, hyper.batch_size, hyper.eval_every, hyper.scan_unroll)
+    if single:
+        def one(state, key, inputs, targets, num_valid):
+            first = lambda t: jax.tree.map(lambda v: v[0], t)
+            inputs, targets = (inputs, targets) if shared else (inputs[0], targets[0])
+            st, losses = chunk(first(state), key[0], inputs, targets, num_valid[0])
+            return jax.tree.map(lambda v: v[None], (st, losses))
+        return init_fn, jax.jit(one)
     data_axis = None if shared else 0
     return init_fn, jax.jit(jax.vmap(chunk, in_axes=(0, 0, data_axis, data_axis, 0)))
 
@@ -299,7 +311,7 @@ def train_bc(inputs, targets, keys, hyper: BCHyper, evaluate: EvaluateFn | None 
     nv = jnp.broadcast_to(jnp.asarray(n if num_valid is None else num_valid, jnp.int32), (k,))
     init_keys, train_keys = jnp.split(jax.vmap(lambda kk: jax.random.split(kk, 2))(keys), 2, axis=1)
     init_keys, train_keys = init_keys[:, 0], train_keys[:, 0]
-    init_fn, chunk = _compiled(int(targets.shape[-1]), int(inputs.shape[-1]), hyper, shared)
+    init_fn, chunk = _compiled(int(targets.shape[-1]), int(inputs.shape[-1]), hyper, shared, k == 1)
     state = init_fn(init_keys)
     num_evals = hyper.num_steps // hyper.eval_every
     success = np.full((k, num_evals), np.nan, np.float32)
