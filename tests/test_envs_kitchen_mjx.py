@@ -76,7 +76,8 @@ def test_kitchen_mjx_matches_native_expert_episode():
   mj.close()
   errs = np.array(errs)
   print(f"kitchen sdoor_open MJX vs native: max qpos error {errs.max():.2e} (step "
-        f"{int(errs.argmax())}), final {errs[-1]:.2e}; {time.time() - t0:.0f} s")
+        f"{int(errs.argmax())}), final {errs[-1]:.2e}; {time.time() - t0:.0f} s; per step "
+        f"{np.array2string(errs, precision=1)}; success flags {flags[-1]}")
   assert flags[-1] == (True, True), flags
   assert errs.max() < 5e-2, errs
   assert np.mean([n == m for n, m in flags]) > 0.95
