@@ -46,7 +46,7 @@ def test_mjx_matches_native_on_adapted_model():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "measured 2026-12-14 (BUILD_NOTES.md, MJX parity): replayed open loop in MJX the slide-door "
     "grasp fails, qpos error 0.44 by step 38, native succeeds and MJX does not"))
 def test_kitchen_mjx_matches_native_expert_episode():

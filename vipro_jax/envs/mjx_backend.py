@@ -57,7 +57,11 @@ def _jitted():
     def physics(m, fields, d, frame_skip, names):
       def one(f, x):
         mm = with_fields(m, names, f)
-        return jax.lax.fori_loop(0, frame_skip, lambda _, y: mjx.step(mm, y), x)
+        # mjx.step may widen integer fields (contact ids int32 -> int64 under JAX_ENABLE_X64);
+        # the loop carry keeps the input's dtypes.
+        def body(_, y):
+          return jax.tree.map(lambda new, old: new.astype(old.dtype), mjx.step(mm, y), y)
+        return jax.lax.fori_loop(0, frame_skip, body, x)
       return jax.vmap(one)(fields, d)
 
     _JITTED["physics"] = jax.jit(physics, static_argnames=("frame_skip", "names"))
