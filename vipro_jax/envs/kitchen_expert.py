@@ -96,7 +96,7 @@ PLANS = {
     # microwave: same pull; the hand turns 1.3x the door angle (the handle is a low bump near the
     # door's edge: the fingers keep it only while the hand leads the door slightly), orientation
     # weighted lightly so the wrist does not saturate (a sweep over rot_follow x rot_weight:
-    # BUILD_NOTES.md). Alone it opens the door on 60 % of starts; with `VARIANTS` planned, more.
+    # BUILD_NOTES.md). Alone it opens the door on 15 of 20 starts; planned over `VARIANTS`, 50 of 50.
     "micro_open": Stage(body="microdoorroot", target=-1.35, rot_follow=1.3, rot_weight=0.08,
                         drive_gain=2.0, **_FRONT),
 }
