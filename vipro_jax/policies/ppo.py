@@ -160,10 +160,11 @@ class PPOHyper:
     @classmethod
     def from_config(cls, cfg) -> "PPOHyper":
         names = {f.name for f in dataclasses.fields(cls)}
-        sched = dict(cfg).get("schedule", "fixed")
-        if sched not in SCHEDULES:
-            raise ValueError(f"PPO schedule {sched!r} unknown; valid: {', '.join(SCHEDULES)}")
         return cls(**{k: (tuple(v) if k == "hidden" else v) for k, v in dict(cfg).items() if k in names})
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"PPO schedule {self.schedule!r} unknown; valid: {', '.join(SCHEDULES)}")
 
 
 def ppo_loss(params, apply_fn: Callable, batch: dict, hyper: PPOHyper):
@@ -278,8 +279,6 @@ def train_ppo(collect: Callable, evaluate: Callable, input_dim: int, action_dim:
     """
     from tqdm.auto import tqdm
 
-    if hyper.schedule not in SCHEDULES:
-        raise ValueError(f"train_ppo: schedule {hyper.schedule!r} unknown; valid: {', '.join(SCHEDULES)}")
     model = ActorCritic(action_dim=action_dim, hidden=tuple(hyper.hidden), init_std=hyper.init_std,
                         activation=hyper.activation, orthogonal_init=hyper.orthogonal_init)
     k_init, k_loop = jax.random.split(key)
