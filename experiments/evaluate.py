@@ -8,7 +8,10 @@ r"""Evaluate frozen encoders by policy learning (the paper's protocol, PROTOCOL.
 
 One JSON per cell (suite x task x camera x seed x demos) under WORKDIR/results/, written atomically;
 cells already there are skipped, so a killed run resumes and shards (``--shard=i/n``, or SLURM
-array variables) split the sweep without overlap. Demo features are cached under
+array variables) split the sweep without overlap. A finished cell whose recorded settings differ
+from this run's config stops the sweep, naming the cells and keys (``--recompute_changed`` reruns
+them); a ``--config.KEY`` this sweep does not read (e.g. ``--config.encoder_seed`` without a
+``scratch:`` encoder) or a ``demo_dir`` that does not exist is an error. Demo features are cached under
 WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experiments.tables
 --results=WORKDIR``.
 """
@@ -34,6 +37,12 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Results directory.")
 _SHARD = flags.DEFINE_string(
   "shard", None, "i/n: run shard i of n (default: SLURM array variables, else all)."
 )
+_RECOMPUTE = flags.DEFINE_bool(
+  "recompute_changed",
+  False,
+  "Rerun finished cells whose recorded settings differ from this run's config (the old results "
+  "are kept as <cell>.json.replaced).",
+)
 _NO_PROGRESS = flags.DEFINE_bool("no_progress", False, "Disable progress bars.")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -45,9 +54,20 @@ def main(argv):
   config = _CONFIG.value
   shard = protocol.parse_shard(_SHARD.value)
   encoders = sweep.resolve_encoders(config, _ENCODER.value, _LABEL.value)
+  sweep.check_overrides(
+    config,
+    encoders,
+    config_flags.get_override_values(flags.FLAGS["config"]),
+    explicit_encoders=bool(_ENCODER.value or config.get("encoders") or config.get("official")),
+  )
   logging.info("encoders: %s; shard %d/%d", encoders, *shard)
   counts = sweep.run_sweep(
-    config, encoders, _WORKDIR.value, shard=shard, progress=not _NO_PROGRESS.value
+    config,
+    encoders,
+    _WORKDIR.value,
+    shard=shard,
+    progress=not _NO_PROGRESS.value,
+    recompute_changed=_RECOMPUTE.value,
   )
   logging.info("done: %s", counts)
   print(f"cells: {counts['total']} in shard, {counts['skipped']} already done, {counts['ran']} run")

@@ -2,8 +2,12 @@
 
 The config file's ``get_config(variant)`` names the method (``config.method`` -> the module
 ``vipro_jax.methods.<method>``); flags override single values (``--config.batch_size=8``; a key the
-config lacks is an error). The resolved config is written to ``DIR/config.json``; re-running with
-the same ``--workdir`` resumes from the last checkpoint. Multi-host: start one process per host as
+config lacks is an error, and so is a key this run does not read, e.g. ``--config.data.data_dir``
+with ``data.source=synthetic``, or an input path that does not exist). The resolved config is
+written to ``DIR/config.json``; re-running with the same ``--workdir`` resumes from the last
+checkpoint, under the same config only: ``--allow_config_change=num_steps,log_every`` lets those
+keys differ (the change is logged in ``DIR/config_changes.jsonl``, the old config kept in
+``DIR/config_history/``). Multi-host: start one process per host as
 your cluster does (SLURM, a TPU pod, or ``JAX_COORDINATOR_ADDRESS``/``--num_processes``/
 ``--process_id``); ``jax.distributed.initialize()`` is then called before anything touches a device.
 """
@@ -27,6 +31,12 @@ _COORD = flags.DEFINE_string(
 )
 _NPROC = flags.DEFINE_integer("num_processes", None, "Multi-host: number of processes.")
 _PID = flags.DEFINE_integer("process_id", None, "Multi-host: this process's index.")
+_ALLOW_CHANGE = flags.DEFINE_list(
+  "allow_config_change",
+  [],
+  "Keys that may differ from WORKDIR/config.json when resuming (num_steps, log_every, "
+  "checkpoint_every, keep_checkpoints, data.num_workers).",
+)
 _NO_PROGRESS = flags.DEFINE_bool("no_progress", False, "Disable the progress bar (log files).")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -50,7 +60,7 @@ def main(argv):
   from vipro_jax.train import loop, sharding
 
   if _COORD.value:
-    jax.distributed.initialize(_COORD.value, _NPROC.value, _PID.value)
+    sharding.initialize_distributed(_COORD.value, _NPROC.value, _PID.value)
   else:
     sharding.maybe_initialize_distributed()
   config = _CONFIG.value
@@ -63,7 +73,15 @@ def main(argv):
     jax.device_count(),
     jax.process_count(),
   )
-  final = loop.train(method, config, _WORKDIR.value, progress=not _NO_PROGRESS.value)
+  overrides = config_flags.get_override_values(flags.FLAGS["config"])
+  final = loop.train(
+    method,
+    config,
+    _WORKDIR.value,
+    progress=not _NO_PROGRESS.value,
+    overrides=list(overrides),
+    allow_config_change=_ALLOW_CHANGE.value,
+  )
   print(
     "final metrics: "
     + json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in final.items()})

@@ -11,10 +11,20 @@ Contract
   ``workdir/config.<method>.json`` and one JSON per finished cell (atomic), tqdm over groups.
   ``group_runner(cells, bundle, config, cache) -> [result dicts]`` defaults to BC/PPO; tests pass
   a fast fake. Encoders load lazily, once per encoder label.
+- Each result records the settings it was computed with (``cell_settings``: the config less the
+  keys that only choose which cells run, plus the encoder spec). A finished cell whose settings
+  differ from this run's stops the sweep with ``CellSettingsError`` naming the cells and keys,
+  unless ``recompute_changed`` (then the old result is kept as ``<cell>.json.replaced`` and the
+  cell runs again).
+- ``config_reads(config, encoders)``: the keys a sweep reads; ``check_overrides`` refuses a
+  command-line key it does not read (``--config.encoder_seed`` without a ``scratch:`` encoder,
+  ``--config.image_size`` for state input, ``--config.ppo.desired_kl`` without the adaptive
+  schedule, ``--config.variant``, ...) and a ``demo_dir`` that does not exist.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -24,6 +34,29 @@ from typing import Callable, Sequence
 from absl import logging
 
 from vipro_jax.evaluation import protocol
+from vipro_jax.train import config_guard
+
+# Config keys that choose which cells run (or how fast), not what a finished cell computed: they
+# may differ between runs over one results directory.
+NOT_CELL_SETTINGS = (
+  "variant",
+  "encoders",
+  "official",
+  "use_state",
+  "only_suites",
+  "only_tasks",
+  "suites",
+  "seeds",
+  "demos",
+  "feature_cache_dir",
+  "embed_batch_size",
+  "eval.workers",
+  "allow_torchscript",
+)
+
+
+class CellSettingsError(ValueError):
+  pass
 
 
 def derive_label(spec: str) -> str:
@@ -84,6 +117,20 @@ def resolve_suites(config) -> dict[str, dict]:
   out = {}
   only_suites = [x for x in str(config.get("only_suites", "") or "").split(",") if x]
   only_tasks = [x for x in str(config.get("only_tasks", "") or "").split(",") if x]
+  # A name that matches nothing would silently shrink the sweep: refuse it.
+  unknown = [x for x in only_suites if x not in config.suites]
+  if unknown:
+    raise ValueError(
+      f"config.only_suites: {unknown} not among the config's suites {list(config.suites)}"
+    )
+  listed = {t for spec in config.suites.values() for t in (list(spec.tasks) or [])}
+  if only_tasks and any(not list(spec.tasks) for spec in config.suites.values()):
+    for suite, spec in config.suites.items():
+      if not list(spec.tasks):
+        listed |= set(envs.list_tasks(suite))
+  unknown = [x for x in only_tasks if x not in listed]
+  if unknown:
+    raise ValueError(f"config.only_tasks: {unknown} not among the config's tasks {sorted(listed)}")
   for suite, spec in config.suites.items():
     if only_suites and suite not in only_suites:
       continue
@@ -134,6 +181,126 @@ def _versions() -> dict:
   return v
 
 
+def cell_settings(config, spec: str) -> dict:
+  """What a cell's result depends on: the flattened config less ``NOT_CELL_SETTINGS``, plus the
+  encoder spec (the encoder's weights are in the result's ``encoder_fingerprint``)."""
+  out = {
+    k: v
+    for k, v in config_guard.flatten(config).items()
+    if not any(k == x or k.startswith(x + ".") for x in NOT_CELL_SETTINGS)
+  }
+  out["encoder_spec"] = spec
+  return out
+
+
+# Keys of the PPO section that only the KL-adaptive schedule reads.
+_ADAPTIVE_ONLY = ("desired_kl", "min_lr", "max_lr")
+
+
+def config_reads(config, encoders: Sequence[tuple[str, str]], explicit_encoders: bool = True):
+  """The dotted config keys a sweep of ``encoders`` under ``config`` reads.
+
+  Args:
+    config: the eval config.
+    encoders: the resolved ``(label, spec)`` pairs.
+    explicit_encoders: the encoders came from ``--encoder``, ``config.encoders`` or
+      ``config.official`` (then ``use_state`` is not read).
+
+  Returns:
+    A set of dotted keys; the keys of ``config`` outside it do not affect this sweep.
+  """
+  from vipro_jax.policies import bc as bc_lib
+  from vipro_jax.policies import ppo as ppo_lib
+
+  flat = config_guard.flatten(config)
+  specs = [spec for _, spec in encoders]
+  pixels = any(spec != "state" for spec in specs)
+  files = any(spec != "state" and not spec.startswith("scratch:") for spec in specs)
+  reads = {"method", "encoders", "official", "only_suites", "only_tasks", "seeds", "demos"}
+  reads |= {"vmap_seeds", "env_factory_override"}
+  reads |= {k for k in flat if k.startswith(("suites.", "eval."))}
+  if not explicit_encoders:
+    reads.add("use_state")
+  if any(spec.startswith("scratch:") for spec in specs):
+    reads.add("encoder_seed")
+  if files:
+    reads.add("allow_torchscript")
+  if pixels:
+    reads.add("image_size")
+  if config.method == "bc":
+    reads.add("demo_dir")
+    reads |= {f"bc.{f.name}" for f in dataclasses.fields(bc_lib.BCHyper)} | {"bc.pad_to_demos"}
+    if pixels:
+      reads |= {"feature_cache_dir", "embed_batch_size"}
+  else:
+    if pixels:
+      reads.add("demo_dir")  # the camera is checked against the demos' manifest
+    fields = {f.name for f in dataclasses.fields(ppo_lib.PPOHyper)} | {"episodes_per_iteration"}
+    if config.ppo.get("schedule") != "adaptive":
+      fields -= set(_ADAPTIVE_ONLY)
+    reads |= {f"ppo.{f}" for f in fields}
+  return reads
+
+
+def check_overrides(
+  config, encoders: Sequence[tuple[str, str]], overrides, explicit_encoders: bool = True
+) -> None:
+  """Refuse command-line keys this sweep does not read, and a ``demo_dir`` that does not exist
+  (``ConfigError``, naming them)."""
+  overrides = list(overrides)
+  config_guard.check_paths(
+    config_guard.flatten(config), [k for k in ("demo_dir",) if k in overrides]
+  )
+  kinds = sorted({spec.split(":")[0] for _, spec in encoders})
+  setting = f"this sweep (method {config.method!r}, encoders {kinds}"
+  if config.method == "ppo":
+    setting += f", ppo.schedule={config.ppo.get('schedule')!r}"
+  config_guard.check_unread(
+    overrides, config_reads(config, encoders, explicit_encoders), setting + ")"
+  )
+
+
+def _check_settings(workdir, groups, settings, recompute: bool):
+  """The groups' cells still to run, after comparing finished cells' settings with ``settings``."""
+  changed, todo = [], []
+  for g in groups:
+    rest = []
+    for c in g:
+      r = protocol.read_result(protocol.result_path(workdir, c))
+      if r is None:
+        rest.append(c)
+        continue
+      old = r.get("settings")
+      if old is None:  # written before results recorded their settings: taken as they are
+        continue
+      diff = config_guard.config_diff(old, settings[c.encoder])
+      if diff:
+        changed.append((c, diff))
+        if recompute:
+          rest.append(c)
+    if rest:
+      todo.append(rest)
+  if changed and not recompute:
+    lines = [
+      f"{c.cell_id}: "
+      + "; ".join(f"{k}: {json.dumps(o)} -> {json.dumps(n)}" for k, (o, n) in d.items())
+      for c, d in changed[:5]
+    ]
+    more = f" (and {len(changed) - 5} more)" if len(changed) > 5 else ""
+    raise CellSettingsError(
+      f"{len(changed)} finished cell(s) in {workdir}/results were computed with other settings"
+      f"{more}: " + " | ".join(lines) + ". Pass --recompute_changed to run them again (the old "
+      "results are kept as <cell>.json.replaced), or use another --workdir."
+    )
+  for c, _ in changed:
+    path = protocol.result_path(workdir, c)
+    os.replace(path, path + ".replaced")
+    logging.warning(
+      "recomputing %s (settings changed; old result kept as %s.replaced)", c.cell_id, path
+    )
+  return todo
+
+
 def plan(config, encoders: Sequence[tuple[str, str]], shard: tuple[int, int] = (0, 1)):
   """The groups of cells (lists) this shard owns, in order."""
   suites = resolve_suites(config)
@@ -157,8 +324,13 @@ def run_sweep(
   encoder_loader: Callable | None = None,
   progress: bool = True,
   validate: bool = True,
+  recompute_changed: bool = False,
 ) -> dict:
-  """Runs this shard's unfinished cells; returns counts {"total", "skipped", "ran"}."""
+  """Runs this shard's unfinished cells; returns counts {"total", "skipped", "ran"}.
+
+  ``recompute_changed``: rerun finished cells whose recorded settings differ from this run's
+  (otherwise they stop the sweep with ``CellSettingsError``).
+  """
   from tqdm.auto import tqdm
 
   from vipro_jax.evaluation import cells as cells_lib
@@ -166,8 +338,8 @@ def run_sweep(
 
   groups = plan(config, encoders, shard)
   total = sum(len(g) for g in groups)
-  todo = [[c for c in g if not protocol.is_done(workdir, c)] for g in groups]
-  todo = [g for g in todo if g]
+  settings = {label: cell_settings(config, spec) for label, spec in encoders}
+  todo = _check_settings(workdir, groups, settings, recompute_changed)
   remaining = sum(len(g) for g in todo)
   os.makedirs(workdir, exist_ok=True)
   protocol.atomic_write_json(
@@ -204,6 +376,7 @@ def run_sweep(
       group_runner is not None,
       bar,
       ran,
+      settings,
     )
   finally:
     bar.close()
@@ -213,7 +386,7 @@ def run_sweep(
 
 
 def _run_groups(
-  todo, runner, bundles, spec_of, config, cache, workdir, encoder_loader, fake, bar, ran
+  todo, runner, bundles, spec_of, config, cache, workdir, encoder_loader, fake, bar, ran, settings
 ):
   from vipro_jax.evaluation import cells as cells_lib
 
@@ -244,6 +417,7 @@ def _run_groups(
       if r["cell_id"] != c.cell_id:
         raise RuntimeError(f"runner returned {r['cell_id']} for {c.cell_id}")
       r["encoder_label"] = label
+      r["settings"] = settings[label]
       protocol.atomic_write_json(protocol.result_path(workdir, c), r)
       ran[0] += 1
       bar.update(1)

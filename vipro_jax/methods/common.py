@@ -12,6 +12,7 @@ Config keys read here (each method's config file sets them):
 from __future__ import annotations
 
 import itertools
+import os
 from typing import Any, Iterator
 
 import jax
@@ -101,6 +102,10 @@ def make_optimizer(config, params) -> optax.GradientTransformation:
   )
   if key not in _TX_CACHE:
     _TX_CACHE[key] = _build_optimizer(config, params)
+  elif hasattr(config, "reads"):
+    # A config_guard.ReadRecorder: build once more (cheap, no arrays) so that the keys the
+    # optimiser reads are recorded, and return the cached object.
+    _build_optimizer(config, params)
   return _TX_CACHE[key]
 
 
@@ -232,6 +237,8 @@ def make_data(
     raise ValueError(f"config.data.source={d.source!r}: expected 'synthetic' or 'records'")
   if not d.get("data_dir"):
     raise ValueError("config.data.source='records' needs config.data.data_dir")
+  if not os.path.isdir(d.data_dir):
+    raise ValueError(f"config.data.data_dir={d.data_dir!r} is not a directory")
   from vipro_jax.data import loaders
 
   common = dict(

@@ -2,7 +2,12 @@
 
 ``train(method, config, workdir)``:
 1. validates the config (``validate_config``) and the first batch (``method.validate``) before any
-   work, and writes the resolved config to ``workdir/config.json``;
+   work; refuses to resume a workdir whose ``config.json`` differs from the config unless every
+   difference is allowed (``config_guard.check_resume``: a new ``num_steps``, log or checkpoint
+   cadence, recorded in ``workdir/config_changes.jsonl``); refuses command-line ``overrides`` that
+   the run does not read (the config is seen through a ``config_guard.ReadRecorder`` while the data,
+   the first batch's checks, ``init`` and a trace of ``train_step`` read it) and input paths that do
+   not exist; then writes the resolved config to ``workdir/config.json``;
 2. builds the mesh (all devices, ``data`` axis), restores the latest checkpoint of ``workdir`` or
    initialises with ``method.init``, and places the state replicated;
 3. steps ``jax.jit(method.train_step)`` over batches sharded on ``data`` (multi-host: each process
@@ -13,11 +18,15 @@
    last good checkpoint stays;
 5. exports the encoder alone to ``workdir/encoder`` (``vipro_jax.train.export``).
 
+On resume from step S, metric rows past S (logged by the run that died) are dropped first, so
+``metrics.jsonl`` holds one row per logged step of the trajectory the checkpoints continue.
+
 Resuming is exact: the step's randomness is ``fold_in(state.rng, step)`` and the data iterator is
 rebuilt at ``start_step`` (``method.make_data(config, start_step=...)``), so N steps, stop, resume
 and N more give the same parameters as 2N steps straight.
 
-A method module provides ``init(rng, config, batch)``, ``train_step(state, batch, config)``,
+A method module provides ``init(rng, config, batch)``, ``train_step(state, batch, config)`` (which
+must not read the loop's ``LOOP_ONLY_KEYS``),
 ``encoder_variables(state)``, ``make_data(config, *, start_step, process_index, process_count)``
 and ``validate(config, batch)``.
 """
@@ -30,6 +39,7 @@ import json
 import logging
 import os
 import time
+from typing import Iterable
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +47,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
+from vipro_jax.train import config_guard
 from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import save_encoder
@@ -45,13 +56,17 @@ from vipro_jax.train.metrics import MetricWriter
 log = logging.getLogger(__name__)
 
 REQUIRED_KEYS = ("seed", "batch_size", "num_steps")
+# Inputs a run reads from disk: a value set for one of them must exist.
+PATH_KEYS = ("data.data_dir", "data.pseudo_labels", "vipro.init_from")
+
+# Keys only the loop reads (a method's train_step must not).
+LOOP_ONLY_KEYS = ("log_every", "checkpoint_every", "keep_checkpoints")
+
+ConfigError = config_guard.ConfigError
+ConfigMismatchError = config_guard.ConfigMismatchError
 
 
 class NonFiniteLossError(FloatingPointError):
-  pass
-
-
-class ConfigError(ValueError):
   pass
 
 
@@ -76,6 +91,33 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
   for k in ("log_every", "checkpoint_every", "keep_checkpoints"):
     if k in config and (not isinstance(config[k], int) or config[k] <= 0):
       raise ConfigError(f"config.{k} must be a positive int, got {config[k]!r}")
+
+
+def latest_checkpoint_step(directory: str) -> int | None:
+  """The newest complete checkpoint step under ``directory`` (None: none), creating nothing."""
+  if not os.path.isdir(directory):
+    return None
+  probe = Checkpointer(directory)
+  try:
+    return probe.latest_step()
+  finally:
+    probe.close()
+
+
+def drop_metrics_after(workdir: str, step: int) -> int:
+  """Remove the ``metrics.jsonl`` rows past ``step`` (logged by a run that died before its next
+  checkpoint: the resumed run logs those steps again). Returns how many were removed."""
+  path = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.exists(path):
+    return 0
+  with open(path) as f:
+    lines = [s for s in f if s.strip()]
+  keep = [s for s in lines if json.loads(s).get("step", 0) <= step]
+  if len(keep) < len(lines):
+    with open(path + ".tmp", "w") as f:
+      f.writelines(keep)
+    os.replace(path + ".tmp", path)
+  return len(lines) - len(keep)
 
 
 def save_config(config: ml_collections.ConfigDict, workdir: str) -> str:
@@ -117,9 +159,15 @@ def make_train_step(method, config, mesh):
 
   # One compiled step per (method, resolved config, devices): a resumed run in the same process
   # (and the test-suite) reuses it instead of compiling again.
+  # The loop's own cadence keys never enter a step (method contract), so changing them on resume
+  # keeps the compiled step.
+  step_keys = ml_collections.ConfigDict(config.to_dict() if hasattr(config, "to_dict") else config)
+  for k in LOOP_ONLY_KEYS:
+    if k in step_keys:
+      del step_keys[k]
   key = (
     getattr(method, "__name__", id(method)),
-    config.to_json_best_effort(sort_keys=True),
+    step_keys.to_json_best_effort(sort_keys=True),
     tuple(d.id for d in mesh.devices.flat),
   )
   if key not in _STEP_CACHE:
@@ -151,6 +199,15 @@ def export_preprocess(config) -> dict | None:
   }
 
 
+def describe_setting(config) -> str:
+  """The choices that decide which config keys a run reads (for error messages)."""
+  parts = [f"method {config.get('method', '')!r}"]
+  for sec, key in (("data", "source"), ("model", "arch"), ("optim", "name")):
+    if sec in config and key in config[sec]:
+      parts.append(f"{sec}.{key}={config[sec][key]!r}")
+  return "this run (" + ", ".join(parts) + ")"
+
+
 def train(
   method,
   config: ml_collections.ConfigDict,
@@ -159,35 +216,72 @@ def train(
   mesh=None,
   progress: bool = True,
   stop_after: int | None = None,
+  overrides: Iterable[str] = (),
+  allow_config_change: Iterable[str] = (),
 ) -> dict[str, float]:
   """Run (or resume) ``method`` for ``config.num_steps`` steps in ``workdir``.
 
-  ``stop_after`` ends the run early after that many steps of this call (used to test resuming);
-  a checkpoint is written at that point.
+  Args:
+    method: a method module (module docstring).
+    config: the resolved config.
+    workdir: run directory (checkpoints, metrics, config, encoder); resumed when it has a
+      checkpoint.
+    mesh: device mesh (default: every device on a ``data`` axis).
+    progress: show a progress bar.
+    stop_after: end after that many steps of this call, with a checkpoint (tests of resuming).
+    overrides: dotted keys the user set on the command line; one the run does not read, or an
+      input path (``PATH_KEYS``) that does not exist, is a ``ConfigError`` before any work.
+    allow_config_change: keys that may differ from ``workdir/config.json`` on resume (each one of
+      ``config_guard.SAFE_CHANGES``); any other difference is a ``ConfigMismatchError``.
+
+  Returns:
+    The last logged metrics with ``step``.
   """
   mesh = sh.make_mesh() if mesh is None else mesh
-  validate_config(config, num_devices=mesh.devices.size)
-  os.makedirs(workdir, exist_ok=True)
-  if jax.process_index() == 0:
-    save_config(config, workdir)
-  ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=config.get("keep_checkpoints", 3))
-  start_step = ckpt.latest_step() or 0
-  num_steps = config.num_steps
-  log_every = config.get("log_every", 10)
-  ckpt_every = config.get("checkpoint_every", 1000)
+  overrides = tuple(overrides)
+  # With overrides to check, the setup reads the config through a recorder: what the trainer, the
+  # data, the batch checks, init and a trace of one step read is what this run uses.
+  cfg = config_guard.ReadRecorder(config) if overrides else config
+  validate_config(cfg, num_devices=mesh.devices.size)
+  flat = config_guard.flatten(config)
+  config_guard.check_paths(flat, [k for k in PATH_KEYS if k in set(overrides)])
+  ckpt_dir = os.path.join(workdir, "checkpoints")
+  resume_step = latest_checkpoint_step(ckpt_dir)
+  start_step = resume_step or 0
+  config_guard.check_resume(
+    config,
+    workdir,
+    allow=allow_config_change,
+    resume_step=resume_step,
+    write=jax.process_index() == 0,
+  )
+  num_steps = cfg.num_steps
+  log_every = cfg.get("log_every", 10)
+  ckpt_every = cfg.get("checkpoint_every", 1000)
+  desc = f"train {cfg.get('method', '')}".strip()
 
-  data = _make_data(method, config, start_step)
+  data = _make_data(method, cfg, start_step)
   first = next(iter(data))
   if hasattr(method, "validate"):
-    method.validate(config, first)
+    method.validate(cfg, first)
   data = itertools.chain([first], data)
 
-  state = init_state(method, config, first, mesh)
+  state = init_state(method, cfg, first, mesh)
+  if overrides:
+    jax.eval_shape(lambda s, b: method.train_step(s, b, cfg), state, sh.shard_batch(first, mesh))
+    export_preprocess(cfg)
+    config_guard.check_unread(overrides, cfg.reads, describe_setting(config))
+    config_guard.check_paths(flat, [k for k in PATH_KEYS if k in cfg.reads])
+  if jax.process_index() == 0:
+    save_config(config, workdir)
+  ckpt = Checkpointer(ckpt_dir, keep=cfg.get("keep_checkpoints", 3))
   if start_step:
     state = ckpt.restore(start_step, like=state)
     log.info("resumed from step %d in %s", start_step, workdir)
   step_fn = make_train_step(method, config, mesh)
 
+  if jax.process_index() == 0:
+    drop_metrics_after(workdir, start_step)
   writer = MetricWriter(workdir) if jax.process_index() == 0 else None
   last_metrics: dict[str, float] = {}
   pending_finite = []
@@ -195,7 +289,7 @@ def train(
   bar = tqdm(
     total=num_steps,
     initial=start_step,
-    desc=f"train {config.get('method', '')}".strip(),
+    desc=desc,
     disable=not progress or jax.process_index() != 0,
     dynamic_ncols=True,
     unit="step",

@@ -1,0 +1,287 @@
+"""Guards that keep a run's config honest: no resume under a changed config, no ignored setting.
+
+- ``flatten(config)``: ``{dotted key: JSON value}`` of a ConfigDict or nested dict.
+- ``check_resume(config, workdir, allow, step)``: compares ``config`` with ``workdir/config.json``;
+  a difference stops with ``ConfigMismatchError`` naming every key, unless each one is listed in
+  ``allow`` and may change under a run (``SAFE_CHANGES``); such a change is then recorded.
+- ``ReadRecorder(config)``: a read-only view of a ConfigDict that records every dotted key read
+  through it; ``unread(overrides, reads)``: the keys a user set that nothing read.
+- ``check_paths(values, keys)``: every set path-valued key names something that exists.
+"""
+
+from __future__ import annotations
+
+import datetime
+import glob
+import json
+import os
+from typing import Any, Iterable, Mapping
+
+import ml_collections
+
+# Keys that may change when a run resumes: they change when the run stops, how often it logs and
+# checkpoints, or how fast data arrive, never what a finished step computed. ``num_steps`` does
+# re-time the schedules (cosine lr, MoCo momentum) from the resumed step on; the change is logged.
+SAFE_CHANGES = (
+  "num_steps",
+  "log_every",
+  "checkpoint_every",
+  "keep_checkpoints",
+  "data.num_workers",
+)
+
+MISSING = "<missing>"
+
+
+class ConfigError(ValueError):
+  pass
+
+
+class ConfigMismatchError(ConfigError):
+  pass
+
+
+def _plain(config) -> Any:
+  if isinstance(config, ReadRecorder):
+    config = config.unwrap()
+  if isinstance(config, (ml_collections.ConfigDict, ml_collections.FrozenConfigDict)):
+    return json.loads(config.to_json_best_effort(sort_keys=True))
+  return json.loads(json.dumps(config, sort_keys=True, default=str))
+
+
+def flatten(config, prefix: str = "") -> dict[str, Any]:
+  """``{dotted key: value}`` of a ConfigDict / nested dict (values in their JSON form)."""
+  tree = _plain(config) if not prefix else config
+  out: dict[str, Any] = {}
+  for k, v in tree.items():
+    key = f"{prefix}{k}"
+    if isinstance(v, dict) and v:
+      out.update(flatten(v, key + "."))
+    else:
+      out[key] = v
+  return out
+
+
+def config_diff(old, new) -> dict[str, tuple[Any, Any]]:
+  """Keys whose values differ between two configs: ``{key: (old, new)}`` (MISSING if absent)."""
+  a, b = flatten(old), flatten(new)
+  return {
+    k: (a.get(k, MISSING), b.get(k, MISSING))
+    for k in sorted(set(a) | set(b))
+    if a.get(k, MISSING) != b.get(k, MISSING)
+  }
+
+
+def parse_keys(text: str | Iterable[str] | None) -> tuple[str, ...]:
+  """``"a,b.c"`` or an iterable -> ``("a", "b.c")``."""
+  if not text:
+    return ()
+  items = text.split(",") if isinstance(text, str) else list(text)
+  return tuple(s.strip() for s in items if s and s.strip())
+
+
+def _fmt(diff: Mapping[str, tuple[Any, Any]]) -> str:
+  return "; ".join(f"{k}: {json.dumps(o)} -> {json.dumps(n)}" for k, (o, n) in diff.items())
+
+
+def check_resume(
+  config,
+  workdir: str,
+  *,
+  allow: Iterable[str] = (),
+  resume_step: int | None = None,
+  write: bool = True,
+) -> dict[str, tuple[Any, Any]]:
+  """Stop a run from resuming ``workdir`` under a config other than the one it was started with.
+
+  Args:
+    config: the config of this run.
+    workdir: the run directory; its ``config.json`` (if any) is the config it was started with.
+    allow: keys the user allows to differ; each must be one of ``SAFE_CHANGES``.
+    resume_step: the checkpoint step the run resumes from (None: no checkpoint yet); a new
+      ``num_steps`` below it is refused.
+    write: record an allowed change (process 0 of a multi-host job; the others only check).
+
+  Returns:
+    The allowed differences ``{key: (old, new)}`` ({} when the configs agree or there is no
+    saved config). On a difference the saved ``config.json`` is kept under
+    ``workdir/config_history/``, one line ``{"time", "step", "changes"}`` is appended to
+    ``workdir/config_changes.jsonl`` and ``config.json`` becomes the new config.
+
+  Raises:
+    ConfigMismatchError: a key differs that ``allow`` does not list, ``allow`` lists a key that
+      may not change under a run, or ``num_steps`` falls below ``resume_step``.
+  """
+  path = os.path.join(workdir, "config.json")
+  if not os.path.exists(path):
+    return {}
+  try:
+    with open(path) as f:
+      saved = json.load(f)
+  except (OSError, ValueError) as e:
+    raise ConfigMismatchError(f"{path} is unreadable ({e}); start a fresh --workdir") from e
+  diff = config_diff(saved, config)
+  if not diff:
+    return {}
+  allow = set(parse_keys(allow))
+  where = f"{workdir} was started with another config ({path})"
+  unsafe = sorted(k for k in allow & set(diff) if k not in SAFE_CHANGES)
+  if unsafe:
+    raise ConfigMismatchError(
+      f"{where}; {', '.join(unsafe)} cannot change under a run (it changes what the saved steps "
+      f"computed; only {', '.join(SAFE_CHANGES)} can): {_fmt({k: diff[k] for k in unsafe})}. "
+      "Start a fresh --workdir."
+    )
+  refused = {k: v for k, v in diff.items() if k not in allow}
+  if refused:
+    safe = [k for k in refused if k in SAFE_CHANGES]
+    hint = (
+      f" If the change is intended, pass --allow_config_change={','.join(safe)}."
+      if len(safe) == len(refused)
+      else " Start a fresh --workdir, or undo the change."
+    )
+    raise ConfigMismatchError(
+      f"{where}; these keys differ: {_fmt(refused)}.{hint}"
+      + (
+        f" (Allowed: {_fmt({k: diff[k] for k in diff if k in allow})}.)"
+        if allow & set(diff)
+        else ""
+      )
+    )
+  if "num_steps" in diff and resume_step is not None:
+    new = diff["num_steps"][1]
+    if not isinstance(new, int) or new < resume_step:
+      raise ConfigMismatchError(
+        f"{where}: num_steps={new} is below the step {resume_step} of the checkpoint it resumes"
+      )
+  if write:
+    _record_change(workdir, saved, diff, resume_step)
+  return diff
+
+
+def _record_change(workdir: str, saved: dict, diff, step) -> None:
+  hist = os.path.join(workdir, "config_history")
+  os.makedirs(hist, exist_ok=True)
+  n = len(glob.glob(os.path.join(hist, "config.*.json")))
+  with open(os.path.join(hist, f"config.{n:03d}.step{step or 0}.json"), "w") as f:
+    json.dump(saved, f, indent=2, sort_keys=True)
+  line = {
+    "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    "step": step or 0,
+    "changes": {k: {"old": o, "new": v} for k, (o, v) in diff.items()},
+  }
+  with open(os.path.join(workdir, "config_changes.jsonl"), "a") as f:
+    f.write(json.dumps(line, sort_keys=True) + "\n")
+
+
+def read_changes(workdir: str) -> list[dict]:
+  path = os.path.join(workdir, "config_changes.jsonl")
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return [json.loads(s) for s in f if s.strip()]
+
+
+# ---------------------------------------------------------------------------------- read tracking
+class ReadRecorder:
+  """Read-only view of a ConfigDict that records the dotted keys read through it.
+
+  Attribute and item access, ``get``, ``items``/``values``/``keys`` iteration and ``to_dict``
+  record; ``in`` and the JSON forms (used as cache keys) do not. Nested ConfigDicts come back as
+  recorders sharing the same ``reads`` set.
+  """
+
+  def __init__(self, config, prefix: str = "", reads: set | None = None):
+    object.__setattr__(self, "_cfg", config)
+    object.__setattr__(self, "_prefix", prefix)
+    object.__setattr__(self, "reads", set() if reads is None else reads)
+
+  def unwrap(self):
+    return self._cfg
+
+  def _wrap(self, key, value):
+    full = self._prefix + str(key)
+    if isinstance(value, (ml_collections.ConfigDict, ml_collections.FrozenConfigDict)):
+      return ReadRecorder(value, full + ".", self.reads)
+    self.reads.add(full)
+    return value
+
+  def __getattr__(self, name):
+    if name.startswith("__"):
+      raise AttributeError(name)
+    try:
+      value = self._cfg[name]
+    except KeyError as e:
+      raise AttributeError(f"config has no key {self._prefix + name!r}") from e
+    return self._wrap(name, value)
+
+  def __getitem__(self, key):
+    return self._wrap(key, self._cfg[key])
+
+  def get(self, key, default=None):
+    if key in self._cfg:
+      return self[key]
+    self.reads.add(self._prefix + str(key))
+    return default
+
+  def __contains__(self, key):
+    return key in self._cfg
+
+  def keys(self):
+    return self._cfg.keys()
+
+  def __iter__(self):
+    return iter(self._cfg.keys())
+
+  def __len__(self):
+    return len(self._cfg)
+
+  def items(self):
+    return [(k, self[k]) for k in self._cfg.keys()]
+
+  def values(self):
+    return [self[k] for k in self._cfg.keys()]
+
+  def to_dict(self):
+    self.reads.update(self._prefix + k for k in flatten(self._cfg))
+    return self._cfg.to_dict()
+
+  def to_json_best_effort(self, **kw):
+    return self._cfg.to_json_best_effort(**kw)
+
+  def to_json(self, **kw):
+    return self._cfg.to_json(**kw)
+
+  def __setattr__(self, name, value):
+    raise TypeError(f"config is read-only here (tried to set {self._prefix + name!r})")
+
+  __setitem__ = __setattr__
+
+  def __repr__(self):
+    return f"ReadRecorder({self._cfg!r})"
+
+
+def unread(overrides: Iterable[str], reads: Iterable[str]) -> list[str]:
+  """The keys of ``overrides`` that no read covers (a read of ``a.b`` covers ``a.b`` only)."""
+  reads = set(reads)
+  return sorted(k for k in overrides if k not in reads)
+
+
+def check_unread(overrides: Iterable[str], reads: Iterable[str], setting: str) -> None:
+  """Raise ConfigError when a key set on the command line is not read by the chosen setting."""
+  bad = unread(overrides, reads)
+  if bad:
+    raise ConfigError(
+      f"{', '.join('--config.' + k for k in bad)} set on the command line, but {setting} does not "
+      "read " + ("it" if len(bad) == 1 else "them") + ": the value would be ignored. Remove the "
+      "flag, or choose the setting that reads it."
+    )
+
+
+def check_paths(values: Mapping[str, Any], keys: Iterable[str]) -> None:
+  """Raise ConfigError for each key of ``keys`` whose value in ``values`` is a non-empty path
+  that does not exist (``values``: a flattened config or the command-line overrides)."""
+  for k in keys:
+    v = values.get(k)
+    if isinstance(v, str) and v and not os.path.exists(v):
+      raise ConfigError(f"config.{k}={v!r} does not exist")
