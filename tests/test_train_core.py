@@ -1,5 +1,6 @@
 """Trainer core: exact resume, sharded == unsharded, NaN stop with the last good checkpoint,
-config validation, metrics/config/encoder files."""
+config validation, metrics/config/encoder files, no resume under a changed config, no unread
+override."""
 
 import json
 import os
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests import toy_method
-from vipro_jax.train import loop, sharding
+from vipro_jax.train import config_guard, loop, sharding
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import load_exported_encoder
 from vipro_jax.train.metrics import read_metrics
@@ -97,3 +98,44 @@ def test_bad_config_stops_before_work(tmp_path, key, value, match):
   with pytest.raises(loop.ConfigError, match=match):
     loop.train(toy_method, cfg, str(tmp_path / "bad"), progress=False)
   assert not os.path.exists(tmp_path / "bad" / "checkpoints")
+
+
+def test_trainer_refuses_a_changed_config_and_logs_an_allowed_one(tmp_path):
+  wd = str(tmp_path / "run")
+  cfg = toy_method.get_config()
+  loop.train(toy_method, cfg, wd, progress=False, stop_after=2)
+  changed = toy_method.get_config()
+  changed.log_every = 3
+  changed.lr = 0.1
+  with pytest.raises(loop.ConfigMismatchError, match=r"lr: 0\.05 -> 0\.1.*log_every: 2 -> 3"):
+    loop.train(toy_method, changed, wd, progress=False, allow_config_change=["log_every"])
+  assert json.load(open(os.path.join(wd, "config.json")))["log_every"] == 2  # untouched
+  changed.lr = 0.05
+  final = loop.train(toy_method, changed, wd, progress=False, allow_config_change=["log_every"])
+  assert final["step"] == 6
+  assert json.load(open(os.path.join(wd, "config.json")))["log_every"] == 3
+  (line,) = config_guard.read_changes(wd)
+  assert line["step"] == 2 and line["changes"] == {"log_every": {"old": 2, "new": 3}}
+  assert [r["step"] for r in read_metrics(wd)] == [2, 3, 6]
+  assert Checkpointer(os.path.join(wd, "checkpoints")).latest_step() == 6
+
+
+def test_trainer_refuses_overrides_it_does_not_read(tmp_path):
+  cfg = toy_method.get_config()
+  cfg.unused_knob = 3  # a key nothing in the toy method reads
+  wd = str(tmp_path / "w")
+  with pytest.raises(loop.ConfigError) as e:
+    loop.train(toy_method, cfg, wd, progress=False, overrides=["unused_knob", "lr", "seed"])
+  msg = str(e.value)
+  assert "--config.unused_knob" in msg and "--config.lr" not in msg and "--config.seed" not in msg
+  assert not os.path.exists(os.path.join(wd, "config.json"))  # stopped before any work
+
+
+def test_resume_drops_metric_rows_past_the_checkpoint(tmp_path):
+  with open(tmp_path / "metrics.jsonl", "w") as f:
+    for s in range(1, 7):
+      f.write(json.dumps({"step": s, "loss": 1.0 / s}) + "\n")
+  assert loop.drop_metrics_after(str(tmp_path), 3) == 3
+  assert [r["step"] for r in read_metrics(str(tmp_path))] == [1, 2, 3]
+  assert loop.drop_metrics_after(str(tmp_path), 3) == 0
+  assert loop.drop_metrics_after(str(tmp_path / "none"), 0) == 0

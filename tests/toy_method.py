@@ -35,6 +35,12 @@ def _model():
   return get_model("resnet18", width=8, num_classes=synthetic.NUM_CLASSES)
 
 
+# One model and one optimizer object per lr: the state's static fields (apply_fn, tx) then compare
+# equal across runs in one process, so a resumed run reuses the compiled step.
+_MODEL = _model()
+_TX: dict = {}
+
+
 def make_data(config, *, start_step=0, process_index=0, process_count=1):
   return synthetic.batches(
     "frames",
@@ -52,9 +58,9 @@ def validate(config, batch):
 
 
 def init(rng, config, batch):
-  model = _model()
+  model = _MODEL
   variables = model.init(rng, jnp.zeros((1, config.image_size, config.image_size, 3)))
-  tx = optax.sgd(config.lr, momentum=0.9)
+  tx = _TX.setdefault(config.lr, optax.sgd(config.lr, momentum=0.9))
   return TrainState.create(
     apply_fn=model.apply,
     params=variables["params"],
