@@ -97,13 +97,9 @@ def test_entropy_and_log_prob_match_closed_form():
 def test_running_obs_stats_equal_full_batch_stats():
   rng = np.random.default_rng(1)
   a, b = rng.normal(2, 3, size=(50, 3)), rng.normal(-1, 0.5, size=(30, 3))
-  st = ppo.PPOState(
-    params=None,
-    opt_state=None,
-    obs_mean=jnp.zeros(3),
-    obs_var=jnp.ones(3),
-    obs_count=jnp.zeros(()) + 1e-8,
-  )
+  st = ppo.PPOState(params=None, opt_state=None, obs_stats=ppo.init_obs_stats(3))
+  np.testing.assert_allclose(st.obs_mean, np.zeros(3))  # before any data: the identity
+  np.testing.assert_allclose(st.obs_var, np.ones(3), rtol=1e-6)
   st = ppo.update_obs_stats(ppo.update_obs_stats(st, jnp.asarray(a)), jnp.asarray(b))
   allx = np.concatenate([a, b])
   np.testing.assert_allclose(st.obs_mean, allx.mean(0), rtol=1e-4)
@@ -126,3 +122,22 @@ def test_train_ppo_learns_a_1d_reach():
   assert res.success.shape == (12,)
   assert res.best_success >= 0.9, res.success
   assert res.metrics[-1]["mean_return"] > res.metrics[0]["mean_return"]
+
+
+def test_obs_normalisation_is_brax_running_statistics():
+  """The policy sees (x - running mean) / sqrt(running var + 1e-8), brax's statistics, accumulated
+  over iterations exactly as numpy over the concatenated inputs."""
+  rng = np.random.default_rng(2)
+  xs = [rng.normal(3.0, 2.0, size=(4, 6, 3)).astype(np.float32) for _ in range(3)]
+  st = ppo.PPOState(params=None, opt_state=None, obs_stats=ppo.init_obs_stats(3))
+  for x in xs:
+    st = ppo.update_obs_stats(st, x)  # [T, E, D] batches, as train_ppo passes them
+  allx = np.concatenate([x.reshape(-1, 3) for x in xs])
+  np.testing.assert_allclose(st.obs_stats.std, np.sqrt(allx.var(0) + 1e-8), rtol=1e-4)
+  model = ppo.ActorCritic(action_dim=2, hidden=(8,))
+  params = model.init(jax.random.key(0), jnp.zeros((1, 3)), jnp.zeros(3), jnp.ones(3))["params"]
+  apply = ppo.make_apply(model)
+  got = apply(params, jnp.asarray(allx[:5]), st.obs_stats)[0]
+  z = (allx[:5] - allx.mean(0)) / np.sqrt(allx.var(0) + 1e-8)
+  want = model.apply({"params": params}, jnp.asarray(z), jnp.zeros(3), jnp.ones(3))[0]
+  np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)

@@ -117,3 +117,32 @@ def test_orthogonal_selu_actor_critic_init():
     ppo.ActorCritic(action_dim=1, activation="gelu").init(
       jax.random.key(0), jnp.zeros((1, 2)), jnp.zeros(2), jnp.ones(2)
     )
+
+
+def test_brax_adaptive_kl_rule_is_rsl_rls():
+  """train_ppo runs brax's adaptive-KL step; it is rsl_rl's rule (``adaptive_kl_lr``, factor 1.5)
+  on every side of both thresholds, the floor and the cap."""
+  import optax
+  from brax.training.agents.ppo import optimizer as brax_opt
+
+  for lr in (1e-5, 1.2e-5, 1e-3, 8e-3, 1e-2):
+    for kl in (0.0, 1e-9, 0.004, 0.005, 0.006, 0.01, 0.02, 0.021, 1.0):
+      st = optax.inject_hyperparams(optax.adam)(learning_rate=lr).init({"w": jnp.zeros(2)})
+      _, got = brax_opt.adaptive_kl_learning_rate(st, jnp.float32(kl), 0.01, 1e-5, 1e-2)
+      want = ppo.adaptive_kl_lr(lr, kl, desired_kl=0.01)
+      np.testing.assert_allclose(float(got), float(want), rtol=1e-6, err_msg=f"lr {lr} kl {kl}")
+
+
+def test_brax_gaussian_kl_is_kl_old_new():
+  """brax's KL for the adaptive rule is KL(old || new), rsl_rl's estimate (brax adds 1e-5 inside
+  the log of the scale ratio)."""
+  from brax.training.distribution import _NormalDistribution
+
+  rng = np.random.default_rng(0)
+  m_old, m_new = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+  ls_old, ls_new = rng.normal(scale=0.3, size=(5, 3)), rng.normal(scale=0.3, size=(5, 3))
+  new = _NormalDistribution(jnp.asarray(m_new), jnp.exp(jnp.asarray(ls_new)))
+  old = _NormalDistribution(jnp.asarray(m_old), jnp.exp(jnp.asarray(ls_old)))
+  np.testing.assert_allclose(
+    new.kl_divergence(old), ppo.gaussian_kl(m_old, ls_old, m_new, ls_new), rtol=1e-4, atol=1e-4
+  )

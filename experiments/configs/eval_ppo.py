@@ -50,7 +50,6 @@ def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
       episodes_per_iteration=50,
       schedule="cos",
       desired_kl=0.016,
-      lr_factor=1.5,
       min_lr=1e-5,
       max_lr=1e-2,
       activation="selu",

@@ -12,27 +12,37 @@ Contract
 - ``ActorCritic``: separate policy and value MLPs over the same input ([embedding, proprio],
   normalised by running mean/std of the collected inputs); diagonal Gaussian policy with a
   state-independent log-std (init log 1.0, MVP's ``init_noise_std``); the evaluation uses the mean.
+- Input normalisation: brax's ``brax.training.acme.running_statistics`` (Welford over every input
+  collected so far, ``std = sqrt(var + 1e-8)``), updated after each iteration's update so that the
+  update sees the statistics the data were collected with (as brax's PPO does under its adaptive-KL
+  schedule). ``init_obs_stats(dim)``, ``update_obs_stats(state, x)``; ``state.obs_mean`` /
+  ``state.obs_var`` read them.
 - ``gaussian_kl(mean_old, log_std_old, mean_new, log_std_new)``: KL(old || new) of diagonal
   Gaussians, summed over the last axis.
 - Learning-rate schedules (``PPOHyper.schedule``), the lr entering optax through
   ``optax.inject_hyperparams`` (it lives in the optimizer state, changing it does not recompile):
   * ``"fixed"``: ``learning_rate`` throughout.
-  * ``"adaptive"``: ``adaptive_kl_lr(lr, kl, desired_kl)`` before every minibatch step, ``kl`` the
-    mean over the minibatch of ``gaussian_kl(collection policy, current policy)``: lr / 1.5 (floor
-    1e-5) when kl > 2 desired_kl, lr * 1.5 (cap 1e-2) when 0 < kl < desired_kl / 2, else unchanged;
-    the lr carries over between iterations. This is the rule of rsl_rl's PPO
-    (leggedrobotics/rsl_rl, rsl_rl/algorithms/ppo.py, ``schedule == "adaptive"``; default
-    desired_kl 0.01) and of the Isaac-Gym PPO MVP's PPO was written from (PKU-MARL/DexterousHands,
-    bidexhands/algorithms/rl/ppo/ppo.py; its configs use desired_kl 0.016). MVP's own public PPO
-    (ir413/mvp, mvp/ppo/ppo.py) does NOT have it: it offers ``"fixed"`` and ``"cos"`` and all its
-    PPO configs (configs/ppo/train/*.yaml) say ``schedule: cos``.
+  * ``"adaptive"``: before every minibatch step, ``kl`` the mean over the minibatch of
+    ``gaussian_kl(collection policy, current policy)``: lr / 1.5 (floor ``min_lr``) when
+    kl > 2 desired_kl, lr * 1.5 (cap ``max_lr``) when 0 < kl < desired_kl / 2, else unchanged; the
+    lr carries over between iterations. This is the rule of rsl_rl's PPO (leggedrobotics/rsl_rl,
+    rsl_rl/algorithms/ppo.py, ``schedule == "adaptive"``; default desired_kl 0.01), of the
+    Isaac-Gym PPO MVP's PPO was written from (PKU-MARL/DexterousHands,
+    bidexhands/algorithms/rl/ppo/ppo.py; its configs use desired_kl 0.016) and of brax's PPO
+    (``brax.training.agents.ppo.optimizer.adaptive_kl_learning_rate``, same factor, bounds, strict
+    inequalities and ``kl > 0`` guard, with the same KL(old || new)): ``train_ppo`` calls brax's
+    function; ``adaptive_kl_lr`` is the same rule as a pure function (factor free). MVP's own
+    public PPO (ir413/mvp, mvp/ppo/ppo.py) does NOT have it: it offers ``"fixed"`` and ``"cos"``
+    and all its PPO configs (configs/ppo/train/*.yaml) say ``schedule: cos``.
   * ``"cos"``: MVP's ``adjust_learning_rate_cos``: at epoch e of iteration i,
     lr = learning_rate * 0.5 * (1 + cos(pi * (i + e / num_epochs) / num_iterations)).
 - ``train_ppo(collect, evaluate, input_dim, action_dim, key, hyper)``: ``num_iterations`` x
   (collect rollouts -> GAE -> ``num_epochs`` x minibatch Adam steps, jitted + ``lax.scan``) with a
   deterministic evaluation after each iteration; best success kept (as for BC). Per-iteration
   metrics include ``learning_rate`` (after the update), ``kl`` (mean minibatch Gaussian KL) and
-  ``mean_return`` (mean dense return of the collected episodes).
+  ``mean_return`` (mean dense return of the collected episodes). Advantages are this module's
+  ``compute_gae`` (standard GAE); brax's ``compute_ppo_loss`` is not used (its advantages are not
+  standard GAE) and the loss stays MVP's.
 
 Settings (``PPOHyper`` defaults: clip 0.2, 10 epochs, 4 minibatches, Adam 3e-4 fixed, grad norm 1.0,
 gamma 0.99, lambda 0.95, value coef 1.0 with clipping, no entropy bonus, init std 1.0, advantages
@@ -57,6 +67,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo import optimizer as brax_ppo_optimizer
+
+# Added under the square root of the running variance (the normalisation's epsilon).
+OBS_STD_EPS = 1e-8
 
 
 def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
@@ -159,7 +174,6 @@ class PPOHyper:
   normalize_advantages: bool = True
   schedule: str = "fixed"  # "fixed" | "adaptive" | "cos" (module docstring)
   desired_kl: float = 0.016
-  lr_factor: float = 1.5
   min_lr: float = 1e-5
   max_lr: float = 1e-2
   activation: str = "elu"  # "elu" | "selu" (MVP) | "tanh"
@@ -260,27 +274,34 @@ class ActorCritic(nn.Module):
 class PPOState:
   params: Any
   opt_state: Any
-  obs_mean: jax.Array
-  obs_var: jax.Array
-  obs_count: jax.Array
+  obs_stats: running_statistics.RunningStatisticsState
+
+  @property
+  def obs_mean(self) -> jax.Array:
+    return self.obs_stats.mean
+
+  @property
+  def obs_var(self) -> jax.Array:
+    """Running variance of the inputs (population variance of everything seen so far)."""
+    return jnp.square(self.obs_stats.std) - OBS_STD_EPS
+
+
+def init_obs_stats(input_dim: int) -> running_statistics.RunningStatisticsState:
+  """brax running statistics of f[input_dim] inputs: mean 0, std 1 until the first update."""
+  return running_statistics.init_state(jnp.zeros((input_dim,), jnp.float32), std_eps=OBS_STD_EPS)
 
 
 def update_obs_stats(state: PPOState, x) -> PPOState:
-  """Parallel (Chan et al.) update of the running mean/variance with a batch x f[M, D]."""
-  x = jnp.reshape(x, (-1, x.shape[-1]))
-  n_b = x.shape[0]
-  m_b = jnp.mean(x, 0)
-  v_b = jnp.var(x, 0)
-  n = state.obs_count + n_b
-  delta = m_b - state.obs_mean
-  mean = state.obs_mean + delta * n_b / n
-  m2 = state.obs_var * state.obs_count + v_b * n_b + jnp.square(delta) * state.obs_count * n_b / n
-  return state.replace(obs_mean=mean, obs_var=m2 / n, obs_count=n)
+  """Absorb a batch x f[..., D] into the running statistics (brax's Welford update)."""
+  x = jnp.reshape(jnp.asarray(x, jnp.float32), (-1, x.shape[-1]))
+  return state.replace(obs_stats=running_statistics.update(state.obs_stats, x))
 
 
-def make_apply(model: ActorCritic, state_stats=None):
-  def apply(params, x, obs_mean, obs_var):
-    return model.apply({"params": params}, x, obs_mean, jnp.sqrt(obs_var + 1e-8))
+def make_apply(model: ActorCritic):
+  """apply(params, x, obs_stats) -> (mean, log_std, value) with x normalised by ``obs_stats``."""
+
+  def apply(params, x, obs_stats):
+    return model.apply({"params": params}, x, obs_stats.mean, obs_stats.std)
 
   return apply
 
@@ -332,24 +353,18 @@ def train_ppo(
       optax.clip_by_global_norm(hyper.max_grad_norm), optax.adam(learning_rate)
     )
   )(learning_rate=hyper.learning_rate)
-  state = PPOState(
-    params=params,
-    opt_state=tx.init(params),
-    obs_mean=jnp.zeros((input_dim,)),
-    obs_var=jnp.ones((input_dim,)),
-    obs_count=jnp.zeros(()) + 1e-4,
-  )
+  state = PPOState(params=params, opt_state=tx.init(params), obs_stats=init_obs_stats(input_dim))
   apply = make_apply(model)
 
   @jax.jit
   def sample(state, x, k):
-    mean, log_std, value = apply(state.params, x, state.obs_mean, state.obs_var)
+    mean, log_std, value = apply(state.params, x, state.obs_stats)
     a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
     return {"action": a, "logp": gaussian_log_prob(a, mean, log_std), "value": value}
 
   @jax.jit
   def mean_action(state, x):
-    return apply(state.params, x, state.obs_mean, state.obs_var)[0]
+    return apply(state.params, x, state.obs_stats)[0]
 
   @jax.jit
   def update(state, data, k, iteration):
@@ -363,7 +378,7 @@ def train_ppo(
       ).items()
     }
     # The collection policy's Gaussian (params and input statistics are those it sampled with).
-    old_mean, old_log_std, _ = apply(state.params, flat["x"], state.obs_mean, state.obs_var)
+    old_mean, old_log_std, _ = apply(state.params, flat["x"], state.obs_stats)
     flat["old_mean"] = old_mean
     flat["old_log_std"] = jnp.broadcast_to(old_log_std, old_mean.shape)
     if hyper.normalize_advantages:
@@ -372,7 +387,7 @@ def train_ppo(
     mb = m // hyper.num_minibatches
 
     def loss_fn(p, b):
-      fn = lambda pp, x: apply(pp, x, state.obs_mean, state.obs_var)
+      fn = lambda pp, x: apply(pp, x, state.obs_stats)
       return ppo_loss(p, fn, b, hyper)
 
     def epoch(carry, xs):
@@ -391,17 +406,14 @@ def train_ppo(
       def step(c, b):
         p, o = c
         (_, met), g = jax.value_and_grad(loss_fn, has_aux=True)(p, b)
-        if hyper.schedule == "adaptive":  # before this minibatch's step, as rsl_rl
-          o = _set_lr(
-            o,
-            adaptive_kl_lr(
-              o.hyperparams["learning_rate"],
-              met["kl"],
-              hyper.desired_kl,
-              hyper.lr_factor,
-              hyper.min_lr,
-              hyper.max_lr,
-            ),
+        if hyper.schedule == "adaptive":  # before this minibatch's step, as rsl_rl and brax
+          # brax writes the new lr into the state's hyperparams dict: give it a copy.
+          o, _ = brax_ppo_optimizer.adaptive_kl_learning_rate(
+            o._replace(hyperparams=dict(o.hyperparams)),
+            met["kl"],
+            hyper.desired_kl,
+            min_learning_rate=hyper.min_lr,
+            max_learning_rate=hyper.max_lr,
           )
         met["learning_rate"] = o.hyperparams["learning_rate"]
         u, o = tx.update(g, o, p)
