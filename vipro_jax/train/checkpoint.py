@@ -4,15 +4,32 @@
 (orbax writes to a temporary name and renames when complete; an interrupted save leaves no step
 behind), keeps the last ``keep``; ``latest_step()``; ``restore(step, like=state)`` restores onto
 the shardings of ``like`` (a state already placed on the mesh).
+
+Fault injection (tests of crash recovery): with ``VIPRO_JAX_CHECKPOINT_FAULT=STEP`` in the
+environment the process kills itself (SIGKILL, no cleanup) while writing step ``STEP``: every array
+is in the temporary directory, the commit (rename) has not happened.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+
+FAULT_ENV = "VIPRO_JAX_CHECKPOINT_FAULT"
+
+
+class _FaultableTemporaryPath(ocp.path.atomicity.AtomicRenameTemporaryPath):
+  """orbax's default local temporary path (write to a tmp name, then rename), with the
+  ``FAULT_ENV`` hook between the two."""
+
+  async def finalize(self, *args, **kwargs):
+    if os.environ.get(FAULT_ENV) == self.get_final().name:
+      os.kill(os.getpid(), signal.SIGKILL)
+    return await super().finalize(*args, **kwargs)
 
 
 class Checkpointer:
@@ -25,6 +42,7 @@ class Checkpointer:
         create=True,
         enable_async_checkpointing=async_save,
         cleanup_tmp_directories=True,
+        temporary_path_class=_FaultableTemporaryPath if os.environ.get(FAULT_ENV) else None,
       ),
     )
 

@@ -5,8 +5,11 @@
 - ``shard_batch(batch, mesh)``: this process's slice of the global batch -> global arrays sharded
   along the leading axis (``jax.make_array_from_process_local_data``, so multi-host needs nothing
   else). Under ``jit`` BatchNorm statistics and MoCo-v3's keys then span the global batch.
-- ``maybe_initialize_distributed()``: ``jax.distributed.initialize()`` when a multi-host launch is
-  detected (coordinator env vars, SLURM or a TPU pod), a no-op otherwise.
+- ``initialize_distributed(coordinator_address, num_processes, process_id)``: one process of a
+  multi-host job; CPU collectives go through gloo (jax's CPU backend has no other cross-process
+  implementation; the setting does not touch GPU/TPU collectives).
+- ``maybe_initialize_distributed()``: the same when a multi-host launch is detected (coordinator
+  env vars, SLURM or a TPU pod), a no-op otherwise.
 """
 
 from __future__ import annotations
@@ -55,6 +58,23 @@ def shard_batch(batch: Any, mesh: Mesh) -> Any:
   return jax.tree_util.tree_map(put, batch)
 
 
+def initialize_distributed(
+  coordinator_address: str | None = None,
+  num_processes: int | None = None,
+  process_id: int | None = None,
+) -> None:
+  """``jax.distributed.initialize`` (arguments None: detected from the cluster environment) with
+  gloo as the CPU collectives, before anything touches a device.
+
+  Args:
+    coordinator_address: ``host:port`` of process 0.
+    num_processes: processes in the job.
+    process_id: this process's index.
+  """
+  jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  jax.distributed.initialize(coordinator_address, num_processes, process_id)
+
+
 def maybe_initialize_distributed() -> bool:
   """Initialise multi-host JAX when launched as one process of many; return whether it did."""
   if jax.distributed.is_initialized() if hasattr(jax.distributed, "is_initialized") else False:
@@ -62,6 +82,6 @@ def maybe_initialize_distributed() -> bool:
   markers = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
   multi_slurm = int(os.environ.get("SLURM_NTASKS", "1")) > 1
   if any(m in os.environ for m in markers) or multi_slurm or os.environ.get("TPU_WORKER_HOSTNAMES"):
-    jax.distributed.initialize()
+    initialize_distributed()
     return True
   return False
