@@ -100,13 +100,12 @@ def check_resume(
     allow: keys the user allows to differ; each must be one of ``SAFE_CHANGES``.
     resume_step: the checkpoint step the run resumes from (None: no checkpoint yet); a new
       ``num_steps`` below it is refused.
-    write: record an allowed change (process 0 of a multi-host job; the others only check).
+    write: record an allowed change at once (``record_change``); a caller with more checks to
+      make passes False and records after them.
 
   Returns:
     The allowed differences ``{key: (old, new)}`` ({} when the configs agree or there is no
-    saved config). On a difference the saved ``config.json`` is kept under
-    ``workdir/config_history/``, one line ``{"time", "step", "changes"}`` is appended to
-    ``workdir/config_changes.jsonl`` and ``config.json`` becomes the new config.
+    saved config).
 
   Raises:
     ConfigMismatchError: a key differs that ``allow`` does not list, ``allow`` lists a key that
@@ -155,11 +154,19 @@ def check_resume(
         f"{where}: num_steps={new} is below the step {resume_step} of the checkpoint it resumes"
       )
   if write:
-    _record_change(workdir, saved, diff, resume_step)
+    record_change(workdir, diff, resume_step)
   return diff
 
 
-def _record_change(workdir: str, saved: dict, diff, step) -> None:
+def record_change(workdir: str, diff: Mapping[str, tuple[Any, Any]], step: int | None) -> None:
+  """Log an allowed config change beside the run, before ``config.json`` is replaced.
+
+  The saved ``config.json`` is copied to ``workdir/config_history/config.NNN.stepS.json`` and one
+  line ``{"time", "step", "changes": {key: {"old", "new"}}}`` is appended to
+  ``workdir/config_changes.jsonl``.
+  """
+  with open(os.path.join(workdir, "config.json")) as f:
+    saved = json.load(f)
   hist = os.path.join(workdir, "config_history")
   os.makedirs(hist, exist_ok=True)
   n = len(glob.glob(os.path.join(hist, "config.*.json")))

@@ -248,12 +248,8 @@ def train(
   ckpt_dir = os.path.join(workdir, "checkpoints")
   resume_step = latest_checkpoint_step(ckpt_dir)
   start_step = resume_step or 0
-  config_guard.check_resume(
-    config,
-    workdir,
-    allow=allow_config_change,
-    resume_step=resume_step,
-    write=jax.process_index() == 0,
+  changes = config_guard.check_resume(
+    config, workdir, allow=allow_config_change, resume_step=resume_step, write=False
   )
   num_steps = cfg.num_steps
   log_every = cfg.get("log_every", 10)
@@ -273,6 +269,9 @@ def train(
     config_guard.check_unread(overrides, cfg.reads, describe_setting(config))
     config_guard.check_paths(flat, [k for k in PATH_KEYS if k in cfg.reads])
   if jax.process_index() == 0:
+    if changes:  # every check passed: log the allowed change, then the new config replaces it
+      config_guard.record_change(workdir, changes, resume_step)
+      log.warning("resuming %s with changed config: %s", workdir, changes)
     save_config(config, workdir)
   ckpt = Checkpointer(ckpt_dir, keep=cfg.get("keep_checkpoints", 3))
   if start_step:
