@@ -109,16 +109,13 @@ _REFERENCE = textwrap.dedent("""
   import sys, types
   import numpy as np
   from absl import flags
-  from ml_collections import config_flags
-  from experiments.pretrain import load_method
+  from experiments import pretrain
   from vipro_jax.train import loop
   from vipro_jax.data import loaders
 
-  _CONFIG = config_flags.DEFINE_config_file("config", None, "")
-  flags.DEFINE_string("workdir", None, "")
-  flags.FLAGS(sys.argv)
-  config, workdir = _CONFIG.value, flags.FLAGS.workdir
-  base = load_method(config.method)
+  flags.FLAGS(sys.argv)  # pretrain's own flags: --config, --config.*, --workdir
+  config, workdir = pretrain._CONFIG.value, pretrain._WORKDIR.value
+  base = pretrain.load_method(config.method)
 
   def halves_ids(pi):
     it = loaders.frame_loader(config.data.data_dir, config.batch_size // 2, config.data.image_size,
@@ -143,9 +140,18 @@ _REFERENCE = textwrap.dedent("""
 
 
 def _raw_checkpoint(directory, step):
+  """Every array of a checkpoint, on this process's first device (whatever topology wrote it)."""
+  import jax
   import orbax.checkpoint as ocp
 
-  return ocp.StandardCheckpointer().restore(os.path.join(directory, str(step), "default"))
+  path = os.path.join(directory, str(step), "default")
+  ckptr = ocp.StandardCheckpointer()
+  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  target = jax.tree_util.tree_map(
+    lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=dev),
+    ckptr.metadata(path).item_metadata,
+  )
+  return ckptr.restore(path, target)
 
 
 @pytest.mark.slow

@@ -96,9 +96,18 @@ def _pretrain(workdir, cache, **env):
 
 
 def _raw_checkpoint(directory, step):
+  """Every array of a checkpoint, on this process's first device (whatever topology wrote it)."""
+  import jax
   import orbax.checkpoint as ocp
 
-  return ocp.StandardCheckpointer().restore(os.path.join(directory, str(step), "default"))
+  path = os.path.join(directory, str(step), "default")
+  ckptr = ocp.StandardCheckpointer()
+  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  target = jax.tree_util.tree_map(
+    lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=dev),
+    ckptr.metadata(path).item_metadata,
+  )
+  return ckptr.restore(path, target)
 
 
 def _leaves(tree):
