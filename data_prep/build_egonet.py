@@ -54,7 +54,7 @@ def make_plan(
 ) -> dict[str, Any]:
   narration_file, video_dir = lib.find_inputs(ego4d_dir, narration_file, video_dir)
   narrations = lib.load_narration_file(narration_file)
-  plans, skips, counts = lib.plan_all(narrations)
+  plans, skips, counts = lib.plan_all(narrations, cfg.passes, cfg.cross_pass_window_sec)
   on_disk = {f[:-4] for f in os.listdir(video_dir) if f.endswith(".mp4")}
   counts["videos_on_disk"] = len(on_disk)
   counts["videos_on_disk_without_narrations"] = len(on_disk - set(narrations))
@@ -248,7 +248,8 @@ def build(
   c = plan["counts"]
   log(
     f"[build_egonet] {c['videos_in_narration_file']} videos, {c['narrations_raw']} narrations "
-    f"-> {c['narrations_unique']} unique; {len(plan['shards'])} shards ({len(done)} already done); "
+    f"in passes {list(cfg.passes)} -> {c['narrations_unique']} clips planned; "
+    f"{len(plan['shards'])} shards ({len(done)} already done); "
     f"{cfg.frames_per_clip} frames per {cfg.clip_seconds:g}s clip"
   )
   stopped = False
@@ -308,6 +309,8 @@ def main(argv):
     jpeg_quality=F.jpeg_quality,
     shard_size=F.shard_size,
     seek_gap_sec=F.seek_gap_sec,
+    narration_pass=F.narration_pass,
+    cross_pass_window_sec=F.cross_pass_window_sec,
   )
   try:
     build(
@@ -348,7 +351,22 @@ def _define_flags():
     "(stride/source_fps); each video's real fps is read from its container.",
   )
   flags.DEFINE_integer(
-    "stride", 10, "Temporal down-sampling (paper: 10x -> 3 frames per 1 s clip)."
+    "stride",
+    10,
+    "Temporal down-sampling (paper: 10x -> 3 frames per 1 s clip; R3M's build: 3 -> 10 frames).",
+  )
+  flags.DEFINE_enum(
+    "narration_pass",
+    "1",
+    list(lib.NARRATION_PASS_CHOICES),
+    "Ego4D narration pass(es) to cut clips from: 1 (default: one clip per narrated moment), 2, or "
+    "both (two annotators' narrations of the same moments, pooled).",
+  )
+  flags.DEFINE_float(
+    "cross_pass_window_sec",
+    0.0,
+    "With --narration_pass=both: drop a pass-2 narration within this many seconds of a pass-1 "
+    "one (0: keep both unless time and text are identical).",
   )
   flags.DEFINE_integer(
     "short_side", 256, "Resize frames so the short side has this many pixels (0: keep)."

@@ -5,9 +5,13 @@ Ego4D video at 30 fps, 10x uniform temporal down-sampling -> 3 frames per clip.
 
 Rules implemented here (all deterministic functions of ``narration.json`` and the build config):
 
-* Narrations of ``narration_pass_1`` and ``narration_pass_2`` are pooled and de-duplicated on
-  ``(round(timestamp_sec * 1000), narration_text.strip())``; clip id =
-  ``f"{video_uid}_{ms:010d}_{sha1(text)[:8]}"``.
+* Narration passes (``narration_pass``): ``"1"`` (default) reads ``narration_pass_1`` only, ``"2"``
+  ``narration_pass_2`` only, ``"both"`` pools them. Ego4D's two passes are two annotators
+  narrating the same video, so pooling them cuts most moments twice, with different times and
+  words; with ``"both"``, ``cross_pass_window_sec`` > 0 drops a later pass's narration lying within
+  that many seconds of a narration already kept from an earlier pass. Within the chosen passes,
+  narrations are de-duplicated on ``(round(timestamp_sec * 1000), narration_text.strip())``; clip
+  id = ``f"{video_uid}_{ms:010d}_{sha1(text)[:8]}"``.
 * The clip window ``[t - L/2, t + L/2]`` is clamped inside ``[0, duration]``; frame times are
   ``start + k * stride / source_fps`` for ``k < ceil(L * source_fps / stride)`` and each is mapped to
   the nearest frame of the video at its *real* frame rate (read from the container; ``source_fps``
@@ -25,6 +29,7 @@ Rules implemented here (all deterministic functions of ``narration.json`` and th
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import hashlib
 import json
@@ -57,6 +62,10 @@ MALFORMED_VIDEO_ENTRY = "malformed_video_entry"
 NO_NARRATIONS = "no_narrations"
 
 
+NARRATION_PASS_CHOICES = ("1", "2", "both")
+NO_SELECTED_PASS = "no_selected_narration_pass"
+
+
 @dataclasses.dataclass(frozen=True)
 class BuildConfig:
   clip_seconds: float = 1.0
@@ -69,6 +78,25 @@ class BuildConfig:
   seek_gap_sec: float = (
     0.0  # > 0: seek instead of decoding through gaps longer than this (0: never)
   )
+  narration_pass: str = "1"  # "1" | "2" | "both"
+  cross_pass_window_sec: float = (
+    0.0  # "both": drop a later pass's narration this close to a kept one
+  )
+
+  def __post_init__(self):
+    if self.narration_pass not in NARRATION_PASS_CHOICES:
+      raise ValueError(
+        f"narration_pass={self.narration_pass!r}: expected one of {NARRATION_PASS_CHOICES}"
+      )
+    if self.cross_pass_window_sec < 0:
+      raise ValueError(f"cross_pass_window_sec={self.cross_pass_window_sec} must be >= 0")
+    if self.temporal_stride < 1:
+      raise ValueError(f"temporal_stride={self.temporal_stride} must be >= 1")
+
+  @property
+  def passes(self) -> tuple[str, ...]:
+    """The narration.json keys read, in order."""
+    return PASSES if self.narration_pass == "both" else (f"narration_pass_{self.narration_pass}",)
 
   @property
   def frames_per_clip(self) -> int:
@@ -140,8 +168,11 @@ def clip_id_for(video_uid: str, timestamp_sec: float, text: str) -> str:
   return f"{video_uid}_{ms:010d}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
 
 
-def plan_video(video_uid: str, entry: Any) -> tuple[list[ClipPlan], list[dict[str, Any]], int]:
-  """Narrations of one video (both passes, deduplicated) -> (clip plans sorted by time, skips, raw count)."""
+def plan_video(
+  video_uid: str, entry: Any, passes: tuple[str, ...] = PASSES, window_sec: float = 0.0
+) -> tuple[list[ClipPlan], list[dict[str, Any]], dict[str, int]]:
+  """Narrations of one video (the chosen passes, deduplicated) -> (clip plans sorted by time,
+  skips, counts {raw, raw_<pass> for every pass present, cross_pass_dropped})."""
   skips: list[dict[str, Any]] = []
   if not isinstance(entry, dict):
     return (
@@ -153,13 +184,19 @@ def plan_video(video_uid: str, entry: Any) -> tuple[list[ClipPlan], list[dict[st
           detail=f"expected an object, got {type(entry).__name__}",
         )
       ],
-      0,
+      {"raw": 0, "cross_pass_dropped": 0},
     )
   seen: dict[tuple[int, str], ClipPlan] = {}
-  raw = 0
+  counts = {"raw": 0, "cross_pass_dropped": 0}
   for pass_name in PASSES:
+    p = entry.get(pass_name)
+    if isinstance(p, dict) and isinstance(p.get("narrations"), list):
+      counts[f"raw_{pass_name}"] = len(p["narrations"])
+  kept_times: list[float] = []  # sorted timestamps kept by earlier passes (cross-pass window)
+  for pass_name in passes:
     if pass_name not in entry:
       continue
+    earlier = list(kept_times)
     p = entry[pass_name]
     items = p.get("narrations") if isinstance(p, dict) else None
     if not isinstance(items, list):
@@ -168,7 +205,7 @@ def plan_video(video_uid: str, entry: Any) -> tuple[list[ClipPlan], list[dict[st
       )
       continue
     for i, n in enumerate(items):
-      raw += 1
+      counts["raw"] += 1
       try:
         ts = float(n["timestamp_sec"])
         text = n["narration_text"]
@@ -185,28 +222,58 @@ def plan_video(video_uid: str, entry: Any) -> tuple[list[ClipPlan], list[dict[st
         continue
       text = text.strip()
       key = (int(round(ts * 1000)), text)
-      if key not in seen:
-        seen[key] = ClipPlan(clip_id_for(video_uid, ts, text), ts, text)
+      if key in seen:
+        continue
+      if window_sec > 0 and earlier:
+        j = bisect.bisect_left(earlier, ts)
+        near = [earlier[k] for k in (j - 1, j) if 0 <= k < len(earlier)]
+        if any(abs(t - ts) <= window_sec for t in near):
+          counts["cross_pass_dropped"] += 1
+          continue
+      seen[key] = ClipPlan(clip_id_for(video_uid, ts, text), ts, text)
+      bisect.insort(kept_times, ts)
   plans = sorted(seen.values(), key=lambda c: (c.timestamp_sec, c.clip_id))
   if not plans and not skips:
-    skips.append(
-      dict(video_uid=video_uid, reason=NO_NARRATIONS, detail="no narration pass with narrations")
-    )
-  return plans, skips, raw
+    present = [k for k in PASSES if k in entry]
+    if present and not any(k in entry for k in passes):
+      skips.append(
+        dict(
+          video_uid=video_uid,
+          reason=NO_SELECTED_PASS,
+          detail=f"has {present}, the build reads {list(passes)} (--narration_pass)",
+        )
+      )
+    else:
+      skips.append(
+        dict(video_uid=video_uid, reason=NO_NARRATIONS, detail="no narration pass with narrations")
+      )
+  return plans, skips, counts
 
 
 def plan_all(
-  narrations: dict[str, Any],
+  narrations: dict[str, Any], passes: tuple[str, ...] = PASSES, window_sec: float = 0.0
 ) -> tuple[dict[str, list[ClipPlan]], list[dict[str, Any]], dict[str, int]]:
+  """Plan every video. counts: narrations_raw (in the chosen passes), narrations_unique (planned
+  clips), narrations_cross_pass_dropped, and per pass of the file (chosen or not)
+  narrations_in_<pass> with videos_with_<pass>."""
   plans, skips = {}, []
   counts = {
     "videos_in_narration_file": len(narrations),
     "narrations_raw": 0,
     "narrations_unique": 0,
+    "narrations_cross_pass_dropped": 0,
   }
+  for k in PASSES:
+    counts[f"narrations_in_{k}"] = 0
+    counts[f"videos_with_{k}"] = 0
   for uid in sorted(narrations):
-    p, s, raw = plan_video(uid, narrations[uid])
-    counts["narrations_raw"] += raw
+    p, s, c = plan_video(uid, narrations[uid], passes, window_sec)
+    counts["narrations_raw"] += c["raw"]
+    counts["narrations_cross_pass_dropped"] += c["cross_pass_dropped"]
+    for k in PASSES:
+      if f"raw_{k}" in c:
+        counts[f"narrations_in_{k}"] += c[f"raw_{k}"]
+        counts[f"videos_with_{k}"] += 1
     counts["narrations_unique"] += len(p)
     skips.extend(s)
     if p:

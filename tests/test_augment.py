@@ -1,5 +1,7 @@
 """Augmentations: determinism by key, hand-computed geometry/photometry, recipe shapes."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -138,3 +140,126 @@ def test_bad_shapes_raise():
     A.mocov3_two_views(jax.random.key(0), np.zeros((4, 4, 3), np.uint8), 8)
   with pytest.raises(ValueError, match=r"\[B, N, H, W, 3\]"):
     A.clip_crop_flip(jax.random.key(0), np.zeros((2, 4, 4, 3), np.uint8), 8)
+
+
+# ---------------------------------------------------------------- crop boxes vs torchvision's
+
+
+def _torch_get_params(height, width, scale, ratio, gen):
+  """torchvision `RandomResizedCrop.get_params`, transcribed (torchvision is not installed beside
+  torch 2.13 here): 10 tries of (area, log-uniform aspect), then the clamped centre crop."""
+  import torch
+
+  area = height * width
+  log_ratio = torch.log(torch.tensor(ratio))
+  for _ in range(10):
+    target_area = area * torch.empty(1).uniform_(scale[0], scale[1], generator=gen).item()
+    aspect = math.exp(
+      torch.empty(1).uniform_(float(log_ratio[0]), float(log_ratio[1]), generator=gen).item()
+    )
+    w = int(round(math.sqrt(target_area * aspect)))
+    h = int(round(math.sqrt(target_area / aspect)))
+    if 0 < w <= width and 0 < h <= height:
+      i = int(torch.randint(0, height - h + 1, size=(1,), generator=gen).item())
+      j = int(torch.randint(0, width - w + 1, size=(1,), generator=gen).item())
+      return i, j, h, w
+  in_ratio = float(width) / float(height)
+  if in_ratio < min(ratio):
+    w, h = width, int(round(width / min(ratio)))
+  elif in_ratio > max(ratio):
+    h, w = height, int(round(height * max(ratio)))
+  else:
+    w, h = width, height
+  return (height - h) // 2, (width - w) // 2, h, w
+
+
+def _stats(boxes, height, width):
+  top, left, h, w = (np.asarray(b, np.float64) for b in boxes)
+  return {
+    "area": h * w / (height * width),
+    "aspect": w / h,
+    "top": top / np.maximum(height - h, 1),
+    "left": left / np.maximum(width - w, 1),
+  }
+
+
+@pytest.mark.parametrize("scale", [(0.08, 1.0), (0.2, 1.0)])
+def test_crop_box_distribution_matches_torchvision_on_a_16_9_frame(scale):
+  import torch
+  from scipy import stats
+
+  height, width, n = 256, 455, 8000
+  ratio = (3 / 4, 4 / 3)
+  keys = jax.random.split(jax.random.key(11), n)
+  fn = jax.jit(jax.vmap(lambda k: A.random_resized_crop_box(k, height, width, scale, ratio)))
+  ours = [np.asarray(x) for x in fn(keys)]
+  assert all(x.dtype == np.int32 for x in ours)
+  top, left, h, w = ours
+  assert np.all((top >= 0) & (left >= 0) & (top + h <= height) & (left + w <= width))
+  gen = torch.Generator().manual_seed(0)
+  ref = np.array([_torch_get_params(height, width, scale, ratio, gen) for _ in range(n)]).T
+  a, b = _stats(ours, height, width), _stats(ref, height, width)
+  for k in a:
+    p = stats.ks_2samp(a[k], b[k]).pvalue
+    assert p > 1e-3, f"{k}: KS p = {p:.2g} (ours q = {np.quantile(a[k], [0.1, 0.5, 0.9])}, " + (
+      f"torchvision q = {np.quantile(b[k], [0.1, 0.5, 0.9])})"
+    )
+  # Whole frame: crops reach beyond a centre square and are wider than tall about half the time.
+  assert (w > height).mean() > 0.05 and 0.35 < (w > h).mean() < 0.65
+  np.testing.assert_allclose(np.quantile(a["area"], 0.5), np.quantile(b["area"], 0.5), atol=0.03)
+  # The same test rejects the old pipeline: a box drawn inside a random 224 x 224 square of the
+  # frame covers at most 43 % of it.
+  sq = jax.jit(jax.vmap(lambda k: A.random_resized_crop_box(k, 224, 224, scale)))(keys)
+  sq = [np.asarray(x) for x in sq]
+  old_area = sq[2] * sq[3] / (height * width)
+  assert stats.ks_2samp(old_area, b["area"]).pvalue < 1e-6
+
+
+@pytest.mark.parametrize(
+  "hw,scale", [((60, 20), (2.0, 3.0)), ((20, 60), (2.0, 3.0)), ((30, 36), (2.0, 3.0))]
+)
+def test_crop_box_fallback_branches_match_torchvision(hw, scale):
+  import torch
+
+  ratio = (3 / 4, 4 / 3)
+  want = _torch_get_params(*hw, scale, ratio, torch.Generator().manual_seed(0))
+  got = [int(x) for x in A.random_resized_crop_box(jax.random.key(0), *hw, scale, ratio)]
+  assert got == list(want)
+  traced = jax.jit(lambda k, h, w: A.random_resized_crop_box(k, h, w, scale, ratio))
+  assert [int(x) for x in traced(jax.random.key(0), *hw)] == list(want)
+
+
+def test_crop_box_traced_size_equals_static_and_stays_inside():
+  keys = jax.random.split(jax.random.key(5), 256)
+  static = jax.jit(jax.vmap(lambda k: A.random_resized_crop_box(k, 30, 50, (0.2, 1.0))))(keys)
+  traced = jax.jit(jax.vmap(lambda k, s: A.random_resized_crop_box(k, s[0], s[1], (0.2, 1.0))))(
+    keys, jnp.tile(jnp.array([[30, 50]], jnp.int32), (256, 1))
+  )
+  for a, b in zip(static, traced):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  top, left, h, w = (np.asarray(x) for x in traced)
+  assert np.all((top + h <= 30) & (left + w <= 50) & (h > 0) & (w > 0))
+  with pytest.raises(ValueError, match="scale"):
+    A.random_resized_crop_box(jax.random.key(0), 8, 8, (1.0, 0.5))
+
+
+def test_padded_frames_crop_like_the_unpadded_frame():
+  # A 24 x 40 frame edge-padded to 32 x 64 (as the loaders do), with its true size: the same key
+  # gives the same box, and the crops agree (border taps of the resampler see the edge copies).
+  rng = np.random.default_rng(7)
+  frames = rng.integers(0, 256, (4, 24, 40, 3), dtype=np.uint8)
+  padded = np.pad(frames, ((0, 0), (0, 8), (0, 24), (0, 0)), mode="edge")
+  hw = np.tile(np.array([[24, 40]], np.int32), (4, 1))
+  cfg = A.ViewConfig(out_size=16, jitter_p=0.0, grayscale_p=0.0, flip_p=0.0, normalize=False)
+  key = jax.random.key(2)
+  want = np.asarray(A.augment_batch(key, frames, cfg))
+  got = np.asarray(jax.jit(lambda k, x, s: A.augment_batch(k, x, cfg, s))(key, padded, hw))
+  np.testing.assert_allclose(got[:, 2:-2, 2:-2], want[:, 2:-2, 2:-2], atol=1e-5)
+  assert np.abs(got - want).mean() < 0.01
+  # One crop per clip: two identical padded frames stay identical.
+  clips = np.stack([padded, padded], axis=1)
+  out = np.asarray(jax.jit(lambda k, x, s: A.clip_crop_flip(k, x, 16, hw=s))(key, clips, hw))
+  assert out.shape == (4, 2, 16, 16, 3)
+  np.testing.assert_array_equal(out[:, 0], out[:, 1])
+  with pytest.raises(ValueError, match=r"int\[4, 2\]"):
+    A.augment_batch(key, padded, cfg, hw[:3])

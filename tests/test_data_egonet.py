@@ -15,7 +15,8 @@ from vipro_jax.data import fake_ego4d
 from vipro_jax.data import records as rec
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CFG = egonet_lib.BuildConfig(short_side=64, jpeg_quality=95, shard_size=6)
+# Both narration passes: the fake download's counts and skips below pin the pooled planning.
+CFG = egonet_lib.BuildConfig(short_side=64, jpeg_quality=95, shard_size=6, narration_pass="both")
 
 
 @pytest.fixture(scope="module")
@@ -369,3 +370,67 @@ def test_sigkill_mid_build_then_resume(tmp_path):
   assert verify.verify(killed, progress=False) == []
   if not was_killed:
     pytest.skip("the build finished before the kill landed; resume path not exercised this time")
+
+
+def _nar(ts, text):
+  return {"timestamp_sec": ts, "timestamp_frame": int(ts * 30), "narration_text": text}
+
+
+def test_narration_pass_choice_and_cross_pass_window():
+  # Two annotators narrate the same moments with different times and words (Ego4D's passes).
+  entry = {
+    "narration_pass_1": {"narrations": [_nar(1.0, "#C C picks a cup"), _nar(4.0, "#C C drinks")]},
+    "narration_pass_2": {
+      "narrations": [
+        _nar(1.2, "#C C lifts the cup"),  # the same moment as pass 1's 1.0 s
+        _nar(4.0, "#C C drinks"),  # identical to pass 1: removed by the exact key
+        _nar(7.0, "#C C puts the cup down"),  # only pass 2 saw this one
+      ]
+    },
+  }
+  nar = {"v": entry, "only2": {"narration_pass_2": {"narrations": [_nar(0.5, "#C C waves")]}}}
+
+  def plan(**kw):
+    cfg = egonet_lib.BuildConfig(**kw)
+    plans, skips, counts = egonet_lib.plan_all(nar, cfg.passes, cfg.cross_pass_window_sec)
+    times = {u: [c.timestamp_sec for c in p] for u, p in plans.items()}
+    return times, skips, counts
+
+  times, skips, counts = plan()  # default: pass 1
+  assert egonet_lib.BuildConfig().narration_pass == "1"
+  assert times == {"v": [1.0, 4.0]}
+  assert [s["reason"] for s in skips] == [egonet_lib.NO_SELECTED_PASS]
+  assert (
+    counts["narrations_in_narration_pass_2"] == 4 and counts["videos_with_narration_pass_1"] == 1
+  )
+  times, _, counts = plan(narration_pass="2")
+  assert times == {"v": [1.2, 4.0, 7.0], "only2": [0.5]} and counts["narrations_raw"] == 4
+  times, _, counts = plan(narration_pass="both")
+  assert times["v"] == [1.0, 1.2, 4.0, 7.0]  # the moment at 1 s is cut twice
+  assert counts["narrations_raw"] == 6 and counts["narrations_unique"] == 5
+  times, _, counts = plan(narration_pass="both", cross_pass_window_sec=0.5)
+  assert times["v"] == [1.0, 4.0, 7.0] and counts["narrations_cross_pass_dropped"] == 1
+  with pytest.raises(ValueError, match="narration_pass"):
+    egonet_lib.BuildConfig(narration_pass="3")
+
+
+def test_denser_stride_build_for_r3m(tmp_path):
+  """--stride=3: 10 frames per 1 s clip, each the source frame nearest to start + k / 10 s."""
+  root = str(tmp_path / "e")
+  fake_ego4d.write_fake_ego4d(root, num_videos=1, seconds=3.0, bad_cases=False)
+  cfg = egonet_lib.BuildConfig(short_side=32, temporal_stride=3)
+  assert cfg.frames_per_clip == 10
+  m = build_egonet.build(root, str(tmp_path / "o"), cfg, workers=1, progress=False, log=print)
+  assert m["config"]["frames_per_clip"] == 10 and m["config"]["narration_pass"] == "1"
+  rs = _all_records(str(tmp_path / "o"))
+  assert len(rs) == m["counts"]["clips_written"] == 4  # pass 1 of the fake video: 4 narrations
+  for r in rs:
+    assert len(r["frames"]) == 10
+    start = min(max(r["timestamp_sec"] - 0.5, 0.0), 3.0 - 1.0)
+    got = [int(round(t * 30)) for t in r["frame_times"]]
+    # the nearest source frame (ties either way) to each of the 10 times, all distinct, in order
+    np.testing.assert_array_less(np.abs(np.subtract(got, (start + np.arange(10) / 10) * 30)), 0.51)
+    assert np.all(np.diff(got) > 0)
+    want = got
+    codes = [fake_ego4d.decode_frame_code(rec.decode_jpeg(f)) for f in r["frames"]]
+    assert codes == [i % 27 for i in want]

@@ -11,7 +11,8 @@ from vipro_jax.data import fake_ego4d, text
 from vipro_jax.data import loaders as L
 from vipro_jax.data import records as rec
 
-CFG = egonet_lib.BuildConfig(short_side=48, jpeg_quality=95, shard_size=5)
+# Both narration passes: 4 videos x (4 + 1) = 20 clips, as the counts below assume.
+CFG = egonet_lib.BuildConfig(short_side=48, jpeg_quality=95, shard_size=5, narration_pass="both")
 HOST = dict(process_index=0, process_count=1)
 
 
@@ -183,12 +184,13 @@ def test_r3m_loader_language_and_times(ds):
   assert os.path.isfile(os.path.join(ds, text.CACHE))
   b = next(it)
   assert b["frames"].shape == (4, 5, 32, 32, 3) and b["lang"].shape == (4, 16)
-  for times, lang, rid, vi in zip(b["times"], b["lang"], b["record_id"], b["video_index"]):
+  for times, idx, lang, rid, vi in zip(
+    b["times"], b["frame_index"], b["lang"], b["record_id"], b["video_index"]
+  ):
     r = recs[str(rid)]
-    assert np.all(np.diff(times) >= 0)
-    assert times[0] == pytest.approx(r["frame_times"][0]) and times[-1] == pytest.approx(
-      r["frame_times"][-1]
-    )
+    # R3M's draws on a 3-frame clip: start 0, s0 = 0 < s1 = 1 <= s2, end never the last frame
+    assert idx[0] == 0 and idx[1] < idx[2] <= idx[3] and idx[4] < 2
+    np.testing.assert_allclose(times, np.asarray(r["frame_times"])[idx], rtol=1e-6)
     np.testing.assert_array_equal(lang, _fake_embed([r["narration"]])[0])
     assert int(vi) == int(r["video_uid"].split("_")[1])  # good_000..good_003 -> 0..3
 
@@ -242,3 +244,118 @@ def test_labelling_pass_sees_every_frame_in_dataset_order(ds):
   seen = [(str(r), int(f)) for b in batches for r, f in zip(b["record_id"], b["frame_index"])]
   ids = L.DatasetIndex(ds).record_ids()
   assert seen == [(str(r), f) for r in ids for f in range(3)]
+
+
+# ----------------------------------------------------------------- whole frames, masks, R3M draws
+
+
+def test_full_frames_come_padded_with_their_true_size(ds):
+  recs = _records(ds)
+  b = next(L.frame_loader(ds, 4, 32, seed=0, resize_size=48, crop="none", with_ids=True, **HOST))
+  assert b["image"].shape == (4, 48, 86, 3) and b["image_hw"].dtype == np.int32  # (48, 48 x 16/9)
+  for img, hw, rid, f in zip(b["image"], b["image_hw"], b["record_id"], b["frame_index"]):
+    ref = rec.decode_jpeg(recs[str(rid)]["frames"][int(f)])  # the stored 48 x 64 frame
+    assert list(hw) == [48, 64]
+    np.testing.assert_array_equal(img[:, :64], ref)
+    np.testing.assert_array_equal(img[:, 64:], np.repeat(ref[:, 63:64], 22, axis=1))  # edge pad
+  # A frame larger than frame_shape is shrunk to fit, aspect kept.
+  b = next(
+    L.frame_loader(
+      ds, 2, 32, seed=0, resize_size=48, crop="none", frame_shape=(40, 40), with_ids=True, **HOST
+    )
+  )
+  assert b["image"].shape == (2, 40, 40, 3)
+  for img, hw, rid, f in zip(b["image"], b["image_hw"], b["record_id"], b["frame_index"]):
+    assert list(hw) == [30, 40]
+    ref = cv2.resize(
+      rec.decode_jpeg(recs[str(rid)]["frames"][int(f)]), (40, 30), interpolation=cv2.INTER_AREA
+    )
+    np.testing.assert_array_equal(img[:30], ref)
+  c = next(L.clip_loader(ds, 3, 32, 3, seed=0, resize_size=48, crop="none", **HOST))
+  assert c["frames"].shape == (3, 3, 48, 86, 3) and c["image_hw"].tolist() == [[48, 64]] * 3
+  with pytest.raises(ValueError, match="crop="):
+    L.frame_loader(ds, 2, 32, seed=0, crop="middle", **HOST)
+
+
+def test_clip_pseudo_labels_missing_frames_are_masked_not_minus_one(ds, tmp_path):
+  d, truth = _write_labels(ds, tmp_path)
+  z = dict(np.load(os.path.join(d, "labels.npz")))
+  keep = z["frame_index"] != 2  # the last frame of every clip has no label
+  np.savez(os.path.join(d, "labels.npz"), **{k: v[keep] for k, v in z.items()})
+  c = next(L.clip_loader(ds, 6, 32, 3, seed=0, pseudo_labels=d, with_ids=True, **HOST))
+  for lab, m, order, r, pl, pm in zip(
+    c["frame_pseudo_label"],
+    c["frame_pseudo_mask"],
+    c["order"],
+    c["record_id"],
+    c["pseudo_label"],
+    c["pseudo_mask"],
+  ):
+    assert [bool(x) for x in m] == [int(o) != 2 for o in order]
+    assert [int(x) for x in lab] == [truth(str(r), int(o)) if o != 2 else 0 for o in order]
+    assert bool(pm) and int(pl) == truth(str(r), 1)  # the middle frame is labelled
+  assert c["frame_pseudo_label"].min() >= 0
+  s = next(L.clip_loader(ds, 4, 32, 3, seed=0, pseudo_labels=d, pseudo_mode="soft", **HOST))
+  assert s["frame_pseudo_probs"].shape == (4, 3, 10)
+  np.testing.assert_allclose(s["frame_pseudo_probs"].sum(-1), s["frame_pseudo_mask"], atol=1e-6)
+
+
+def _r3m_reference(n, rng, alpha=0.2):
+  """R3M's `R3MBuffer._sample` frame draws (1-based file indices there) -> 0-based indices."""
+  start_ind = rng.integers(1, 2 + int(alpha * n))
+  end_ind = rng.integers(int((1 - alpha) * n) - 1, n)
+  s1_ind = rng.integers(2, n)
+  s0_ind = rng.integers(1, s1_ind)
+  s2_ind = rng.integers(s1_ind, n + 1)
+  return [start_ind - 1, s0_ind - 1, s1_ind - 1, s2_ind - 1, end_ind - 1]
+
+
+def test_r3m_frame_draws_follow_r3m():
+  for n in (3, 10, 30):
+    a, b = np.random.default_rng(n), np.random.default_rng(n)
+    draws = np.array([L.r3m_frame_indices(n, a) for _ in range(2000)])
+    assert draws.tolist() == [_r3m_reference(n, b) for _ in range(2000)]
+    start, s0, s1, s2, end = draws.T
+    assert np.all((s0 < s1) & (s1 <= s2) & (s2 <= n - 1) & (s0 >= 0))
+    assert start.max() == int(0.2 * n) and end.min() == int(0.8 * n) - 2 and end.max() == n - 2
+    if n >= 10:
+      assert (s1 == s2).any() and len(set(map(tuple, draws[:, 1:4]))) > 20
+  with pytest.raises(ValueError, match=">= 3 frames"):
+    L.r3m_frame_indices(2, np.random.default_rng(0))
+
+
+@pytest.fixture(scope="module")
+def ds10(tmp_path_factory):
+  root = str(tmp_path_factory.mktemp("ego4d10"))
+  fake_ego4d.write_fake_ego4d(
+    root, num_videos=2, seconds=3.0, bad_cases=False, narrations_per_video=3
+  )
+  out = str(tmp_path_factory.mktemp("egonet10"))
+  cfg = egonet_lib.BuildConfig(short_side=32, jpeg_quality=95, temporal_stride=3)
+  build_egonet.build(root, out, cfg, workers=1, progress=False, log=lambda *_: None)
+  return out
+
+
+def test_r3m_loader_on_a_dense_build(ds10, ds):
+  recs = _records(ds10)
+  it = L.r3m_loader(
+    ds10,
+    4,
+    32,
+    seed=1,
+    embed_fn=_fake_embed,
+    crop="none",
+    min_clip_frames=10,
+    with_ids=True,
+    **HOST,
+  )
+  for b in (next(it), next(it)):
+    assert b["frames"].shape == (4, 5, 32, 57, 3) and b["image_hw"].tolist() == [[32, 43]] * 4
+    for frames, idx, times, rid in zip(b["frames"], b["frame_index"], b["times"], b["record_id"]):
+      r = recs[str(rid)]
+      assert 0 <= idx[0] <= 2 and 6 <= idx[4] <= 8 and idx[1] < idx[2] <= idx[3] <= 9
+      np.testing.assert_allclose(times, np.asarray(r["frame_times"])[idx], rtol=1e-6)
+      for f, i in zip(frames, idx):  # the frame drawn is the stored frame of that index
+        np.testing.assert_array_equal(f[:, :43], rec.decode_jpeg(r["frames"][int(i)]))
+  with pytest.raises(ValueError, match="denser --stride"):
+    L.r3m_loader(ds, 4, 32, seed=0, embed_fn=_fake_embed, min_clip_frames=10, **HOST)

@@ -8,6 +8,10 @@ Contract:
   written here: the torchvision-style random resized crop (crop + resize in one
   `jax.image.scale_and_translate`), multiplicative brightness, the random order of the colour-jitter
   ops and apply-with-probability.
+- Crop boxes cover the whole frame (`random_resized_crop_box`: torchvision's `get_params`).
+  Frames padded at the bottom / right to one batch shape come with their true size `hw`
+  (the loaders' `image_hw`, int[B, 2]); the box is drawn inside it, so padding is never sampled
+  except by the resampler's border taps (the loaders pad by edge replication).
 - Colour jitter follows torchvision's `ColorJitter(b, c, s, h)`: factors uniform in [1-b, 1+b] etc.,
   hue shift uniform in [-h, h] (fraction of the hue circle), the four ops in random order. Contrast and
   saturation use dm-pix's (TF-style) definitions: contrast around the per-channel mean, saturation in
@@ -32,47 +36,87 @@ from vipro_jax.models.preprocess import IMAGENET_MEAN, IMAGENET_STD
 
 
 # ------------------------------------------------------------------------------------------ crops
+def _check_range(name: str, r) -> tuple[float, float]:
+  lo, hi = float(r[0]), float(r[1])
+  if not 0.0 < lo <= hi:
+    raise ValueError(
+      f"random_resized_crop_box: {name}={tuple(r)} must be (min, max) with 0 < min <= max"
+    )
+  return lo, hi
+
+
+def random_resized_crop_box(
+  key: jax.Array,
+  height,
+  width,
+  scale=(0.08, 1.0),
+  ratio=(3 / 4, 4 / 3),
+  attempts: int = 10,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+  """torchvision `RandomResizedCrop.get_params` over a `height` x `width` frame.
+
+  Up to `attempts` candidates: area = U(scale) x height x width, aspect w/h = exp(U(log ratio)),
+  w = round(sqrt(area x aspect)), h = round(sqrt(area / aspect)) (round half to even, as Python's
+  `round`); the first candidate with 0 < w <= width and 0 < h <= height wins, at
+  top ~ U{0..height-h}, left ~ U{0..width-w}. If none fits: the centre crop of the whole frame with its aspect clamped to
+  `ratio`. The candidates are drawn at once (no data-dependent loop), so it jits and vmaps.
+
+  Args:
+    key: PRNG key.
+    height, width: frame size, Python ints or traced int scalars (e.g. the true size of a padded
+      frame).
+    scale: (min, max) fraction of the frame area.
+    ratio: (min, max) aspect ratio w / h.
+    attempts: candidates before the fallback (torchvision: 10).
+
+  Returns:
+    (top, left, crop_h, crop_w), int32 scalars.
+  """
+  s_lo, s_hi = _check_range("scale", scale)
+  r_lo, r_hi = _check_range("ratio", ratio)
+  k_area, k_ratio, k_top, k_left = jax.random.split(key, 4)
+  hf = jnp.asarray(height, jnp.float32)
+  wf = jnp.asarray(width, jnp.float32)
+  target = hf * wf * jax.random.uniform(k_area, (attempts,), minval=s_lo, maxval=s_hi)
+  aspect = jnp.exp(
+    jax.random.uniform(k_ratio, (attempts,), minval=math.log(r_lo), maxval=math.log(r_hi))
+  )
+  w = jnp.round(jnp.sqrt(target * aspect))
+  h = jnp.round(jnp.sqrt(target / aspect))
+  ok = (w > 0) & (h > 0) & (w <= wf) & (h <= hf)
+  first = jnp.argmax(ok)
+  h_i = h[first].astype(jnp.int32)
+  w_i = w[first].astype(jnp.int32)
+  hi_ = jnp.asarray(height, jnp.int32)
+  wi_ = jnp.asarray(width, jnp.int32)
+  top = jax.random.randint(k_top, (), 0, hi_ - h_i + 1, dtype=jnp.int32)
+  left = jax.random.randint(k_left, (), 0, wi_ - w_i + 1, dtype=jnp.int32)
+  # Fallback: centre crop, aspect clamped to the ratio range (torchvision's branches).
+  in_ratio = wf / hf
+  narrow, wide = in_ratio < r_lo, in_ratio > r_hi
+  fh = jnp.where(narrow, jnp.round(wf / r_lo), hf).astype(jnp.int32)
+  fw = jnp.where(wide, jnp.round(hf * r_hi), wf).astype(jnp.int32)
+  ftop, fleft = (hi_ - fh) // 2, (wi_ - fw) // 2
+  any_ok = jnp.any(ok)
+  return (
+    jnp.where(any_ok, top, ftop),
+    jnp.where(any_ok, left, fleft),
+    jnp.where(any_ok, h_i, fh),
+    jnp.where(any_ok, w_i, fw),
+  )
+
+
 def sample_crop_box(
   key: jax.Array,
-  height: int,
-  width: int,
+  height,
+  width,
   scale=(0.08, 1.0),
   ratio=(3 / 4, 4 / 3),
   attempts: int = 10,
 ) -> jax.Array:
-  """torchvision `RandomResizedCrop.get_params`: box (top, left, h, w) as float32[4].
-
-  Draw `attempts` (area fraction ~ U(scale), log aspect ~ U(log ratio)) candidates at once, keep
-  the first that fits inside the image; if none fits, fall back to the centre crop with the aspect
-  ratio clamped to `ratio`. Returns float pixel units (sub-pixel boxes are fine for the resampler).
-  """
-  k_area, k_ratio, k_top, k_left = jax.random.split(key, 4)
-  area = height * width
-  target = area * jax.random.uniform(k_area, (attempts,), minval=scale[0], maxval=scale[1])
-  log_r = jax.random.uniform(
-    k_ratio, (attempts,), minval=math.log(ratio[0]), maxval=math.log(ratio[1])
-  )
-  aspect = jnp.exp(log_r)
-  w = jnp.round(jnp.sqrt(target * aspect))
-  h = jnp.round(jnp.sqrt(target / aspect))
-  ok = (w > 0) & (h > 0) & (w <= width) & (h <= height)
-  first = jnp.argmax(ok)
-  any_ok = jnp.any(ok)
-  h_i, w_i = h[first], w[first]
-  top = jnp.floor(jax.random.uniform(k_top) * (height - h_i + 1))
-  left = jnp.floor(jax.random.uniform(k_left) * (width - w_i + 1))
-  # Fallback: centre crop with the aspect clamped to the ratio range.
-  in_ratio = width / height
-  if in_ratio < ratio[0]:
-    fw, fh = float(width), float(round(width / ratio[0]))
-  elif in_ratio > ratio[1]:
-    fh, fw = float(height), float(round(height * ratio[1]))
-  else:
-    fw, fh = float(width), float(height)
-  ftop, fleft = float((height - fh) // 2), float((width - fw) // 2)
-  return jnp.where(
-    any_ok, jnp.stack([top, left, h_i, w_i]), jnp.array([ftop, fleft, fh, fw], jnp.float32)
-  ).astype(jnp.float32)
+  """`random_resized_crop_box` as one float32[4] (top, left, h, w) for `crop_and_resize`."""
+  box = random_resized_crop_box(key, height, width, scale, ratio, attempts)
+  return jnp.stack(box).astype(jnp.float32)
 
 
 def crop_and_resize(
@@ -102,11 +146,27 @@ def crop_and_resize(
 
 
 def random_resized_crop(
-  key: jax.Array, image: jax.Array, out_size: int, scale=(0.08, 1.0), ratio=(3 / 4, 4 / 3)
+  key: jax.Array,
+  image: jax.Array,
+  out_size: int,
+  scale=(0.08, 1.0),
+  ratio=(3 / 4, 4 / 3),
+  hw=None,
 ) -> jax.Array:
-  """torchvision `RandomResizedCrop(out_size, scale, ratio)` for one image [H, W, C]."""
-  box = sample_crop_box(key, image.shape[0], image.shape[1], scale, ratio)
+  """torchvision `RandomResizedCrop(out_size, scale, ratio)` for one image [H, W, C].
+
+  `hw` (int[2], may be traced): the true size of a frame padded at the bottom / right to [H, W]
+  (the loaders' `image_hw`); the box is drawn inside it. None: the whole array."""
+  h, w = _frame_hw(image, hw)
+  box = sample_crop_box(key, h, w, scale, ratio)
   return crop_and_resize(image, box, out_size)
+
+
+def _frame_hw(image: jax.Array, hw):
+  if hw is None:
+    return image.shape[0], image.shape[1]
+  hw = jnp.asarray(hw)
+  return hw[0], hw[1]
 
 
 # ------------------------------------------------------------------------------------ photometric
@@ -225,19 +285,20 @@ def to_unit_float(image: jax.Array) -> jax.Array:
 
 
 def augment_view(
-  key: jax.Array, image: jax.Array, cfg: ViewConfig, *, blur_p=None, solarize_p=None
+  key: jax.Array, image: jax.Array, cfg: ViewConfig, *, blur_p=None, solarize_p=None, hw=None
 ) -> jax.Array:
   """One image (uint8 or [0,1] float, [H, W, 3]) -> augmented float32 [out, out, 3].
 
   `blur_p` / `solarize_p` override the config's probabilities with (possibly traced) values, so
-  that views differing only in them can be vmapped through one trace (`mocov3_two_views`)."""
+  that views differing only in them can be vmapped through one trace (`mocov3_two_views`).
+  `hw`: the true size of a padded frame (`random_resized_crop`)."""
   if image.ndim != 3 or image.shape[-1] != 3:
     raise ValueError(f"augment_view expects one [H, W, 3] image, got {image.shape}")
   blur_p = cfg.blur_p if blur_p is None else blur_p
   solarize_p = cfg.solarize_p if solarize_p is None else solarize_p
   k_crop, k_jit_p, k_jit, k_gray, k_blur_p, k_blur, k_sol, k_flip = jax.random.split(key, 8)
   x = to_unit_float(image)
-  x = random_resized_crop(k_crop, x, cfg.out_size, cfg.crop_scale, cfg.crop_ratio)
+  x = random_resized_crop(k_crop, x, cfg.out_size, cfg.crop_scale, cfg.crop_ratio, hw)
   x = jnp.clip(x, 0.0, 1.0)
   x = apply_with_probability(
     k_jit_p, cfg.jitter_p, lambda y: color_jitter(k_jit, y, *cfg.jitter), x
@@ -251,19 +312,30 @@ def augment_view(
   return normalize(x) if cfg.normalize else x
 
 
-def augment_batch(key: jax.Array, images: jax.Array, cfg: ViewConfig) -> jax.Array:
-  """[B, H, W, 3] -> [B, out, out, 3], one independent key per example."""
+def augment_batch(key: jax.Array, images: jax.Array, cfg: ViewConfig, hw=None) -> jax.Array:
+  """[B, H, W, 3] -> [B, out, out, 3], one independent key per example.
+
+  `hw` int[B, 2] (optional): true size of each padded frame; crops stay inside it."""
   if images.ndim != 4:
     raise ValueError(f"augment_batch expects [B, H, W, 3] images, got {images.shape}")
   keys = jax.random.split(key, images.shape[0])
-  return jax.vmap(lambda k, im: augment_view(k, im, cfg))(keys, images)
+  if hw is None:
+    return jax.vmap(lambda k, im: augment_view(k, im, cfg))(keys, images)
+  _check_hw(hw, images.shape[0])
+  return jax.vmap(lambda k, im, s: augment_view(k, im, cfg, hw=s))(keys, images, hw)
+
+
+def _check_hw(hw, b: int) -> None:
+  if tuple(jnp.shape(hw)) != (b, 2):
+    raise ValueError(f"image sizes hw must be int[{b}, 2], got shape {tuple(jnp.shape(hw))}")
 
 
 def mocov3_two_views(
-  key: jax.Array, images_uint8: jax.Array, out_size: int = 224, crop_scale=(0.2, 1.0)
+  key: jax.Array, images_uint8: jax.Array, out_size: int = 224, crop_scale=(0.2, 1.0), hw=None
 ) -> tuple[jax.Array, jax.Array]:
   """MoCo-v3's two asymmetric views of a uint8 batch [B, H, W, 3] -> two float32
-  [B, out_size, out_size, 3] normalised batches (module docstring)."""
+  [B, out_size, out_size, 3] normalised batches (module docstring). `hw` int[B, 2] (optional):
+  the true size of each padded frame."""
   if images_uint8.ndim != 4 or images_uint8.shape[-1] != 3:
     raise ValueError(f"mocov3_two_views expects uint8 [B, H, W, 3], got {images_uint8.shape}")
   c1, c2 = mocov3_view_configs(out_size, crop_scale)
@@ -273,11 +345,17 @@ def mocov3_two_views(
   b = images_uint8.shape[0]
   keys = jax.random.split(key, 2 * b)
   keys = keys.reshape((2, b) + keys.shape[1:])  # [view, example] (raw or typed keys)
+  if hw is not None:
+    _check_hw(hw, b)
+  sizes = jnp.broadcast_to(jnp.asarray(images_uint8.shape[1:3], jnp.int32), (b, 2))
+  sizes = sizes if hw is None else jnp.asarray(hw, jnp.int32)
 
   def one_view(kv, bp, sp):
-    return jax.vmap(lambda k, im: augment_view(k, im, base, blur_p=bp, solarize_p=sp))(
-      kv, images_uint8
-    )
+    return jax.vmap(
+      lambda k, im, s: augment_view(
+        k, im, base, blur_p=bp, solarize_p=sp, hw=None if hw is None else s
+      )
+    )(kv, images_uint8, sizes)
 
   views = jax.vmap(one_view)(keys, blur_p, sol_p)  # one trace for both views
   return views[0], views[1]
@@ -290,20 +368,29 @@ def clip_crop_flip(
   crop_scale=(0.35, 1.0),
   flip_p: float = 0.5,
   normalize_output: bool = True,
+  hw=None,
+  crop_ratio=(3 / 4, 4 / 3),
 ) -> jax.Array:
   """Clips [B, N, H, W, 3]: one random resized crop + flip per clip, shared by its N frames (so the
-  frames keep their relative motion, the signal of frame-order prediction) -> [B, N, out, out, 3]."""
+  frames keep their relative motion, the signal of frame-order prediction) -> [B, N, out, out, 3].
+  `hw` int[B, 2] (optional): the true size of each clip's padded frames."""
   if frames.ndim != 5:
     raise ValueError(f"clip_crop_flip expects [B, N, H, W, 3] frames, got {frames.shape}")
   b, n, h, w, _ = frames.shape
+  if hw is None:
+    sizes = jnp.broadcast_to(jnp.asarray([h, w], jnp.int32), (b, 2))
+  else:
+    _check_hw(hw, b)
+    sizes = jnp.asarray(hw, jnp.int32)
 
-  def one_clip(k, clip):
+  def one_clip(k, clip, size):
     k_crop, k_flip = jax.random.split(k)
-    box = sample_crop_box(k_crop, h, w, crop_scale)
+    fh, fw = (h, w) if hw is None else (size[0], size[1])
+    box = sample_crop_box(k_crop, fh, fw, crop_scale, crop_ratio)
     x = jax.vmap(lambda im: crop_and_resize(to_unit_float(im), box, out_size))(clip)
     x = jnp.clip(x, 0.0, 1.0)
     flip = jax.random.uniform(k_flip) < flip_p
     x = jnp.where(flip, x[:, :, ::-1, :], x)
     return normalize(x) if normalize_output else x
 
-  return jax.vmap(one_clip)(jax.random.split(key, b), frames)
+  return jax.vmap(one_clip)(jax.random.split(key, b), frames, sizes)

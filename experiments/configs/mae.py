@@ -5,9 +5,10 @@ Variants:
   1 block), synthetic images, batch 16.
 - `paper` (ViT-B/16 default; `--config.model.arch=vit_small_patch16|vit_large_patch16`): PROTOCOL.md
   3 / MAE recipe: mask 0.75, decoder 512 x 8 x 16 heads, norm_pix, AdamW (0.9, 0.95), wd 0.05,
-  blr 1.5e-4 x batch/256, batch 4096, 40 warm-up epochs then cosine, crops 224 scale (0.2, 1),
-  bf16. Epochs: 400 over the ~1.5 M EgoNet frames (MAE's paper trains 400-1600 on ImageNet; the
-  Vi-PRoM paper does not say; our choice, BUILD_NOTES.md).
+  blr 1.5e-4 x batch/256, batch 4096, 40 warm-up epochs then cosine, crops 224 scale (0.2, 1)
+  over the whole stored frame, bf16. Epochs: 400 over the frames of the EgoNet build (MAE's paper
+  trains 400-1600 on ImageNet; the Vi-PRoM paper does not say; our choice, BUILD_NOTES.md); the
+  steps are set at run start from `data_dir/manifest.json` (`resolve_config`).
 """
 
 import ml_collections
@@ -40,18 +41,14 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.aug.update(out_size=32)
     c.optim.update(base_lr=1e-3 * 256 / 16, warmup_steps=4)  # lr 1e-3
   elif variant == "paper":
-    epochs, warmup_epochs, num_examples = 400, 40, 1_500_000
+    c.epochs, c.warmup_epochs = 400, 40
     c.batch_size = 4096
-    spe = num_examples // c.batch_size
-    c.num_steps = epochs * spe
+    c.num_steps = 0  # epochs x (frames in the build // batch), set at run start (resolve_config)
     c.log_every = 50
     c.checkpoint_every = 2000
     c.model.update(dtype="bfloat16")
-    c.data.update(
-      source="records", image_size=224, resize_size=256, num_workers=16, num_examples=num_examples
-    )
+    c.data.update(source="records", image_size=224, resize_size=256, num_workers=16, num_examples=0)
     c.aug.update(out_size=224, crop_scale=(0.2, 1.0))
-    c.optim.update(warmup_steps=warmup_epochs * spe)
   else:
     raise ValueError(f"unknown variant {variant!r}: expected tiny or paper")
   return c

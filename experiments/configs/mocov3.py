@@ -6,8 +6,10 @@ Variants:
 - `quickstart`: `tiny`'s recipe on EgoNet records, ResNet-18 width 16 at 48 px, 150 steps.
 - `paper`: PROTOCOL.md 3 / MoCo-v3 R50 100-epoch recipe on EgoNet records: batch 4096, LARS
   base lr 0.6 x batch/256, wd 1e-6, 10 warm-up epochs then cosine, T = 1.0, m 0.99 -> 1, crops 224
-  scale (0.2, 1), zero-init last BN, bf16 compute. `data.num_examples` (frames in EgoNet, ~1.5 M)
-  sets the steps per epoch; override `--config.data.data_dir`.
+  scale (0.2, 1) drawn over the whole stored frame, zero-init last BN, bf16 compute. 100 epochs
+  (10 warm-up) of the frames the build actually holds: the steps are set at run start from
+  `data_dir/manifest.json` (`resolve_config`; the paper's EgoNet: ~1.5 M frames -> 36 k steps);
+  set `--config.data.data_dir`.
 """
 
 import ml_collections
@@ -44,14 +46,14 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.checkpoint_every = 50
     c.model.update(arch="resnet18", width=16)
     c.mocov3.update(proj_hidden=128, dim=64, pred_hidden=128, temperature=0.2, momentum=0.9)
-    c.data.update(source="records", data_dir="", image_size=64, num_workers=0)
+    # whole 64-px frames (the corpus is square); the crop box covers the whole frame on device
+    c.data.update(source="records", data_dir="", image_size=64, num_workers=0, frame_shape=(64, 64))
     c.aug.update(out_size=48)
     c.optim.update(base_lr=160.0, warmup_steps=10)  # lr 20 at batch 32
   elif variant == "paper":
-    epochs, warmup_epochs, num_examples = 100, 10, 1_500_000
+    c.epochs, c.warmup_epochs = 100, 10
     c.batch_size = 4096
-    steps_per_epoch = num_examples // c.batch_size
-    c.num_steps = epochs * steps_per_epoch
+    c.num_steps = 0  # epochs x (frames in the build // batch), set at run start (resolve_config)
     c.log_every = 50
     c.checkpoint_every = 2000
     c.model.update(arch="resnet50", width=64, zero_init_last_bn=True, dtype="bfloat16")
@@ -61,10 +63,9 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
       image_size=224,
       resize_size=256,
       num_workers=16,
-      num_examples=num_examples,
+      num_examples=0,
     )
     c.aug.update(out_size=224, crop_scale=(0.2, 1.0))
-    c.optim.update(warmup_steps=warmup_epochs * steps_per_epoch)
   else:
     raise ValueError(f"unknown variant {variant!r}: expected tiny, quickstart or paper")
   return c

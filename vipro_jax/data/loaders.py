@@ -3,21 +3,25 @@
 Contract (CONTRACTS.tmp.md, "Data records")
 -------------------------------------------
 * ``frame_loader(data_dir, batch_size, image_size, seed, ...)`` -> iterator of
-  ``{"image": uint8[B,H,W,3], "record_id": str[B] (with_ids), "frame_index": int32[B] (with_ids),
+  ``{"image": uint8[B,H,W,3], "image_hw": int32[B,2] (crop="none"),
+  "record_id": str[B] (with_ids), "frame_index": int32[B] (with_ids),
   "label": int32[B] (image folders), "pseudo_label": int32[B] | "pseudo_probs": f32[B,K]
   (with pseudo_labels)}``. The sample space is every stored frame (record x frame).
 * ``clip_loader(data_dir, batch_size, image_size, num_frames, seed, pseudo_labels=None, ...)`` ->
   ``{"frames": uint8[B,N,H,W,3]`` in SHUFFLED order, ``"order": int32[B,N]`` (original temporal
   index of each frame: ``frames[b, i]`` is frame ``order[b, i]`` of the N sampled ones),
   ``"pseudo_label": int32[B]`` (label of the clip's middle stored frame) and
-  ``"frame_pseudo_label": int32[B,N]`` aligned with ``frames`` (-1 where a frame has no label), or
-  ``"pseudo_probs": f32[B,K]`` with ``pseudo_mode="soft"``}``. Vi-PRoM Sec. III-C: frames
-  x_0..x_{N-1} sampled in order from one clip, then shuffled; the N-way head predicts ``order``.
+  ``"frame_pseudo_label": int32[B,N]`` aligned with ``frames``, with ``"pseudo_mask": bool[B]`` /
+  ``"frame_pseudo_mask": bool[B,N]`` (False: no label; the label slot then holds 0), or
+  ``"pseudo_probs": f32[B,K]`` / ``"frame_pseudo_probs": f32[B,N,K]`` with
+  ``pseudo_mode="soft"``; ``"image_hw": int32[B,2]`` with crop="none"}``. Vi-PRoM Sec. III-C:
+  frames x_0..x_{N-1} sampled in order from one clip, then shuffled; the N-way head predicts
+  ``order``.
 * ``r3m_loader(data_dir, batch_size, image_size, seed, num_frames=5, ...)`` ->
-  ``{"frames": uint8[B,T,H,W,3]`` in temporal order (``frames[:,0]`` = clip start s0,
-  ``frames[:,-1]`` = clip end / goal, the middle ones sorted random draws, so t0 <= t1 <= ... ),
-  ``"times": f32[B,T]`` (seconds in the video), ``"lang": f32[B,D]`` (cached narration embedding),
-  ``"video_index": int32[B]`` (to mask same-video negatives)}``.
+  ``{"frames": uint8[B,5,H,W,3]`` = R3M's (start, s0, s1, s2, end) draws (``r3m_frame_indices``:
+  start in the first 20 % of the clip, end in the last 20 %, s0 < s1 <= s2),
+  ``"times": f32[B,5]`` (seconds in the video), ``"frame_index": int32[B,5]``, ``"lang": f32[B,D]``
+  (cached narration embedding), ``"video_index": int32[B]``}``.
 * Every loader: deterministic order for a given ``seed`` (a fresh shuffle per epoch), disjoint
   per-host shards (``process_index``/``process_count``, default ``jax.process_index()`` /
   ``jax.process_count()``), ``num_workers`` decode processes (0 = in the calling thread),
@@ -25,9 +29,12 @@ Contract (CONTRACTS.tmp.md, "Data records")
   ``drop_remainder=False`` for a pass over every frame, e.g. pseudo-labelling). The returned object is a
   grain ``DatasetIterator``: ``it.get_state()`` / ``it.set_state(state)`` make it checkpointable.
 * Host-side image work is only a cheap decode + resize (short side -> ``resize_size``, default
-  ``image_size``) + crop to ``image_size`` x ``image_size`` (``crop="random"`` or ``"center"``);
-  augmentation proper (RandomResizedCrop, colour jitter, ...) runs on device. JPEGs much larger
-  than needed are decoded at 1/2, 1/4 or 1/8 scale by libjpeg directly.
+  ``image_size``) and either a crop to ``image_size`` x ``image_size`` (``crop="random"`` or
+  ``"center"``: evaluation, labelling) or, with ``crop="none"`` (pre-training), the whole frame
+  edge-padded to ``frame_shape`` (default (short side, ceil(short side x 16/9)); larger frames
+  are shrunk to fit) with its true size in ``"image_hw"``; augmentation proper (RandomResizedCrop
+  over the whole frame, colour jitter, ...) runs on device. JPEGs much larger than needed are
+  decoded at 1/2, 1/4 or 1/8 scale by libjpeg directly.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ import json
 import os
 from typing import Any, Callable, Iterator, Sequence
 
+import cv2
 import grain
 import numpy as np
 
@@ -123,6 +131,34 @@ def decode_resize(data: bytes, resize_size: int) -> np.ndarray:
   return rec.resize_short_side(img, resize_size)
 
 
+FULL_FRAME = "none"  # crop mode: whole frames, padded to one shape, true size alongside
+MAX_ASPECT = 16 / 9  # default padded shape: (short side, ceil(short side x 16 / 9)), Ego4D's frames
+
+
+def default_frame_shape(short_side: int) -> tuple[int, int]:
+  """(H, W) every full frame is padded to when no ``frame_shape`` is given: landscape up to 16:9."""
+  return int(short_side), int(np.ceil(round(short_side * MAX_ASPECT, 6)))
+
+
+def fit_and_pad(img: np.ndarray, frame_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+  """Place a frame in a fixed ``frame_shape`` array: (uint8[H, W, 3], true size int32[2]).
+
+  A frame larger than ``frame_shape`` in either side is first shrunk (aspect kept) to fit; the
+  rest is filled by repeating the last row / column (edge padding), so the resampler's border taps
+  of a crop touching the frame's edge see the edge pixels, as torchvision's crop-then-resize does.
+  """
+  H, W = int(frame_shape[0]), int(frame_shape[1])
+  h, w = img.shape[:2]
+  if h > H or w > W:
+    s = min(H / h, W / w)
+    nh, nw = max(1, min(H, int(round(h * s)))), max(1, min(W, int(round(w * s))))
+    img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+    h, w = nh, nw
+  if (h, w) != (H, W):
+    img = np.pad(img, ((0, H - h), (0, W - w), (0, 0)), mode="edge")
+  return np.ascontiguousarray(img), np.asarray([h, w], np.int32)
+
+
 def crop_offsets(
   h: int, w: int, size: int, crop: str, rng: np.random.Generator | None
 ) -> tuple[int, int]:
@@ -132,7 +168,23 @@ def crop_offsets(
     return (h - size) // 2, (w - size) // 2
   if crop == "random":
     return int(rng.integers(0, h - size + 1)), int(rng.integers(0, w - size + 1))
-  raise ValueError(f"crop={crop!r}: expected 'random' or 'center'")
+  raise ValueError(f"crop={crop!r}: expected 'random', 'center' or {FULL_FRAME!r}")
+
+
+def r3m_frame_indices(num_frames: int, rng: np.random.Generator, alpha: float = 0.2) -> np.ndarray:
+  """R3M's draws over a clip of ``num_frames`` frames (its Ego4D loader, 1-based there, 0-based
+  here): int64[5] = (start, s0, s1, s2, end) with start in the first ``alpha`` of the clip, end in
+  the last ``alpha`` (never the very last frame, as R3M), and s0 < s1 <= s2 (s1 never the first
+  or last frame). Needs at least 3 frames."""
+  n = int(num_frames)
+  if n < 3:
+    raise ValueError(f"R3M's frame sampling needs clips of >= 3 frames, got {n}")
+  start = rng.integers(1, 2 + int(alpha * n))
+  end = rng.integers(max(1, int((1 - alpha) * n) - 1), n)
+  s1 = rng.integers(2, n)
+  s0 = rng.integers(1, s1)
+  s2 = rng.integers(s1, n + 1)
+  return np.asarray([start, s0, s1, s2, end], np.int64) - 1
 
 
 # ----------------------------------------------------------------------------------- pseudo labels
@@ -230,17 +282,33 @@ def _init_worker(worker_index: int, worker_count: int) -> None:
 
 
 class _FrameMap:
-  def __init__(self, reader, F, image_size, resize_size, crop, labels, with_ids, is_imagefolder):
+  def __init__(
+    self,
+    reader,
+    F,
+    image_size,
+    resize_size,
+    crop,
+    labels,
+    with_ids,
+    is_imagefolder,
+    frame_shape=None,
+  ):
     self.reader, self.F = reader, F
     self.image_size, self.resize_size, self.crop = image_size, resize_size, crop
+    self.frame_shape = frame_shape
     self.labels, self.with_ids, self.is_imagefolder = labels, with_ids, is_imagefolder
 
   def __call__(self, flat: int, rng: np.random.Generator) -> dict[str, Any]:
     r, f = divmod(int(flat), self.F)
     record = self.reader[r]
     img = decode_resize(record["frames"][f], self.resize_size)
-    y, x = crop_offsets(img.shape[0], img.shape[1], self.image_size, self.crop, rng)
-    out = {"image": np.ascontiguousarray(img[y : y + self.image_size, x : x + self.image_size])}
+    if self.crop == FULL_FRAME:
+      image, hw = fit_and_pad(img, self.frame_shape)
+      out = {"image": image, "image_hw": hw}
+    else:
+      y, x = crop_offsets(img.shape[0], img.shape[1], self.image_size, self.crop, rng)
+      out = {"image": np.ascontiguousarray(img[y : y + self.image_size, x : x + self.image_size])}
     if self.is_imagefolder:
       out["label"] = np.int32(record["label"])
     if self.with_ids:
@@ -270,13 +338,22 @@ class _ClipMap:
     lang=None,
     video_index=None,
     with_ids=False,
+    frame_shape=None,
+    alpha=0.2,
   ):
     self.reader, self.F, self.num_frames, self.mode = reader, F, num_frames, mode
     self.image_size, self.resize_size, self.crop = image_size, resize_size, crop
     self.labels, self.lang, self.video_index, self.with_ids = labels, lang, video_index, with_ids
+    self.frame_shape, self.alpha = frame_shape, alpha
 
-  def _frames(self, record, idx, rng):
+  def _frames(self, record, idx, rng, out):
     imgs = [decode_resize(record["frames"][i], self.resize_size) for i in idx]
+    if self.crop == FULL_FRAME:  # whole frames; the clip's crop is drawn on device
+      placed = [fit_and_pad(im, self.frame_shape) for im in imgs]
+      out["image_hw"] = placed[0][1]
+      if any((hw != out["image_hw"]).any() for _, hw in placed):
+        raise ValueError(f"clip {rec.record_id(record)}: frames of different sizes")
+      return np.stack([im for im, _ in placed])
     y, x = crop_offsets(
       imgs[0].shape[0], imgs[0].shape[1], self.image_size, self.crop, rng
     )  # one crop per clip
@@ -291,23 +368,31 @@ class _ClipMap:
     if self.mode == "order":
       idx = np.sort(rng.choice(F, N, replace=False)) if N < F else np.arange(F)
       perm = rng.permutation(N)
-      frames = self._frames(record, idx, rng)
+      frames = self._frames(record, idx, rng, out)
       out["frames"] = frames[perm]
       out["order"] = perm.astype(np.int32)
       if self.labels is not None:
+        # Unlabelled frames (top1 -1) are masked, their label slot holds 0: a -1 would index
+        # class K-1 in the loss.
         flat = r * self.F + idx
+        lab = self.labels["top1"][flat]
+        valid = lab >= 0
+        mid = len(idx) // 2
+        out["pseudo_mask"] = np.bool_(valid[mid])
+        out["frame_pseudo_mask"] = valid[perm]
         if "topk_idx" in self.labels:
-          out["pseudo_probs"] = _dense_probs(self.labels, r * self.F + int(idx[len(idx) // 2]))
+          probs = np.stack([_dense_probs(self.labels, int(f)) for f in flat])
+          out["pseudo_probs"] = probs[mid]
+          out["frame_pseudo_probs"] = probs[perm]
         else:
-          lab = self.labels["top1"][flat]
-          mid = lab[len(idx) // 2]
-          out["pseudo_label"] = np.int32(mid if mid >= 0 else lab.max())
-          out["frame_pseudo_label"] = lab[perm].astype(np.int32)
-    else:  # r3m: start, sorted middle draws, end
-      mid = np.sort(rng.integers(0, F, size=N - 2))
-      idx = np.concatenate([[0], mid, [F - 1]]).astype(np.int64)
-      out["frames"] = self._frames(record, idx, rng)
+          lab = np.maximum(lab, 0).astype(np.int32)
+          out["pseudo_label"] = lab[mid]
+          out["frame_pseudo_label"] = lab[perm]
+    else:  # r3m: R3M's (start, s0, s1, s2, end) draws
+      idx = r3m_frame_indices(F, rng, self.alpha)
+      out["frames"] = self._frames(record, idx, rng, out)
       out["times"] = np.asarray(record["frame_times"], np.float32)[idx]
+      out["frame_index"] = idx.astype(np.int32)
       out["lang"] = np.asarray(self.lang.get(r), np.float32)
       out["video_index"] = np.int32(self.video_index[r])
     if self.with_ids:
@@ -397,23 +482,28 @@ def frame_loader(
   with_ids: bool = False,
   shuffle: bool = True,
   drop_remainder: bool = True,
+  frame_shape: tuple[int, int] | None = None,
 ) -> Iterator[dict[str, np.ndarray]]:
   """Single frames (MoCo-v3, MAE, supervised ImageNet). See the module docstring for the keys.
 
   For a labelling / feature pass over every frame once: ``num_epochs=1, shuffle=False,
   drop_remainder=False, crop="center", with_ids=True`` (the last batch is then smaller).
+  ``crop="none"``: whole frames (short side ``resize_size``) padded to ``frame_shape`` with
+  ``"image_hw"`` alongside, for crops drawn over the whole frame on device.
   """
   index = DatasetIndex(data_dir)
   labels = load_pseudo_labels(pseudo_labels, index, pseudo_mode) if pseudo_labels else None
+  resize = resize_size or image_size
   fn = _FrameMap(
     _Reader(index.paths),
     index.frames_per_record,
     image_size,
-    resize_size or image_size,
-    crop,
+    resize,
+    _check_crop(crop),
     labels,
     with_ids,
     index.kind == "imagefolder",
+    _frame_shape(frame_shape, resize),
   )
   n = index.num_records * index.frames_per_record
   if labels is not None:  # only labelled frames
@@ -433,6 +523,20 @@ def frame_loader(
     shuffle,
     drop_remainder,
   )
+
+
+def _check_crop(crop: str) -> str:
+  if crop not in ("random", "center", FULL_FRAME):
+    raise ValueError(f"crop={crop!r}: expected 'random', 'center' or {FULL_FRAME!r}")
+  return crop
+
+
+def _frame_shape(frame_shape, resize: int) -> tuple[int, int]:
+  if not frame_shape:
+    return default_frame_shape(resize)
+  if len(frame_shape) != 2 or min(frame_shape) < 8:
+    raise ValueError(f"frame_shape={tuple(frame_shape)}: expected (H, W), both >= 8")
+  return int(frame_shape[0]), int(frame_shape[1])
 
 
 class _Subset:
@@ -460,8 +564,10 @@ def clip_loader(
   num_workers: int = 0,
   per_worker_buffer_size: int = 2,
   with_ids: bool = False,
+  frame_shape: tuple[int, int] | None = None,
 ) -> Iterator[dict[str, np.ndarray]]:
-  """Whole clips, frames shuffled, with their order labels (Vi-PRoM stage 2)."""
+  """Whole clips, frames shuffled, with their order labels (Vi-PRoM stage 2). ``crop="none"``:
+  whole frames padded to ``frame_shape``, ``"image_hw"`` int32[B, 2] alongside."""
   index = DatasetIndex(data_dir)
   if index.kind != "egonet":
     raise ValueError(f"clip_loader needs an EgoNet dataset; {data_dir} is an image folder")
@@ -470,16 +576,18 @@ def clip_loader(
       f"num_frames={num_frames}: clips of {data_dir} hold {index.frames_per_record} frames"
     )
   labels = load_pseudo_labels(pseudo_labels, index, pseudo_mode) if pseudo_labels else None
+  resize = resize_size or image_size
   fn = _ClipMap(
     _Reader(index.paths),
     index.frames_per_record,
     image_size,
-    resize_size or image_size,
-    crop,
+    resize,
+    _check_crop(crop),
     num_frames,
     "order",
     labels=labels,
     with_ids=with_ids,
+    frame_shape=_frame_shape(frame_shape, resize),
   )
   return _pipeline(
     index.num_records,
@@ -510,16 +618,29 @@ def r3m_loader(
   num_workers: int = 0,
   per_worker_buffer_size: int = 2,
   with_ids: bool = False,
+  frame_shape: tuple[int, int] | None = None,
+  alpha: float = 0.2,
+  min_clip_frames: int = 3,
 ) -> Iterator[dict[str, np.ndarray]]:
-  """Clips in temporal order + narration embeddings (R3M). Builds the embedding cache if absent
-  (with ``embed_fn``, default MiniLM; see vipro_jax.data.text)."""
+  """R3M's five frames per clip (``r3m_frame_indices``) + narration embeddings. Builds the
+  embedding cache if absent (with ``embed_fn``, default MiniLM; see vipro_jax.data.text).
+  ``min_clip_frames``: refuse a build with fewer stored frames per clip (R3M's time-contrastive
+  draws need a dense clip: build with a smaller ``--stride``)."""
   from vipro_jax.data import text
 
   index = DatasetIndex(data_dir)
   if index.kind != "egonet":
     raise ValueError(f"r3m_loader needs an EgoNet dataset; {data_dir} is an image folder")
-  if num_frames < 2:
-    raise ValueError(f"num_frames={num_frames}: R3M needs at least start and end frames")
+  if num_frames != 5:
+    raise ValueError(f"num_frames={num_frames}: R3M samples 5 frames (start, s0, s1, s2, end)")
+  need = max(3, int(min_clip_frames))
+  if index.frames_per_record < need:
+    raise ValueError(
+      f"{data_dir}: clips hold {index.frames_per_record} frames, R3M's sampling here needs >= "
+      f"{need} (build EgoNet with a denser --stride, e.g. --stride=3 for 10 frames per 1 s clip)"
+    )
+  if not 0.0 < alpha <= 0.5:
+    raise ValueError(f"alpha={alpha}: R3M's start / end window must be in (0, 0.5]")
   if not os.path.isfile(os.path.join(data_dir, text.CACHE)):
     text.build_narration_cache(data_dir, embed_fn)
   ids, _ = text.cache_ids(data_dir)
@@ -527,17 +648,20 @@ def r3m_loader(
     raise ValueError(
       f"{data_dir}/{text.CACHE} does not match the shards (stale cache: delete it to rebuild)"
     )
+  resize = resize_size or image_size
   fn = _ClipMap(
     _Reader(index.paths),
     index.frames_per_record,
     image_size,
-    resize_size or image_size,
-    crop,
+    resize,
+    _check_crop(crop),
     num_frames,
     "r3m",
     lang=_LazyMemmap(text.embeddings_path(data_dir)),
     video_index=index.video_index(),
     with_ids=with_ids,
+    frame_shape=_frame_shape(frame_shape, resize),
+    alpha=alpha,
   )
   return _pipeline(
     index.num_records,

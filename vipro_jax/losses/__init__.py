@@ -4,7 +4,8 @@
 - classification: `cross_entropy`, `soft_cross_entropy`, `pseudo_label_loss` (Vi-PRoM L_VS),
   `frame_order_loss` (L_TD), `vipro_loss` (L_VS + 0.33 L_TD)
 - mae: `mae_loss`, `normalize_patches`
-- r3m: `neg_l2_similarity`, `time_contrastive_loss`, `language_alignment_loss`, `embedding_penalties`
+- r3m: `neg_l2_similarity`, `r3m_nce`, `time_contrastive_loss`, `language_alignment_loss`,
+  `embedding_penalties`
 """
 
 from vipro_jax.losses.classification import (
@@ -21,6 +22,7 @@ from vipro_jax.losses.r3m import (
   embedding_penalties,
   language_alignment_loss,
   neg_l2_similarity,
+  r3m_nce,
   time_contrastive_loss,
 )
 
@@ -38,6 +40,7 @@ __all__ = [
   "neg_l2_similarity",
   "normalize_patches",
   "pseudo_label_loss",
+  "r3m_nce",
   "soft_cross_entropy",
   "time_contrastive_loss",
   "vipro_loss",

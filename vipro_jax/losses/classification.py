@@ -41,7 +41,9 @@ def soft_cross_entropy(logits: jax.Array, probs: jax.Array) -> jax.Array:
   return jnp.mean(-jnp.sum(jax.lax.stop_gradient(probs.astype(jnp.float32)) * logp, axis=-1))
 
 
-def pseudo_label_loss(logits: jax.Array, labels_or_probs: jax.Array) -> jax.Array:
+def pseudo_label_loss(
+  logits: jax.Array, labels_or_probs: jax.Array, mask: jax.Array | None = None
+) -> jax.Array:
   """Visual-semantics loss L_VS (paper Eq. 2): L_VS = -E_D sum_c T(x)_c log h1(f(x))_c.
 
   logits: h1(f(x)), [B, K] or [B, N, K] (one row per frame of a clip).
@@ -49,6 +51,9 @@ def pseudo_label_loss(logits: jax.Array, labels_or_probs: jax.Array) -> jax.Arra
   probabilities float [B, K] / [B, N, K] (e.g. the teacher's top-k renormalised). Per-clip targets
   ([B] or [B, K]) are broadcast over the N frames of [B, N, K] logits: the frames of one 1-s clip
   share the clip's label.
+  mask: optional bool / float [B] or [B, N] (broadcast like the targets): positions without a label
+  are left out, the mean runs over the labelled ones (0 when none is); their label slots are never
+  read as a class.
   """
   t = labels_or_probs
   integer = jnp.issubdtype(t.dtype, jnp.integer)
@@ -63,13 +68,25 @@ def pseudo_label_loss(logits: jax.Array, labels_or_probs: jax.Array) -> jax.Arra
       raise ValueError(
         f"pseudo_label_loss: labels {labels_or_probs.shape} do not match logits {logits.shape}"
       )
-    return cross_entropy(logits, t)
-  if t.shape != logits.shape:
+  elif t.shape != logits.shape:
     raise ValueError(
       f"pseudo_label_loss: probabilities {labels_or_probs.shape} do not match logits "
       f"{logits.shape} (K classes must agree)"
     )
-  return soft_cross_entropy(logits, t)
+  if mask is None:
+    return cross_entropy(logits, t) if integer else soft_cross_entropy(logits, t)
+  m = mask.astype(jnp.float32)
+  if logits.ndim == 3 and m.ndim == 1:
+    m = jnp.broadcast_to(m[:, None], lead)
+  if m.shape != lead:
+    raise ValueError(f"pseudo_label_loss: mask {mask.shape} does not match logits {logits.shape}")
+  logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+  if integer:
+    safe = jnp.where(m > 0, t, 0).astype(jnp.int32)
+    nll = -jnp.take_along_axis(logp, safe[..., None], axis=-1)[..., 0]
+  else:
+    nll = -jnp.sum(jax.lax.stop_gradient(t.astype(jnp.float32)) * logp, axis=-1)
+  return jnp.sum(jnp.where(m > 0, nll, 0.0) * m) / jnp.maximum(jnp.sum(m), 1.0)
 
 
 def frame_order_loss(logits: jax.Array, order: jax.Array) -> jax.Array:
@@ -97,16 +114,18 @@ def vipro_loss(
   td_weight: float = DEFAULT_TD_WEIGHT,
   use_vs: bool = True,
   use_td: bool = True,
+  vs_mask: jax.Array | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
   """Vi-PRoM joint objective (paper Eq. 4): L = L_VS + lambda * L_TD, lambda = 0.33.
 
   Either term can be switched off (`use_vs` / `use_td`; Table V ablation); its inputs may then be
-  None. Returns (loss, {"loss_vs", "loss_td"}) where a disabled term is reported as 0.
+  None. `vs_mask`: which pseudo-labels exist (`pseudo_label_loss`). Returns (loss,
+  {"loss_vs", "loss_td"}) where a disabled term is reported as 0.
   """
   if not (use_vs or use_td):
     raise ValueError("vipro_loss: at least one of use_vs / use_td must be on")
   zero = jnp.zeros((), jnp.float32)
-  l_vs = pseudo_label_loss(vs_logits, pseudo_labels) if use_vs else zero
+  l_vs = pseudo_label_loss(vs_logits, pseudo_labels, vs_mask) if use_vs else zero
   l_td = frame_order_loss(td_logits, order) if use_td else zero
   total = (l_vs if use_vs else zero) + (td_weight * l_td if use_td else zero)
   return total, {"loss_vs": l_vs, "loss_td": l_td}

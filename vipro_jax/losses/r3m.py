@@ -1,17 +1,24 @@
 """R3M objectives (Nair et al. 2022, "R3M: A Universal Visual Representation for Robot
-Manipulation", Sec. 4; PROTOCOL.md 3): time-contrastive InfoNCE and video-language alignment, both
-with the similarity S(a, b) = -||a - b||_2, plus L1/L2 embedding penalties.
+Manipulation", Sec. 4) as R3M's trainer computes them: time-contrastive InfoNCE and video-language
+alignment, both with S(a, b) = -||a - b||_2 for embeddings, plus L1/L2 embedding penalties.
 
-Contract: pure functions of arrays; embeddings [B, D]; scores [B] or [B, M]; float32 scalar out.
-Negatives "from other videos" are the other clips of the (global, under sharded jit) batch: every
-other row j != i is a negative (R3M's code draws 3 random in-batch shuffles instead; using all of them
-is a documented deviation that removes the sampling noise and needs no key).
+Contract: pure functions of arrays; embeddings [B, D]; scores [B] / [B, M] / [B, P, M]; float32
+scalars out. Every InfoNCE term is R3M's `-log(eps + e^pos / (eps + e^pos + sum_m e^neg_m))`
+(eps = 1e-8), computed through logsumexp so large scores cannot overflow. Negatives "from other
+videos" are rows of the batch picked by index arrays (R3M: a fresh random permutation of the batch
+per negative, `torch.randperm`; a permutation may map a row to itself, as in R3M). Leaving the
+index arrays out uses every other row instead.
 """
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+
+EPS = 1e-8  # R3M's `epsilon`
+LOG_EPS = math.log(EPS)
 
 
 def neg_l2_similarity(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -21,64 +28,96 @@ def neg_l2_similarity(a: jax.Array, b: jax.Array) -> jax.Array:
   )
 
 
-def _pairwise_neg_l2(a: jax.Array, b: jax.Array) -> jax.Array:
-  """[B, B] matrix of S(a_i, b_j)."""
-  return neg_l2_similarity(a[:, None, :], b[None, :, :])
+def r3m_nce(pos: jax.Array, negs: jax.Array, neg_mask: jax.Array | None = None) -> jax.Array:
+  """Per-row R3M InfoNCE: -log(eps + e^pos / (eps + e^pos + sum_m e^negs_m)).
+
+  pos [...], negs [..., M]; neg_mask (bool [..., M], optional) drops negatives."""
+  pos = pos.astype(jnp.float32)
+  negs = negs.astype(jnp.float32)
+  if neg_mask is not None:
+    negs = jnp.where(neg_mask, negs, -jnp.inf)
+  log_eps = jnp.full(pos.shape + (1,), LOG_EPS, jnp.float32)
+  log_den = jax.nn.logsumexp(jnp.concatenate([log_eps, pos[..., None], negs], -1), axis=-1)
+  return -jnp.log(EPS + jnp.exp(pos - log_den))
 
 
-def _nce_with_others(pos: jax.Array, in_clip_neg: jax.Array, cross: jax.Array) -> jax.Array:
-  """-log(e^pos / (e^pos + e^in_clip_neg + sum_{j != i} e^cross_ij)), per row, as logsumexp."""
-  b = pos.shape[0]
-  off_diag = jnp.where(jnp.eye(b, dtype=bool), -jnp.inf, cross)
-  all_logits = jnp.concatenate([pos[:, None], in_clip_neg[:, None], off_diag], axis=1)
-  return jax.nn.logsumexp(all_logits, axis=1) - pos
+def _other_rows(b: int) -> jax.Array:
+  """int[B - 1, B]: for row i, every other row (i + k) % B, k = 1..B-1."""
+  return (jnp.arange(b)[None, :] + jnp.arange(1, b)[:, None]) % b
 
 
 def time_contrastive_loss(
-  e_s0: jax.Array, e_s1: jax.Array, e_s2: jax.Array
+  e_s0: jax.Array,
+  e_s1: jax.Array,
+  e_s2: jax.Array,
+  neg_idx0: jax.Array | None = None,
+  neg_idx2: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-  """R3M time-contrastive loss over frames s0 < s1 < s2 of one clip (R3M Eq. 1, symmetrised as in
-  its reference):
+  """R3M's time-contrastive loss over frames s0 < s1 <= s2 of each clip (its trainer's TCN term):
 
-    L1 = -log  e^{S(s2,s1)} / (e^{S(s2,s1)} + e^{S(s2,s0)} + sum_{j!=i} e^{S(s2_i, s2_j)})
-    L2 = -log  e^{S(s0,s1)} / (e^{S(s0,s1)} + e^{S(s0,s2)} + sum_{j!=i} e^{S(s0_i, s0_j)})
+    L1 = nce(S(s2, s1); S(s2, s0), S(s2_i, s2_j) for the other-video rows j)
+    L2 = nce(S(s1, s0); S(s2, s0), S(s0_i, s0_j) for the other-video rows j)
     L  = mean_i (L1 + L2) / 2
 
-  i.e. a frame is closer to its temporal neighbour than to a farther frame of its own clip and than
-  to frames of other videos. Returns (loss, accuracy of the in-clip ordering
-  mean[S(s2,s1) > S(s2,s0) and S(s0,s1) > S(s0,s2)]).
+  i.e. a frame is closer to its temporal neighbour than to a farther frame of its own clip and
+  than to the same kind of frame of other videos.
+
+  Args:
+    e_s0, e_s1, e_s2: [B, D] embeddings.
+    neg_idx0, neg_idx2: int [M, B], the batch rows giving the negatives of s0 and of s2 (R3M: M = 3
+      random permutations each); None = every other row.
+
+  Returns:
+    (loss, R3M's "aligned" accuracy mean[S(s2,s0) < S(s2,s1) and S(s1,s0) > S(s2,s0)]).
   """
   for name, x in (("e_s1", e_s1), ("e_s2", e_s2)):
     if x.shape != e_s0.shape or x.ndim != 2:
       raise ValueError(
         f"time_contrastive_loss: {name} {x.shape} must match e_s0 {e_s0.shape} [B, D]"
       )
-  s21 = neg_l2_similarity(e_s2, e_s1)
-  s20 = neg_l2_similarity(e_s2, e_s0)
-  s01 = neg_l2_similarity(e_s0, e_s1)
-  l1 = _nce_with_others(s21, s20, _pairwise_neg_l2(e_s2, e_s2))
-  l2 = _nce_with_others(s01, s20, _pairwise_neg_l2(e_s0, e_s0))
-  acc = jnp.mean(((s21 > s20) & (s01 > s20)).astype(jnp.float32))
+  b = e_s0.shape[0]
+  idx0 = _other_rows(b) if neg_idx0 is None else neg_idx0
+  idx2 = _other_rows(b) if neg_idx2 is None else neg_idx2
+  for name, idx in (("neg_idx0", idx0), ("neg_idx2", idx2)):
+    if idx.ndim != 2 or idx.shape[1] != b:
+      raise ValueError(f"time_contrastive_loss: {name} must be int [M, B={b}], got {idx.shape}")
+  s02 = neg_l2_similarity(e_s2, e_s0)
+  s12 = neg_l2_similarity(e_s2, e_s1)
+  s01 = neg_l2_similarity(e_s1, e_s0)
+  neg0 = jnp.stack([neg_l2_similarity(e_s0, e_s0[i]) for i in idx0], -1)
+  neg2 = jnp.stack([neg_l2_similarity(e_s2, e_s2[i]) for i in idx2], -1)
+  l1 = r3m_nce(s12, jnp.concatenate([s02[:, None], neg2], -1))
+  l2 = r3m_nce(s01, jnp.concatenate([s02[:, None], neg0], -1))
+  acc = jnp.mean(((s02 < s12) & (s01 > s02)).astype(jnp.float32))
   return jnp.mean((l1 + l2) / 2.0), acc
 
 
-def language_alignment_loss(score_pos: jax.Array, score_negs: jax.Array) -> jax.Array:
-  """R3M video-language alignment InfoNCE (R3M Eq. 2):
+def language_alignment_loss(
+  score_pos: jax.Array, score_negs: jax.Array, mask: jax.Array | None = None
+) -> jax.Array:
+  """R3M's video-language alignment InfoNCE over its pairs of progress.
 
-    L = mean_i -log( e^{G_pos,i} / (e^{G_pos,i} + sum_m e^{G_neg,i,m}) )
+  score_pos [B] or [B, P]: G(e_0, e_t, l) for a later frame t of the clip with its own narration;
+  score_negs [B, M] or [B, P, M]: scores that must be lower (an earlier frame of the same clip, the
+  other videos' frames with this narration; built by `vipro_jax.methods.r3m`). R3M's trainer uses
+  P = 3 pairs, (e_g vs e_0), (e_s1 vs e_s0), (e_s2 vs e_s1), and averages them.
+  mask [B] (optional): clips with a narration (R3M multiplies the per-clip loss by it, then takes
+  the mean over the whole batch).
 
-  score_pos [B]: G(e_0, e_t, l) for a later frame t of the clip with its own narration l;
-  score_negs [B, M]: scores that must be lower, i.e. an earlier frame with the same narration and the
-  same frames with other clips' narrations (built by the method, `vipro_jax.methods.r3m`).
+  Returns: mean_i mask_i * mean_p nce(pos_ip; negs_ip).
   """
-  if score_pos.ndim != 1 or score_negs.ndim != 2 or score_negs.shape[0] != score_pos.shape[0]:
+  pos, negs = score_pos, score_negs
+  if pos.ndim == 1:
+    pos, negs = pos[:, None], negs[:, None]
+  if pos.ndim != 2 or negs.ndim != 3 or negs.shape[:2] != pos.shape:
     raise ValueError(
-      f"language_alignment_loss: score_pos must be [B] and score_negs [B, M]; got "
-      f"{score_pos.shape} and {score_negs.shape}"
+      f"language_alignment_loss: score_pos must be [B] / [B, P] and score_negs [B, M] / "
+      f"[B, P, M]; got {score_pos.shape} and {score_negs.shape}"
     )
-  pos = score_pos.astype(jnp.float32)
-  logits = jnp.concatenate([pos[:, None], score_negs.astype(jnp.float32)], axis=1)
-  return jnp.mean(jax.nn.logsumexp(logits, axis=1) - pos)
+  per_clip = jnp.mean(r3m_nce(pos, negs), axis=1)
+  if mask is not None:
+    per_clip = per_clip * mask.astype(jnp.float32)
+  return jnp.mean(per_clip)
 
 
 def embedding_penalties(embeddings: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -6,7 +6,9 @@ Config keys read here (each method's config file sets them):
   config.optim.{name ("lars"|"sgd"|"adamw"|"adam"), base_lr, lr_batch_divisor (256: lr = base_lr x
                 batch / 256; 0 = use base_lr as is), warmup_steps, schedule ("cosine"|"constant"),
                 weight_decay, momentum, b1, b2, trust_coefficient}
-  config.data.{source ("synthetic"|"records"), data_dir, image_size, resize_size, num_workers}
+  config.data.{source ("synthetic"|"records"), data_dir, image_size, resize_size, num_workers,
+               crop ("none": whole frames + "image_hw", crops on device | "random" | "center"),
+               frame_shape}
 """
 
 from __future__ import annotations
@@ -172,6 +174,21 @@ def check_images(batch: dict, key: str, ndim: int, image_size: int | None, where
     raise ValueError(f"{where}[{key!r}] images of {x.shape[-3]}x{x.shape[-2]} are too small")
 
 
+def check_image_hw(batch: dict, key: str, where: str) -> None:
+  """The true sizes `image_hw` int[B, 2] of padded frames in `batch[key]`, when present: positive
+  and inside the padded array (a crop box is drawn inside them on device)."""
+  if "image_hw" not in batch:
+    return
+  x = batch[key]
+  hw = check_array(batch, "image_hw", dtype="int", shape=(x.shape[0], 2), where=where)
+  lim = np.asarray(x.shape[-3:-1])
+  if np.any(hw < 8) or np.any(hw > lim):
+    raise ValueError(
+      f"{where}['image_hw'] must lie in [8, {list(lim)}] (the padded {key!r} size), got "
+      f"{np.asarray(hw)[np.any((hw < 8) | (hw > lim), axis=1)][:3].tolist()}"
+    )
+
+
 def check_leading(batch: dict, keys, size: int, where: str) -> None:
   for k in keys:
     if k in batch and np.shape(batch[k])[0] != size:
@@ -239,6 +256,8 @@ def make_data(
     process_index=process_index,
     process_count=process_count,
     num_workers=int(d.get("num_workers", 0)),
+    crop=d.get("crop", "random"),
+    frame_shape=tuple(d.get("frame_shape", ())) or None,
   )
   if kind == "frames":
     it = loaders.frame_loader(d.data_dir, bsz, int(d.image_size), seed, **common)
@@ -254,12 +273,76 @@ def make_data(
       **common,
     )
   elif kind == "r3m":
+    r = config.get("r3m", {})
     it = loaders.r3m_loader(
-      d.data_dir, bsz, int(d.image_size), seed, num_frames=int(num_frames), **common
+      d.data_dir,
+      bsz,
+      int(d.image_size),
+      seed,
+      num_frames=int(num_frames),
+      alpha=float(r.get("alpha", 0.2)),
+      min_clip_frames=int(d.get("min_clip_frames", 3)),
+      **common,
     )
   else:
     raise ValueError(f"unknown data kind {kind!r}")
   return _skip(it, start_step)
+
+
+# ------------------------------------------------------------------------------- epochs -> steps
+def dataset_size(data_dir: str, unit: str) -> int:
+  """Examples in a built dataset, from its manifest.json: unit "frames" (every stored frame) or
+  "clips" (records). Image folders: one frame per record."""
+  from vipro_jax.data import records as rec
+
+  m = rec.load_manifest(data_dir)
+  c = m.get("counts", {})
+  if m.get("format") == rec.FORMAT_IMAGEFOLDER:
+    n = c.get("records_written")
+  elif unit in ("frames", "clips"):
+    n = c.get(f"{unit}_written")
+  else:
+    raise ValueError(f"dataset_size: unit={unit!r}, expected 'frames' or 'clips'")
+  if n is None:
+    n = sum(int(s.get("num_records" if unit == "clips" else "num_frames", 0)) for s in m["shards"])
+  if int(n) <= 0:
+    raise ValueError(f"{data_dir}/manifest.json counts no {unit} ({c})")
+  return int(n)
+
+
+def resolve_epochs(config, unit: str):
+  """Turn `config.epochs` (and `config.warmup_epochs`) into steps of the data actually built.
+
+  With `config.epochs` > 0 and records data: steps_per_epoch = (examples in
+  config.data.data_dir's manifest, in `unit`) // batch_size; num_steps = epochs x steps_per_epoch,
+  optim.warmup_steps = warmup_epochs x steps_per_epoch, and data.num_examples records the count.
+  Returns a new config; the input is returned unchanged without `epochs` (fixed-step variants) or
+  on synthetic data.
+  """
+  epochs = int(config.get("epochs", 0) or 0)
+  if epochs <= 0:
+    return config
+  if config.data.get("source") != "records":
+    if int(config.num_steps) <= 0:
+      raise ValueError(
+        f"config.epochs={epochs} counts epochs of a records dataset; with "
+        f"config.data.source={config.data.get('source')!r} set config.num_steps"
+      )
+    return config
+  if not config.data.get("data_dir"):
+    raise ValueError("config.epochs needs config.data.data_dir (the steps come from its manifest)")
+  n = dataset_size(config.data.data_dir, unit)
+  spe = n // int(config.batch_size)
+  if spe < 1:
+    raise ValueError(
+      f"{config.data.data_dir}: {n} {unit} is less than one batch of {config.batch_size}"
+    )
+  c = config.copy_and_resolve_references()
+  with c.unlocked():
+    c.num_steps = epochs * spe
+    c.optim.warmup_steps = int(config.get("warmup_epochs", 0) or 0) * spe
+    c.data.num_examples = n
+  return c
 
 
 # --------------------------------------------------------------------------------------- schedule
@@ -282,8 +365,19 @@ def base_config() -> ml_collections.ConfigDict:
   c.model = ml_collections.ConfigDict(
     dict(arch="resnet18", width=64, dtype="float32", zero_init_last_bn=False)
   )
+  # crop "none": the loader hands whole frames (short side resize_size, or image_size when 0),
+  # padded to frame_shape (() = (short side, ceil(short side x 16/9))) with their true size; the
+  # RandomResizedCrop box is then drawn over the whole frame on device (vipro_jax.augment).
   c.data = ml_collections.ConfigDict(
-    dict(source="synthetic", data_dir="", image_size=64, resize_size=0, num_workers=0)
+    dict(
+      source="synthetic",
+      data_dir="",
+      image_size=64,
+      resize_size=0,
+      num_workers=0,
+      crop="none",
+      frame_shape=(),
+    )
   )
   c.aug = ml_collections.ConfigDict(dict(out_size=224, crop_scale=(0.2, 1.0)))
   c.optim = ml_collections.ConfigDict(

@@ -4,8 +4,9 @@ against per-patch normalised pixels (norm_pix_loss), AdamW (0.9, 0.95), wd 0.05,
 lr = blr 1.5e-4 x batch / 256 with warm-up + cosine. Augmentation: RandomResizedCrop (0.2, 1) +
 flip (MAE `main_pretrain.py`), ImageNet normalisation.
 
-Batches: {"image": uint8[B, H, W, 3]}. The reconstruction target is the *normalised* crop
-patchified (MAE patchifies the network input). Exported encoder: the ViT (class-token pooling).
+Batches: {"image": uint8[B, H, W, 3], optional "image_hw": int32[B, 2] (true sizes of padded
+whole frames; the crop box is drawn over the whole frame)}. The reconstruction target is the
+*normalised* crop patchified (MAE patchifies the network input). Exported encoder: the ViT (class-token pooling).
 State: params {"encoder", "decoder"}; `encoder_variables` exports params["encoder"] as the backbone.
 """
 
@@ -41,6 +42,7 @@ def make_model(config) -> dict:
 def validate(config, batch) -> None:
   where = "mae batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
+  common.check_image_hw(batch, "image", where)
   enc = make_model(config)["encoder"]
   if config.aug.out_size % enc.patch_size:
     raise ValueError(
@@ -85,7 +87,7 @@ def train_step(state: TrainState, batch, config):
     solarize_p=0.0,
     flip_p=0.5,
   )
-  x = augment.augment_batch(k_aug, batch["image"], view)
+  x = augment.augment_batch(k_aug, batch["image"], view, batch.get("image_hw"))
   b = x.shape[0]
   keep, mask, restore = random_masking(k_mask, b, enc.num_patches, config.mae.mask_ratio)
   target = patchify(x, enc.patch_size)
@@ -103,6 +105,11 @@ def train_step(state: TrainState, batch, config):
 def encoder_variables(state: TrainState):
   fn = state.apply_fn
   return fn.arch, fn.model_kwargs, {"params": state.params["encoder"], "batch_stats": {}}
+
+
+def resolve_config(config):
+  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
+  return common.resolve_epochs(config, "frames")
 
 
 def make_data(config, *, start_step=0, process_index=0, process_count=1):

@@ -8,7 +8,8 @@ only on ndim > 1) with warm-up + cosine; BatchNorm statistics over the global ba
 sharded batch). Two views per image on device (`vipro_jax.augment.mocov3_two_views`).
 
 Method-module contract (vipro_jax.train.loop): `init`, `train_step`, `encoder_variables`,
-`make_data`, `validate`. Batches: {"image": uint8[B, H, W, 3], ...}.
+`make_data`, `validate`. Batches: {"image": uint8[B, H, W, 3], optional "image_hw": int32[B, 2]
+(true sizes of padded whole frames: the crops are drawn over the whole frame), ...}.
 State: params {"backbone", "projector", "predictor"}; batch_stats the same keys;
 extra {"momentum_params", "momentum_batch_stats"} ({"backbone", "projector"}).
 """
@@ -61,6 +62,7 @@ def make_model(config) -> dict:
 def validate(config, batch) -> None:
   where = "mocov3 batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
+  common.check_image_hw(batch, "image", where)
   if config.data.source == "synthetic" and batch["image"].shape[1] != config.data.image_size:
     raise ValueError(
       f"{where}['image'] is {batch['image'].shape[1]} px, config.data.image_size="
@@ -101,7 +103,7 @@ def train_step(state: TrainState, batch, config):
   m_cfg = config.mocov3
   rng = state.step_rng()
   x1, x2 = augment.mocov3_two_views(
-    rng, batch["image"], config.aug.out_size, tuple(config.aug.crop_scale)
+    rng, batch["image"], config.aug.out_size, tuple(config.aug.crop_scale), batch.get("image_hw")
   )
   if config.model.get("dtype", "float32") != "float32":
     x1, x2 = x1.astype(common.compute_dtype(config)), x2.astype(common.compute_dtype(config))
@@ -155,6 +157,11 @@ def train_step(state: TrainState, batch, config):
 def encoder_variables(state: TrainState):
   """The base encoder's backbone (MoCo-v3 exports the base encoder, not the momentum one)."""
   return common.backbone_export(state)
+
+
+def resolve_config(config):
+  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
+  return common.resolve_epochs(config, "frames")
 
 
 def make_data(config, *, start_step=0, process_index=0, process_count=1):

@@ -1,22 +1,31 @@
-"""R3M (Nair et al. 2022; PROTOCOL.md 3): ResNet-50, time-contrastive learning + video-language
-alignment with S(a, b) = -||a - b||_2, L1/L2 penalties 1e-5 on the embeddings, Adam 1e-4.
+"""R3M (Nair et al. 2022; R3M's `r3m/trainer.py`): ResNet-50, time-contrastive learning +
+video-language alignment with S(a, b) = -||a - b||_2, L1/L2 penalties 1e-5 on the embeddings,
+Adam 1e-4.
 
-Batches (vipro_jax.data.r3m_loader / synthetic "r3m"): {"frames": uint8[B, 5, H, W, 3] in temporal
-order (frames[:, 0] = clip start I_0, frames[:, -1] = clip end / goal I_g, frames[:, 1:4] the sorted
-draws s0 <= s1 <= s2), "lang": f32[B, D] narration embeddings computed once at data time by a frozen
-text encoder (vipro_jax.data.text: sentence-transformers all-MiniLM-L6-v2, 384-d, mean-pooled; R3M
-used DistilBERT's 768-d CLS... see BUILD_NOTES.md), optional "video_index": int32[B] (clips of the
-same video are never negatives of each other)}.
+Batches (vipro_jax.data.r3m_loader / synthetic "r3m"): {"frames": uint8[B, 5, H, W, 3] =
+(I_0 start, I_s0, I_s1, I_s2, I_g end) drawn as R3M's loader does (start in the first 20 % of the
+clip, end in the last 20 %, s0 < s1 <= s2: `vipro_jax.data.loaders.r3m_frame_indices`), "lang":
+f32[B, D] narration embeddings computed once at data time by a frozen text encoder
+(vipro_jax.data.text: sentence-transformers all-MiniLM-L6-v2, 384-d, mean-pooled; R3M uses
+DistilBERT's 768-d mean-pooled last layer), optional "times": f32[B, 5], "video_index": int32[B],
+"lang_mask": bool[B] (clips with a narration; default all), "image_hw": int32[B, 2]}.
 
-Losses (vipro_jax.losses.r3m):
-- time contrastive over (s0, s1, s2), negatives = frames of the other clips of the batch;
-- language: score G = ScoreMLP([e_0; e_t; l]); for each clip i two InfoNCE terms, as R3M's trainer:
-    pos G(e0, e_g, l_i)   vs negs G(e0, e_s1, l_i), G(e0, e0, l_i), G(e0, e_g, l_j) (j = other clips)
-    pos G(e0, e_s2, l_i)  vs negs G(e0, e_s0, l_i), G(e0, e0, l_i), G(e0, e_s2, l_j)
-  i.e. later progress scores higher and the clip's own narration scores higher than others'. The
-  other-clip narrations are `r3m.num_negatives` batch rolls (R3M: 3 random shuffles).
+Losses (vipro_jax.losses.r3m), as R3M's trainer:
+- time contrastive over (s0, s1, s2); negatives: s0 / s2 of other clips, `r3m.num_negatives` (3)
+  random permutations of the batch each;
+- language: score G = ScoreMLP([e_0; e_t; l]) (four hidden layers of 1024, R3M's
+  `LanguageReward`); three pairs, each an InfoNCE with the clip's own narration l_i:
+    pos G(e0, e_g, l_i)   vs G(e0, e0, l_i)    and G(e0*, e_g*, l_i)  for 3 other videos *
+    pos G(e0, e_s1, l_i)  vs G(e0, e_s0, l_i)  and G(e0*, e_s1*, l_i)
+    pos G(e0, e_s2, l_i)  vs G(e0, e_s1, l_i)  and G(e0*, e_s2*, l_i)
+  i.e. later progress scores higher than earlier, and this clip's frames score higher for its
+  narration than other videos' frames; the three terms are averaged;
 - penalties: l1 * mean ||e||_1 + l2 * mean ||e||_2 over all embedded frames.
-Augmentation: one RandomResizedCrop (0.2, 1) shared by the frames of a clip (R3M `rctraj`).
+The negatives "from other videos" are random permutations of the batch (one per negative, drawn
+from the step's key), which may map a clip to itself or to another clip of its video, exactly as
+R3M's `torch.randperm` ("video_index" is checked but not used).
+Augmentation: one RandomResizedCrop (0.2, 1), drawn over the whole frame and shared by the five
+frames of a clip, no flip (R3M `rctraj`).
 """
 
 from __future__ import annotations
@@ -36,7 +45,7 @@ NUM_FRAMES = 5
 
 class R3MNet(nn.Module):
   backbone: nn.Module
-  score_hidden: tuple = (1024, 1024)
+  score_hidden: tuple = (1024, 1024, 1024, 1024)
 
   def setup(self):
     self.score = ScoreMLP(tuple(self.score_hidden))
@@ -60,6 +69,7 @@ def make_model(config) -> dict:
 def validate(config, batch) -> None:
   where = "r3m batch"
   common.check_images(batch, "frames", 5, config.data.image_size, where)
+  common.check_image_hw(batch, "frames", where)
   b, t = batch["frames"].shape[:2]
   if t != NUM_FRAMES:
     raise ValueError(
@@ -73,10 +83,18 @@ def validate(config, batch) -> None:
     raise ValueError(
       f"{where}['lang'] is {lang.shape[1]}-d, config.r3m.lang_dim={config.r3m.lang_dim}"
     )
-  if "times" in batch and np.any(np.diff(np.asarray(batch["times"]), axis=1) < 0):
-    raise ValueError(f"{where}['times'] must be non-decreasing along the clip (temporal order)")
+  if "times" in batch:
+    t_ = np.asarray(common.check_array(batch, "times", shape=(b, NUM_FRAMES), where=where))
+    if np.any(t_[:, 1] > t_[:, 2]) or np.any(t_[:, 2] > t_[:, 3]):
+      raise ValueError(f"{where}['times']: frames 1-3 must be s0 <= s1 <= s2 (temporal order)")
+  if "lang_mask" in batch:
+    common.check_array(batch, "lang_mask", shape=(b,), where=where)
+  if "video_index" in batch:
+    common.check_array(batch, "video_index", dtype="int", shape=(b,), where=where)
   if b < 2:
     raise ValueError(f"{where}: R3M needs at least 2 clips per batch for negatives")
+  if int(config.r3m.num_negatives) < 1:
+    raise ValueError(f"config.r3m.num_negatives must be >= 1, got {config.r3m.num_negatives}")
 
 
 def init(rng, config, batch) -> TrainState:
@@ -101,17 +119,50 @@ def init(rng, config, batch) -> TrainState:
   )
 
 
-def _other_clip_mask(video_index, b, shifts):
-  """valid[i, r] = clip (i + shift_r) % b is from another video."""
-  if video_index is None:
-    return jnp.ones((b, len(shifts)), bool)
-  vi = video_index.astype(jnp.int32)
-  return jnp.stack([vi != jnp.roll(vi, -s) for s in shifts], axis=1)
+def _negative_rows(key, b: int, count: int) -> jax.Array:
+  """int[count, b]: `count` independent random permutations of the batch rows (R3M's randperm)."""
+  return jax.vmap(lambda k: jax.random.permutation(k, b))(jax.random.split(key, count))
 
 
-def r3m_objective(net, params, batch_stats, x, lang, video_index, config):
-  """(total, (new batch_stats, metrics)) for augmented frames x [B, 5, S, S, 3]."""
+def r3m_losses(embed, score_fn, lang, neg_rows, config, lang_mask=None):
+  """R3M's trainer objective from the embeddings of the five frames.
+
+  Args:
+    embed: [B, 5, D] embeddings of (I_0, I_s0, I_s1, I_s2, I_g).
+    score_fn: G(e0 [B, D], et [B, D], lang [B, L]) -> [B].
+    lang: [B, L] narration embeddings.
+    neg_rows: int[5, M, B] batch rows of the negatives: TCN s0, TCN s2, language pairs 1-3.
+    config: reads config.r3m.{tcn_weight, lang_weight, l1_weight, l2_weight}.
+    lang_mask: [B] (optional): clips with a narration.
+
+  Returns:
+    (total loss, metrics).
+  """
   r = config.r3m
+  e0, es0, es1, es2, eg = (embed[:, i] for i in range(5))
+  tcn, tcn_acc = losses.time_contrastive_loss(es0, es1, es2, neg_rows[0], neg_rows[1])
+  pos, negs = [], []
+  for p, (e_pos, e_neg) in enumerate(((eg, e0), (es1, es0), (es2, es1))):
+    pos.append(score_fn(e0, e_pos, lang))
+    cross = [score_fn(e0[rows], e_pos[rows], lang) for rows in neg_rows[2 + p]]
+    negs.append(jnp.stack([score_fn(e0, e_neg, lang)] + cross, -1))
+  pos, negs = jnp.stack(pos, 1), jnp.stack(negs, 1)  # [B, 3], [B, 3, 1 + M]
+  lang_loss = losses.language_alignment_loss(pos, negs, lang_mask)
+  l1, l2 = losses.embedding_penalties(embed)
+  total = r.tcn_weight * tcn + r.lang_weight * lang_loss + r.l1_weight * l1 + r.l2_weight * l2
+  metrics = {
+    "loss_tcn": tcn,
+    "tcn_acc": tcn_acc,
+    "loss_lang": lang_loss,
+    "lang_acc": jnp.mean((jnp.max(negs, -1) < pos).astype(jnp.float32)),
+    "l1": l1,
+    "l2": l2,
+  }
+  return total, metrics
+
+
+def r3m_objective(net, params, batch_stats, x, lang, neg_rows, config, **kw):
+  """(total, (new batch_stats, metrics)) for augmented frames x [B, 5, S, S, 3]."""
   b, t = x.shape[:2]
   e, upd = net.apply(
     {"params": params, "batch_stats": batch_stats},
@@ -120,49 +171,31 @@ def r3m_objective(net, params, batch_stats, x, lang, video_index, config):
     method=R3MNet.embed,
     mutable=["batch_stats"],
   )
-  e = e.reshape(b, t, -1)
-  e0, es0, es1, es2, eg = (e[:, i] for i in range(5))
-  tcn, tcn_acc = losses.time_contrastive_loss(es0, es1, es2)
   G = lambda a, c, l: net.apply({"params": params}, a, c, l, method=R3MNet.reward)
-  shifts = tuple(range(1, min(r.num_negatives, b - 1) + 1))
-  valid = _other_clip_mask(video_index, b, shifts)
-
-  def lang_term(e_pos, e_earlier):
-    pos = G(e0, e_pos, lang)
-    negs = [G(e0, e_earlier, lang), G(e0, e0, lang)]
-    cross = [
-      jnp.where(valid[:, k], G(e0, e_pos, jnp.roll(lang, -s, axis=0)), -jnp.inf)
-      for k, s in enumerate(shifts)
-    ]
-    return losses.language_alignment_loss(pos, jnp.stack(negs + cross, axis=1)), pos, negs[0]
-
-  l_a, pos_a, neg_a = lang_term(eg, es1)
-  l_b, _, _ = lang_term(es2, es0)
-  lang_loss = (l_a + l_b) / 2.0
-  l1, l2 = losses.embedding_penalties(e)
-  total = r.tcn_weight * tcn + r.lang_weight * lang_loss + r.l1_weight * l1 + r.l2_weight * l2
-  metrics = {
-    "loss_tcn": tcn,
-    "tcn_acc": tcn_acc,
-    "loss_lang": lang_loss,
-    "lang_acc": jnp.mean((pos_a > neg_a).astype(jnp.float32)),
-    "l1": l1,
-    "l2": l2,
-  }
+  total, metrics = r3m_losses(e.reshape(b, t, -1), G, lang, neg_rows, config, **kw)
   return total, (upd["batch_stats"], metrics)
 
 
 def train_step(state: TrainState, batch, config):
   net = make_model(config)["net"]
-  rng = state.step_rng()
+  k_aug, k_neg = jax.random.split(state.step_rng())
   s = config.aug.out_size
-  x = augment.clip_crop_flip(rng, batch["frames"], s, tuple(config.aug.crop_scale), flip_p=0.0)
+  x = augment.clip_crop_flip(
+    k_aug,
+    batch["frames"],
+    s,
+    tuple(config.aug.crop_scale),
+    flip_p=0.0,
+    hw=batch.get("image_hw"),
+  )
   x = x.astype(common.compute_dtype(config))
   lang = batch["lang"].astype(jnp.float32)
-  vid = batch.get("video_index", None)
+  b, m = x.shape[0], int(config.r3m.num_negatives)
+  neg_rows = _negative_rows(k_neg, b, 5 * m).reshape(5, m, b)
+  kw = dict(lang_mask=batch.get("lang_mask"))
 
   def loss_fn(params):
-    return r3m_objective(net, params, state.batch_stats, x, lang, vid, config)
+    return r3m_objective(net, params, state.batch_stats, x, lang, neg_rows, config, **kw)
 
   (loss, (new_bs, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
   lr = common.make_schedule(config)(state.step)

@@ -2,7 +2,8 @@
 classifier, softmax cross-entropy, SGD momentum 0.9 + cosine (torchvision's ResNet recipe: lr 0.1 x
 batch/256, wd 1e-4, 90 epochs), RandomResizedCrop (0.08, 1) + flip.
 
-Batches: {"image": uint8[B, H, W, 3], "label": int32[B]} (image-folder records or synthetic frames).
+Batches: {"image": uint8[B, H, W, 3], "label": int32[B], optional "image_hw": int32[B, 2]} (image-
+folder records or synthetic frames; crops over the whole image, inside "image_hw" when given).
 Exported encoder: the backbone without the classifier.
 """
 
@@ -38,6 +39,7 @@ def make_model(config) -> dict:
 def validate(config, batch) -> None:
   where = "supervised batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
+  common.check_image_hw(batch, "image", where)
   b = batch["image"].shape[0]
   lab = common.check_array(batch, "label", dtype="int", shape=(b,), where=where)
   if np.any(lab < 0) or np.any(lab >= config.supervised.num_classes):
@@ -71,9 +73,8 @@ def train_step(state: TrainState, batch, config):
     jitter_p=0.0,
     grayscale_p=0.0,
   )
-  x = augment.augment_batch(state.step_rng(), batch["image"], view).astype(
-    common.compute_dtype(config)
-  )
+  x = augment.augment_batch(state.step_rng(), batch["image"], view, batch.get("image_hw"))
+  x = x.astype(common.compute_dtype(config))
   labels = batch["label"].astype(jnp.int32)
 
   def loss_fn(params):
@@ -94,6 +95,11 @@ def train_step(state: TrainState, batch, config):
 
 def encoder_variables(state: TrainState):
   return common.backbone_export(state)
+
+
+def resolve_config(config):
+  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
+  return common.resolve_epochs(config, "frames")
 
 
 def make_data(config, *, start_step=0, process_index=0, process_count=1):

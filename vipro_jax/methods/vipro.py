@@ -2,16 +2,26 @@
 visual-semantics (pseudo-label) and temporal-dynamics (frame-order) prediction.
 
   L = L_VS + lambda L_TD,  lambda = 0.33                                   (paper Eq. 4)
-  L_VS = CE(h1(f(x)), T(x)),  T = ImageNet-supervised ResNet-101 pseudo-labels    (Eq. 2)
-  L_TD = CE(h2(f(x_k)), k) for each frame of a shuffled clip of N frames          (Eq. 3)
+  L_VS = CE(h1(f(x_i)), T(x_i)) for every frame x_i, T = ImageNet-supervised ResNet-101 (Eq. 2)
+  L_TD = CE(h2(...)_k, y_k) for each frame k of a shuffled clip of N frames         (Eq. 3)
 
 Batches (vipro_jax.data.clip_loader / synthetic "clips"): {"frames": uint8[B, N, H, W, 3] in
-shuffled order, "order": int32[B, N] (original index of each frame), "pseudo_label": int32[B]
-(per clip) or "frame_pseudo_label": int32[B, N] (-1 = unlabelled) or "pseudo_probs": f32[B, K]}.
-Augmentation on device: one random resized crop + flip per clip, shared by its frames (so frame
-order stays visible as motion); `vipro.shared_crop=False` crops every frame independently.
-h1 and h2 are linear heads on the pooled backbone feature f(x) (the paper's "classification
-head"). `vipro.use_vs` / `vipro.use_td` switch either term off (Table V).
+shuffled order, "order": int32[B, N] (original index of each frame), pseudo-labels per frame
+("frame_pseudo_label": int32[B, N] or "frame_pseudo_probs": f32[B, N, K], with
+`vipro.per_frame_labels`, the paper recipe) or per clip ("pseudo_label": int32[B] /
+"pseudo_probs": f32[B, K], broadcast over the clip's frames), optional "frame_pseudo_mask" /
+"pseudo_mask" (bool: False = no label, left out of L_VS), optional "image_hw": int32[B, 2]
+(true size of padded whole frames)}. Labels must be in [0, K): a missing label is masked, never -1.
+Augmentation on device: one random resized crop (drawn over the whole frame) + flip per clip,
+shared by its frames (so frame order stays visible as motion); `vipro.shared_crop=False` crops
+every frame independently.
+h1 is a linear head on the pooled backbone feature f(x). h2 (`vipro.order_head`):
+- "set" (default): `SetOrderHead`, which sees the features of the whole shuffled clip and predicts
+  each frame's original position (permutation-equivariant pairwise relations);
+- "frame": the literal reading of Eq. 3, a linear head on f(x_k) alone. A single frame of a 1-s clip
+  carries no sign of its position within the clip and the shuffle changes nothing it sees, so this
+  head stays at chance (1/N) on real clips.
+`vipro.use_vs` / `vipro.use_td` switch either term off (Table V).
 `vipro.init_from`: a stage-1 export directory (`vipro_jax.train.export`, e.g. a MoCo-v3 workdir)
 whose arch/width must equal config.model; "" starts from scratch (not the paper's recipe).
 """
@@ -25,27 +35,53 @@ import numpy as np
 
 from vipro_jax import augment, losses
 from vipro_jax.methods import common
-from vipro_jax.models.heads import LinearHead
+from vipro_jax.models.heads import LinearHead, SetOrderHead
 from vipro_jax.train.state import TrainState
+
+ORDER_HEADS = ("set", "frame")
 
 
 class ViProNet(nn.Module):
+  """x: the frames of B clips, clip-major, [B * N, S, S, 3] -> (h1 logits [B * N, K],
+  h2 logits [B * N, N])."""
+
   backbone: nn.Module
   num_classes: int
   num_frames: int
+  order_head: str = "set"
+  order_hidden: int = 256
 
   def setup(self):
     self.h1 = LinearHead(self.num_classes, name="h1")
-    self.h2 = LinearHead(self.num_frames, name="h2")
+    if self.order_head == "set":
+      self.h2 = SetOrderHead(self.num_frames, self.order_hidden, name="h2")
+    elif self.order_head == "frame":
+      self.h2 = LinearHead(self.num_frames, name="h2")
+    else:
+      raise ValueError(f"order_head={self.order_head!r}: expected one of {ORDER_HEADS}")
 
   def __call__(self, x, train: bool = True):
     f = self.backbone(x, train=train)
-    return self.h1(f), self.h2(f)
+    if self.order_head == "set":
+      n = self.num_frames
+      order = self.h2(f.reshape((-1, n) + f.shape[1:])).reshape((-1, n))
+    else:
+      order = self.h2(f)
+    return self.h1(f), order
 
 
 def make_model(config) -> dict:
   backbone, _ = common.make_backbone(config)
-  return {"net": ViProNet(backbone, int(config.vipro.num_classes), int(config.vipro.num_frames))}
+  v = config.vipro
+  return {
+    "net": ViProNet(
+      backbone,
+      int(v.num_classes),
+      int(v.num_frames),
+      order_head=v.get("order_head", "set"),
+      order_hidden=int(v.get("order_hidden", 256)),
+    )
+  }
 
 
 def validate(config, batch) -> None:
@@ -53,7 +89,10 @@ def validate(config, batch) -> None:
   v = config.vipro
   if not (v.use_vs or v.use_td):
     raise ValueError("config.vipro: use_vs and use_td are both off; nothing to train")
+  if v.get("order_head", "set") not in ORDER_HEADS:
+    raise ValueError(f"config.vipro.order_head={v.order_head!r}: expected one of {ORDER_HEADS}")
   common.check_images(batch, "frames", 5, config.data.image_size, where)
+  common.check_image_hw(batch, "frames", where)
   b, n = batch["frames"].shape[:2]
   if n != v.num_frames:
     raise ValueError(
@@ -64,20 +103,24 @@ def validate(config, batch) -> None:
   if np.any(np.sort(order, axis=1) != np.arange(n)[None]):
     raise ValueError(f"{where}['order'] rows must be permutations of 0..{n - 1}")
   if v.use_vs:
-    if "pseudo_probs" in batch:
-      common.check_array(
-        batch, "pseudo_probs", dtype="float", shape=(b, v.num_classes), where=where
-      )
+    key, mask_key = _target_keys(batch, config)
+    lead = (b, n) if key.startswith("frame_") else (b,)
+    if key.endswith("probs"):
+      common.check_array(batch, key, dtype="float", shape=lead + (v.num_classes,), where=where)
     else:
-      key = "frame_pseudo_label" if v.get("per_frame_labels", False) else "pseudo_label"
-      lab = common.check_array(batch, key, dtype="int", where=where)
-      if lab.shape[0] != b:
-        raise ValueError(f"{where}[{key!r}] has leading size {lab.shape[0]}, expected {b}")
+      lab = common.check_array(batch, key, dtype="int", shape=lead, where=where)
+      if np.any(lab < 0):
+        raise ValueError(
+          f"{where}[{key!r}] holds a negative label ({int(lab.min())}): a missing pseudo-label "
+          f"must be masked ({mask_key!r} False), not written as a class"
+        )
       if np.any(lab >= v.num_classes):
         raise ValueError(
           f"{where}[{key!r}] holds label {int(lab.max())} >= config.vipro.num_classes="
           f"{v.num_classes}"
         )
+    if mask_key in batch:
+      common.check_array(batch, mask_key, shape=lead, where=where)
 
 
 def load_stage1(config):
@@ -126,8 +169,8 @@ def _graft(fresh, loaded, where: str):
 def init(rng, config, batch) -> TrainState:
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
-  s = config.aug.out_size
-  variables = net.init(k_init, jnp.zeros((2, s, s, 3), jnp.float32), train=True)
+  s, n = config.aug.out_size, int(config.vipro.num_frames)
+  variables = net.init(k_init, jnp.zeros((2 * n, s, s, 3), jnp.float32), train=True)
   params, batch_stats = dict(variables["params"]), dict(variables["batch_stats"])
   if config.vipro.init_from:
     loaded, _ = load_stage1(config)
@@ -148,12 +191,25 @@ def init(rng, config, batch) -> TrainState:
   )
 
 
-def _targets(batch, config):
-  if "pseudo_probs" in batch:
-    return batch["pseudo_probs"]
-  if config.vipro.get("per_frame_labels", False):
-    return batch["frame_pseudo_label"]
-  return batch["pseudo_label"]
+def _target_keys(batch, config) -> tuple[str, str]:
+  """(target key, mask key) of the batch for L_VS: per frame with `vipro.per_frame_labels`."""
+  per_frame = config.vipro.get("per_frame_labels", False)
+  pre = "frame_" if per_frame else ""
+  soft = f"{pre}pseudo_probs"
+  if soft in batch:
+    return soft, f"{pre}pseudo_mask"
+  hard = f"{pre}pseudo_label"
+  if hard not in batch:
+    raise ValueError(
+      f"vipro batch: missing key {hard!r} (has {sorted(batch)}); "
+      + (
+        "config.vipro.per_frame_labels=True needs per-frame pseudo-labels (clip_loader with "
+        "pseudo_labels=...)"
+        if per_frame
+        else "per-clip labels were asked for (config.vipro.per_frame_labels=False)"
+      )
+    )
+  return hard, f"{pre}pseudo_mask"
 
 
 def train_step(state: TrainState, batch, config):
@@ -163,15 +219,25 @@ def train_step(state: TrainState, batch, config):
   b, n = frames.shape[:2]
   rng = state.step_rng()
   s = config.aug.out_size
+  hw = batch.get("image_hw")
   if v.get("shared_crop", True):
-    x = augment.clip_crop_flip(rng, frames, s, tuple(config.aug.crop_scale))
+    x = augment.clip_crop_flip(rng, frames, s, tuple(config.aug.crop_scale), hw=hw)
   else:
     cfg = augment.ViewConfig(
       out_size=s, crop_scale=tuple(config.aug.crop_scale), jitter_p=0.0, grayscale_p=0.0
     )
-    x = augment.augment_batch(rng, frames.reshape((b * n,) + frames.shape[2:]), cfg)
+    x = augment.augment_batch(
+      rng,
+      frames.reshape((b * n,) + frames.shape[2:]),
+      cfg,
+      None if hw is None else jnp.repeat(hw, n, axis=0),
+    )
   x = x.reshape((b * n, s, s, 3)).astype(common.compute_dtype(config))
-  targets = _targets(batch, config)
+  if v.use_vs:
+    key, mask_key = _target_keys(batch, config)
+    targets, mask = batch[key], batch.get(mask_key)
+  else:
+    targets = mask = None
 
   def loss_fn(params):
     (l1, l2), upd = net.apply(
@@ -179,25 +245,16 @@ def train_step(state: TrainState, batch, config):
     )
     vs_logits = l1.reshape(b, n, -1)
     td_logits = l2.reshape(b, n, n)
-    t = targets
-    if t.ndim == 2 and jnp.issubdtype(t.dtype, jnp.integer):  # per-frame labels, -1 = none
-      valid = (t >= 0).astype(jnp.float32)
-      logp = jax.nn.log_softmax(vs_logits, -1)
-      nll = -jnp.take_along_axis(logp, jnp.maximum(t, 0)[..., None], -1)[..., 0]
-      l_vs = jnp.sum(nll * valid) / jnp.maximum(valid.sum(), 1.0)
-      l_td = losses.frame_order_loss(td_logits, batch["order"]) if v.use_td else 0.0
-      total = (l_vs if v.use_vs else 0.0) + (v.td_weight * l_td if v.use_td else 0.0)
-      aux = {"loss_vs": l_vs, "loss_td": jnp.asarray(l_td, jnp.float32)}
-    else:
-      total, aux = losses.vipro_loss(
-        vs_logits,
-        t,
-        td_logits,
-        batch["order"],
-        td_weight=v.td_weight,
-        use_vs=v.use_vs,
-        use_td=v.use_td,
-      )
+    total, aux = losses.vipro_loss(
+      vs_logits,
+      targets,
+      td_logits,
+      batch["order"],
+      td_weight=v.td_weight,
+      use_vs=v.use_vs,
+      use_td=v.use_td,
+      vs_mask=mask,
+    )
     acc_td = jnp.mean((jnp.argmax(td_logits, -1) == batch["order"]).astype(jnp.float32))
     return total, (upd["batch_stats"], aux, acc_td)
 
@@ -215,6 +272,11 @@ def train_step(state: TrainState, batch, config):
 
 def encoder_variables(state: TrainState):
   return common.backbone_export(state)
+
+
+def resolve_config(config):
+  """`config.epochs` -> steps over the clips of config.data.data_dir (`common.resolve_epochs`)."""
+  return common.resolve_epochs(config, "clips")
 
 
 def make_data(config, *, start_step=0, process_index=0, process_count=1):

@@ -9,7 +9,12 @@ statistics span the global batch: MoCo-v3's SyncBN for free).
   Linear followed by BN without affine parameters when `last_bn` (projector), nothing (predictor).
   ResNet-50: projector 2048 -> 4096 -> 256 (last_bn), predictor 256 -> 4096 -> 256 (no last BN).
 - `LinearHead(num_classes)`: a Dense classifier (Vi-PRoM's h1 / h2, the supervised classifier).
-- `ScoreMLP(hidden=(1024, 1024))`: R3M's language reward G([e_0; e_t; l]) -> scalar score.
+- `ScoreMLP(hidden=(1024,) * 4)`: R3M's language reward G([e_0; e_t; l]) -> scalar score
+  (R3M's `LanguageReward`: four hidden Linear + ReLU layers, then Linear to 1).
+- `SetOrderHead(num_frames, hidden)`: Vi-PRoM's frame-order head h2 reading a whole shuffled clip,
+  f32[B, N, D] -> logits f32[B, N, N] (row k: the original position of frame k). Permutation-
+  equivariant: each frame is compared with every other frame of its clip (a pairwise relation
+  network, mean over the others), so shuffling the input only shuffles the output rows.
 """
 
 from __future__ import annotations
@@ -61,7 +66,7 @@ class LinearHead(nn.Module):
 
 
 class ScoreMLP(nn.Module):
-  hidden: Sequence[int] = (1024, 1024)
+  hidden: Sequence[int] = (1024, 1024, 1024, 1024)
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -70,3 +75,36 @@ class ScoreMLP(nn.Module):
     for i, h in enumerate(self.hidden):
       x = nn.relu(nn.Dense(h, dtype=self.dtype, name=f"fc{i}")(x))
     return nn.Dense(1, dtype=self.dtype, name="out")(x)[..., 0].astype(jnp.float32)
+
+
+class SetOrderHead(nn.Module):
+  num_frames: int
+  hidden: int = 256
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, f, train: bool = False):
+    del train
+    if f.ndim != 3 or f.shape[1] != self.num_frames:
+      raise ValueError(
+        f"SetOrderHead expects clip features [B, N={self.num_frames}, D], got {f.shape}"
+      )
+    b, n, _ = f.shape
+    x = nn.LayerNorm(dtype=jnp.float32, name="norm")(f.astype(jnp.float32)).astype(self.dtype)
+    h = nn.Dense(self.hidden, dtype=self.dtype, name="embed")(x)
+    pair = jnp.concatenate(
+      [
+        jnp.broadcast_to(h[:, :, None, :], (b, n, n, self.hidden)),
+        jnp.broadcast_to(h[:, None, :, :], (b, n, n, self.hidden)),
+      ],
+      axis=-1,
+    )
+    rel = nn.relu(nn.Dense(self.hidden, dtype=self.dtype, name="pair")(pair))
+    others = (1.0 - jnp.eye(n, dtype=rel.dtype))[None, :, :, None]
+    ctx = jnp.sum(rel * others, axis=2) / max(n - 1, 1)
+    z = nn.relu(
+      nn.Dense(self.hidden, dtype=self.dtype, name="mix")(
+        jnp.concatenate([nn.relu(h), ctx], axis=-1)
+      )
+    )
+    return nn.Dense(self.num_frames, dtype=self.dtype, name="out")(z).astype(jnp.float32)

@@ -166,6 +166,8 @@ def train(
   a checkpoint is written at that point.
   """
   mesh = sh.make_mesh() if mesh is None else mesh
+  if hasattr(method, "resolve_config"):  # e.g. epochs -> steps from the dataset's manifest
+    config = method.resolve_config(config)
   validate_config(config, num_devices=mesh.devices.size)
   os.makedirs(workdir, exist_ok=True)
   if jax.process_index() == 0:
