@@ -182,3 +182,151 @@ def test_r3m_language_and_penalties():
   l1, l2 = losses.embedding_penalties(jnp.array([[3.0, -4.0], [0.0, 0.0]]))
   np.testing.assert_allclose(l1, 3.5, rtol=1e-6)
   np.testing.assert_allclose(l2, 2.5, rtol=1e-5)
+
+
+# ------------------------------------------------------------- R3M's trainer, transcribed in torch
+
+
+def _r3m_trainer_reference(alle, lang, pred, perms, lang_mask, w):
+  """R3M `Trainer.update`'s loss (r3m/trainer.py), transcribed: alle [B, 5, D] in R3M's order
+  (e0, eg, es0, es1, es2); `pred` = its LanguageReward MLP; `perms` replaces its randperm calls
+  in the order R3M makes them."""
+  eps = 1e-8
+  e0, eg, es0, es1, es2 = (alle[:, i] for i in range(5))
+  flat = alle.reshape(-1, alle.shape[-1])
+  full = w["l2"] * torch.linalg.norm(flat, ord=2, dim=-1).mean()
+  full = full + w["l1"] * torch.linalg.norm(flat, ord=1, dim=-1).mean()
+
+  def reward(a, b):
+    return pred(torch.cat([a, b, lang], -1)).squeeze(-1)
+
+  def sim(a, b):
+    return -torch.linalg.norm(a - b, dim=-1)
+
+  it = iter(perms)
+  p1, p2, p3 = reward(e0, eg), reward(e0, es1), reward(e0, es2)
+  n1, n2, n3 = [reward(e0, e0)], [reward(e0, es0)], [reward(e0, es1)]
+  for _ in range(w["num_neg"]):
+    i = next(it)
+    n1.append(reward(e0[i], eg[i]))
+    i = next(it)
+    n2.append(reward(e0[i], es1[i]))
+    i = next(it)
+    n3.append(reward(e0[i], es2[i]))
+  n1, n2, n3 = (torch.stack(n, -1) for n in (n1, n2, n3))
+
+  def nce(p, n):
+    return -torch.log(eps + torch.exp(p) / (eps + torch.exp(p) + torch.exp(n).sum(-1)))
+
+  rew = ((nce(p1, n1) + nce(p2, n2) + nce(p3, n3)) / 3 * lang_mask).mean()
+  s02, s12, s01 = sim(es2, es0), sim(es2, es1), sim(es1, es0)
+  neg0, neg2 = [], []
+  for _ in range(w["num_neg"]):
+    neg0.append(sim(es0, es0[next(it)]))
+    neg2.append(sim(es2, es2[next(it)]))
+  neg0, neg2 = torch.stack(neg0, -1), torch.stack(neg2, -1)
+  sm1 = -torch.log(
+    eps + torch.exp(s12) / (eps + torch.exp(s02) + torch.exp(s12) + torch.exp(neg2).sum(-1))
+  )
+  sm2 = -torch.log(
+    eps + torch.exp(s01) / (eps + torch.exp(s01) + torch.exp(s02) + torch.exp(neg0).sum(-1))
+  )
+  tcn = ((sm1 + sm2) / 2.0).mean()
+  return float(full + w["lang"] * rew + w["tcn"] * tcn), float(rew), float(tcn)
+
+
+def test_r3m_objective_matches_r3m_trainer_transcription():
+  import ml_collections
+
+  from vipro_jax.methods import r3m as r3m_method
+  from vipro_jax.models.heads import ScoreMLP
+
+  b, d, l_dim, hidden, m = 6, 8, 4, 16, 3
+  rng = np.random.default_rng(0)
+  # ours: (e0, es0, es1, es2, eg); R3M's batch: (e0, eg, es0, es1, es2)
+  ours = rng.normal(size=(b, 5, d)).astype(np.float32)
+  lang = rng.normal(size=(b, l_dim)).astype(np.float32)
+  mask = np.array([1, 1, 0, 1, 1, 1], np.float32)
+  head = ScoreMLP((hidden,) * 4)
+  params = head.init(jax.random.key(0), ours[:, 0], ours[:, 1], lang)["params"]
+  perms = [rng.permutation(b) for _ in range(5 * m)]  # R3M's call order: lang x3 per k, then tcn
+  lang_perms = [perms[3 * k : 3 * k + 3] for k in range(m)]
+  tcn_perms = [perms[3 * m + 2 * k : 3 * m + 2 * k + 2] for k in range(m)]
+  neg_rows = np.stack(
+    [
+      np.stack([t[0] for t in tcn_perms]),  # TCN s0
+      np.stack([t[1] for t in tcn_perms]),  # TCN s2
+      np.stack([lp[0] for lp in lang_perms]),  # pair (g vs 0)
+      np.stack([lp[1] for lp in lang_perms]),  # pair (s1 vs s0)
+      np.stack([lp[2] for lp in lang_perms]),  # pair (s2 vs s1)
+    ]
+  )
+  w = dict(tcn=1.0, lang=1.0, l1=1e-5, l2=1e-5, num_neg=m)
+  config = ml_collections.ConfigDict(
+    {"r3m": dict(tcn_weight=1.0, lang_weight=1.0, l1_weight=1e-5, l2_weight=1e-5)}
+  )
+  score = lambda a, c, lg: head.apply({"params": params}, a, c, lg)
+  total, metrics = r3m_method.r3m_losses(
+    jnp.asarray(ours), score, jnp.asarray(lang), jnp.asarray(neg_rows), config, jnp.asarray(mask)
+  )
+  # torch LanguageReward with the same weights (Linear weight = kernel.T)
+  layers = []
+  for i in range(5):
+    name = f"fc{i}" if i < 4 else "out"
+    lin = torch.nn.Linear(*np.asarray(params[name]["kernel"]).shape)
+    lin.weight.data = torch.tensor(np.asarray(params[name]["kernel"]).T.copy())
+    lin.bias.data = torch.tensor(np.asarray(params[name]["bias"]).copy())
+    layers += [lin, torch.nn.ReLU()] if i < 4 else [lin]
+  pred = torch.nn.Sequential(*layers).double()
+  alle = torch.tensor(ours[:, [0, 4, 1, 2, 3]], dtype=torch.float64)
+  seq = [p for lp in lang_perms for p in lp] + [p for tp in tcn_perms for p in tp]
+  with torch.no_grad():
+    want, want_rew, want_tcn = _r3m_trainer_reference(
+      alle,
+      torch.tensor(lang, dtype=torch.float64),
+      pred,
+      [torch.tensor(p) for p in seq],
+      torch.tensor(mask, dtype=torch.float64),
+      w,
+    )
+  np.testing.assert_allclose(float(metrics["loss_lang"]), want_rew, rtol=1e-5)
+  np.testing.assert_allclose(float(metrics["loss_tcn"]), want_tcn, rtol=1e-5)
+  np.testing.assert_allclose(float(total), want, rtol=1e-5)
+  # Its score MLP has R3M's depth: four hidden Linear + ReLU, then one output.
+  assert sorted(params) == ["fc0", "fc1", "fc2", "fc3", "out"]
+
+
+def test_r3m_nce_is_stable_and_equals_the_plain_formula():
+  pos = jnp.array([0.5, 200.0])
+  negs = jnp.array([[0.0, -1.0], [199.0, 150.0]])
+  got = np.asarray(losses.r3m_nce(pos, negs))
+  assert np.all(np.isfinite(got))
+  p, n = 0.5, np.array([0.0, -1.0])
+  np.testing.assert_allclose(
+    got[0], -np.log(1e-8 + np.exp(p) / (1e-8 + np.exp(p) + np.exp(n).sum())), rtol=1e-6
+  )
+  np.testing.assert_allclose(got[1], np.log1p(np.exp(-1.0) + np.exp(-50.0)), rtol=1e-5)
+
+
+def test_pseudo_label_loss_masks_unlabelled_frames():
+  rng = np.random.default_rng(1)
+  logits = jnp.asarray(rng.normal(size=(2, 3, 5)).astype(np.float32))
+  labels = jnp.array([[1, 4, 2], [0, 3, 3]])
+  mask = jnp.array([[True, False, True], [True, True, False]])
+  logp = np.asarray(jax.nn.log_softmax(logits, -1))
+  want = -np.mean([logp[0, 0, 1], logp[0, 2, 2], logp[1, 0, 0], logp[1, 1, 3]])
+  np.testing.assert_allclose(losses.pseudo_label_loss(logits, labels, mask), want, rtol=1e-6)
+  # What sits in a masked slot (0 from the loader, or anything else) changes nothing.
+  other = labels.at[0, 1].set(0).at[1, 2].set(4)
+  np.testing.assert_allclose(losses.pseudo_label_loss(logits, other, mask), want, rtol=1e-6)
+  # Per-clip labels and mask broadcast over the frames; a clip without label drops out.
+  clip = losses.pseudo_label_loss(logits, jnp.array([2, 0]), jnp.array([False, True]))
+  np.testing.assert_allclose(clip, -np.mean(logp[1, :, 0]), rtol=1e-6)
+  # Soft targets with a mask; nothing labelled -> 0, not NaN.
+  probs = jax.nn.one_hot(labels, 5)
+  np.testing.assert_allclose(losses.pseudo_label_loss(logits, probs, mask), want, rtol=1e-6)
+  assert float(losses.pseudo_label_loss(logits, labels, jnp.zeros((2, 3), bool))) == 0.0
+  total, aux = losses.vipro_loss(
+    logits, labels, jnp.zeros((2, 3, 3)), jnp.array([[0, 1, 2]] * 2), vs_mask=mask
+  )
+  np.testing.assert_allclose(total, want + 0.33 * math.log(3), rtol=1e-6)

@@ -298,3 +298,68 @@ def test_paper_configs_follow_protocol():
   for mod in (mocov3_cfg, mae_cfg, r3m_cfg, sup_cfg, vipro_cfg):
     with pytest.raises(ValueError, match="unknown variant"):
       mod.get_config("huge")
+
+
+def _manifest(d, **counts):
+  import json
+
+  fmt = "vipro-imagefolder-v1" if "records_written" in counts else "vipro-egonet-v1"
+  os.makedirs(d, exist_ok=True)
+  with open(os.path.join(d, "manifest.json"), "w") as f:
+    json.dump({"format": fmt, "counts": counts, "shards": []}, f)
+  return str(d)
+
+
+def test_paper_epochs_count_the_data_actually_built(tmp_path):
+  ego = _manifest(tmp_path / "ego", clips_written=10_000, frames_written=30_000)
+  c = mocov3_cfg.get_config("paper")
+  c.data.data_dir = ego
+  r = mocov3.resolve_config(c)
+  assert r.num_steps == 100 * (30_000 // 4096) and r.data.num_examples == 30_000
+  assert r.optim.warmup_steps * 10 == r.num_steps and c.num_steps == 0  # input left as it was
+  v = vipro_cfg.get_config("paper")
+  v.data.data_dir = ego
+  rv = vipro.resolve_config(v)
+  assert (rv.num_steps, rv.optim.warmup_steps) == (20 * (10_000 // 512), 10_000 // 512)
+  m = mae_cfg.get_config("paper")
+  m.data.data_dir = ego
+  assert mae.resolve_config(m).num_steps == 400 * (30_000 // 4096)
+  s = sup_cfg.get_config("paper")
+  s.data.data_dir = _manifest(tmp_path / "inet", records_written=1_281_167)
+  rs = supervised.resolve_config(s)
+  assert (rs.num_steps, rs.optim.warmup_steps) == (90 * 1251, 5 * 1251)
+  # Fixed-step variants are untouched; an epoch count needs records data.
+  t = mocov3_cfg.get_config("tiny")
+  assert mocov3.resolve_config(t) is t
+  c.data.source = "synthetic"
+  with pytest.raises(ValueError, match="set config.num_steps"):
+    mocov3.resolve_config(c)
+  c.data.source, c.data.data_dir = "records", _manifest(tmp_path / "few", frames_written=100)
+  with pytest.raises(ValueError, match="less than one batch"):
+    mocov3.resolve_config(c)
+
+
+def test_vipro_per_frame_labels_and_masks_are_validated():
+  config = vipro_cfg.get_config("tiny")
+  batch = next(vipro.make_data(config))
+  b, n = batch["order"].shape
+  assert vipro_cfg.get_config("paper").vipro.per_frame_labels
+  pf = vipro_cfg.get_config("tiny")
+  pf.vipro.per_frame_labels = True
+  with pytest.raises(ValueError, match="frame_pseudo_label"):
+    vipro.validate(pf, batch)  # per-clip labels only: say what is missing
+  lab = np.repeat(batch["pseudo_label"][:, None], n, 1)
+  good = dict(batch, frame_pseudo_label=lab, frame_pseudo_mask=np.ones((b, n), bool))
+  vipro.validate(pf, good)
+  with pytest.raises(ValueError, match="negative label"):
+    vipro.validate(pf, dict(good, frame_pseudo_label=lab - 1 - lab.max()))
+  with pytest.raises(ValueError, match="negative label"):
+    vipro.validate(config, dict(batch, pseudo_label=batch["pseudo_label"] * 0 - 1))
+  with pytest.raises(ValueError, match="frame_pseudo_mask"):
+    vipro.validate(pf, dict(good, frame_pseudo_mask=np.ones((b,), bool)))
+  with pytest.raises(ValueError, match="image_hw"):
+    vipro.validate(config, dict(batch, image_hw=np.full((b, 2), 1000, np.int32)))
+  bad_head = vipro_cfg.get_config("tiny")
+  bad_head.vipro.order_head = "pairs"
+  with pytest.raises(ValueError, match="order_head"):
+    vipro.validate(bad_head, batch)
