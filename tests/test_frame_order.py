@@ -73,3 +73,97 @@ def test_set_head_learns_the_order_the_single_frame_head_cannot():
   acc_frame = _fit(LinearHead(N), per_frame=True)
   assert acc_set > 0.9, acc_set
   assert abs(acc_frame - 1 / N) < 0.05, acc_frame  # chance: one frame says nothing of its place
+
+
+# ------------------------------------------------------------------ the simulated egocentric corpus
+
+
+def _held_out_order_accuracy(net, state, data_dir, out_size):
+  """Order accuracy over every permutation of every held-out clip (no augmentation: the whole
+  frame resized to out_size), so that no shuffle noise is left."""
+  import itertools
+
+  from vipro_jax import augment
+  from vipro_jax.data import loaders as L
+
+  host = dict(process_index=0, process_count=1)
+  clips = []
+  for b in L.clip_loader(data_dir, 1, 40, N, seed=0, crop="none", num_epochs=1, **host):
+    hw = b["image_hw"][0]
+    clips.append(b["frames"][0][np.argsort(b["order"][0]), : hw[0], : hw[1]])  # temporal order
+  perms = np.array(list(itertools.permutations(range(N))), np.int32)
+
+  @jax.jit
+  def predict(frames):  # [P, N, h, w, 3] -> argmax [P, N]
+    box = jnp.array([0.0, 0.0, frames.shape[2], frames.shape[3]], jnp.float32)
+    prep = lambda im: augment.normalize(
+      augment.crop_and_resize(augment.to_unit_float(im), box, out_size)
+    )
+    x = jax.vmap(jax.vmap(prep))(frames).reshape((-1, out_size, out_size, 3))
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    _, order_logits = net.apply(variables, x, train=False)
+    return jnp.argmax(order_logits.reshape(frames.shape[0], N, N), -1)
+
+  hits = [np.asarray(predict(c[perms])) == perms for c in clips]
+  return float(np.mean(hits)), len(clips)
+
+
+@pytest.mark.slow
+def test_vipro_order_heads_on_the_sim_corpus(tmp_path):
+  """Vi-PRoM stage 2 (frame order only, ResNet-18 width 8 from scratch, 32 px) on the quick-start's
+  kind of corpus (MetaWorld experts filmed by a moving head camera), one video held out: the
+  set-aware head places held-out frames above chance, the literal single-frame head does not."""
+  import json
+
+  from jax.sharding import Mesh
+
+  from data_prep import build_egonet, egonet_lib, make_sim_videos
+  from experiments.configs import vipro as vipro_cfg
+  from vipro_jax.methods import vipro
+  from vipro_jax.train import loop
+  from vipro_jax.train.checkpoint import Checkpointer
+  from vipro_jax.train.metrics import read_metrics
+
+  sim = str(tmp_path / "sim")
+  make_sim_videos.make_corpus(
+    sim, 5, seconds=8.0, size=64, workers=1, progress=False, log=lambda *_: None
+  )
+  with open(os.path.join(sim, "v1", "annotations", "narration.json")) as f:
+    nar = json.load(f)
+  uids = sorted(nar)
+  dirs = {}
+  for name, keep in (("train", uids[:-1]), ("held", uids[-1:])):
+    path = str(tmp_path / f"narration_{name}.json")
+    with open(path, "w") as f:
+      json.dump({u: nar[u] for u in keep}, f)
+    dirs[name] = str(tmp_path / f"egonet_{name}")
+    cfg = egonet_lib.BuildConfig(short_side=40, shard_size=64)
+    build_egonet.build(
+      sim, dirs[name], cfg, narration_file=path, workers=1, progress=False, log=lambda *_: None
+    )
+  mesh = Mesh(np.array(jax.devices()[:1]), ("data",))
+  result = {}
+  for head in ("set", "frame"):
+    c = vipro_cfg.get_config("quickstart")
+    c.num_steps, c.log_every, c.checkpoint_every, c.batch_size = 300, 10, 300, 16
+    c.model.width, c.aug.out_size = 8, 32
+    c.data.update(data_dir=dirs["train"], image_size=40, frame_shape=(40, 40), pseudo_labels="")
+    c.vipro.update(use_vs=False, order_head=head, init_from="", per_frame_labels=False)
+    wd = str(tmp_path / f"run_{head}")
+    loop.train(vipro, c, wd, mesh=mesh, progress=False)
+    rows = read_metrics(wd)
+    state = vipro.init(jax.random.PRNGKey(0), c, next(vipro.make_data(c)))
+    ckpt = Checkpointer(os.path.join(wd, "checkpoints"), keep=2)
+    state = ckpt.restore(ckpt.latest_step(), like=state)
+    acc, n_clips = _held_out_order_accuracy(vipro.make_model(c)["net"], state, dirs["held"], 32)
+    result[head] = dict(
+      held_out_acc=acc,
+      held_out_clips=n_clips,
+      train_loss_td=float(np.mean([r["loss_td"] for r in rows[-5:]])),
+      train_order_acc=float(np.mean([r["order_acc"] for r in rows[-5:]])),
+    )
+  print("order heads on the sim corpus:", json.dumps(result))
+  assert result["set"]["held_out_clips"] >= 12
+  assert result["set"]["held_out_acc"] > 0.43, result
+  assert result["set"]["train_loss_td"] < 0.9 * math.log(N), result
+  assert abs(result["frame"]["held_out_acc"] - 1 / N) < 0.06, result

@@ -92,9 +92,10 @@ def pseudo_label_loss(
 def frame_order_loss(logits: jax.Array, order: jax.Array) -> jax.Array:
   """Temporal-dynamics loss L_TD (paper Eq. 3): -E_D sum_k y_k log h2(f(x_k)).
 
-  logits: h2(f(x)) for each frame of the shuffled clip, [B, N, N]; order: int [B, N], the original
-  position (0..N-1) of each shuffled frame. Returned as the mean over clips *and* frames (the paper's
-  sum over k divided by N; a constant factor absorbed in lambda).
+  logits: h2's N-way logits for each frame of the shuffled clip, [B, N, N] (from the frame
+  alone, the literal Eq. 3, or from the whole clip, `models.heads.SetOrderHead`); order: int
+  [B, N], the original position (0..N-1) of each shuffled frame. Returned as the mean over clips
+  *and* frames (the paper's sum over k divided by N; a constant factor absorbed in lambda).
   """
   if logits.ndim != 3 or logits.shape[1] != logits.shape[2]:
     raise ValueError(

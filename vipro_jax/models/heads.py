@@ -13,8 +13,9 @@ statistics span the global batch: MoCo-v3's SyncBN for free).
   (R3M's `LanguageReward`: four hidden Linear + ReLU layers, then Linear to 1).
 - `SetOrderHead(num_frames, hidden)`: Vi-PRoM's frame-order head h2 reading a whole shuffled clip,
   f32[B, N, D] -> logits f32[B, N, N] (row k: the original position of frame k). Permutation-
-  equivariant: each frame is compared with every other frame of its clip (a pairwise relation
-  network, mean over the others), so shuffling the input only shuffles the output rows.
+  equivariant: each frame (its feature and its deviation from the clip's mean) is compared with
+  every other frame of its clip (a pairwise relation network, mean over the others), so shuffling
+  the input only shuffles the output rows.
 """
 
 from __future__ import annotations
@@ -90,15 +91,17 @@ class SetOrderHead(nn.Module):
         f"SetOrderHead expects clip features [B, N={self.num_frames}, D], got {f.shape}"
       )
     b, n, _ = f.shape
-    x = nn.LayerNorm(dtype=jnp.float32, name="norm")(f.astype(jnp.float32)).astype(self.dtype)
-    h = nn.Dense(self.hidden, dtype=self.dtype, name="embed")(x)
-    pair = jnp.concatenate(
-      [
-        jnp.broadcast_to(h[:, :, None, :], (b, n, n, self.hidden)),
-        jnp.broadcast_to(h[:, None, :, :], (b, n, n, self.hidden)),
-      ],
-      axis=-1,
-    )
+    f = f.astype(jnp.float32)
+    # Order shows in how the frames of a clip differ, a small part of each feature next to what
+    # the clip's frames share: the head reads each frame's deviation from its clip's mean, scaled
+    # by the clip's spread, beside the (layer-normalised) frame itself.
+    dev = f - jnp.mean(f, axis=1, keepdims=True)
+    dev = dev / jnp.sqrt(jnp.mean(jnp.square(dev), axis=(1, 2), keepdims=True) + 1e-6)
+    x = jnp.concatenate([nn.LayerNorm(dtype=jnp.float32, name="norm")(f), dev], axis=-1)
+    h = nn.Dense(self.hidden, dtype=self.dtype, name="embed")(x.astype(self.dtype))
+    hk = jnp.broadcast_to(h[:, :, None, :], (b, n, n, self.hidden))
+    hj = jnp.broadcast_to(h[:, None, :, :], (b, n, n, self.hidden))
+    pair = jnp.concatenate([hk, hj, hk - hj], axis=-1)
     rel = nn.relu(nn.Dense(self.hidden, dtype=self.dtype, name="pair")(pair))
     others = (1.0 - jnp.eye(n, dtype=rel.dtype))[None, :, :, None]
     ctx = jnp.sum(rel * others, axis=2) / max(n - 1, 1)
