@@ -242,9 +242,12 @@ def train(
   # With overrides to check, the setup reads the config through a recorder: what the trainer, the
   # data, the batch checks, init and a trace of one step read is what this run uses.
   cfg = config_guard.ReadRecorder(config) if overrides else config
-  validate_config(cfg, num_devices=mesh.devices.size)
   flat = config_guard.flatten(config)
   config_guard.check_paths(flat, [k for k in PATH_KEYS if k in set(overrides)])
+  if hasattr(method, "resolve_config"):  # e.g. epochs -> steps from the dataset's manifest
+    config = method.resolve_config(cfg)
+    cfg = config_guard.ReadRecorder(config, reads=cfg.reads) if overrides else config
+  validate_config(cfg, num_devices=mesh.devices.size)
   ckpt_dir = os.path.join(workdir, "checkpoints")
   resume_step = latest_checkpoint_step(ckpt_dir)
   start_step = resume_step or 0
