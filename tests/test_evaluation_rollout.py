@@ -214,6 +214,9 @@ def test_bc_group_end_to_end_on_fake_env(tmp_path, use_pixels):
     assert r["num_train_samples"] == 5 * 12
     assert len(r["success_curve"]) == 2 and r["best_success"] == max(r["success_curve"])
     assert r["best_success"] >= 0.8, r
+    # the counts behind the curve (what the tables' intervals read)
+    assert r["eval_episodes"] == [6, 6] and r["num_eval_episodes"] == 6
+    np.testing.assert_allclose(np.divide(r["eval_successes"], 6), r["success_curve"], atol=1e-6)
   assert len(made) == 2 and all(e.closed for e in made)  # pipelined: two env groups, closed
   assert sum(e.num_envs for e in made) == 8
   if use_pixels:
@@ -236,5 +239,7 @@ def test_ppo_cell_plumbing_on_fake_env(tmp_path):
   r = cells_lib.run_ppo_cell(cell, cells_lib.EncoderBundle("state", "state", None, "state"), c)
   assert r["cell_id"] == cell.cell_id and len(r["success_curve"]) == 2
   assert r["best_success"] == max(r["success_curve"])
+  assert r["eval_episodes"] == [3, 3]
+  np.testing.assert_allclose(np.divide(r["eval_successes"], 3), r["success_curve"], atol=1e-6)
   assert all(np.isfinite(m["loss"]) and abs(m["approx_kl"]) < 1.0 for m in r["metrics"])
   assert all(e.closed for e in made)

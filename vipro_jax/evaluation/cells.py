@@ -11,6 +11,8 @@ Contract
   together (one vmap) and evaluate together (one env batch; each slot runs its own cell's policy).
   Returns one result dict per cell (``best_success`` in [0, 1], the curve, timings).
 - ``run_ppo_cell(cell, bundle, config)``: PPO from the env's dense reward, same evaluation.
+- Every result carries ``eval_episodes`` and ``eval_successes`` (int lists, one entry per
+  evaluation point): the counts behind ``success_curve`` that the tables' intervals need.
 """
 
 from __future__ import annotations
@@ -276,6 +278,7 @@ def run_bc_group(
   horizon = _horizon(env_groups, config)
   current: dict[str, Any] = {}
   timing = {"env_s": 0.0, "wait_s": 0.0}
+  counts: dict[int, np.ndarray] = {}  # evaluation index -> successes per cell
 
   def actor(obs, slot_cell, key):
     f = _features_of(bundle, obs, c0.camera)
@@ -300,7 +303,9 @@ def run_bc_group(
     )
     timing["env_s"] += r.timing["env_s"]
     timing["wait_s"] += r.timing["wait_s"]
-    return r.success.reshape(k, episodes).mean(1)
+    per_cell = r.success.reshape(k, episodes)
+    counts[int(e)] = per_cell.sum(1).astype(np.int64)
+    return per_cell.mean(1)
 
   keys = jnp.stack([jax.random.key(int(c.seed)) for c in cells])
   try:
@@ -317,6 +322,7 @@ def run_bc_group(
   finally:
     if own_pool:
       pool.close()
+  evals = sorted(counts)
   out = []
   for i, c in enumerate(cells):
     out.append(
@@ -333,6 +339,8 @@ def run_bc_group(
         "encoder_fingerprint": bundle.fingerprint,
         "num_train_samples": int(n_valid),
         "num_eval_episodes": episodes,
+        "eval_episodes": [episodes] * len(evals),
+        "eval_successes": [int(counts[e][i]) for e in evals],
         "eval_horizon": horizon,
         "trained_with_seeds": [c.seed for c in cells],
         "timing": {
@@ -367,6 +375,7 @@ def run_ppo_cell(
   env_groups = make_env_groups(cell, config, slots, render=bundle.uses_pixels)
   horizon = _horizon(env_groups, config)
   t0 = time.perf_counter()
+  counts: dict[int, int] = {}  # iteration -> successful evaluation episodes
 
   def inputs_of(obs):
     return bc_lib.policy_inputs(_features_of(bundle, obs, cell.camera), jnp.asarray(obs["proprio"]))
@@ -417,6 +426,7 @@ def run_ppo_cell(
       progress=progress,
       desc=f"ppo eval {it}",
     )
+    counts[int(it)] = int(r.success.sum())
     return {"success": float(r.success.mean()), "return": float(r.returns.mean())}
 
   try:
@@ -447,6 +457,8 @@ def run_ppo_cell(
     "encoder_spec": bundle.spec,
     "encoder_fingerprint": bundle.fingerprint,
     "num_eval_episodes": episodes,
+    "eval_episodes": [episodes] * len(counts),
+    "eval_successes": [counts[it] for it in sorted(counts)],
     "eval_horizon": horizon,
     "timing": {"total_s": time.perf_counter() - t0},
   }
