@@ -4,8 +4,10 @@ r"""Merge per-cell results into the paper's Tables I-VI (Markdown + CSV) and Fig
 
 Reads every finished cell JSON under each --results directory (WORKDIR/results/... of
 experiments.evaluate; several sweeps/shards may be merged), writes OUT/tables.md, OUT/table_*.csv,
-OUT/all_encoders.csv, OUT/per_task.csv and OUT/fig5.png (default OUT = first results dir / tables).
-Rows are filled by encoder label (see vipro_jax.evaluation.tables.TABLES).
+OUT/all_encoders.csv, OUT/per_task.csv, OUT/entries.csv and OUT/fig5.png (default OUT = first
+results dir / tables). Entries read ``mean [95 % Wilson interval] (per-seed values)``; rows are
+filled by encoder label, and a row filled from an official stand-in checkpoint is marked on its
+label with a footnote under the table (see vipro_jax.evaluation.tables).
 """
 
 from __future__ import annotations

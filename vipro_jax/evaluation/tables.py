@@ -2,40 +2,75 @@
 
 Contract
 - Metric (the paper's): per cell the best success over its evaluation points; a seed's score for a
-  suite is the mean over that suite's tasks and cameras; a table entry is mean +/- std (population
-  std, over the seeds present) of those per-seed scores, in percent. Per-task entries do the same
-  within a task. Tables use ``num_demos`` = 5 (the paper's default) unless told otherwise.
+  suite is the mean over that suite's tasks and cameras; a table entry is the mean over the seeds
+  present of those per-seed scores, in percent. Per-task entries do the same within a task.
+  Tables use ``num_demos`` = 5 (the paper's default) unless told otherwise.
+- Every entry reads ``mean [low, high] (per-seed values)``: ``[low, high]`` is the 95 % Wilson
+  interval over the evaluation episodes of each cell's best evaluation point, pooled over the
+  entry's cells (``intervals.pooled_wilson``); the per-seed values are in increasing seed order
+  (``(1 seed)`` when there is one). A cell's counts come from its ``eval_successes`` /
+  ``eval_episodes``, else from ``success_curve`` x ``num_eval_episodes`` (older files); a file
+  with neither still counts in the mean, and its entries show ``[n/a]`` for the interval.
 - Rows are encoder *labels* given at evaluation time (``--label``); each table row lists the
-  labels that fill it (``TABLES``), e.g. ``vipro`` for Vi-PRoM, ``mocov3-r50-egonet`` for MoCo-v3 R50
-  on EgoNet, the Table VI rows by their ``vipro_jax.convert.OFFICIAL_ENCODERS`` names. Missing rows
-  show "-" next to the paper's number; an extra table lists every label found.
-- ``write_tables(results, out_dir)`` writes ``tables.md``, one CSV per table
-  (``table_I.csv`` ... ``table_VI.csv``, ``all_encoders.csv``, ``per_task.csv``) and ``fig5.png``
-  (success vs demonstrations, one panel per suite, matplotlib Agg). Output depends only on the set of
-  results (sorted), so a killed-then-resumed sweep gives the same files as an uninterrupted one.
+  labels that fill it (``TABLES``), the first present wins, e.g. ``vipro`` for Vi-PRoM,
+  ``mocov3-r50-egonet`` for MoCo-v3 R50 on EgoNet, the Table VI rows by their
+  ``vipro_jax.convert.OFFICIAL_ENCODERS`` names. A row filled (in any column) from a *fallback*
+  label (an official checkpoint standing in for a model this project pre-trains, ``FALLBACKS``)
+  carries a marker on its row label and a footnote under the table naming the checkpoint and the
+  columns, in Markdown and CSV (CSV footnotes are lines starting with ``#``). Missing rows show
+  "-" next to the paper's number; an extra table lists every label found.
+- ``write_tables(results, out_dir)`` writes ``tables.md``, one CSV per table (``table_I.csv`` ...
+  ``table_VI.csv``, ``all_encoders.csv``, ``per_task.csv``), ``entries.csv`` (one line per table
+  entry: mean, interval, per-seed values, episodes, source) and ``fig5.png`` (success vs
+  demonstrations with 95 % interval bars, one panel per suite, matplotlib Agg). Output depends only
+  on the set of results (sorted), so a resumed sweep gives the same files as an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
+import json
 import os
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
+from vipro_jax.evaluation.intervals import pooled_wilson
+
 SUITE_COLUMNS = (("kitchen", "Franka Kitchen"), ("metaworld", "MetaWorld"))
 
-# name -> (title, first-column headers, rows [(row cells, labels, paper values)], columns)
-# columns: [(header, method, suite)]
+# Labels of official checkpoints that may stand in for a row this project pre-trains itself.
+FALLBACKS = {
+  "R3M": "the official R3M ResNet-50 checkpoint (trained on Ego4D by R3M's authors), "
+  "not R3M pre-trained on EgoNet by this project",
+  "MoCo-v3": "the official MoCo-v3 ResNet-50 ImageNet checkpoint (its authors' epochs and "
+  "recipe), not MoCo-v3 pre-trained on ImageNet by this project",
+  "MAE": "the official MAE ViT-B/16 ImageNet checkpoint (its authors' recipe), "
+  "not MAE pre-trained on ImageNet by this project",
+}
+MARKERS = ("†", "‡", "§", "¶")
+
+
+class Row(NamedTuple):
+  cells: tuple[str, ...]  # the row's first-column texts
+  labels: tuple[str, ...]  # encoder labels that fill it, in order of preference
+  paper: tuple[float, ...]  # the paper's numbers, one per column
+  fallbacks: tuple[str, ...] = ()  # which of ``labels`` are fallbacks (notes in FALLBACKS)
+
+
+# name -> (title, first-column headers, rows, columns [(header, method, suite)])
 _KM = [("Franka Kitchen", "bc", "kitchen"), ("MetaWorld", "bc", "metaworld")]
 TABLES = {
   "I": (
     "Table I: pre-training datasets (MoCo-v3, ResNet-50)",
     ("Model", "Dataset"),
     [
-      (("ResNet-50", "ImageNet"), ("mocov3-r50-imagenet", "MoCo-v3"), (31.1, 54.1)),
-      (("ResNet-50", "EgoNet"), ("mocov3-r50-egonet",), (40.5, 61.2)),
+      Row(
+        ("ResNet-50", "ImageNet"), ("mocov3-r50-imagenet", "MoCo-v3"), (31.1, 54.1), ("MoCo-v3",)
+      ),
+      Row(("ResNet-50", "EgoNet"), ("mocov3-r50-egonet",), (40.5, 61.2)),
     ],
     _KM,
   ),
@@ -43,9 +78,9 @@ TABLES = {
     "Table II: model architectures (MoCo-v3, EgoNet)",
     ("Model", "Dataset"),
     [
-      (("ResNet-34", "EgoNet"), ("mocov3-r34-egonet",), (22.6, 52.4)),
-      (("ResNet-50", "EgoNet"), ("mocov3-r50-egonet",), (40.5, 61.2)),
-      (("ResNet-101", "EgoNet"), ("mocov3-r101-egonet",), (40.0, 61.6)),
+      Row(("ResNet-34", "EgoNet"), ("mocov3-r34-egonet",), (22.6, 52.4)),
+      Row(("ResNet-50", "EgoNet"), ("mocov3-r50-egonet",), (40.5, 61.2)),
+      Row(("ResNet-101", "EgoNet"), ("mocov3-r101-egonet",), (40.0, 61.6)),
     ],
     _KM,
   ),
@@ -53,10 +88,10 @@ TABLES = {
     "Table III: pre-training methods",
     ("Learning method", "Dataset"),
     [
-      (("MAE", "ImageNet"), ("mae-imagenet", "MAE"), (11.4, 50.3)),
-      (("MoCo-v3", "ImageNet"), ("mocov3-r50-imagenet", "MoCo-v3"), (31.1, 54.1)),
-      (("MAE", "EgoNet"), ("mae-egonet",), (18.0, 49.8)),
-      (("MoCo-v3", "EgoNet"), ("mocov3-r50-egonet",), (40.5, 61.2)),
+      Row(("MAE", "ImageNet"), ("mae-imagenet", "MAE"), (11.4, 50.3), ("MAE",)),
+      Row(("MoCo-v3", "ImageNet"), ("mocov3-r50-imagenet", "MoCo-v3"), (31.1, 54.1), ("MoCo-v3",)),
+      Row(("MAE", "EgoNet"), ("mae-egonet",), (18.0, 49.8)),
+      Row(("MoCo-v3", "EgoNet"), ("mocov3-r50-egonet",), (40.5, 61.2)),
     ],
     _KM,
   ),
@@ -64,10 +99,10 @@ TABLES = {
     "Table IV: comparison with the state of the art (ResNet-50, EgoNet)",
     ("Method",),
     [
-      (("Scratch",), ("scratch",), (22.3, 15.2, 26.5, 28.8)),
-      (("R3M",), ("r3m", "R3M"), (27.4, 18.3, 61.7, 38.6)),
-      (("MoCo-v3",), ("mocov3-r50-egonet", "mocov3"), (40.5, 36.8, 61.2, 43.6)),
-      (("Vi-PRoM",), ("vipro", "Vi-PRoM"), (43.8, 39.5, 63.5, 46.8)),
+      Row(("Scratch",), ("scratch",), (22.3, 15.2, 26.5, 28.8)),
+      Row(("R3M",), ("r3m", "R3M"), (27.4, 18.3, 61.7, 38.6), ("R3M",)),
+      Row(("MoCo-v3",), ("mocov3-r50-egonet", "mocov3"), (40.5, 36.8, 61.2, 43.6)),
+      Row(("Vi-PRoM",), ("vipro", "Vi-PRoM"), (43.8, 39.5, 63.5, 46.8)),
     ],
     [
       ("Kitchen BC", "bc", "kitchen"),
@@ -80,10 +115,10 @@ TABLES = {
     "Table V: ablation (CL = contrastive, VS = visual semantics, TD = temporal dynamics)",
     ("CL", "VS", "TD"),
     [
-      (("x", "", ""), ("mocov3-r50-egonet", "vipro-cl"), (40.5, 61.2)),
-      (("x", "x", ""), ("vipro-cl+vs",), (43.2, 62.0)),
-      (("x", "", "x"), ("vipro-cl+td",), (40.7, 62.6)),
-      (("x", "x", "x"), ("vipro", "Vi-PRoM"), (43.8, 63.5)),
+      Row(("x", "", ""), ("mocov3-r50-egonet", "vipro-cl"), (40.5, 61.2)),
+      Row(("x", "x", ""), ("vipro-cl+vs",), (43.2, 62.0)),
+      Row(("x", "", "x"), ("vipro-cl+td",), (40.7, 62.6)),
+      Row(("x", "x", "x"), ("vipro", "Vi-PRoM"), (43.8, 63.5)),
     ],
     _KM,
   ),
@@ -91,17 +126,109 @@ TABLES = {
     "Table VI: official models",
     ("Method",),
     [
-      (("ImageNet Supervised",), ("IN-sup",), (16.5, 51.9)),
-      (("MDETR",), ("MDETR",), (19.8, 59.5)),
-      (("CLIP",), ("CLIP",), (11.0, 53.0)),
-      (("MAE",), ("MAE",), (11.4, 50.3)),
-      (("MVP",), ("MVP",), (11.4, 53.2)),
-      (("MoCo-v3",), ("MoCo-v3",), (31.1, 54.1)),
-      (("Vi-PRoM",), ("Vi-PRoM", "vipro"), (43.8, 63.5)),
+      Row(("ImageNet Supervised",), ("IN-sup",), (16.5, 51.9)),
+      Row(("MDETR",), ("MDETR",), (19.8, 59.5)),
+      Row(("CLIP",), ("CLIP",), (11.0, 53.0)),
+      Row(("MAE",), ("MAE",), (11.4, 50.3)),
+      Row(("MVP",), ("MVP",), (11.4, 53.2)),
+      Row(("MoCo-v3",), ("MoCo-v3",), (31.1, 54.1)),
+      Row(("Vi-PRoM",), ("Vi-PRoM", "vipro"), (43.8, 63.5)),
     ],
     _KM,
   ),
 }
+
+
+class Table(NamedTuple):
+  title: str
+  header: list[str]
+  rows: list[list[str]]
+  notes: Sequence[str] = ()  # footnote lines printed under the table
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+  """One table entry: success rates in percent."""
+
+  mean: float
+  per_seed: tuple[tuple[int, float], ...]  # (seed, score), increasing seed
+  ci: tuple[float, float] | None  # 95 % interval; None when a cell has no episode counts
+  episodes: int  # episodes at the cells' best evaluation points (0 when unknown)
+  cells: int
+
+  @property
+  def num_seeds(self) -> int:
+    return len(self.per_seed)
+
+
+# ---------------------------------------------------------------------------------- cell counts
+def best_counts(result: dict) -> tuple[int, int] | None:
+  """(successes, episodes) at a cell's best evaluation point; None when the file has no counts.
+
+  Args:
+    result: one cell's result dict (``protocol.read_result``).
+
+  Returns:
+    The counts from ``eval_successes``/``eval_episodes``, else derived from ``success_curve`` and
+    ``num_eval_episodes`` (each point a multiple of 1/episodes), else None.
+
+  Raises:
+    ValueError naming the cell when the counts contradict ``best_success``.
+  """
+  cid = result.get("cell_id", "?")
+  best = float(result["best_success"])
+  if result.get("eval_successes") is not None and result.get("eval_episodes") is not None:
+    k = np.asarray(result["eval_successes"], np.int64)
+    n = np.asarray(result["eval_episodes"], np.int64)
+    if k.shape != n.shape or k.ndim != 1 or len(k) == 0 or np.any(n <= 0):
+      raise ValueError(
+        f"result {cid}: eval_successes {k.tolist()} / eval_episodes {n.tolist()} are not "
+        "matching non-empty lists with positive episode counts"
+      )
+    if np.any((k < 0) | (k > n)):
+      raise ValueError(f"result {cid}: eval_successes {k.tolist()} outside [0, episodes]")
+  elif result.get("success_curve") and result.get("num_eval_episodes"):
+    n_ep = int(result["num_eval_episodes"])
+    curve = np.asarray(result["success_curve"], np.float64)
+    k = np.round(curve * n_ep).astype(np.int64)
+    if np.any(np.abs(k / n_ep - curve) > 1e-4):
+      return None  # not a plain success fraction over num_eval_episodes: no counts to trust
+    n = np.full_like(k, n_ep)
+  else:
+    return None
+  rates = k / n
+  i = int(np.argmax(rates))
+  if abs(rates[i] - best) > 1e-4:
+    raise ValueError(
+      f"result {cid}: best_success {best} disagrees with the best of its evaluation counts "
+      f"({int(k[i])}/{int(n[i])})"
+    )
+  return int(k[i]), int(n[i])
+
+
+# --------------------------------------------------------------------------------------- entries
+def select(
+  results: Iterable[dict],
+  method: str,
+  label: str,
+  suite: str,
+  num_demos: int | None,
+  task: str | None = None,
+) -> list[dict]:
+  """The results of one table entry (PPO cells ignore ``num_demos``)."""
+  out = []
+  for r in results:
+    c = r["cell"]
+    if (
+      c["method"] != method
+      or c["encoder"] != label
+      or c["suite"] != suite
+      or (num_demos is not None and method == "bc" and int(c["num_demos"]) != int(num_demos))
+      or (task is not None and c["task"] != task)
+    ):
+      continue
+    out.append(r)
+  return out
 
 
 def per_seed_scores(
@@ -114,63 +241,105 @@ def per_seed_scores(
 ) -> dict[int, float]:
   """{seed: mean best success (percent) over the (task, camera) cells of that seed}."""
   acc: dict[int, list[float]] = {}
-  for r in results:
-    c = r["cell"]
-    if (
-      c["method"] != method
-      or c["encoder"] != label
-      or c["suite"] != suite
-      or (num_demos is not None and method == "bc" and int(c["num_demos"]) != int(num_demos))
-      or (task is not None and c["task"] != task)
-    ):
-      continue
-    acc.setdefault(int(c["seed"]), []).append(100.0 * float(r["best_success"]))
+  for r in select(results, method, label, suite, num_demos, task):
+    acc.setdefault(int(r["cell"]["seed"]), []).append(100.0 * float(r["best_success"]))
   return {s: float(np.mean(v)) for s, v in sorted(acc.items())}
 
 
-def summarize(scores: dict[int, float]) -> tuple[float, float, int] | None:
-  if not scores:
+def summarize(cells: Sequence[dict]) -> Entry | None:
+  """The entry of a set of cell results: mean over seeds of per-seed cell means, interval.
+
+  Args:
+    cells: result dicts (one entry's worth, e.g. from ``select``).
+
+  Returns:
+    An ``Entry`` (None for no cells). Each cell weighs 1 / (seeds x cells of its seed), as in the
+    mean; the interval is ``pooled_wilson`` over those weights and the best-point counts.
+  """
+  if not cells:
     return None
-  v = np.array(list(scores.values()))
-  return float(v.mean()), float(v.std()), len(v)
+  by_seed: dict[int, list[dict]] = {}
+  for r in cells:
+    by_seed.setdefault(int(r["cell"]["seed"]), []).append(r)
+  seeds = sorted(by_seed)
+  per_seed = tuple(
+    (s, float(np.mean([100.0 * float(r["best_success"]) for r in by_seed[s]]))) for s in seeds
+  )
+  mean = float(np.mean([v for _, v in per_seed]))
+  parts, complete = [], True
+  for s in seeds:
+    for r in by_seed[s]:
+      kn = best_counts(r)
+      if kn is None:
+        complete = False
+        break
+      parts.append((1.0 / (len(seeds) * len(by_seed[s])), kn[0], kn[1]))
+  ci, episodes = None, 0
+  if complete:
+    _, lo, hi, _ = pooled_wilson(parts)
+    ci = (100.0 * lo, 100.0 * hi)
+    episodes = int(sum(n for _, _, n in parts))
+  return Entry(mean=mean, per_seed=per_seed, ci=ci, episodes=episodes, cells=len(cells))
 
 
-def fmt(s) -> str:
-  if s is None:
+def fmt(e: Entry | None) -> str:
+  """``43.8 [38.1, 49.6] (42.0 / 44.1 / 45.3)``; ``-`` for no entry."""
+  if e is None:
     return "-"
-  m, sd, n = s
-  return f"{m:.1f} ± {sd:.1f}" if n > 1 else f"{m:.1f}"
+  ci = f"[{e.ci[0]:.1f}, {e.ci[1]:.1f}]" if e.ci is not None else "[n/a]"
+  seeds = " / ".join(f"{v:.1f}" for _, v in e.per_seed) if e.num_seeds > 1 else "1 seed"
+  return f"{e.mean:.1f} {ci} ({seeds})"
 
 
 def _entry(results, labels: Sequence[str], method: str, suite: str, num_demos):
   present = {r["cell"]["encoder"] for r in results}
   for lab in labels:
     if lab in present:
-      s = summarize(per_seed_scores(results, method, lab, suite, num_demos))
-      if s is not None:
-        return s, lab
+      e = summarize(select(results, method, lab, suite, num_demos))
+      if e is not None:
+        return e, lab
   return None, None
 
 
-def build_table(name: str, results: list[dict], num_demos: int = 5):
-  """-> (title, header, rows) with each row [row cells..., ours, paper, ours, paper, ...]."""
-  title, first, rows, cols = TABLES[name]
+def _table_entries(name: str, results: list[dict], num_demos: int):
+  """[(row, [(column header, Entry | None, label | None)])] of table ``name``."""
+  _, _, rows, cols = TABLES[name]
+  return [
+    (row, [(h, *_entry(results, row.labels, m, s, num_demos)) for h, m, s in cols]) for row in rows
+  ]
+
+
+def build_table(name: str, results: list[dict], num_demos: int = 5) -> Table:
+  """-> Table: each row [row cells..., ours, paper, ours, paper, ..., labels]; footnotes."""
+  title, first, _, cols = TABLES[name]
   header = list(first)
   for h, _, _ in cols:
     header += [h, f"{h} (paper)"]
   header.append("labels")
-  out = []
-  for cells, labels, paper in rows:
-    line = list(cells)
+  out, notes, marker_of = [], [], {}
+  for row, entries in _table_entries(name, results, num_demos):
+    line = list(row.cells)
     used = set()
-    for (_, method, suite), p in zip(cols, paper):
-      s, lab = _entry(results, labels, method, suite, num_demos)
+    fallback_cols: dict[str, list[str]] = {}
+    for (h, e, lab), p in zip(entries, row.paper):
       if lab:
         used.add(lab)
-      line += [fmt(s), f"{p:.1f}"]
-    line.append("/".join(sorted(used)) if used else "(" + " or ".join(labels) + ": not evaluated)")
+        if lab in row.fallbacks:
+          fallback_cols.setdefault(lab, []).append(h)
+      line += [fmt(e), f"{p:.1f}"]
+    for lab, hs in sorted(fallback_cols.items()):
+      key = (lab, tuple(row.cells))
+      marker_of[key] = MARKERS[len(marker_of) % len(MARKERS)] * (1 + len(marker_of) // len(MARKERS))
+      line[0] = f"{line[0]} {marker_of[key]}"
+      notes.append(
+        f"{marker_of[key]} {' '.join(c for c in row.cells if c)}: filled from label {lab!r}, "
+        f"{FALLBACKS[lab]} (columns: {', '.join(hs)})."
+      )
+    line.append(
+      "/".join(sorted(used)) if used else "(" + " or ".join(row.labels) + ": not evaluated)"
+    )
     out.append(line)
-  return title, header, out
+  return Table(title, header, out, notes)
 
 
 def _demo_sizes(results, method, label):
@@ -183,7 +352,7 @@ def _demo_sizes(results, method, label):
   )
 
 
-def build_all_encoders(results: list[dict], num_demos: int | None = None):
+def build_all_encoders(results: list[dict], num_demos: int | None = None) -> Table:
   """Every (encoder, demo-set size) found; BC and PPO columns per suite."""
   labels = sorted({r["cell"]["encoder"] for r in results})
   methods = sorted({r["cell"]["method"] for r in results})
@@ -196,16 +365,12 @@ def build_all_encoders(results: list[dict], num_demos: int | None = None):
     for n in sizes:
       rows.append(
         [lab, "-" if n is None else str(n)]
-        + [
-          fmt(summarize(per_seed_scores(results, m, lab, s, n)))
-          for m in methods
-          for s, _ in SUITE_COLUMNS
-        ]
+        + [fmt(summarize(select(results, m, lab, s, n))) for m in methods for s, _ in SUITE_COLUMNS]
       )
-  return "All encoders (every demo-set size found; PPO uses no demos)", header, rows
+  return Table("All encoders (every demo-set size found; PPO uses no demos)", header, rows)
 
 
-def build_per_task(results: list[dict], num_demos: int | None = None):
+def build_per_task(results: list[dict], num_demos: int | None = None) -> Table:
   keys = sorted(
     {
       (
@@ -221,36 +386,77 @@ def build_per_task(results: list[dict], num_demos: int | None = None):
   header = ["Method", "Encoder", "Suite", "Task", "Demos", "Success %", "Seeds", "Cameras"]
   rows = []
   for m, lab, s, t, n in keys:
-    sc = per_seed_scores(results, m, lab, s, n, task=t)
-    if not sc:
+    sel = select(results, m, lab, s, n, task=t)
+    e = summarize(sel)
+    if e is None:
       continue
-    cams = sorted(
-      {
-        r["cell"]["camera"]
-        for r in results
-        if r["cell"]["encoder"] == lab and r["cell"]["task"] == t and r["cell"]["method"] == m
-      }
-    )
-    rows.append([m, lab, s, t, str(n), fmt(summarize(sc)), str(len(sc)), ",".join(cams)])
-  return "Per task (mean ± std over seeds of the camera mean)", header, rows
+    cams = sorted({r["cell"]["camera"] for r in sel})
+    rows.append([m, lab, s, t, str(n), fmt(e), str(e.num_seeds), ",".join(cams)])
+  return Table("Per task (mean over seeds of the camera mean)", header, rows)
 
 
-def to_markdown(title, header, rows) -> str:
+def build_entries(results: list[dict], num_demos: int = 5) -> Table:
+  """One line per entry of Tables I-VI, in numbers (for plotting or other tools)."""
+  header = [
+    "table",
+    "row",
+    "column",
+    "label",
+    "fallback",
+    "mean",
+    "ci_low",
+    "ci_high",
+    "seeds",
+    "per_seed",
+    "episodes",
+    "cells",
+    "paper",
+  ]
+  rows = []
+  for name in TABLES:
+    for row, entries in _table_entries(name, results, num_demos):
+      for (h, e, lab), p in zip(entries, row.paper):
+        rows.append(
+          [
+            name,
+            " / ".join(c for c in row.cells if c),
+            h,
+            lab or "",
+            "yes" if lab in row.fallbacks else "",
+            "" if e is None else f"{e.mean:.4f}",
+            "" if e is None or e.ci is None else f"{e.ci[0]:.4f}",
+            "" if e is None or e.ci is None else f"{e.ci[1]:.4f}",
+            "" if e is None else " ".join(str(s) for s, _ in e.per_seed),
+            "" if e is None else json.dumps([round(v, 4) for _, v in e.per_seed]),
+            "" if e is None or e.ci is None else str(e.episodes),
+            "" if e is None else str(e.cells),
+            f"{p:.1f}",
+          ]
+        )
+  return Table("Entries of Tables I-VI", header, rows)
+
+
+def to_markdown(title, header, rows, notes: Sequence[str] = ()) -> str:
   lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
   lines += ["| " + " | ".join(str(x) for x in r) + " |" for r in rows]
+  if notes:
+    lines += [""] + [f"{n}  " for n in notes]
   return "\n".join(lines) + "\n"
 
 
-def to_csv(header, rows) -> str:
+def to_csv(header, rows, notes: Sequence[str] = ()) -> str:
+  """CSV text; footnotes follow as lines starting with ``# `` (``pandas.read_csv(comment="#")``)."""
   buf = io.StringIO()
   w = csv.writer(buf, lineterminator="\n")
   w.writerow(header)
   w.writerows(rows)
+  for n in notes:
+    buf.write("# " + n.replace("\n", " ") + "\n")
   return buf.getvalue()
 
 
-def demo_curve(results, method, label, suite):
-  """{num_demos: (mean, std, n)} for Fig. 5."""
+def demo_curve(results, method, label, suite) -> dict[int, Entry]:
+  """{num_demos: Entry} for Fig. 5."""
   ns = sorted(
     {
       int(r["cell"]["num_demos"])
@@ -260,38 +466,47 @@ def demo_curve(results, method, label, suite):
       and r["cell"]["method"] == method
     }
   )
-  return {n: summarize(per_seed_scores(results, method, label, suite, n)) for n in ns}
+  return {n: summarize(select(results, method, label, suite, n)) for n in ns}
 
 
-def plot_fig5(results: list[dict], path: str, labels: Sequence[str] | None = None) -> None:
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
+def fig5_series(results: list[dict], labels: Sequence[str] | None = None) -> dict:
+  """{suite: {label: (demos, means, lows, highs)}} as Fig. 5 plots them (NaN: no interval)."""
   labels = (
     sorted({r["cell"]["encoder"] for r in results if r["cell"]["method"] == "bc"})
     if labels is None
     else list(labels)
   )
-  fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-  for ax, (suite, name) in zip(axes, SUITE_COLUMNS):
+  out = {}
+  for suite, _ in SUITE_COLUMNS:
+    out[suite] = {}
     for lab in labels:
-      curve = {n: s for n, s in demo_curve(results, "bc", lab, suite).items() if s is not None}
+      curve = {n: e for n, e in demo_curve(results, "bc", lab, suite).items() if e is not None}
       if not curve:
         continue
       ns = sorted(curve)
-      ax.errorbar(
-        ns,
-        [curve[n][0] for n in ns],
-        yerr=[curve[n][1] for n in ns],
-        marker="o",
-        capsize=3,
-        label=lab,
-      )
+      lo = [curve[n].ci[0] if curve[n].ci else np.nan for n in ns]
+      hi = [curve[n].ci[1] if curve[n].ci else np.nan for n in ns]
+      out[suite][lab] = (ns, [curve[n].mean for n in ns], lo, hi)
+  return out
+
+
+def plot_fig5(results: list[dict], path: str, labels: Sequence[str] | None = None) -> None:
+  """Success vs demonstrations, error bars = the entries' 95 % intervals."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  series = fig5_series(results, labels)
+  fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+  for ax, (suite, name) in zip(axes, SUITE_COLUMNS):
+    for lab, (ns, means, lo, hi) in series[suite].items():
+      m = np.asarray(means)
+      err = np.stack([m - np.asarray(lo), np.asarray(hi) - m])
+      ax.errorbar(ns, m, yerr=np.nan_to_num(err), marker="o", capsize=3, label=lab)
     ax.set_title(name)
     ax.set_xlabel("number of demonstrations")
-    ax.set_ylabel("success rate (%)")
+    ax.set_ylabel("success rate (%), 95 % interval")
     ax.set_xticks([5, 10, 25])
     ax.set_xlim(3, 27)
     ax.set_ylim(0, 100)
@@ -304,29 +519,40 @@ def plot_fig5(results: list[dict], path: str, labels: Sequence[str] | None = Non
   plt.close(fig)
 
 
+LEGEND = (
+  "Success rate (%) of the best evaluation point per cell, averaged over tasks and cameras, then "
+  "over seeds. Each entry: `mean [95 % interval] (per-seed values, increasing seed)`. The "
+  "interval is a Wilson score interval over the evaluation episodes of each cell's best "
+  "evaluation point, pooled over the entry's cells; it covers episode sampling, not the choice "
+  "of the best point nor training seeds (see the per-seed values). `[n/a]`: some of the entry's "
+  "result files carry no episode counts. '(paper)' columns are the paper's numbers; a marker "
+  "on a row label means an official checkpoint stood in for that row (footnote under the table)."
+)
+
+
 def write_tables(
   results: list[dict], out_dir: str, num_demos: int = 5, figure: bool = True
 ) -> dict:
   """Writes tables.md, the CSVs and fig5.png; returns {name: path}."""
   os.makedirs(out_dir, exist_ok=True)
   results = sorted(results, key=lambda r: r["cell_id"])
-  parts = [
-    f"# Results ({len(results)} cells)\n",
-    "Success rate (%), mean ± std over seeds of the best success per cell, averaged over "
-    "tasks and cameras; '(paper)' columns are the paper's numbers.\n",
-  ]
+  parts = [f"# Results ({len(results)} cells)\n", LEGEND + "\n"]
   paths = {}
   built = [(f"table_{n}", build_table(n, results, num_demos)) for n in TABLES]
   built += [
     ("all_encoders", build_all_encoders(results, num_demos)),
     ("per_task", build_per_task(results, num_demos)),
   ]
-  for name, (title, header, rows) in built:
-    parts.append(to_markdown(title, header, rows))
+  for name, t in built:
+    parts.append(to_markdown(t.title, t.header, t.rows, t.notes))
     p = os.path.join(out_dir, f"{name}.csv")
     with open(p, "w") as f:
-      f.write(to_csv(header, rows))
+      f.write(to_csv(t.header, t.rows, t.notes))
     paths[name] = p
+  ent = build_entries(results, num_demos)
+  paths["entries"] = os.path.join(out_dir, "entries.csv")
+  with open(paths["entries"], "w") as f:
+    f.write(to_csv(ent.header, ent.rows))
   md = os.path.join(out_dir, "tables.md")
   with open(md, "w") as f:
     f.write("\n".join(parts))
