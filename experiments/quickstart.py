@@ -15,10 +15,11 @@ another, each with its own progress bar and a clear line when it starts and ends
                 ImageNet ResNet-101 teacher, whose weights cannot be fetched here);
 5. ``vipro``    Vi-PRoM stage 2 from the stage-1 checkpoint: pseudo-label + frame-order heads;
 6. ``demos``    expert demonstrations for one task per suite (``data_prep.make_demos``);
-7. ``eval``     BC on frozen features for Scratch, MoCo-v3 and Vi-PRoM with a reduced number of
-                episodes (``experiments.evaluate``);
-8. ``tables``   the results in the layout of the paper's Table IV, and Fig. 5 as a PNG
-                (``experiments.tables``).
+7. ``eval``     BC on frozen features for Scratch, MoCo-v3 and Vi-PRoM, one evaluation point of
+                the protocol's 50 episodes per cell (``experiments.evaluate``,
+                ``eval_bc.py:quickstart``);
+8. ``tables``   the results in the layout of the paper's Table IV, each entry with its 95 %
+                interval, and Fig. 5 as a PNG (``experiments.tables``).
 
 Every stage writes under ``--workdir`` and marks itself done (``<stage>/.done``) only on success;
 a re-run skips finished stages and resumes an interrupted one where its own tool can. ``--fresh``
@@ -30,6 +31,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -47,6 +49,7 @@ _MIN_FREE_GB = flags.DEFINE_float(
 )
 
 PY = sys.executable
+SCRATCH_SPEC = "scratch:resnet18:width=16,image_size=48"
 _ABSL_INFO = re.compile(r"^\s*I\d{4} \d\d:\d\d:\d\d")
 
 
@@ -130,54 +133,36 @@ def stages() -> list[Stage]:
     ]
 
   def demos(w):
+    # All 5 attempts in one batch (no second round); MetaWorld renders in worker processes
+    # (its expert needs only the observation; the kitchen expert reads the true state in-process).
+    size = _eval_config().image_size  # the demos must match the evaluation renders
+    common = ["--num_demos=5", "--num_envs=5", "--seed=0", f"--image_size={size}"]
+    return [
+      [PY, "-m", "data_prep.make_demos", "--suite=metaworld", "--tasks=drawer-open"]
+      + ["--cameras=top_cap2", "--workers=processes", *common, f"--output_dir={w}/demos"],
+      [PY, "-m", "data_prep.make_demos", "--suite=kitchen", "--tasks=ldoor_open"]
+      + ["--cameras=left_cap2", *common, f"--output_dir={w}/demos"],
+    ]
+
+  def evaluate(w):
+    # One process per suite evaluates the three encoders (labels = the rows of the paper's
+    # Table IV, vipro_jax/evaluation/tables.py) one after another on the same envs and the same
+    # compiled BC step.
     return [
       [
         PY,
         "-m",
-        "data_prep.make_demos",
-        "--suite=metaworld",
-        "--tasks=drawer-open",
-        "--cameras=top_cap2",
-        "--num_demos=5",
-        "--seed=0",
-        "--image_size=96",
-        f"--output_dir={w}/demos",
-      ],
-      [
-        PY,
-        "-m",
-        "data_prep.make_demos",
-        "--suite=kitchen",
-        "--tasks=ldoor_open",
-        "--cameras=left_cap2",
-        "--num_demos=5",
-        "--seed=0",
-        "--image_size=96",
-        f"--output_dir={w}/demos",
-      ],
+        "experiments.evaluate",
+        "--config=experiments/configs/eval_bc.py:quickstart",
+        f"--encoder={SCRATCH_SPEC}",
+        "--label=scratch",
+        f"--config.encoders=mocov3=vipro:{w}/mocov3/encoder,vipro=vipro:{w}/vipro/encoder",
+        f"--config.only_suites={suite}",
+        f"--config.demo_dir={w}/demos",
+        f"--workdir={w}/results",
+      ]
+      for suite in ("kitchen", "metaworld")
     ]
-
-  def evaluate(w):
-    cmds = []
-    # Labels are the rows of the paper's Table IV (vipro_jax/evaluation/tables.py).
-    for label, spec in (
-      ("scratch", "scratch:resnet18:width=16,image_size=48"),
-      ("mocov3", f"vipro:{w}/mocov3/encoder"),
-      ("vipro", f"vipro:{w}/vipro/encoder"),
-    ):
-      cmds.append(
-        [
-          PY,
-          "-m",
-          "experiments.evaluate",
-          "--config=experiments/configs/eval_bc.py:quickstart",
-          f"--encoder={spec}",
-          f"--label={label}",
-          f"--config.demo_dir={w}/demos",
-          f"--workdir={w}/results",
-        ]
-      )
-    return cmds
 
   def tables(w):
     return [[PY, "-m", "experiments.tables", f"--results={w}/results", f"--out={w}/tables"]]
@@ -241,7 +226,18 @@ def _relay(stream, log) -> None:
   log.flush()
 
 
+def _children_cpu() -> float:
+  """User + system CPU seconds of every finished child process (and their waited-for children)."""
+  r = resource.getrusage(resource.RUSAGE_CHILDREN)
+  return r.ru_utime + r.ru_stime
+
+
 def run_stage(stage: Stage, root: str, index: int, total: int) -> float:
+  """Runs one stage's commands (or reuses it when marked done); returns its wall seconds.
+
+  The ``.done`` marker keeps the wall and CPU seconds, the CPU time being what a shared machine's
+  load does not inflate much (what the stage costs on a quiet machine of the same kind).
+  """
   sdir = _stage_dir(root, stage.name)
   marker = os.path.join(root, f".{stage.name}.done")
   if os.path.exists(marker):
@@ -250,7 +246,7 @@ def run_stage(stage: Stage, root: str, index: int, total: int) -> float:
   print(f"[{index}/{total}] {stage.title} ...", flush=True)
   os.makedirs(os.path.join(root, "logs"), exist_ok=True)
   logpath = os.path.join(root, "logs", f"{stage.name}.log")
-  t0 = time.time()
+  t0, cpu0 = time.time(), _children_cpu()
   env = dict(os.environ)
   env.setdefault("MUJOCO_GL", "egl")
   env.setdefault("PYOPENGL_PLATFORM", env["MUJOCO_GL"])
@@ -274,11 +270,47 @@ def run_stage(stage: Stage, root: str, index: int, total: int) -> float:
           flush=True,
         )
         raise SystemExit(rc)
-  dt = time.time() - t0
+  dt, cpu = time.time() - t0, _children_cpu() - cpu0
   with open(marker, "w") as f:
-    json.dump({"seconds": dt, "finished": time.time()}, f)
-  print(f"[{index}/{total}] {stage.title}: done in {_fmt(dt)}", flush=True)
+    json.dump({"seconds": dt, "cpu_seconds": cpu, "finished": time.time()}, f)
+  print(f"[{index}/{total}] {stage.title}: done in {_fmt(dt)} (CPU {_fmt(cpu)})", flush=True)
   return dt
+
+
+def stage_summary(root: str, names) -> str:
+  """One line per stage marked done: wall and CPU time (from the ``.done`` markers)."""
+  rows = []
+  for n in names:
+    try:
+      with open(os.path.join(root, f".{n}.done")) as f:
+        m = json.load(f)
+    except (OSError, ValueError):
+      continue
+    cpu = m.get("cpu_seconds")
+    rows.append(
+      f"  {n:<8} {_fmt(m['seconds']):>7} wall  {_fmt(cpu) if cpu is not None else '-':>7} CPU"
+    )
+  return "\n".join(rows)
+
+
+def _eval_config():
+  from experiments.configs import eval_bc
+
+  return eval_bc.get_config("quickstart")
+
+
+def scale_note() -> str:
+  """What the quick-start's Table IV is (read from the evaluation config it runs)."""
+  c = _eval_config()
+  evals = c.bc.num_steps // c.bc.eval_every
+  return (
+    f"(toy scale: ResNet-18 width 16 at 48 px, {c.image_size} px renders, {c.demos[0]} demos, "
+    f"{len(c.seeds)} seed, BC {c.bc.num_steps} steps, {evals} evaluation point(s) of "
+    f"{c.eval.num_episodes} episodes, MetaWorld capped at {c.eval.max_steps} steps; entries: "
+    "mean [95 % Wilson interval over episodes] (per-seed values); '(paper)' columns are the "
+    "paper's ResNet-50 numbers. PPO columns: "
+    "python -m experiments.evaluate --config=experiments/configs/eval_ppo.py:tiny ...)"
+  )
 
 
 def main(argv):
@@ -299,7 +331,7 @@ def main(argv):
   unknown = sorted(set(wanted) - set(names))
   if unknown:
     raise SystemExit(f"unknown stage(s) {unknown}; valid: {names}")
-  t0 = time.time()
+  t0, load0 = time.time(), os.getloadavg()[0]
   chosen = [s for s in all_stages if s.name in wanted]
   for i, s in enumerate(chosen, 1):
     run_stage(s, root, i, len(chosen))
@@ -310,12 +342,13 @@ def main(argv):
     end = text.find("\n### ", start + 1)
     if start >= 0:
       print("\n" + text[start : end if end > 0 else None].strip())
-      print(
-        "(toy scale: ResNet-18 width 16 at 48 px, 5 demos, 1 seed, 6 episodes per evaluation; "
-        "'(paper)' columns are the paper's ResNet-50 numbers. PPO columns: "
-        "python -m experiments.evaluate --config=experiments/configs/eval_ppo.py:tiny ...)"
-      )
+      print(scale_note())
   print(f"\nquick-start finished in {_fmt(time.time() - t0)}; everything is under {root}")
+  print(
+    f"stage times (this run or an earlier one; load average {load0:.1f} at the start, "
+    f"{os.getloadavg()[0]:.1f} at the end on {os.cpu_count()} CPUs):\n"
+    + stage_summary(root, [s.name for s in chosen])
+  )
   print(
     f"  tables: {os.path.join(root, 'tables')}  (Markdown + CSV, fig5.png)  logs: {os.path.join(root, 'logs')}"
   )

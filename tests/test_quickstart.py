@@ -62,3 +62,37 @@ def test_every_stage_has_commands_naming_real_modules(tmp_path):
   for s in qs.stages():
     for cmd in s.commands(str(tmp_path)):
       assert cmd[1] == "-m" and importlib.util.find_spec(cmd[2]) is not None, cmd
+
+
+def test_eval_stage_uses_50_episodes_one_process_per_suite(tmp_path):
+  from experiments.configs import eval_bc
+  from vipro_jax.evaluation import sweep
+
+  c = eval_bc.get_config("quickstart")
+  assert c.eval.num_episodes >= 50 and c.bc.num_steps % c.bc.eval_every == 0
+  st = {s.name: s for s in qs.stages()}
+  w = str(tmp_path)
+  for cmd in st["demos"].commands(w):  # demos rendered at the evaluation's size
+    assert f"--image_size={c.image_size}" in cmd and "--num_demos=5" in cmd
+  cmds = st["eval"].commands(w)
+  assert sorted(x.split("=", 1)[1] for cmd in cmds for x in cmd if "only_suites" in x) == sorted(
+    c.suites.keys()
+  )
+  for cmd in cmds:
+    extra = [x.split("=", 1)[1] for x in cmd if x.startswith("--config.encoders=")][0]
+    labels = ["scratch"] + [lab for lab, _ in sweep._pairs(extra, "encoders")]
+    assert labels == ["scratch", "mocov3", "vipro"]
+    assert f"--encoder={qs.SCRATCH_SPEC}" in cmd
+  note = qs.scale_note()
+  assert f"{c.eval.num_episodes} episodes" in note and "Wilson" in note
+
+
+def test_stage_markers_keep_wall_and_cpu_time(tmp_path):
+  import json
+
+  busy = "import time; t = time.process_time(); exec('while time.process_time() - t < 0.3: pass')"
+  qs.run_stage(_stage("busy", busy), str(tmp_path), 1, 1)
+  m = json.load(open(tmp_path / ".busy.done"))
+  assert m["cpu_seconds"] >= 0.3 and m["seconds"] >= 0.3
+  lines = qs.stage_summary(str(tmp_path), ["busy", "never"]).splitlines()
+  assert len(lines) == 1 and "busy" in lines[0] and "wall" in lines[0] and "CPU" in lines[0]

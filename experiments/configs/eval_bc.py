@@ -9,7 +9,8 @@ Variants:
 - ``tiny``: minutes on 2 CPU cores: drawer-open (top_cap2) and knob1_on (one view), seeds {100, 125},
   5 demos, 64 px, 400 steps evaluated every 200 on 4 episodes capped at 60 steps.
 - ``quickstart``: what ``experiments.quickstart`` runs: drawer-open (top_cap2) and ldoor_open
-  (left_cap2), seed 100, 5 demos at 96 px, 1,000 BC steps evaluated every 500 on 6 episodes.
+  (left_cap2), seed 100, 5 demos at 64 px, 1,000 BC steps evaluated once on 50 episodes
+  (MetaWorld capped at 120 steps).
 - ``state``: the no-vision control: BC on the true state (no encoder), 25 demos, the paper's
   training, drawer-open + button-press-topdown + one kitchen task (PROTOCOL / issue "Show").
 - ``state_tiny``: the same, smaller (fast test).
@@ -91,16 +92,18 @@ def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
     c.bc.update(num_steps=400, eval_every=200, pad_to_demos=0)
     c.eval.update(num_episodes=4, num_envs=8, max_steps=60)
   elif variant == "quickstart":
-    # experiments.quickstart: one task per suite, one view, 5 demos rendered at 96 px, the
-    # small encoders trained there at 48 px; BC 1,000 steps evaluated twice on 6 episodes,
-    # MetaWorld episodes capped at 150 steps (its expert opens the drawer well within that).
+    # experiments.quickstart: one task per suite, one view, 5 demos rendered at 64 px (the
+    # encoders trained there at 48 px see 56 px centre crops); BC 1,000 steps evaluated once, at
+    # the end, on the protocol's 50 episodes in one env round (two pipelined groups of 25 slots,
+    # rendered in worker processes: rendering is most of the evaluation's time); MetaWorld
+    # episodes capped at 120 steps (its expert opens the drawer by step ~90).
     c.suites = _suites(["drawer-open"], ["top_cap2"], ["ldoor_open"], ["left_cap2"])
     c.seeds = (100,)
     c.demos = (5,)
-    c.image_size = 96
-    c.embed_batch_size = 64
-    c.bc.update(num_steps=1000, eval_every=500, pad_to_demos=0)
-    c.eval.update(num_episodes=6, num_envs=6, max_steps=150)
+    c.image_size = 64
+    c.embed_batch_size = 100
+    c.bc.update(num_steps=1000, eval_every=1000, pad_to_demos=0)
+    c.eval.update(num_episodes=50, num_envs=50, max_steps=120, workers="processes")
   elif variant in ("state", "state_tiny"):
     c.use_state = True
     # The camera does not matter without vision: one per suite.
