@@ -500,10 +500,14 @@ def plot_fig5(results: list[dict], path: str, labels: Sequence[str] | None = Non
   series = fig5_series(results, labels)
   fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
   for ax, (suite, name) in zip(axes, SUITE_COLUMNS):
-    for lab, (ns, means, lo, hi) in series[suite].items():
+    labs = list(series[suite])
+    for i, lab in enumerate(labs):
+      ns, means, lo, hi = series[suite][lab]
       m = np.asarray(means)
       err = np.stack([m - np.asarray(lo), np.asarray(hi) - m])
-      ax.errorbar(ns, m, yerr=np.nan_to_num(err), marker="o", capsize=3, label=lab)
+      dodge = 0.3 * (i - (len(labs) - 1) / 2)  # side by side, so overlapping bars stay readable
+      x = np.asarray(ns, np.float64) + dodge
+      ax.errorbar(x, m, yerr=np.nan_to_num(err), marker="o", capsize=3, label=lab)
     ax.set_title(name)
     ax.set_xlabel("number of demonstrations")
     ax.set_ylabel("success rate (%), 95 % interval")
