@@ -21,16 +21,37 @@ EPISODE_ATOL = 5e-2  # positions in the state over a whole expert episode
 
 
 @pytest.mark.parametrize("task", ["assembly", "button-press-topdown", "hammer"])
-def test_cylinders_become_capsules(task):
+def test_colliding_cylinders_become_prisms(task):
+  """The MJX adaptation: colliding cylinders -> convex prisms of the same radius and half-height,
+  body masses and inertias unchanged, visual cylinders untouched."""
+
+  def colliding_cylinders(spec):
+    return [
+      g
+      for g in spec.geoms
+      if g.type == mujoco.mjtGeom.mjGEOM_CYLINDER and (g.contype or g.conaffinity)
+    ]
+
   spec = M.build_spec(task, for_mjx=False)
-  n_cyl = sum(g.type == mujoco.mjtGeom.mjGEOM_CYLINDER for g in spec.geoms)
-  assert n_cyl > 0
+  cyl = colliding_cylinders(spec)
+  assert len(cyl) > 0
   spec2 = M.build_spec(task, for_mjx=True)
-  assert sum(g.type == mujoco.mjtGeom.mjGEOM_CYLINDER for g in spec2.geoms) == 0
-  # Same sizes, so the capsule's radius and half-length equal the cylinder's.
-  sizes = [tuple(g.size) for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_CYLINDER]
-  caps = {tuple(g.size) for g in spec2.geoms if g.type == mujoco.mjtGeom.mjGEOM_CAPSULE}
-  assert set(sizes) <= caps
+  assert colliding_cylinders(spec2) == []
+  a, b = spec.compile(), spec2.compile()
+  np.testing.assert_allclose(b.body_mass, a.body_mass, rtol=1e-12)
+  np.testing.assert_allclose(b.body_inertia, a.body_inertia, rtol=1e-12)
+  # Each prism's vertices lie on the cylinder's rim: at hypot(radius, half-height) from its
+  # centre (the compiler recentres and may rotate meshes; distances survive both).
+  assert b.nmesh - a.nmesh == len(cyl)
+  rims = []
+  for i in range(a.nmesh, b.nmesh):
+    adr, n = b.mesh_vertadr[i], b.mesh_vertnum[i]
+    v = b.mesh_vert[adr : adr + n].astype(np.float64)
+    d = np.linalg.norm(v - v.mean(0), axis=1)
+    np.testing.assert_allclose(d, d[0], rtol=1e-5)
+    rims.append(d[0])
+  want = sorted(float(np.hypot(g.size[0], g.size[1])) for g in cyl)
+  np.testing.assert_allclose(sorted(rims), want, rtol=1e-5)
 
 
 def test_unadapted_hammer_is_rejected_by_mjx():

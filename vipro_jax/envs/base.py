@@ -62,7 +62,7 @@ class TaskCore(Protocol):
   def build_spec(self, for_mjx: bool = False) -> Any:
     """Returns a fresh `mujoco.MjSpec` of the task's model with its cameras added.
 
-    `for_mjx=True` applies the geometry adaptation MJX needs (e.g. cylinders -> capsules). A suite
+    `for_mjx=True` applies the geometry adaptation MJX needs (e.g. cylinders -> convex prisms). A suite
     that uses one model for both backends returns the adapted model in both cases.
     """
 

@@ -11,8 +11,11 @@ Contract (`vipro_jax.envs.base.TaskCore`):
   unmodified metaworld env seeded the same way produces.
 * Model: the env's own `model_name` XML loaded with `mujoco.MjSpec`, plus R3M's cameras
   ``top_cap2`` (pos 0 0.9 0.6), ``left_cap2`` (-0.5 0 0.4), ``right_cap2`` (0.3 0 0.5), all
-  ``targetbody`` tracking ``tablelink``. `for_mjx=True` turns every cylinder geom into a capsule
-  of the same radius and half-length (MJX 3.11 lacks cylinder-box collisions, PROTOCOL.md 5).
+  ``targetbody`` tracking ``tablelink``. `for_mjx=True` applies `mjx_geometry.adapt_for_mjx`:
+  every colliding cylinder becomes a 16-sided convex prism of the same radius and half-height
+  (same body inertia) and colliding box/mesh margins become 0 (MJX 3.11 lacks cylinder-box
+  collisions and box-mesh margins); drawer-open and bin-picking have no colliding cylinder, so
+  their model is unchanged.
   The env is built from that spec by overriding gymnasium's `MujocoEnv._initialize_simulation`.
 * One env step (identical to `SawyerXYZEnv.step`): `set_action` (mocap xyz delta + gripper ctrl),
   `mj_step(nstep=5)` by the backend, `post_step` (rnePostConstraint, target sites, mj_forward,
@@ -29,6 +32,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from vipro_jax.envs import mjx_geometry
 from vipro_jax.envs.base import TaskCoreBase
 
 TASKS = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
@@ -69,16 +73,6 @@ def add_cameras(spec: mujoco.MjSpec) -> mujoco.MjSpec:
   return spec
 
 
-def cylinders_to_capsules(spec: mujoco.MjSpec) -> int:
-  """Turns every cylinder geom into a capsule (same size = radius, half-length); returns count."""
-  n = 0
-  for g in spec.geoms:
-    if g.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
-      g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
-      n += 1
-  return n
-
-
 def build_spec(task: str, for_mjx: bool = False) -> mujoco.MjSpec:
   """MjSpec of `task`'s model (metaworld's `model_name` XML) with cameras (+ MJX adaptation)."""
   cls = env_class(task)
@@ -87,7 +81,7 @@ def build_spec(task: str, for_mjx: bool = False) -> mujoco.MjSpec:
   spec = mujoco.MjSpec.from_file(path)
   add_cameras(spec)
   if for_mjx:
-    cylinders_to_capsules(spec)
+    mjx_geometry.adapt_for_mjx(spec)
   return spec
 
 
