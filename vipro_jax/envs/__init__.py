@@ -1,8 +1,9 @@
 """Manipulation suites (MetaWorld, Franka Kitchen) behind one batched API.
 
 `make(suite, task, cameras=..., image_size=256, num_envs=N, backend="native"|"mjx", seed=0,
-render=True) -> BatchedEnv` (contract: vipro_jax/envs/base.py); `SUITES`, `list_tasks(suite)`,
-`list_cameras(suite)`, `default_config(suite)`. Rendering is headless: MUJOCO_GL defaults to "egl"
+render=True) -> BatchedEnv` (contract: vipro_jax/envs/base.py); `make_brax_env(suite, task,
+seeds=...) -> brax.envs.base.Env` over the pure-JAX task cores (vipro_jax/envs/brax_env.py);
+`SUITES`, `list_tasks(suite)`, `list_cameras(suite)`, `default_config(suite)`. Rendering is headless: MUJOCO_GL defaults to "egl"
 when unset (it must be set before mujoco is first imported).
 """
 
@@ -25,6 +26,14 @@ from vipro_jax.envs.registry import (  # noqa: E402
   make_core,
 )
 
+
+def make_brax_env(suite: str, task: str, **kwargs):
+  """`vipro_jax.envs.brax_env.make_brax_env` (imported on first use: it needs jax and brax)."""
+  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel
+
+  return brax_env.make_brax_env(suite, task, **kwargs)
+
+
 __all__ = [
   "BACKENDS",
   "BatchedEnv",
@@ -39,5 +48,6 @@ __all__ = [
   "list_suites",
   "list_tasks",
   "make",
+  "make_brax_env",
   "make_core",
 ]

@@ -88,42 +88,44 @@ class JaxTask(Protocol):
     """bool[] the suite's episode rule applied to the episode so far."""
 
 
-# suite -> (module, class); the class is built as cls(task, **kw). Imported only when asked for,
-# so a suite whose JAX core is absent on this checkout fails with a clear error at use.
-JAX_TASKS: dict[str, tuple[str, str]] = {
-  "metaworld": ("vipro_jax.envs.metaworld_jax", "MetaWorldJaxTask"),
-  "kitchen": ("vipro_jax.envs.kitchen_jax", "KitchenJaxTask"),
-}
+def _jax_core(suite: str) -> tuple[str, str]:
+  """(module, class) of a suite's JAX task core, from the suite table (`vipro_jax.envs.suites`)."""
+  from vipro_jax.envs import suites  # pylint: disable=import-outside-toplevel
+
+  if suite not in suites.SUITES:
+    raise ValueError(
+      f"unknown suite {suite!r} for JAX task cores; valid suites: {sorted(suites.SUITES)}"
+    )
+  info = suites.SUITES[suite]
+  return info.jax_module, info.jax_factory
 
 
 def jax_task_available(suite: str) -> bool:
-  """Whether `suite`'s JAX task core can be imported here."""
-  if suite not in JAX_TASKS:
-    return False
+  """Whether `suite`'s JAX task core can be imported here (False for unknown suites)."""
   try:
-    importlib.import_module(JAX_TASKS[suite][0])
-  except ImportError:
+    module, _ = _jax_core(suite)
+    importlib.import_module(module)
+  except (ValueError, ImportError):
     return False
   return True
 
 
 def make_jax_task(suite: str, task: str, **kw) -> JaxTask:
-  """Builds the `JaxTask` of (suite, task).
+  """Builds the `JaxTask` of (suite, task), importing the suite's JAX core by module name.
 
   Args:
-    suite: a key of `JAX_TASKS`.
-    task: one of the suite's tasks (the class validates it).
+    suite: a suite of `vipro_jax.envs.suites.SUITES`.
+    task: one of the suite's tasks.
     **kw: passed to the suite's class.
 
   Returns:
-    The task core. Raises ValueError for an unknown suite, ImportError naming the missing module
-    when the suite's JAX core is not in this checkout.
+    The task core. Raises ValueError for an unknown suite or task, ImportError naming the
+    missing module when the suite's JAX core is not in this checkout.
   """
-  if suite not in JAX_TASKS:
-    raise ValueError(
-      f"unknown suite {suite!r} for JAX task cores; valid suites: {sorted(JAX_TASKS)}"
-    )
-  module, cls = JAX_TASKS[suite]
+  from vipro_jax.envs import suites  # pylint: disable=import-outside-toplevel
+
+  module, cls = _jax_core(suite)
+  suites.check_task(suite, task)
   try:
     mod = importlib.import_module(module)
   except ModuleNotFoundError as e:

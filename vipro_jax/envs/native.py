@@ -20,7 +20,7 @@ from typing import Any, Callable, Sequence
 import mujoco
 import numpy as np
 
-from vipro_jax.envs import rendering
+from vipro_jax.envs import rendering, suites
 from vipro_jax.envs.base import BatchedEnv, EnvSpec, check_actions, check_seeds
 
 
@@ -191,14 +191,21 @@ class NativeBatchedEnv(BatchedEnv):
         close()
 
 
+def make_native(
+  suite: str, task: str, num_envs: int, core_kwargs: dict | None = None, **kwargs
+) -> NativeBatchedEnv:
+  """A threaded `NativeBatchedEnv` of (suite, task) from the suite table (no registry import)."""
+  factory = suites.suite_info(suite).load_factory()
+  kw = dict(core_kwargs or {})
+  return NativeBatchedEnv(lambda: factory(task, **kw), num_envs=int(num_envs), **kwargs)
+
+
 def _worker_main(conn, suite: str, task: str, env_kwargs: dict) -> None:
   """Subprocess loop of `ProcessBatchedEnv`: owns a single-threaded NativeBatchedEnv."""
   os.environ.setdefault("MUJOCO_GL", "egl")
-  from vipro_jax.envs import registry  # pylint: disable=import-outside-toplevel
-
   env = None
   try:
-    env = registry.make(suite, task, num_threads=1, workers="threads", **env_kwargs)
+    env = make_native(suite, task, num_threads=1, **env_kwargs)
     conn.send(("ok", (env.spec, getattr(env, "model", None) is not None)))
     while True:
       cmd, arg = conn.recv()

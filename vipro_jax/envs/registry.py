@@ -1,144 +1,30 @@
-"""Suite registry and `make(...)`, the one entry point to the batched task API.
-
-mujoco_playground style: every suite registers its tasks, cameras, a `default_config()` and a
-lazily imported task-core factory `factory(task, **core_kwargs) -> TaskCore`. Suites:
-
-* ``metaworld``: `vipro_jax.envs.metaworld.MetaWorldTask` (metaworld 3.0.0 v3 env classes);
-* ``kitchen``: `vipro_jax.envs.kitchen.KitchenTask` (gymnasium-robotics 1.4.2 kitchen model).
+"""`make(...)`, the one entry point to the batched task API, over the suite table (`suites`).
 
 `make(suite, task, cameras=None, image_size=256, num_envs=1, backend="native"|"mjx", seed=0,
-render=True, ...)` returns a `vipro_jax.envs.base.BatchedEnv`. Unknown names raise ValueError
-listing the valid ones.
+render=True, ...)` returns a `vipro_jax.envs.base.BatchedEnv`. backend="mjx" runs the suite's
+pure-JAX task core (`mjx_backend.MjxBatchedEnv`) when it is importable, else the legacy host-loop
+MJX env (`mjx_hostloop`). Unknown names raise ValueError listing the valid ones. The suite table
+and its checks are re-exported from `vipro_jax.envs.suites`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import importlib
-from typing import Any, Callable, Sequence
+from typing import Sequence
 
-import ml_collections
+from vipro_jax.envs.suites import (  # noqa: F401 (re-exported)
+  SUITES,
+  SuiteInfo,
+  check_cameras,
+  check_task,
+  default_config,
+  list_cameras,
+  list_suites,
+  list_tasks,
+  make_core,
+  suite_info,
+)
 
 BACKENDS = ("native", "mjx")
-
-
-@dataclasses.dataclass(frozen=True)
-class SuiteInfo:
-  name: str
-  module: str  # module holding the task-core class
-  factory: str  # class / function name: factory(task, **kw) -> TaskCore
-  tasks: tuple[str, ...]
-  cameras: tuple[str, ...]  # fallback names; the module's CAMERAS wins when importable
-  horizon: int
-  proprio_dim: int
-
-  def load_factory(self) -> Callable[..., Any]:
-    try:
-      mod = importlib.import_module(self.module)
-    except ImportError as e:
-      raise ImportError(f"suite {self.name!r}: cannot import {self.module} ({e})") from e
-    try:
-      return getattr(mod, self.factory)
-    except AttributeError as e:
-      raise ImportError(f"suite {self.name!r}: {self.module} has no {self.factory}") from e
-
-
-SUITES: dict[str, SuiteInfo] = {
-  "metaworld": SuiteInfo(
-    name="metaworld",
-    module="vipro_jax.envs.metaworld",
-    factory="MetaWorldTask",
-    tasks=("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer"),
-    cameras=("top_cap2", "left_cap2", "right_cap2"),
-    horizon=500,
-    proprio_dim=4,
-  ),
-  "kitchen": SuiteInfo(
-    name="kitchen",
-    module="vipro_jax.envs.kitchen",
-    factory="KitchenTask",
-    tasks=("knob1_on", "light_on", "sdoor_open", "ldoor_open", "micro_open"),
-    cameras=("left_cap2", "right_cap2"),
-    horizon=50,
-    proprio_dim=9,
-  ),
-}
-
-
-def _suite(suite: str) -> SuiteInfo:
-  if suite not in SUITES:
-    raise ValueError(f"unknown suite {suite!r}; valid suites: {sorted(SUITES)}")
-  return SUITES[suite]
-
-
-def _module_attr(info: SuiteInfo, name: str, default):
-  try:
-    mod = importlib.import_module(info.module)
-  except ImportError:
-    return default
-  return tuple(getattr(mod, name, default))
-
-
-def list_suites() -> tuple[str, ...]:
-  return tuple(SUITES)
-
-
-def list_tasks(suite: str) -> tuple[str, ...]:
-  info = _suite(suite)
-  return _module_attr(info, "TASKS", info.tasks)
-
-
-def list_cameras(suite: str) -> tuple[str, ...]:
-  info = _suite(suite)
-  return _module_attr(info, "CAMERAS", info.cameras)
-
-
-def check_task(suite: str, task: str) -> None:
-  tasks = list_tasks(suite)
-  if task not in tasks:
-    raise ValueError(f"unknown {suite} task {task!r}; valid tasks: {list(tasks)}")
-
-
-def check_cameras(suite: str, cameras: Sequence[str]) -> tuple[str, ...]:
-  valid = list_cameras(suite)
-  if isinstance(cameras, str):
-    cameras = (cameras,)
-  cams = tuple(cameras)
-  bad = [c for c in cams if c not in valid]
-  if bad:
-    raise ValueError(f"unknown {suite} camera(s) {bad}; valid cameras: {list(valid)}")
-  if len(set(cams)) != len(cams):
-    raise ValueError(f"duplicate cameras in {cams}")
-  return cams
-
-
-def default_config(suite: str, task: str | None = None) -> ml_collections.ConfigDict:
-  """Default env config of a suite (the fields `make` accepts)."""
-  info = _suite(suite)
-  if task is not None:
-    check_task(suite, task)
-  return ml_collections.ConfigDict(
-    dict(
-      suite=suite,
-      task=task or info.tasks[0],
-      cameras=list(list_cameras(suite)),
-      image_size=256,
-      num_envs=1,
-      backend="native",
-      seed=0,
-      render=True,
-      horizon=info.horizon,
-      proprio_dim=info.proprio_dim,
-      num_threads=0,
-    )
-  )
-
-
-def make_core(suite: str, task: str, **core_kwargs):
-  """Builds one `TaskCore` of (suite, task)."""
-  info = _suite(suite)
-  check_task(suite, task)
-  return info.load_factory()(task, **core_kwargs)
 
 
 def make(
@@ -166,7 +52,7 @@ def make(
     workers: native parallelism, "threads" (one process; only mj_step leaves the GIL) or
       "processes" (one subprocess per core: task logic and rendering run in parallel too).
   """
-  info = _suite(suite)
+  info = suite_info(suite)
   check_task(suite, task)
   cams = check_cameras(suite, list_cameras(suite) if cameras is None else cameras)
   if backend not in BACKENDS:
@@ -207,9 +93,31 @@ def make(
       num_threads=num_threads,
       **backend_kwargs,
     )
-  from vipro_jax.envs import mjx_backend
+  from vipro_jax.envs import jax_task  # pylint: disable=import-outside-toplevel
 
-  return mjx_backend.MjxBatchedEnv(
+  if jax_task.jax_task_available(suite):
+    if kw.get("for_mjx", True) is True:
+      kw.pop("for_mjx", None)  # implied: the JAX core always runs the MJX-adapted model
+    if kw:
+      raise ValueError(
+        f"make({suite!r}, backend='mjx'): core_kwargs {sorted(kw)} do not apply to the pure-JAX "
+        "task core (it always uses the MJX-adapted model)"
+      )
+    from vipro_jax.envs import mjx_backend  # pylint: disable=import-outside-toplevel
+
+    return mjx_backend.MjxBatchedEnv(
+      suite,
+      task,
+      num_envs=int(num_envs),
+      cameras=cams,
+      image_size=int(image_size),
+      render=render,
+      seed=seed,
+      **backend_kwargs,
+    )
+  from vipro_jax.envs import mjx_hostloop  # pylint: disable=import-outside-toplevel
+
+  return mjx_hostloop.HostLoopMjxBatchedEnv(
     lambda: factory(task, **kw),
     num_envs=int(num_envs),
     cameras=cams,

@@ -1,0 +1,303 @@
+"""Legacy MJX backend for suites WITHOUT a pure-JAX task core: jitted physics, host task logic.
+
+Used by `envs.make(..., backend="mjx")` only when `jax_task.jax_task_available(suite)` is False
+(`vipro_jax.envs.mjx_backend.MjxBatchedEnv` is the pure-JAX path).
+
+Contract (API: vipro_jax/envs/base.py; same observations, rewards and flags as the native backend):
+
+* Physics on the JAX device: the model compiled from `core.build_spec(for_mjx=True)` is put on the
+  device once; the `per_episode_model_fields` a core's reset writes (MetaWorld: body/site poses of
+  object and goal) are batched over envs and vmapped together with `mjx.Data`. One env step =
+  `frame_skip` calls of `mjx.step` inside `lax.fori_loop`; the jitted function takes the model as
+  an argument, so it compiles once per (task, N) per process, shared by every env instance.
+* Task logic is the SAME code as on the native backend, run on the host by ONE task core that is
+  multiplexed over the N envs: per env its Python task state (`get_task_state`) and its model
+  fields are restored, then `reset` / `set_action` / `post_step` / `observe` / `reward` /
+  `solved` run on a host `MjData` that holds that env's physics state. Per step the device sends
+  back the physics state (qpos, qvel, act, mocap, warm start, time) and receives ctrl and mocap.
+  The host work is O(N) Python per step: fine for tests and CPU checks, the bottleneck for very
+  large N on an accelerator; `step_physics(actions_ctrl...)` is exposed for pure-physics timing.
+* Rendering (when asked) is done on the host with the native renderer from the synced states.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable, Sequence
+
+import mujoco
+import numpy as np
+
+from vipro_jax.envs import rendering
+from vipro_jax.envs.base import BatchedEnv, EnvSpec, check_actions, check_seeds
+
+# Physics-state fields synced between host MjData and mjx.Data (both directions on reset).
+SYNC_FIELDS = ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart")
+# Fields set on the host by set_action and sent to the device every step.
+ACTION_FIELDS = ("ctrl", "mocap_pos", "mocap_quat")
+
+
+def _jax():
+  os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from mujoco import mjx  # pylint: disable=import-outside-toplevel
+
+  return jax, jnp, mjx
+
+
+_JITTED: dict[str, Any] = {}
+
+
+def _jitted():
+  """Module-level jitted physics function: the model is an ARGUMENT, so every env of the
+  same task and batch size shares one compilation (jax's jit cache)."""
+  if not _JITTED:
+    jax, _, mjx = _jax()
+
+    def with_fields(m, names, fields):
+      return m.replace(**dict(zip(names, fields))) if names else m
+
+    def physics(m, fields, d, frame_skip, names):
+      def one(f, x):
+        mm = with_fields(m, names, f)
+
+        # mjx.step may widen integer fields (contact ids int32 -> int64 under JAX_ENABLE_X64);
+        # the loop carry keeps the input's dtypes.
+        def body(_, y):
+          return jax.tree.map(lambda new, old: new.astype(old.dtype), mjx.step(mm, y), y)
+
+        return jax.lax.fori_loop(0, frame_skip, body, x)
+
+      return jax.vmap(one)(fields, d)
+
+    _JITTED["physics"] = jax.jit(physics, static_argnames=("frame_skip", "names"))
+  return _JITTED
+
+
+class HostLoopMjxBatchedEnv(BatchedEnv):
+  """Batched MJX env with host task logic (see module docstring)."""
+
+  def __init__(
+    self,
+    core_factory: Callable[[], Any],
+    num_envs: int,
+    cameras: Sequence[str],
+    image_size: int = 256,
+    render: bool = True,
+    seed: int = 0,
+    device=None,
+  ):
+    jax, jnp, mjx = _jax()
+    self._jax, self._jnp, self._mjx = jax, jnp, mjx
+    core = core_factory_for_mjx(core_factory)
+    self.core = core
+    self.host_model = core.build_spec(for_mjx=True).compile()
+    rendering.fast_render_settings(self.host_model, image_size)
+    self.host_data = mujoco.MjData(self.host_model)
+    core.bind(self.host_model, self.host_data)  # may adjust the model (MetaWorld mocap welds)
+    mujoco.mj_forward(self.host_model, self.host_data)
+    self.model_fields = tuple(getattr(core, "per_episode_model_fields", ()))
+    self._base_fields = {f: getattr(self.host_model, f).copy() for f in self.model_fields}
+    self.device = device or jax.devices()[0]
+    try:
+      self.mjx_model = mjx.put_model(self.host_model, device=self.device)
+    except NotImplementedError as e:
+      raise NotImplementedError(
+        f"MJX cannot load {core.suite}/{core.task} ({e}); the task core's build_spec("
+        "for_mjx=True) must adapt the geometry"
+      ) from e
+    self._d0 = mjx.put_data(self.host_model, self.host_data, device=self.device)
+    n = int(num_envs)
+    self._n = n
+    self._render = bool(render)
+    self._renderer = None
+    self._render_datas = None
+    self._seed = int(seed)
+    self._episode = 0
+    self._t = np.zeros(n, np.int32)
+    self._hist = np.zeros((n, int(core.horizon)), bool)
+    self._ready = False
+    self._task_states: list[Any] = [None] * n
+    self._fields = {f: np.repeat(v[None], n, 0) for f, v in self._base_fields.items()}
+    self._host = {f: np.repeat(getattr(self.host_data, f)[None].copy(), n, 0) for f in SYNC_FIELDS}
+    self._host["time"] = np.zeros(n)
+    self._dev = None
+    core.reset(self.host_model, self.host_data, 0)
+    state_dim = int(core.observe(self.host_model, self.host_data)[1].shape[0])
+    self.spec = EnvSpec(
+      suite=core.suite,
+      task=core.task,
+      num_envs=n,
+      horizon=int(core.horizon),
+      action_dim=int(core.action_dim),
+      proprio_dim=int(core.proprio_dim),
+      state_dim=state_dim,
+      cameras=tuple(cameras),
+      image_size=int(image_size),
+      render=self._render,
+      backend="mjx",
+    )
+    self._where = f"{self.spec.suite}/{self.spec.task} (mjx)"
+
+  # --- host <-> device -------------------------------------------------------------------------
+  def _load_env(self, i: int) -> None:
+    """Puts env i's task state, model fields and physics state into the host core/model/data."""
+    m, d = self.host_model, self.host_data
+    for f in self.model_fields:
+      getattr(m, f)[:] = self._fields[f][i]
+    for f in SYNC_FIELDS:
+      getattr(d, f)[:] = self._host[f][i]
+    d.time = float(self._host["time"][i])
+    self.core.set_task_state(self._task_states[i])
+
+  def _save_env(self, i: int, with_model: bool = False) -> None:
+    d = self.host_data
+    for f in SYNC_FIELDS:
+      self._host[f][i] = getattr(d, f)
+    self._host["time"][i] = d.time
+    if with_model:
+      for f in self.model_fields:
+        self._fields[f][i] = getattr(self.host_model, f)
+    self._task_states[i] = self.core.get_task_state()
+
+  def _push(self) -> None:
+    """Builds the batched mjx.Data from the host arrays (after reset)."""
+    jax = self._jax
+    n = self._n
+    # Broadcast on the host and transfer once (eager jnp ops would compile one kernel per shape).
+    if getattr(self, "_d0_host", None) is None:
+      self._d0_host = jax.device_get(self._d0)
+    tree = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (n,) + np.shape(x)), self._d0_host)
+    put = {
+      f: self._host[f].astype(np.asarray(getattr(self._d0_host, f)).dtype) for f in SYNC_FIELDS
+    }
+    put["time"] = self._host["time"].astype(np.asarray(self._d0_host.time).dtype)
+    batched = jax.device_put(tree.replace(**put), self.device)
+    fields = tuple(jax.device_put(self._fields[f], self.device) for f in self.model_fields)
+    # No mjx.forward here: mjx.step recomputes every derived quantity from the state fields at
+    # its start, so (qpos, qvel, act, ctrl, mocap, warm start, time) is the whole state (and one
+    # compile fewer: forward costs as much to compile as step).
+    self._dev_fields = fields
+    self._dev = batched
+
+  def _pull(self) -> None:
+    jax = self._jax
+    got = jax.device_get({f: getattr(self._dev, f) for f in SYNC_FIELDS + ("time",)})
+    for f, v in got.items():
+      self._host[f] = np.array(v, dtype=np.float64)
+
+  def step_physics(self) -> None:
+    """One env step of pure device physics with the current ctrl/mocap (timing, parity)."""
+    self._dev = _jitted()["physics"](
+      self.mjx_model,
+      self._dev_fields,
+      self._dev,
+      frame_skip=int(self.core.frame_skip),
+      names=self.model_fields,
+    )
+
+  # --- API -------------------------------------------------------------------------------------
+  def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+    if seeds is None:
+      seeds = self._seed + self._episode * self._n + np.arange(self._n)
+    seeds = check_seeds(seeds, self._n, self._where)
+    self._episode += 1
+    m, d = self.host_model, self.host_data
+    per_env = []
+    for i, s in enumerate(seeds):
+      for f in self.model_fields:
+        getattr(m, f)[:] = self._base_fields[f]
+      self.core.reset(m, d, s)
+      per_env.append(self.core.observe(m, d))
+      self._save_env(i, with_model=True)
+    self._push()
+    self._t[:] = 0
+    self._hist[:] = False
+    self._ready = True
+    return self._obs(per_env)
+
+  def step(self, actions) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
+    if not self._ready:
+      raise RuntimeError(f"{self._where}: call reset(seeds) before step")
+    a = check_actions(actions, self._n, self.action_dim, self._where)
+    if np.any(self._t >= self.horizon):
+      raise RuntimeError(f"{self._where}: episode reached the horizon ({self.horizon}); reset")
+    jax = self._jax
+    m, d = self.host_model, self.host_data
+    for i in range(self._n):
+      self._load_env(i)
+      self.core.set_action(m, d, a[i])
+      self._save_env(i)
+    put = {f: jax.device_put(self._host[f], self.device) for f in ACTION_FIELDS}
+    self._dev = self._dev.replace(**put)
+    self.step_physics()
+    self._pull()
+    res = []
+    for i in range(self._n):
+      self._load_env(i)
+      self.core.post_step(m, d)
+      p, s = self.core.observe(m, d)
+      res.append((p, s, self.core.reward(m, d), self.core.solved(m, d)))
+      self._save_env(i)
+    solved = np.array([r[3] for r in res], bool)
+    self._hist[np.arange(self._n), self._t] = solved
+    self._t += 1
+    ep = np.array(
+      [self.core.episode_success(self._hist[i, : self._t[i]]) for i in range(self._n)], bool
+    )
+    obs = self._obs([(r[0], r[1]) for r in res])
+    reward = np.array([r[2] for r in res], np.float32)
+    done = self._t >= self.horizon
+    info = {"success": ep, "solved": solved, "episode_success": ep, "t": self._t.copy()}
+    return obs, reward, done, info
+
+  def physics_state(self) -> dict[str, np.ndarray]:
+    """Host copy of the batched physics state {field: [N, ...]} (after the last reset/step)."""
+    return {k: v.copy() for k, v in self._host.items()}
+
+  def render(self) -> dict[str, np.ndarray]:
+    if not self.cameras:
+      return {}
+    if self._renderer is None:
+      self._renderer = rendering.BatchRenderer(
+        self.host_model,
+        self.image_size,
+        self.cameras,
+        extra_flip=bool(getattr(self.core, "extra_flip", False)),
+      )
+      self._render_datas = [mujoco.MjData(self.host_model) for _ in range(self._n)]
+    for i, rd in enumerate(self._render_datas):
+      for f in self.model_fields:
+        getattr(self.host_model, f)[:] = self._fields[f][i]
+      for f in ("qpos", "mocap_pos", "mocap_quat"):
+        getattr(rd, f)[:] = self._host[f][i]
+      mujoco.mj_kinematics(self.host_model, rd)
+    return self._renderer.render(self._render_datas)
+
+  def _obs(self, per_env: list) -> dict[str, Any]:
+    obs = {
+      "proprio": np.stack([p for p, _ in per_env]).astype(np.float32),
+      "state": np.stack([s for _, s in per_env]).astype(np.float32),
+    }
+    if self._render and self.cameras:
+      obs["pixels"] = self.render()
+    return obs
+
+  def close(self) -> None:
+    if self._renderer is not None:
+      self._renderer.close()
+      self._renderer = None
+    close = getattr(self.core, "close", None)
+    if close is not None:
+      close()
+
+
+def core_factory_for_mjx(core_factory: Callable[[], Any]):
+  """Builds the host core, asking for the MJX variant when the factory supports it."""
+  core = core_factory()
+  if hasattr(core, "for_mjx") and not core.for_mjx:
+    # MetaWorld cores build their own env model at construction: rebuild with the MJX geometry so
+    # the host model and the device model are the same.
+    core = type(core)(core.task, for_mjx=True)
+  return core

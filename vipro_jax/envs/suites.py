@@ -1,0 +1,138 @@
+"""The suite table: which modules hold each suite's numpy task core and pure-JAX task core.
+
+Contract: `SUITES[name]` names the numpy core module (it defines TASKS, CAMERAS, HORIZON and
+PROPRIO_DIM: the ONE place those lists live) and its factory class, and the JAX core module and
+class (imported lazily, so a checkout without one fails only when it is used). Checks raise
+ValueError listing the valid names. This module imports no backend (native, MJX, brax).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from types import ModuleType
+from typing import Any, Callable, Sequence
+
+import ml_collections
+
+
+@dataclasses.dataclass(frozen=True)
+class SuiteInfo:
+  name: str
+  module: str  # numpy task core: TASKS, CAMERAS, HORIZON, PROPRIO_DIM and the factory
+  factory: str  # factory(task, **kw) -> TaskCore
+  jax_module: str  # pure-JAX task core module
+  jax_factory: str  # jax_factory(task, **kw) -> JaxTask
+
+  def load_module(self) -> ModuleType:
+    try:
+      return importlib.import_module(self.module)
+    except ImportError as e:
+      raise ImportError(f"suite {self.name!r}: cannot import {self.module} ({e})") from e
+
+  def load_factory(self) -> Callable[..., Any]:
+    mod = self.load_module()
+    try:
+      return getattr(mod, self.factory)
+    except AttributeError as e:
+      raise ImportError(f"suite {self.name!r}: {self.module} has no {self.factory}") from e
+
+  @property
+  def tasks(self) -> tuple[str, ...]:
+    return tuple(self.load_module().TASKS)
+
+  @property
+  def cameras(self) -> tuple[str, ...]:
+    return tuple(self.load_module().CAMERAS)
+
+  @property
+  def horizon(self) -> int:
+    return int(self.load_module().HORIZON)
+
+  @property
+  def proprio_dim(self) -> int:
+    return int(self.load_module().PROPRIO_DIM)
+
+
+SUITES: dict[str, SuiteInfo] = {
+  "metaworld": SuiteInfo(
+    name="metaworld",
+    module="vipro_jax.envs.metaworld",
+    factory="MetaWorldTask",
+    jax_module="vipro_jax.envs.metaworld_jax",
+    jax_factory="MetaWorldJaxTask",
+  ),
+  "kitchen": SuiteInfo(
+    name="kitchen",
+    module="vipro_jax.envs.kitchen",
+    factory="KitchenTask",
+    jax_module="vipro_jax.envs.kitchen_jax",
+    jax_factory="KitchenJaxTask",
+  ),
+}
+
+
+def suite_info(suite: str) -> SuiteInfo:
+  if suite not in SUITES:
+    raise ValueError(f"unknown suite {suite!r}; valid suites: {sorted(SUITES)}")
+  return SUITES[suite]
+
+
+def list_suites() -> tuple[str, ...]:
+  return tuple(SUITES)
+
+
+def list_tasks(suite: str) -> tuple[str, ...]:
+  return suite_info(suite).tasks
+
+
+def list_cameras(suite: str) -> tuple[str, ...]:
+  return suite_info(suite).cameras
+
+
+def check_task(suite: str, task: str) -> None:
+  tasks = list_tasks(suite)
+  if task not in tasks:
+    raise ValueError(f"unknown {suite} task {task!r}; valid tasks: {list(tasks)}")
+
+
+def check_cameras(suite: str, cameras: Sequence[str]) -> tuple[str, ...]:
+  valid = list_cameras(suite)
+  if isinstance(cameras, str):
+    cameras = (cameras,)
+  cams = tuple(cameras)
+  bad = [c for c in cams if c not in valid]
+  if bad:
+    raise ValueError(f"unknown {suite} camera(s) {bad}; valid cameras: {list(valid)}")
+  if len(set(cams)) != len(cams):
+    raise ValueError(f"duplicate cameras in {cams}")
+  return cams
+
+
+def default_config(suite: str, task: str | None = None) -> ml_collections.ConfigDict:
+  """Default env config of a suite (the fields `make` accepts)."""
+  info = suite_info(suite)
+  if task is not None:
+    check_task(suite, task)
+  return ml_collections.ConfigDict(
+    dict(
+      suite=suite,
+      task=task or info.tasks[0],
+      cameras=list(info.cameras),
+      image_size=256,
+      num_envs=1,
+      backend="native",
+      seed=0,
+      render=True,
+      horizon=info.horizon,
+      proprio_dim=info.proprio_dim,
+      num_threads=0,
+    )
+  )
+
+
+def make_core(suite: str, task: str, **core_kwargs):
+  """Builds one numpy `TaskCore` of (suite, task)."""
+  info = suite_info(suite)
+  check_task(suite, task)
+  return info.load_factory()(task, **core_kwargs)
