@@ -1,0 +1,33 @@
+"""brax PPO on MJX (state observation): ``python -m experiments.train_ppo_mjx --config=experiments/configs/ppo_mjx.py:tiny|paper --workdir=DIR``.
+
+Flags override config values (``--config.task=hammer``, ``--config.ppo.num_envs=2048``). Writes
+DIR/config.json, DIR/progress.jsonl, DIR/checkpoints/ and DIR/results/<cell>.json, which
+``python -m experiments.tables --results=DIR`` lists in its own "PPO_MJX" column
+(vipro_jax/policies/brax_ppo.py).
+"""
+
+from __future__ import annotations
+
+import json
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file(
+  "config", None, "experiments/configs/ppo_mjx.py:VARIANT", lock_config=True
+)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Output directory.")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def main(argv):
+  del argv
+  from vipro_jax.policies import brax_ppo
+
+  result = brax_ppo.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+  summary = {k: result[k] for k in ("cell", "best_success", "final_success", "wall_s")}
+  print(json.dumps(summary, sort_keys=True))
+
+
+if __name__ == "__main__":
+  app.run(main)

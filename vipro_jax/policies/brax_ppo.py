@@ -1,0 +1,176 @@
+"""brax's PPO (`brax.training.agents.ppo.train`) on a pure-JAX MJX env, state observation.
+
+Contract: `train_and_evaluate(config, workdir)` (config: experiments/configs/ppo_mjx.py) writes
+  WORKDIR/config.json            the resolved config (seeds of both start banks included);
+  WORKDIR/progress.jsonl         one line per evaluation point (step, wall time, eval return and
+                                 success, training metrics brax reports);
+  WORKDIR/checkpoints/<step>/    brax's PPO checkpoints (orbax; `ppo.checkpoint.load_policy`);
+  WORKDIR/results/<cell_id>.json the result, an `evaluation.protocol` cell with method
+                                 "ppo_mjx", encoder "state", camera "none", num_demos 0 (so
+                                 `experiments.tables` shows it in its own column, never mixed
+                                 with the native PPO rows), `best_success` = max over evaluation
+                                 points of the deterministic-policy success rate (success at the
+                                 terminal step, fraction of evaluation episodes) and its curve;
+and returns that result dict. Training starts come from seeded resets disjoint from the
+evaluation starts.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from typing import Any
+
+import ml_collections
+import numpy as np
+
+from vipro_jax.evaluation import protocol
+
+METHOD = "ppo_mjx"
+ENCODER = "state"
+CAMERA = "none"
+EVAL_SUCCESS_KEY = "eval/episode_episode_success"
+EVAL_RETURN_KEY = "eval/episode_reward"
+
+
+def start_seeds(config: ml_collections.ConfigDict) -> tuple[list[int], list[int]]:
+  """(training start seeds, evaluation start seeds): disjoint ranges derived from config.seed."""
+  base = int(config.seed) * 10**6
+  n_train, n_eval = int(config.num_train_starts), int(config.num_eval_starts)
+  if not 0 < n_train <= 500_000 or not 0 < n_eval <= 500_000:
+    raise ValueError(
+      f"num_train_starts / num_eval_starts must be in 1..500000: {n_train}, {n_eval}"
+    )
+  return list(range(base, base + n_train)), list(range(base + 500_000, base + 500_000 + n_eval))
+
+
+def cell(config: ml_collections.ConfigDict) -> protocol.Cell:
+  return protocol.Cell(
+    method=METHOD,
+    encoder=ENCODER,
+    suite=str(config.suite),
+    task=str(config.task),
+    camera=CAMERA,
+    num_demos=0,
+    seed=int(config.seed),
+  )
+
+
+def _jsonable(metrics: dict) -> dict:
+  out = {}
+  for k, v in metrics.items():
+    a = np.asarray(v)
+    if a.size == 1 and np.issubdtype(a.dtype, np.number):
+      out[k] = float(a.reshape(()))
+  return out
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Trains brax PPO on config.suite/config.task (MJX) and writes the files above.
+
+  Args:
+    config: an experiments/configs/ppo_mjx.py config.
+    workdir: output directory (created).
+
+  Returns:
+    The result dict written to WORKDIR/results/<cell_id>.json.
+  """
+  from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
+  from brax.training.agents.ppo import train as ppo_train  # pylint: disable=import-outside-toplevel
+
+  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel (installs the shim)
+
+  os.makedirs(workdir, exist_ok=True)
+  train_seeds, eval_seeds = start_seeds(config)
+  env_kw = dict(
+    horizon=int(config.horizon) or None,
+    solver_iterations=int(config.solver_iterations) or None,
+    ls_iterations=int(config.ls_iterations) or None,
+  )
+  env = brax_env.make_brax_env(config.suite, config.task, seeds=train_seeds, **env_kw)
+  eval_env = brax_env.make_brax_env(config.suite, config.task, seeds=eval_seeds, **env_kw)
+  resolved = config.to_dict()
+  resolved["resolved"] = dict(
+    horizon=env.horizon,
+    train_seeds=[train_seeds[0], train_seeds[-1] + 1],
+    eval_seeds=[eval_seeds[0], eval_seeds[-1] + 1],
+    solver_iterations=int(env.jax_env.mj_model.opt.iterations),
+    ls_iterations=int(env.jax_env.mj_model.opt.ls_iterations),
+  )
+  with open(os.path.join(workdir, "config.json"), "w") as f:
+    json.dump(resolved, f, indent=1, sort_keys=True, default=list)
+
+  p = config.ppo
+  network_factory = functools.partial(
+    ppo_networks.make_ppo_networks,
+    policy_hidden_layer_sizes=tuple(p.policy_hidden_layer_sizes),
+    value_hidden_layer_sizes=tuple(p.value_hidden_layer_sizes),
+  )
+  progress_path = os.path.join(workdir, "progress.jsonl")
+  open(progress_path, "w").close()
+  points: list[dict] = []
+  t0 = time.time()
+
+  def progress(step: int, metrics: dict) -> None:
+    m = _jsonable(metrics)
+    point = {"step": int(step), "wall_s": time.time() - t0, **m}
+    if EVAL_SUCCESS_KEY in m:
+      points.append(
+        {"step": int(step), "success": m[EVAL_SUCCESS_KEY], "return": m.get(EVAL_RETURN_KEY)}
+      )
+    with open(progress_path, "a") as f:
+      f.write(json.dumps(point, sort_keys=True) + "\n")
+    print(
+      f"[ppo_mjx] step {step} ({point['wall_s']:.0f} s): eval return "
+      f"{m.get(EVAL_RETURN_KEY, float('nan')):.3f} success {m.get(EVAL_SUCCESS_KEY, float('nan')):.3f}",
+      flush=True,
+    )
+
+  _, params, _ = ppo_train.train(
+    environment=env,
+    eval_env=eval_env,
+    wrap_env_fn=brax_env.wrap_for_training,
+    num_timesteps=int(p.num_timesteps),
+    max_devices_per_host=int(p.max_devices_per_host) or None,
+    num_envs=int(p.num_envs),
+    num_eval_envs=int(p.num_eval_envs),
+    num_evals=int(p.num_evals),
+    episode_length=env.horizon,
+    unroll_length=int(p.unroll_length),
+    batch_size=int(p.batch_size),
+    num_minibatches=int(p.num_minibatches),
+    num_updates_per_batch=int(p.num_updates_per_batch),
+    learning_rate=float(p.learning_rate),
+    entropy_cost=float(p.entropy_cost),
+    discounting=float(p.discounting),
+    gae_lambda=float(p.gae_lambda),
+    reward_scaling=float(p.reward_scaling),
+    clipping_epsilon=float(p.clipping_epsilon),
+    max_grad_norm=float(p.max_grad_norm) if p.max_grad_norm else None,
+    normalize_observations=bool(p.normalize_observations),
+    deterministic_eval=bool(p.deterministic_eval),
+    network_factory=network_factory,
+    seed=int(config.seed),
+    progress_fn=progress,
+    save_checkpoint_path=os.path.abspath(os.path.join(workdir, "checkpoints")),
+  )
+  del params
+  if not points:
+    raise RuntimeError("brax PPO reported no evaluation (num_evals must be >= 2)")
+  c = cell(config)
+  result = {
+    "cell": {f: getattr(c, f) for f in c.__dataclass_fields__},
+    "best_success": max(pt["success"] for pt in points),
+    "final_success": points[-1]["success"],
+    "curve": points,
+    "backend": "mjx",
+    "trainer": "brax.training.agents.ppo.train",
+    "observation": "state",
+    "episode_length": env.horizon,
+    "wall_s": time.time() - t0,
+    "config": resolved,
+  }
+  protocol.atomic_write_json(protocol.result_path(workdir, c), result)
+  return result
