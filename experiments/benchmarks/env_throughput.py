@@ -2,7 +2,8 @@ r"""Environment throughput: native steps/s (with / without rendering, per camera
 
   python -m experiments.benchmarks.env_throughput --suite=metaworld --task=drawer-open \
       [--num_envs=1,2,8] [--threads=1,2] [--image_size=256] [--steps=200] \
-      [--mjx_batches=1,64] [--mjx_steps=3] [--no_mjx] [--gpu] [--out=results.json]
+      [--mjx_batches=1,64] [--mjx_steps=3] [--mjx_reps=3] [--solver_iterations=0] [--no_mjx]
+      [--no_native] [--gpu] [--out=results.json]
 
 Measures, each after a warm-up:
 * native env steps/s without and with rendering (first camera) for each (num_envs, threads or
@@ -10,11 +11,12 @@ Measures, each after a warm-up:
   (frame_skip substeps = one env step);
 * native env steps/s with rendering of ONE camera, for each camera, and render fps (frames/s of
   `BatchRenderer.render` alone) at --image_size;
-* MJX: env steps/s of pure device physics (`step_physics`: jit(vmap(frame_skip x mjx.step))) at
-  each batch in --mjx_batches, plus the full MJX env step (host task logic included) at batch 1;
-  the compile time is reported separately.
-`--gpu` uses the defaults for a lent accelerator (MJX batches 1, 64, 1024, 4096; more steps) and
-reports the speed-up over the native single-thread physics.
+* MJX: env steps/s of the pure-JAX env (`jax_env.batched_rollout`: physics AND task logic, one
+  jitted `lax.scan` of --mjx_steps vmapped steps, median of --mjx_reps) at each batch in
+  --mjx_batches, compile time separately, and the ratio to the native backend's one-env,
+  one-thread env steps/s (`native_env_steps_per_s_n1_thr1_norender`, task logic included); plus
+  with --mjx_api, `MjxBatchedEnv.step` (host actions in, host obs out) at the first batch.
+`--gpu` uses the defaults for a lent accelerator (MJX batches 1, 64, 1024, 4096; 20 steps).
 """
 
 from __future__ import annotations
@@ -38,7 +40,12 @@ flags.DEFINE_bool("batched_render", True, "also time batched steps with renderin
 flags.DEFINE_integer("image_size", 256, "render size")
 flags.DEFINE_integer("steps", 200, "native env steps per measurement")
 flags.DEFINE_list("mjx_batches", ["1", "64"], "MJX batch sizes")
-flags.DEFINE_integer("mjx_steps", 3, "MJX env steps per measurement")
+flags.DEFINE_integer("mjx_steps", 3, "MJX env steps per scan (one measurement)")
+flags.DEFINE_integer("mjx_reps", 3, "MJX measurements per batch (median)")
+flags.DEFINE_integer("solver_iterations", 0, "MJX solver + line-search iterations (0 = model's)")
+flags.DEFINE_bool(
+  "mjx_api", False, "also time MjxBatchedEnv.step (host round trip; one more compile)"
+)
 flags.DEFINE_bool("no_mjx", False, "skip MJX")
 flags.DEFINE_bool("no_native", False, "skip native")
 flags.DEFINE_bool("gpu", False, "accelerator defaults (MJX batches up to 4096)")
@@ -113,36 +120,54 @@ def bench_native(suite, task, results):
 
 
 def bench_mjx(suite, task, results, batches, steps):
+  """Pure-JAX env (physics + task logic) steps/s: one jitted scan of `steps` vmapped env steps."""
   import jax  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax import envs  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs import (  # pylint: disable=import-outside-toplevel
+    jax_env,
+    jax_task,
+    mjx_backend,  # pylint: disable=import-outside-toplevel
+  )
 
   results["jax_backend"] = jax.default_backend()
   results["jax_devices"] = [str(dv) for dv in jax.devices()]
+  jt = jax_task.make_jax_task(suite, task)
+  env = jax_env.JaxEnv(
+    jt,
+    solver_iterations=FLAGS.solver_iterations or None,
+    ls_iterations=FLAGS.solver_iterations or None,
+  )
+  results["mjx_solver_iterations"] = int(env.mj_model.opt.iterations)
+  bank = jt.start_bank(list(range(min(max(batches), 64))))
+  rollout = jax_env.batched_rollout(env)
+  reset = jax.jit(jax.vmap(env.reset))
   rng = np.random.default_rng(0)
   for b in batches:
+    idx = np.arange(b) % len(bank["qpos"])
+    states = reset({k: v[idx] for k, v in bank.items()})
+    acts = rng.uniform(-1, 1, (steps, b, jt.action_dim)).astype(np.float32)
     t = time.perf_counter()
-    env = envs.make(suite, task, num_envs=b, backend="mjx", render=False)
-    env.reset(list(range(b)))
-    results[f"mjx_setup_reset_s_b{b}"] = time.perf_counter() - t
-    t = time.perf_counter()
-    env.step_physics()
-    jax.block_until_ready(env._dev)  # pylint: disable=protected-access
+    run = rollout.lower(states, acts).compile()
     results[f"mjx_compile_s_b{b}"] = time.perf_counter() - t
+    jax.block_until_ready(run(states, acts))
+    ts = []
+    for _ in range(FLAGS.mjx_reps):
+      t = time.perf_counter()
+      jax.block_until_ready(run(states, acts))
+      ts.append(time.perf_counter() - t)
+    results[f"mjx_env_steps_per_s_b{b}"] = b * steps / float(np.median(ts))
+    print({k: v for k, v in results.items() if k.endswith(f"_b{b}")}, flush=True)
+  if FLAGS.mjx_api and not FLAGS.solver_iterations:
+    # The BatchedEnv API (host actions in, host obs out) at the first batch size.
+    b = batches[0]
+    envb = mjx_backend.MjxBatchedEnv(suite, task, num_envs=b, cameras=(), render=False)
+    envb.reset(list(range(b)))
+    envb.step(_rand_actions(rng, b, envb.action_dim))
     t = time.perf_counter()
     for _ in range(steps):
-      env.step_physics()
-    jax.block_until_ready(env._dev)  # pylint: disable=protected-access
-    results[f"mjx_physics_env_steps_per_s_b{b}"] = b * steps / (time.perf_counter() - t)
-    if b == batches[0]:
-      env.reset(list(range(b)))
-      env.step(_rand_actions(rng, b, env.action_dim))
-      t = time.perf_counter()
-      for _ in range(steps):
-        env.step(_rand_actions(rng, b, env.action_dim))
-      results[f"mjx_full_env_steps_per_s_b{b}"] = b * steps / (time.perf_counter() - t)
-    env.close()
-    print({k: v for k, v in results.items() if f"_b{b}" in k}, flush=True)
+      envb.step(_rand_actions(rng, b, envb.action_dim))
+    results[f"mjx_batchedenv_steps_per_s_b{b}"] = b * steps / (time.perf_counter() - t)
+    envb.close()
 
 
 def main(argv):
@@ -160,11 +185,11 @@ def main(argv):
     batches = [1, 64, 1024, 4096] if FLAGS.gpu else [int(x) for x in FLAGS.mjx_batches]
     steps = max(FLAGS.mjx_steps, 20) if FLAGS.gpu else FLAGS.mjx_steps
     bench_mjx(FLAGS.suite, FLAGS.task, results, batches, steps)
-    ref = results.get("native_physics_env_steps_per_s_1env")
+    ref = results.get("native_env_steps_per_s_n1_thr1_norender")
     for b in batches:
-      k = f"mjx_physics_env_steps_per_s_b{b}"
+      k = f"mjx_env_steps_per_s_b{b}"
       if ref and k in results:
-        results[f"mjx_speedup_vs_native_1core_b{b}"] = results[k] / ref
+        results[f"mjx_vs_native_1core_b{b}"] = results[k] / ref
   for k, v in results.items():
     print(f"{k}: {round(v, 2) if isinstance(v, float) else v}")
   if FLAGS.out:

@@ -28,6 +28,7 @@ def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
   c.horizon = 0  # 0 = the suite's (MetaWorld 500); terminal
   c.solver_iterations = 0  # 0 = the model's (MetaWorld 50)
   c.ls_iterations = 0
+  c.time_limit_s = 0.0  # > 0: stop at the first evaluation point past this wall time
   c.ppo = ml_collections.ConfigDict(
     dict(
       num_timesteps=50_000_000,

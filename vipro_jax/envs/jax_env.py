@@ -1,5 +1,6 @@
 """A pure-JAX environment over one `JaxTask`: `JaxEnv.reset(start) -> EnvState`,
-`JaxEnv.step(state, action) -> EnvState`, both jit/vmap/scan-able (no host work per step).
+`JaxEnv.step(state, action) -> EnvState`, both jit/vmap/scan-able (no host work per step);
+`batched_rollout(env)` scans T steps of N vmapped envs in one compiled call.
 
 Contract: `start` is one row of the task's start bank (`bank_row(bank, i)`); the row's physics
 fields go into a template `mjx.Data`, its `model_fields` travel in the state and are applied to
@@ -165,3 +166,19 @@ class JaxEnv:
       solved=solved,
       success=jnp.asarray(task.success(ts), bool),
     )
+
+
+def batched_rollout(env: JaxEnv):
+  """jit((states [N], actions f32[T, N, A]) -> (states [N], {"reward", "done", "success"} [T, N])).
+
+  T steps of N envs in one compiled `lax.scan` (no auto-reset: T should not pass the horizon).
+  """
+
+  def run(states: EnvState, actions: jax.Array):
+    def body(s, a):
+      s = jax.vmap(env.step)(s, a)
+      return s, {"reward": s.reward, "done": s.done, "success": s.success}
+
+    return jax.lax.scan(body, states, actions)
+
+  return jax.jit(run)

@@ -12,7 +12,8 @@ Contract: `train_and_evaluate(config, workdir)` (config: experiments/configs/ppo
                                  points of the deterministic-policy success rate (success at the
                                  terminal step, fraction of evaluation episodes) and its curve;
 and returns that result dict. Training starts come from seeded resets disjoint from the
-evaluation starts.
+evaluation starts. `config.time_limit_s` > 0 ends the run at the first evaluation point past it
+(the result then says so in "stopped_at_time_limit").
 """
 
 from __future__ import annotations
@@ -33,6 +34,10 @@ ENCODER = "state"
 CAMERA = "none"
 EVAL_SUCCESS_KEY = "eval/episode_episode_success"
 EVAL_RETURN_KEY = "eval/episode_reward"
+
+
+class TimeLimitReached(Exception):
+  """Raised from brax's progress callback to end a run at config.time_limit_s."""
 
 
 def start_seeds(config: ml_collections.ConfigDict) -> tuple[list[int], list[int]]:
@@ -77,10 +82,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   Returns:
     The result dict written to WORKDIR/results/<cell_id>.json.
   """
-  from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
-  from brax.training.agents.ppo import train as ppo_train  # pylint: disable=import-outside-toplevel
-
-  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel (installs the shim)
+  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel
 
   os.makedirs(workdir, exist_ok=True)
   train_seeds, eval_seeds = start_seeds(config)
@@ -102,12 +104,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   with open(os.path.join(workdir, "config.json"), "w") as f:
     json.dump(resolved, f, indent=1, sort_keys=True, default=list)
 
-  p = config.ppo
-  network_factory = functools.partial(
-    ppo_networks.make_ppo_networks,
-    policy_hidden_layer_sizes=tuple(p.policy_hidden_layer_sizes),
-    value_hidden_layer_sizes=tuple(p.value_hidden_layer_sizes),
-  )
   progress_path = os.path.join(workdir, "progress.jsonl")
   open(progress_path, "w").close()
   points: list[dict] = []
@@ -127,8 +123,50 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
       f"{m.get(EVAL_RETURN_KEY, float('nan')):.3f} success {m.get(EVAL_SUCCESS_KEY, float('nan')):.3f}",
       flush=True,
     )
+    if limit and point["wall_s"] > limit:
+      raise TimeLimitReached(f"stopped at step {step}: {point['wall_s']:.0f} s > {limit:.0f} s")
 
-  _, params, _ = ppo_train.train(
+  limit = float(config.get("time_limit_s", 0.0) or 0.0)
+  stopped = None
+  try:
+    _train(
+      env, eval_env, config.ppo, int(config.seed), progress, os.path.join(workdir, "checkpoints")
+    )
+  except TimeLimitReached as e:
+    stopped = str(e)
+  if not points:
+    raise RuntimeError("brax PPO reported no evaluation (num_evals must be >= 2)")
+  c = cell(config)
+  result = {
+    "cell": {f: getattr(c, f) for f in c.__dataclass_fields__},
+    "best_success": max(pt["success"] for pt in points),
+    "final_success": points[-1]["success"],
+    "curve": points,
+    "backend": "mjx",
+    "trainer": "brax.training.agents.ppo.train",
+    "observation": "state",
+    "episode_length": env.horizon,
+    "stopped_at_time_limit": stopped,
+    "wall_s": time.time() - t0,
+    "config": resolved,
+  }
+  protocol.atomic_write_json(protocol.result_path(workdir, c), result)
+  return result
+
+
+def _train(env, eval_env, p, seed: int, progress, checkpoint_dir: str) -> None:
+  """One `brax.training.agents.ppo.train` call with the config's hyper-parameters."""
+  from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
+  from brax.training.agents.ppo import train as ppo_train  # pylint: disable=import-outside-toplevel
+
+  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel (installs the shim)
+
+  network_factory = functools.partial(
+    ppo_networks.make_ppo_networks,
+    policy_hidden_layer_sizes=tuple(p.policy_hidden_layer_sizes),
+    value_hidden_layer_sizes=tuple(p.value_hidden_layer_sizes),
+  )
+  ppo_train.train(
     environment=env,
     eval_env=eval_env,
     wrap_env_fn=brax_env.wrap_for_training,
@@ -152,25 +190,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
     normalize_observations=bool(p.normalize_observations),
     deterministic_eval=bool(p.deterministic_eval),
     network_factory=network_factory,
-    seed=int(config.seed),
+    seed=seed,
     progress_fn=progress,
-    save_checkpoint_path=os.path.abspath(os.path.join(workdir, "checkpoints")),
+    save_checkpoint_path=os.path.abspath(checkpoint_dir),
   )
-  del params
-  if not points:
-    raise RuntimeError("brax PPO reported no evaluation (num_evals must be >= 2)")
-  c = cell(config)
-  result = {
-    "cell": {f: getattr(c, f) for f in c.__dataclass_fields__},
-    "best_success": max(pt["success"] for pt in points),
-    "final_success": points[-1]["success"],
-    "curve": points,
-    "backend": "mjx",
-    "trainer": "brax.training.agents.ppo.train",
-    "observation": "state",
-    "episode_length": env.horizon,
-    "wall_s": time.time() - t0,
-    "config": resolved,
-  }
-  protocol.atomic_write_json(protocol.result_path(workdir, c), result)
-  return result
