@@ -94,6 +94,36 @@ def test_mjx_reset_matches_native_and_batches_model_fields():
   env.close()
 
 
+def test_mjx_pixels_are_rendered_on_the_host_only_when_asked():
+  """Pure-JAX backend: no per-env host loop in step; reset pixels equal native's (same model)."""
+  from vipro_jax.envs import mjx_backend
+
+  seeds, kw = [3, 4], dict(num_envs=2, cameras=("top_cap2",), image_size=32)
+  env = E.make("metaworld", "drawer-open", backend="mjx", **kw)
+  assert isinstance(env, mjx_backend.MjxBatchedEnv)
+  nat = E.make("metaworld", "drawer-open", core_kwargs={"for_mjx": True}, **kw)
+  o_m = env.reset(seeds)
+  nat.reset(seeds)
+  # metaworld's reset moves the drawer after its last physics step without mj_forward, so the
+  # native data's drawer pose is stale at reset; render native from refreshed kinematics.
+  for m, d in zip(nat.models, nat.datas):
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    mujoco.mj_camlight(m, d)
+  px_m, px_n = o_m["pixels"]["top_cap2"].astype(int), nat.render()["top_cap2"].astype(int)
+  # The device state is float32: edge pixels may differ by a few levels.
+  diff = np.abs(px_m - px_n)
+  assert diff.mean() < 0.5 and (diff > 16).mean() < 0.01, (diff.mean(), (diff > 16).mean())
+  # Different drawer poses per env (model fields applied per env on the host too).
+  assert np.abs(px_m[0] - px_m[1]).max() > 16
+  env.close()
+  nat.close()
+  blind = E.make("metaworld", "drawer-open", backend="mjx", render=False, num_envs=2)
+  assert "pixels" not in blind.reset(seeds)
+  assert blind.render()["top_cap2"].shape == (2, 256, 256, 3)  # on request only
+  blind.close()
+
+
 def _native_vs_mjx(task, seeds, n_steps, actions_fn):
   nat = E.make("metaworld", task, num_envs=len(seeds), render=False, core_kwargs={"for_mjx": True})
   mjx_env = E.make("metaworld", task, num_envs=len(seeds), render=False, backend="mjx")

@@ -195,7 +195,11 @@ class MjxBatchedEnv(BatchedEnv):
           getattr(m, f)[:] = host["fields"][f][i]
         for f in ("qpos", "mocap_pos", "mocap_quat"):
           getattr(rd, f)[:] = host[f][i]
+        # Positions, then the centres of mass and cameras (targetbody cameras aim at a subtree
+        # com): everything the renderer reads, without the dynamics of mj_forward.
         mujoco.mj_kinematics(m, rd)
+        mujoco.mj_comPos(m, rd)
+        mujoco.mj_camlight(m, rd)
     finally:
       for f, v in base.items():
         getattr(m, f)[:] = v

@@ -273,6 +273,9 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
       for f in ("qpos", "mocap_pos", "mocap_quat"):
         getattr(rd, f)[:] = self._host[f][i]
       mujoco.mj_kinematics(self.host_model, rd)
+      # targetbody cameras aim at a subtree com: mj_camlight needs mj_comPos first.
+      mujoco.mj_comPos(self.host_model, rd)
+      mujoco.mj_camlight(self.host_model, rd)
     return self._renderer.render(self._render_datas)
 
   def _obs(self, per_env: list) -> dict[str, Any]:
