@@ -1,0 +1,251 @@
+"""JAX kitchen core (vipro_jax.envs.kitchen_jax) against the numpy core (vipro_jax.envs.kitchen),
+the reference, on states sampled along the scripted expert's native episodes of all five tasks.
+
+Native MjData goes to MJX with `mjx.put_data` (no mjx.step, so no slow physics compile); the other
+states of an episode are written into that mjx.Data with `replace` (the physics fields the cores
+read), so one jitted, vmapped call checks a whole episode.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import vipro_jax.envs as E
+from vipro_jax.envs import kitchen as K
+from vipro_jax.envs import kitchen_jax as KJ
+from vipro_jax.envs.jax_task import JaxTask, TaskState, make_jax_task
+from vipro_jax.envs.kitchen_expert import make_kitchen_expert
+
+SEED = 3
+# mjx.Data fields refreshed from each native state (everything the cores read, and more).
+FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "site_xpos")
+
+
+def _snap(d):
+  return {f: np.array(getattr(d, f)) for f in FIELDS}
+
+
+def _episode(task, seed):
+  """Native expert episode on the JAX core's model: per step the state before the action, the
+  action, the ctrl the numpy core wrote, random out-of-range actions and their ctrl, and the state
+  after physics with the numpy core's proprio, state, reward and solved flag."""
+  jt = KJ.KitchenJaxTask(task)
+  core, m = jt.core, jt.mj_model()
+  d = mujoco.MjData(m)
+  core.reset(m, d, seed)
+  expert = make_kitchen_expert(task)
+  expert.reset(m, d, seed)
+  rng = np.random.default_rng(seed)
+  rec = {k: [] for k in ("pre", "action", "ctrl", "rand", "rand_ctrl", "post", "ref")}
+  for _ in range(core.horizon):
+    a = expert.act(m, d)
+    rec["pre"].append(_snap(d))
+    r = rng.uniform(-3.0, 3.0, core.action_dim)
+    saved = d.ctrl.copy()
+    core.set_action(m, d, r)
+    rec["rand"].append(r)
+    rec["rand_ctrl"].append(d.ctrl.copy())
+    d.ctrl[:] = saved
+    core.set_action(m, d, a)
+    rec["action"].append(a)
+    rec["ctrl"].append(d.ctrl.copy())
+    mujoco.mj_step(m, d, nstep=core.frame_skip)
+    rec["post"].append(_snap(d))
+    p, s = core.observe(m, d)
+    rec["ref"].append(dict(proprio=p, state=s, reward=core.reward(m, d), solved=core.solved(m, d)))
+  stack = lambda xs: jax.tree.map(lambda *x: np.stack(x), *xs)  # noqa: E731
+  rec = {k: stack(v) for k, v in rec.items()}
+  template = mjx.put_data(m, d)  # the last state, transferred as a whole
+  return jt, m, d, template, rec
+
+
+@pytest.fixture(scope="module", params=K.TASKS)
+def episode(request):
+  return _episode(request.param, SEED)
+
+
+def _with(template, fields):
+  return template.replace(
+    **{f: jnp.asarray(v, getattr(template, f).dtype) for f, v in fields.items()}
+  )
+
+
+def test_put_data_state_matches_numpy_core(episode):
+  """The last native state, moved to MJX by put_data as a whole: every readout equals the core's."""
+  jt, m, d, template, rec = episode
+  ts = jt.init_state(None, template, {})
+  obs = jax.jit(jt.observe)(None, template, ts)
+  p, s = jt.core.observe(m, d)
+  np.testing.assert_array_equal(np.asarray(obs["proprio"]), p)
+  np.testing.assert_allclose(np.asarray(obs["state"]), s, atol=1e-6)
+  assert obs["state"].dtype == jnp.float32 and obs["state"].shape == (KJ.STATE_DIM,)
+  r = jax.jit(jt.reward)(None, template, ts)
+  assert r.dtype == jnp.float32
+  np.testing.assert_allclose(float(r), jt.core.reward(m, d), atol=1e-5)
+  assert bool(jax.jit(jt.solved)(None, template, ts)) == jt.core.solved(m, d)
+
+
+def test_readouts_match_numpy_core_along_expert_episode(episode):
+  jt, _, _, template, rec = episode
+  ts = jt.init_state(None, template, {})
+
+  def readouts(fields):
+    d = _with(template, fields)
+    return jt.observe(None, d, ts), jt.reward(None, d, ts), jt.solved(None, d, ts)
+
+  obs, reward, solved = jax.jit(jax.vmap(readouts))(rec["post"])
+  ref = rec["ref"]
+  np.testing.assert_array_equal(np.asarray(obs["proprio"]), ref["proprio"])
+  np.testing.assert_allclose(np.asarray(obs["state"]), ref["state"], atol=1e-6)
+  np.testing.assert_allclose(np.asarray(reward), ref["reward"], atol=1e-5)
+  np.testing.assert_array_equal(np.asarray(solved), ref["solved"])
+  # the expert solves every task from this seed: both flag values are exercised
+  assert ref["solved"].any() and not ref["solved"].all()
+
+
+def test_ctrl_map_matches_numpy_core(episode):
+  jt, _, _, template, rec = episode
+  ts = jt.init_state(None, template, {})
+
+  def ctrl(fields, action):
+    d, t = jt.apply_action(None, _with(template, fields), ts, action)
+    return d.ctrl, t.last_action
+
+  step = jax.jit(jax.vmap(ctrl))
+  got, last = step(rec["pre"], rec["action"].astype(np.float32))
+  np.testing.assert_allclose(np.asarray(got), rec["ctrl"], atol=1e-6)
+  np.testing.assert_allclose(np.asarray(last), rec["action"], atol=1e-7)
+  got, last = step(rec["pre"], rec["rand"].astype(np.float32))  # |a| up to 3: both clips act
+  np.testing.assert_allclose(np.asarray(got), rec["rand_ctrl"], atol=1e-6)
+  np.testing.assert_allclose(np.asarray(last), np.clip(rec["rand"], -1, 1), atol=1e-7)
+  assert np.abs(rec["rand"]).max() > 1.0
+
+
+def _count(jt, d, ts):
+  """One env step's bookkeeping in the `jax_task` order: after_physics, then the solved count."""
+  d, ts = jt.after_physics(None, d, ts)
+  return ts.replace(solved_count=ts.solved_count + jt.solved(None, d, ts).astype(jnp.int32))
+
+
+def test_counters_and_success_follow_the_episode(episode):
+  """after_physics counts steps; success equals the numpy rule at every step of the episode."""
+  jt, _, _, template, rec = episode
+
+  def run(post):
+    def body(ts, fields):
+      ts = _count(jt, _with(template, fields), ts)
+      return ts, (ts.t, ts.solved_count, jt.success(ts))
+
+    return jax.lax.scan(body, jt.init_state(None, template, {}), post)[1]
+
+  t, count, success = jax.jit(run)(rec["post"])
+  solved = rec["ref"]["solved"]
+  np.testing.assert_array_equal(np.asarray(t), np.arange(1, K.HORIZON + 1))
+  np.testing.assert_array_equal(np.asarray(count), np.cumsum(solved))
+  want = [K.episode_success_rule(solved[: i + 1]) for i in range(K.HORIZON)]
+  np.testing.assert_array_equal(np.asarray(success), want)
+  assert want[-1]  # the expert's episode succeeds
+
+
+@pytest.fixture(scope="module")
+def sdoor():
+  jt = KJ.KitchenJaxTask("sdoor_open")
+  m = jt.mj_model()
+  d = mujoco.MjData(m)
+  jt.core.reset(m, d, 0)
+  return jt, m, mjx.put_data(m, d)
+
+
+@pytest.mark.parametrize(
+  "history",
+  [
+    [1, 1, 1, 1, 1],  # five solved steps: not more than 5
+    [1, 0, 1, 0, 1, 0, 1, 1, 0, 1],  # six, not contiguous
+    [0] * 44 + [1] * 6,  # six at the end of a full episode
+    [0] * 50,
+    [1] * 50,
+  ],
+)
+def test_success_rule_on_hand_made_histories(sdoor, history):
+  jt, _, d0 = sdoor
+  q_solved = np.asarray(d0.qpos).copy()
+  q_solved[jt.task_qpos_adr] = K.TASK_SPECS["sdoor_open"].goal
+  qs = np.where(np.asarray(history, bool)[:, None], q_solved[None], np.asarray(d0.qpos)[None])
+
+  def run(qs):
+    def body(ts, q):
+      ts = _count(jt, d0.replace(qpos=q), ts)
+      return ts, jt.success(ts)
+
+    return jax.lax.scan(body, jt.init_state(None, d0, {}), qs)
+
+  ts, success = jax.jit(run)(jnp.asarray(qs, d0.qpos.dtype))
+  want = [K.episode_success_rule(history[: i + 1]) for i in range(len(history))]
+  np.testing.assert_array_equal(np.asarray(success), want)
+  assert int(ts.solved_count) == sum(history) and int(ts.t) == len(history)
+
+
+@pytest.mark.parametrize("task", ["sdoor_open", "micro_open"])  # the two arm start poses
+def test_start_bank_equals_native_resets(task):
+  seeds = [0, 7, 12345]
+  jt = KJ.KitchenJaxTask(task)
+  bank = jt.start_bank(seeds)
+  assert set(bank) == set(KJ.START_FIELDS) | {"seed"}
+  m = jt.mj_model()
+  for i, s in enumerate(seeds):
+    d = mujoco.MjData(m)
+    K.KitchenTask(task).reset(m, d, s)
+    for f in KJ.START_FIELDS:
+      np.testing.assert_array_equal(bank[f][i], getattr(d, f), err_msg=f"{task} seed {s} {f}")
+  assert not np.allclose(bank["qpos"][0], bank["qpos"][1])  # seeds give different starts
+  env = E.make("kitchen", task, num_envs=len(seeds), render=False)
+  obs = env.reset(seeds)
+  env.close()
+  d0 = mjx.put_data(m, mujoco.MjData(m))
+
+  def first_obs(start):
+    d = _with(d0, {f: start[f] for f in KJ.START_FIELDS})
+    return jt.observe(None, d, jt.init_state(None, d, start))
+
+  got = jax.jit(jax.vmap(first_obs))({f: bank[f] for f in KJ.START_FIELDS})
+  np.testing.assert_array_equal(np.asarray(got["proprio"]), obs["proprio"])
+  np.testing.assert_allclose(np.asarray(got["state"]), obs["state"], atol=1e-6)
+
+
+def test_init_state(sdoor):
+  jt, _, d0 = sdoor
+  ts = jt.init_state(None, d0, {})
+  assert isinstance(ts, TaskState) and isinstance(jt, JaxTask)
+  assert type(make_jax_task("kitchen", "light_on")) is KJ.KitchenJaxTask
+  _, ts1 = jt.after_physics(None, d0, ts)
+  assert int(ts1.t) == 1 and int(ts1.solved_count) == 0  # the caller counts solved steps
+  assert int(ts.t) == 0 and int(ts.solved_count) == 0 and ts.t.dtype == jnp.int32
+  assert ts.last_action.shape == (9,) and ts.last_action.dtype == jnp.float32
+  np.testing.assert_allclose(np.asarray(ts.goal), jt.core.goal, atol=1e-7)
+  assert float(ts.goal[jt.tracked_index]) == pytest.approx(0.44)
+  assert (jt.horizon, jt.action_dim, jt.proprio_dim, jt.state_dim, jt.frame_skip) == (
+    50,
+    9,
+    9,
+    62,
+    40,
+  )
+  assert jt.model_fields == () and jt.suite == "kitchen"
+  assert not bool(jt.solved(None, d0, ts))  # the start is not solved
+
+
+def test_bad_input(sdoor):
+  jt, _, d0 = sdoor
+  with pytest.raises(ValueError, match="valid tasks"):
+    KJ.KitchenJaxTask("kettle_move")
+  ts = jt.init_state(None, d0, {})
+  for shape in [(8,), (2, 9), ()]:
+    with pytest.raises(ValueError, match=r"shape \(9,\)"):
+      jt.apply_action(None, d0, ts, jnp.zeros(shape))
+  with pytest.raises(ValueError, match="seeds"):
+    jt.start_bank(None)
+  with pytest.raises(ValueError, match="at least one seed"):
+    jt.start_bank([])

@@ -1,0 +1,134 @@
+"""Pure-JAX task protocol over `mjx.Data`: the `TaskState` pytree, the `JaxTask` protocol and the
+registry of JAX task cores (`make_jax_task(suite, task)`, found lazily by module name).
+
+One environment step of a `JaxTask` (every method but `mj_model`/`start_bank` is pure jnp and
+vmappable; the physics in between is `frame_skip` calls of `mjx.step`)::
+
+    d, ts = task.apply_action(m, d, ts, action)     # clip as the suite does, write ctrl / mocap
+    d = frame_skip x mjx.step(m, d)
+    d, ts = task.after_physics(m, d, ts)             # bookkeeping (targets, step count, ...)
+    obs = task.observe(m, d, ts); r = task.reward(m, d, ts); flag = task.solved(m, d, ts)
+    ts = ts.replace(solved_count=ts.solved_count + flag); success = task.success(ts)
+
+Starts come from a host `start_bank(seeds)` built by the suite's numpy core (the reference), so a
+JAX env started from bank row i is exactly where the native backend's `reset(seeds[i])` puts it.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Protocol, runtime_checkable
+
+import flax.struct
+import jax
+import numpy as np
+
+# Physics-state fields every start bank holds (besides the task's `model_fields` and extras).
+BANK_DATA_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat")
+
+
+@flax.struct.dataclass
+class TaskState:
+  """Per-env task state (small); suites may keep extra arrays in `extra`."""
+
+  t: jax.Array  # int32[] steps taken this episode
+  solved_count: jax.Array  # int32[] steps solved so far
+  last_action: jax.Array  # f32[A] the clipped action of the last step
+  goal: jax.Array  # f32[G] suite-defined (MetaWorld: goal pos f32[3]; kitchen: joint goals f32[9])
+  extra: dict  # suite-defined arrays (e.g. MetaWorld's previous-frame observation)
+
+
+@runtime_checkable
+class JaxTask(Protocol):
+  """One (suite, task) as pure jnp functions of (mjx.Model, mjx.Data, TaskState)."""
+
+  suite: str
+  task: str
+  horizon: int
+  action_dim: int
+  proprio_dim: int
+  state_dim: int
+  frame_skip: int
+  model_fields: tuple[str, ...]  # mjx.Model fields set per episode (from the bank); () if none
+
+  def mj_model(self) -> Any:
+    """Host: the MJX-adapted `mujoco.MjModel` (the same one the native backend can use)."""
+
+  def start_bank(self, seeds) -> dict[str, np.ndarray]:
+    """Host: the numpy core's seeded reset for every seed, stacked on a leading axis.
+
+    Holds every `BANK_DATA_FIELDS` entry, every `model_fields` entry and whatever `init_state`
+    reads (e.g. "goal").
+    """
+
+  def init_state(self, m: Any, d: Any, start: dict[str, jax.Array]) -> TaskState:
+    """TaskState of a fresh episode; `start` is one bank row, `d` already holds its physics."""
+
+  def apply_action(self, m: Any, d: Any, ts: TaskState, action: jax.Array) -> tuple[Any, TaskState]:
+    """Clips `action` as the suite does and writes it into d.ctrl / d.mocap_*."""
+
+  def after_physics(self, m: Any, d: Any, ts: TaskState) -> tuple[Any, TaskState]:
+    """Bookkeeping after the frame_skip physics steps (step count, target sites, ...)."""
+
+  def observe(self, m: Any, d: Any, ts: TaskState) -> dict[str, jax.Array]:
+    """At least {"proprio": f32[P], "state": f32[S]}."""
+
+  def reward(self, m: Any, d: Any, ts: TaskState) -> jax.Array:
+    """f32[] dense reward of this step."""
+
+  def solved(self, m: Any, d: Any, ts: TaskState) -> jax.Array:
+    """bool[] this step's flag."""
+
+  def success(self, ts: TaskState) -> jax.Array:
+    """bool[] the suite's episode rule applied to the episode so far."""
+
+
+# suite -> (module, class); the class is built as cls(task, **kw). Imported only when asked for,
+# so a suite whose JAX core is absent on this checkout fails with a clear error at use.
+JAX_TASKS: dict[str, tuple[str, str]] = {
+  "metaworld": ("vipro_jax.envs.metaworld_jax", "MetaWorldJaxTask"),
+  "kitchen": ("vipro_jax.envs.kitchen_jax", "KitchenJaxTask"),
+}
+
+
+def jax_task_available(suite: str) -> bool:
+  """Whether `suite`'s JAX task core can be imported here."""
+  if suite not in JAX_TASKS:
+    return False
+  try:
+    importlib.import_module(JAX_TASKS[suite][0])
+  except ImportError:
+    return False
+  return True
+
+
+def make_jax_task(suite: str, task: str, **kw) -> JaxTask:
+  """Builds the `JaxTask` of (suite, task).
+
+  Args:
+    suite: a key of `JAX_TASKS`.
+    task: one of the suite's tasks (the class validates it).
+    **kw: passed to the suite's class.
+
+  Returns:
+    The task core. Raises ValueError for an unknown suite, ImportError naming the missing module
+    when the suite's JAX core is not in this checkout.
+  """
+  if suite not in JAX_TASKS:
+    raise ValueError(
+      f"unknown suite {suite!r} for JAX task cores; valid suites: {sorted(JAX_TASKS)}"
+    )
+  module, cls = JAX_TASKS[suite]
+  try:
+    mod = importlib.import_module(module)
+  except ModuleNotFoundError as e:
+    if e.name != module:
+      raise
+    raise ImportError(
+      f"suite {suite!r} has no pure-JAX task core in this checkout: module {module} is missing"
+    ) from e
+  try:
+    factory = getattr(mod, cls)
+  except AttributeError as e:
+    raise ImportError(f"suite {suite!r}: {module} defines no {cls}") from e
+  return factory(task, **kw)
