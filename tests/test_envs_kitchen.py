@@ -57,7 +57,10 @@ def test_model_loaded_from_installed_package(built):
   for cam in core.cameras:
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam) >= 0
   desk = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "desk")
-  assert model.body_mocapid[desk] == 0
+  # the desk is placed through the model (not a mocap body: MJX would not move its children)
+  assert model.nmocap == 0 and core.per_episode_model_fields == ("body_pos",)
+  fresh = K.KitchenTask("ldoor_open").build_spec().compile()
+  np.testing.assert_array_equal(fresh.body_pos[desk], K.DESK_POS0)  # the XML's desk pose
   # ranges read from the model equal the published ones
   core.bind(model)
   np.testing.assert_allclose(core.tracked_range, [RANGES[j] for j in K.TRACKED_JOINTS], atol=1e-6)
@@ -113,18 +116,19 @@ def test_episode_success_more_than_five():
 def test_reset_determinism_and_observe(built):
   core, model, data = built
   core.reset(model, data, 7)
-  q1, m1 = data.qpos.copy(), data.mocap_pos.copy()
+  desk = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "desk")
+  q1, m1 = data.qpos.copy(), model.body_pos[desk].copy()
   proprio, state = core.observe(model, data)
   core.reset(model, data, 8)
   assert not np.allclose(data.qpos[:7], q1[:7])
-  assert not np.allclose(data.mocap_pos, m1)
+  assert not np.allclose(model.body_pos[desk], m1)
   core.reset(model, data, 7)
   np.testing.assert_array_equal(data.qpos, q1)
-  np.testing.assert_array_equal(data.mocap_pos, m1)
+  np.testing.assert_array_equal(model.body_pos[desk], m1)
   assert proprio.dtype == np.float32 and proprio.shape == (9,)
   np.testing.assert_allclose(proprio, q1[:9].astype(np.float32))
   assert state.shape == (model.nq + model.nv + 3,)
-  off = m1[0] - model.body_pos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "desk")]
+  off = m1 - np.asarray(K.DESK_POS0)
   np.testing.assert_allclose(state[-3:], off, atol=1e-6)
   lo = np.array(K.DESK_OFFSET_CENTER) - K.DESK_OFFSET_RANGE
   hi = np.array(K.DESK_OFFSET_CENTER) + K.DESK_OFFSET_RANGE

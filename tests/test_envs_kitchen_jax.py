@@ -3,7 +3,8 @@ the reference, on states sampled along the scripted expert's native episodes of 
 
 Native MjData goes to MJX with `mjx.put_data` (no mjx.step, so no slow physics compile); the other
 states of an episode are written into that mjx.Data with `replace` (the physics fields the cores
-read), so one jitted, vmapped call checks a whole episode.
+read), so one jitted, vmapped call checks a whole episode. The episode's desk pose (model field
+``body_pos``) goes into one `mjx.put_model` of the adapted model with `replace`.
 """
 
 import jax
@@ -62,9 +63,16 @@ def _episode(task, seed):
   return jt, m, d, template, rec
 
 
+@pytest.fixture(scope="module")
+def mx():
+  """The adapted kitchen model on the JAX device (the same for every task)."""
+  return mjx.put_model(KJ.KitchenJaxTask("knob1_on").mj_model())
+
+
 @pytest.fixture(scope="module", params=K.TASKS)
-def episode(request):
-  return _episode(request.param, SEED)
+def episode(request, mx):
+  jt, m, d, template, rec = _episode(request.param, SEED)
+  return jt, m, d, template, rec, mx.replace(body_pos=jnp.asarray(m.body_pos, mx.body_pos.dtype))
 
 
 def _with(template, fields):
@@ -75,28 +83,29 @@ def _with(template, fields):
 
 def test_put_data_state_matches_numpy_core(episode):
   """The last native state, moved to MJX by put_data as a whole: every readout equals the core's."""
-  jt, m, d, template, rec = episode
-  ts = jt.init_state(None, template, {})
-  obs = jax.jit(jt.observe)(None, template, ts)
+  jt, m, d, template, rec, me = episode
+  ts = jt.init_state(me, template, {})
+  obs = jax.jit(jt.observe)(me, template, ts)
   p, s = jt.core.observe(m, d)
   np.testing.assert_array_equal(np.asarray(obs["proprio"]), p)
   np.testing.assert_allclose(np.asarray(obs["state"]), s, atol=1e-6)
   assert obs["state"].dtype == jnp.float32 and obs["state"].shape == (KJ.STATE_DIM,)
-  r = jax.jit(jt.reward)(None, template, ts)
+  r = jax.jit(jt.reward)(me, template, ts)
   assert r.dtype == jnp.float32
   np.testing.assert_allclose(float(r), jt.core.reward(m, d), atol=1e-5)
-  assert bool(jax.jit(jt.solved)(None, template, ts)) == jt.core.solved(m, d)
+  assert bool(jax.jit(jt.solved)(me, template, ts)) == jt.core.solved(m, d)
+  assert np.abs(np.asarray(obs["state"][-3:])).max() > 0.1  # the desk moved this episode
 
 
 def test_readouts_match_numpy_core_along_expert_episode(episode):
-  jt, _, _, template, rec = episode
-  ts = jt.init_state(None, template, {})
+  jt, _, _, template, rec, me = episode
+  ts = jt.init_state(me, template, {})
 
-  def readouts(fields):
+  def readouts(m, fields):
     d = _with(template, fields)
-    return jt.observe(None, d, ts), jt.reward(None, d, ts), jt.solved(None, d, ts)
+    return jt.observe(m, d, ts), jt.reward(m, d, ts), jt.solved(m, d, ts)
 
-  obs, reward, solved = jax.jit(jax.vmap(readouts))(rec["post"])
+  obs, reward, solved = jax.jit(jax.vmap(readouts, in_axes=(None, 0)))(me, rec["post"])
   ref = rec["ref"]
   np.testing.assert_array_equal(np.asarray(obs["proprio"]), ref["proprio"])
   np.testing.assert_allclose(np.asarray(obs["state"]), ref["state"], atol=1e-6)
@@ -107,11 +116,11 @@ def test_readouts_match_numpy_core_along_expert_episode(episode):
 
 
 def test_ctrl_map_matches_numpy_core(episode):
-  jt, _, _, template, rec = episode
-  ts = jt.init_state(None, template, {})
+  jt, _, _, template, rec, me = episode
+  ts = jt.init_state(me, template, {})
 
   def ctrl(fields, action):
-    d, t = jt.apply_action(None, _with(template, fields), ts, action)
+    d, t = jt.apply_action(me, _with(template, fields), ts, action)
     return d.ctrl, t.last_action
 
   step = jax.jit(jax.vmap(ctrl))
@@ -124,22 +133,22 @@ def test_ctrl_map_matches_numpy_core(episode):
   assert np.abs(rec["rand"]).max() > 1.0
 
 
-def _count(jt, d, ts):
+def _count(jt, m, d, ts):
   """One env step's bookkeeping in the `jax_task` order: after_physics, then the solved count."""
-  d, ts = jt.after_physics(None, d, ts)
-  return ts.replace(solved_count=ts.solved_count + jt.solved(None, d, ts).astype(jnp.int32))
+  d, ts = jt.after_physics(m, d, ts)
+  return ts.replace(solved_count=ts.solved_count + jt.solved(m, d, ts).astype(jnp.int32))
 
 
 def test_counters_and_success_follow_the_episode(episode):
   """after_physics counts steps; success equals the numpy rule at every step of the episode."""
-  jt, _, _, template, rec = episode
+  jt, _, _, template, rec, me = episode
 
   def run(post):
     def body(ts, fields):
-      ts = _count(jt, _with(template, fields), ts)
+      ts = _count(jt, me, _with(template, fields), ts)
       return ts, (ts.t, ts.solved_count, jt.success(ts))
 
-    return jax.lax.scan(body, jt.init_state(None, template, {}), post)[1]
+    return jax.lax.scan(body, jt.init_state(me, template, {}), post)[1]
 
   t, count, success = jax.jit(run)(rec["post"])
   solved = rec["ref"]["solved"]
@@ -151,12 +160,12 @@ def test_counters_and_success_follow_the_episode(episode):
 
 
 @pytest.fixture(scope="module")
-def sdoor():
+def sdoor(mx):
   jt = KJ.KitchenJaxTask("sdoor_open")
   m = jt.mj_model()
   d = mujoco.MjData(m)
   jt.core.reset(m, d, 0)
-  return jt, m, mjx.put_data(m, d)
+  return jt, mx, mjx.put_data(m, d)
 
 
 @pytest.mark.parametrize(
@@ -170,17 +179,17 @@ def sdoor():
   ],
 )
 def test_success_rule_on_hand_made_histories(sdoor, history):
-  jt, _, d0 = sdoor
+  jt, mx, d0 = sdoor
   q_solved = np.asarray(d0.qpos).copy()
   q_solved[jt.task_qpos_adr] = K.TASK_SPECS["sdoor_open"].goal
   qs = np.where(np.asarray(history, bool)[:, None], q_solved[None], np.asarray(d0.qpos)[None])
 
   def run(qs):
     def body(ts, q):
-      ts = _count(jt, d0.replace(qpos=q), ts)
+      ts = _count(jt, mx, d0.replace(qpos=q), ts)
       return ts, jt.success(ts)
 
-    return jax.lax.scan(body, jt.init_state(None, d0, {}), qs)
+    return jax.lax.scan(body, jt.init_state(mx, d0, {}), qs)
 
   ts, success = jax.jit(run)(jnp.asarray(qs, d0.qpos.dtype))
   want = [K.episode_success_rule(history[: i + 1]) for i in range(len(history))]
@@ -189,38 +198,47 @@ def test_success_rule_on_hand_made_histories(sdoor, history):
 
 
 @pytest.mark.parametrize("task", ["sdoor_open", "micro_open"])  # the two arm start poses
-def test_start_bank_equals_native_resets(task):
+def test_start_bank_equals_native_resets(task, mx):
   seeds = [0, 7, 12345]
   jt = KJ.KitchenJaxTask(task)
-  bank = jt.start_bank(seeds)
-  assert set(bank) == set(KJ.START_FIELDS) | {"seed"}
   m = jt.mj_model()
+  body_pos0 = m.body_pos.copy()
+  bank = jt.start_bank(seeds)
+  assert set(bank) == set(KJ.START_FIELDS) | {"body_pos", "seed"} and jt.model_fields == (
+    "body_pos",
+  )
+  np.testing.assert_array_equal(m.body_pos, body_pos0)  # the host model keeps the XML's desk pose
+  m_ref = K.KitchenTask(task).build_spec().compile()
+  d = mujoco.MjData(m_ref)
   for i, s in enumerate(seeds):
-    d = mujoco.MjData(m)
-    K.KitchenTask(task).reset(m, d, s)
+    K.KitchenTask(task).reset(m_ref, d, s)
     for f in KJ.START_FIELDS:
       np.testing.assert_array_equal(bank[f][i], getattr(d, f), err_msg=f"{task} seed {s} {f}")
+    np.testing.assert_array_equal(bank["body_pos"][i], m_ref.body_pos)
   assert not np.allclose(bank["qpos"][0], bank["qpos"][1])  # seeds give different starts
+  assert not np.allclose(bank["body_pos"][0], bank["body_pos"][1])  # and different desk poses
   env = E.make("kitchen", task, num_envs=len(seeds), render=False)
   obs = env.reset(seeds)
   env.close()
   d0 = mjx.put_data(m, mujoco.MjData(m))
 
   def first_obs(start):
+    me = mx.replace(body_pos=start["body_pos"])
     d = _with(d0, {f: start[f] for f in KJ.START_FIELDS})
-    return jt.observe(None, d, jt.init_state(None, d, start))
+    return jt.observe(me, d, jt.init_state(me, d, start))
 
-  got = jax.jit(jax.vmap(first_obs))({f: bank[f] for f in KJ.START_FIELDS})
+  fields = KJ.START_FIELDS + jt.model_fields
+  got = jax.jit(jax.vmap(first_obs))({f: jnp.asarray(bank[f], mx.body_pos.dtype) for f in fields})
   np.testing.assert_array_equal(np.asarray(got["proprio"]), obs["proprio"])
   np.testing.assert_allclose(np.asarray(got["state"]), obs["state"], atol=1e-6)
 
 
 def test_init_state(sdoor):
-  jt, _, d0 = sdoor
-  ts = jt.init_state(None, d0, {})
+  jt, mx, d0 = sdoor
+  ts = jt.init_state(mx, d0, {})
   assert isinstance(ts, TaskState) and isinstance(jt, JaxTask)
   assert type(make_jax_task("kitchen", "light_on")) is KJ.KitchenJaxTask
-  _, ts1 = jt.after_physics(None, d0, ts)
+  _, ts1 = jt.after_physics(mx, d0, ts)
   assert int(ts1.t) == 1 and int(ts1.solved_count) == 0  # the caller counts solved steps
   assert int(ts.t) == 0 and int(ts.solved_count) == 0 and ts.t.dtype == jnp.int32
   assert ts.last_action.shape == (9,) and ts.last_action.dtype == jnp.float32
@@ -233,19 +251,77 @@ def test_init_state(sdoor):
     62,
     40,
   )
-  assert jt.model_fields == () and jt.suite == "kitchen"
-  assert not bool(jt.solved(None, d0, ts))  # the start is not solved
+  assert jt.model_fields == ("body_pos",) and jt.suite == "kitchen"
+  assert not bool(jt.solved(mx, d0, ts))  # the start is not solved
 
 
 def test_bad_input(sdoor):
-  jt, _, d0 = sdoor
+  jt, mx, d0 = sdoor
   with pytest.raises(ValueError, match="valid tasks"):
     KJ.KitchenJaxTask("kettle_move")
-  ts = jt.init_state(None, d0, {})
+  ts = jt.init_state(mx, d0, {})
   for shape in [(8,), (2, 9), ()]:
     with pytest.raises(ValueError, match=r"shape \(9,\)"):
-      jt.apply_action(None, d0, ts, jnp.zeros(shape))
+      jt.apply_action(mx, d0, ts, jnp.zeros(shape))
   with pytest.raises(ValueError, match="seeds"):
     jt.start_bank(None)
   with pytest.raises(ValueError, match="at least one seed"):
     jt.start_bank([])
+
+
+def test_mjx_leaves_children_of_mocap_bodies_behind():
+  """Why the desk is placed through model.body_pos and not as a mocap body: MJX 3.11 moves a mocap
+  body but not its children (native MuJoCo moves both). Fails once MJX carries them along."""
+  from experiments.investigations import mjx_mocap_children as repro
+
+  names, native, mjx_xpos = repro.child_positions(shift=(0.3, -0.1, 0.0))
+  i = names.index("base")
+  np.testing.assert_allclose(mjx_xpos[i], native[i], atol=1e-6)  # the mocap body itself moves
+  for child in ("child", "slider"):
+    j = names.index(child)
+    np.testing.assert_allclose(native[j][:2] - mjx_xpos[j][:2], [0.3, -0.1], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_jax_core_env_steps_in_mjx_match_native():
+  """Two expert env steps with the JAX core around jit(frame_skip x mjx.step) vs the numpy core
+  around mj_step, from the same bank start (slow: the kitchen's mjx.step compiles for minutes on
+  a CPU). Run: ``pytest tests/test_envs_kitchen_jax.py -m slow -q``."""
+  jt = KJ.KitchenJaxTask("sdoor_open")
+  m = jt.mj_model()
+  bank = jt.start_bank([0])
+  d = mujoco.MjData(m)
+  jt.core.reset(m, d, 0)
+  expert = make_kitchen_expert("sdoor_open")
+  expert.reset(m, d, 0)
+  mx = mjx.put_model(m)
+  mx = mx.replace(body_pos=jnp.asarray(bank["body_pos"][0], mx.body_pos.dtype))
+  dx = mjx.put_data(m, mujoco.MjData(m))
+  dx = _with(dx, {f: bank[f][0] for f in KJ.START_FIELDS})
+  ts = jt.init_state(mx, dx, {f: bank[f][0] for f in KJ.START_FIELDS})
+
+  @jax.jit
+  def env_step(dx, ts, action):
+    dx, ts = jt.apply_action(mx, dx, ts, action)
+    dx = jax.lax.fori_loop(
+      0,
+      jt.frame_skip,
+      lambda _, y: jax.tree.map(lambda n, o: n.astype(o.dtype), mjx.step(mx, y), y),
+      dx,
+    )
+    dx, ts = jt.after_physics(mx, dx, ts)
+    flag = jt.solved(mx, dx, ts)
+    ts = ts.replace(solved_count=ts.solved_count + flag.astype(jnp.int32))
+    return dx, ts, jt.observe(mx, dx, ts), jt.reward(mx, dx, ts), flag
+
+  for _ in range(2):
+    a = expert.act(m, d)
+    jt.core.set_action(m, d, a)
+    mujoco.mj_step(m, d, nstep=jt.frame_skip)
+    dx, ts, obs, r, flag = env_step(dx, ts, jnp.asarray(a))
+    p, s = jt.core.observe(m, d)
+    np.testing.assert_allclose(np.asarray(obs["state"]), s, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(obs["proprio"]), p, atol=1e-3)
+    np.testing.assert_allclose(float(r), jt.core.reward(m, d), atol=1e-3)
+    assert bool(flag) == jt.core.solved(m, d)
+  assert int(ts.t) == 2

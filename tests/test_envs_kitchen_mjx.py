@@ -46,15 +46,6 @@ def test_mjx_matches_native_on_adapted_model():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-  strict=True,
-  raises=AssertionError,
-  reason=(
-    "measured 2026-12-14 (BUILD_NOTES.md, MJX parity): in float32 and in float64 the states agree "
-    "(2.6e-8 in float64) until the fingers close on the handle at step 23; then the MJX grasp "
-    "slips, qpos error 0.44 by step 38, native succeeds and MJX does not"
-  ),
-)
 def test_kitchen_mjx_matches_native_expert_episode():
   """Whole expert episode (50 steps x 40 substeps) through the env API: the native expert's
   actions (it reads the native state) replayed open loop in MJX; states stay close and the

@@ -7,9 +7,12 @@ Contract (`vipro_jax.envs.base.TaskCore`, PROTOCOL.md 2; every number below is a
   - cameras ``left_cap2`` / ``right_cap2`` (world-fixed side views left and right behind the robot,
     poses in `CAMERA_POSES`: pos + look-at point; the shipped ``left_cap`` / ``right_cap`` sit at
     counter height and mostly see the counter top, they stay available),
-  - the ``desk`` body (counters, oven, wall, cabinets, microwave) made a mocap body so the kitchen
-    pose relative to the robot is per-episode DATA (``data.mocap_pos``), not model: one compiled
-    model serves every env of a batch, on either backend.
+  - the ``desk`` body (counters, oven, wall, cabinets, microwave) placed per episode through the
+    MODEL field ``body_pos`` (its row `desk`; `per_episode_model_fields`), the way MetaWorld places
+    its objects. Not a mocap body: MJX 3.11's kinematics sets a mocap body's own pose from
+    ``data.mocap_pos`` only after composing the body tree from ``model.body_pos``, so the
+    children of a mocap body (every cabinet, door and knob) stay at the model pose in MJX while
+    native MuJoCo moves them with the desk.
 * Geometry adaptation (`adapt_geometry_for_mjx`, applied by default on BOTH backends so a result
   means the same on either, PROTOCOL.md 5): every collidable cylinder with half-height >= radius
   becomes a capsule of the same radius and the same axial extent (half-length h - r); every
@@ -68,6 +71,7 @@ MIN_SOLVED_STEPS = 5  # episode succeeds when solved on MORE than this many step
 ROBOT_JOINT_NOISE = 0.1  # rad, uniform, on the 7 arm joints
 DESK_OFFSET_CENTER = (0.2, -0.1)  # m, x y shift of the desk toward the robot's right-front (reach)
 DESK_OFFSET_RANGE = (0.05, 0.05)  # m, half-width of the uniform x y shift
+DESK_POS0 = (-0.1, 0.75, 0.0)  # m, the desk's pose in the shipped XML (body "desk")
 REACH_WEIGHT = 0.5
 # Arm start pose (7 joints, rad): a "ready" pose facing the kitchen, the rounded mean of the expert's
 # five pre-grasp configurations. The model's keyframe pose (folded to the left) is NOT used: at the
@@ -219,6 +223,7 @@ class KitchenTask:
   proprio_dim = PROPRIO_DIM
   frame_skip = FRAME_SKIP
   cameras = CAMERAS + SHIPPED_CAMERAS
+  per_episode_model_fields = ("body_pos",)  # the desk's row (see module docstring)
 
   def __init__(self, task: str, adapt_geometry: bool = True):
     if task not in TASK_SPECS:
@@ -241,7 +246,6 @@ class KitchenTask:
       spec.worldbody.add_camera(
         name=name, pos=list(pos), quat=list(lookat_quat(pos, target)), fovy=CAMERA_FOVY
       )
-    spec.body("desk").mocap = True
     if self.adapt_geometry:
       adapt_geometry_for_mjx(spec)
     return spec
@@ -275,11 +279,11 @@ class KitchenTask:
     self.goal = goal
     self.ctrl_low = model.actuator_ctrlrange[:, 0].copy()
     self.ctrl_high = model.actuator_ctrlrange[:, 1].copy()
-    desk = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "desk")
-    self.desk_mocap = int(model.body_mocapid[desk])
-    if self.desk_mocap < 0:
-      raise ValueError("kitchen: the desk is not a mocap body; build the model with build_spec()")
-    self.desk_pos0 = model.body_pos[desk].copy()
+    self.desk_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "desk")
+    if self.desk_body < 0 or model.body_parentid[self.desk_body] != 0:
+      raise ValueError("kitchen: no desk body under the world body; build with build_spec()")
+    # the XML's pose: reset moves the desk in the model, so the model's value is not the default
+    self.desk_pos0 = np.asarray(DESK_POS0, float)
     kettle = jid("kettle")
     self.kettle_qpos_adr = int(model.jnt_qposadr[kettle])
     self.grip_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector")
@@ -300,10 +304,7 @@ class KitchenTask:
     offset = np.asarray(DESK_OFFSET_CENTER) + rng.uniform(-1.0, 1.0, 2) * np.asarray(
       DESK_OFFSET_RANGE
     )
-    data.mocap_pos[self.desk_mocap] = self.desk_pos0 + np.array([offset[0], offset[1], 0.0])
-    data.mocap_quat[self.desk_mocap] = model.body_quat[
-      mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "desk")
-    ]
+    model.body_pos[self.desk_body] = self.desk_pos0 + np.array([offset[0], offset[1], 0.0])
     qpos[self.kettle_qpos_adr : self.kettle_qpos_adr + 2] += offset
     data.qpos[:] = qpos
     data.qvel[:] = 0.0
@@ -326,7 +327,8 @@ class KitchenTask:
   # ---------------------------------------------------------------- readouts
   def desk_offset(self, model, data) -> np.ndarray:
     self.bind(model)
-    return np.asarray(data.mocap_pos[self.desk_mocap]) - self.desk_pos0
+    del data
+    return np.asarray(model.body_pos[self.desk_body]) - self.desk_pos0
 
   def observe(self, model, data) -> tuple[np.ndarray, np.ndarray]:
     self.bind(model)

@@ -1,6 +1,7 @@
 """JAX core of the five kitchen tasks (`JaxTask`): the numpy core's rules (`kitchen.KitchenTask`,
-the reference) as pure jnp functions of `mjx.Data` and a `TaskState`, float32, vmappable; starts
-come from a host bank built by `KitchenTask.reset`, so they equal the native backend's resets.
+the reference) as pure jnp functions of (`mjx.Model`, `mjx.Data`, `TaskState`), float32,
+vmappable; starts (and the per-episode desk pose, model field ``body_pos``) come from a host bank
+built by `KitchenTask.reset`, so they equal the native backend's resets.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ class KitchenJaxTask:
 
   Step order (`vipro_jax.envs.jax_task`): `apply_action` -> frame_skip x mjx.step ->
   `after_physics` (counts the step) -> `observe` / `reward` / `solved`, the caller adds the flag to
-  `solved_count` -> `success`. The desk pose is a mocap body (data), so no model field changes per
-  episode (`model_fields` is empty).
+  `solved_count` -> `success`. The desk pose is the per-episode model field ``body_pos`` (the
+  caller gives every env its own `m.replace(body_pos=bank["body_pos"][i])`); everything else in
+  the model is shared.
   """
 
   suite = K.SUITE
@@ -35,7 +37,7 @@ class KitchenJaxTask:
   proprio_dim = K.PROPRIO_DIM
   state_dim = STATE_DIM
   frame_skip = K.FRAME_SKIP
-  model_fields: tuple[str, ...] = ()
+  model_fields: tuple[str, ...] = K.KitchenTask.per_episode_model_fields  # ("body_pos",)
 
   def __init__(self, task: str):
     self.core = K.KitchenTask(task)  # raises ValueError listing the valid tasks
@@ -55,7 +57,7 @@ class KitchenJaxTask:
     self.dt = float(c.dt)
     self.grip_site = int(c.grip_site)
     self.handle_site = int(c.handle_site)
-    self.desk_mocap = int(c.desk_mocap)
+    self.desk_body = int(c.desk_body)
     self.desk_pos0 = np.asarray(c.desk_pos0, np.float32)
 
   # ---------------------------------------------------------------- host
@@ -65,18 +67,24 @@ class KitchenJaxTask:
 
   def start_bank(self, seeds: Sequence[int]) -> dict[str, np.ndarray]:
     """Starts of `KitchenTask.reset(seed)` for each seed, stacked: {field: f64[len(seeds), ...]}
-    for `START_FIELDS`, plus "seed" int64[len(seeds)]."""
+    for `START_FIELDS` and the model field "body_pos" (the desk's pose), plus "seed"
+    int64[len(seeds)]."""
     if seeds is None:
       raise ValueError(f"kitchen/{self.task}: start_bank needs a sequence of seeds, got None")
     seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
     if not seeds:
       raise ValueError(f"kitchen/{self.task}: start_bank needs at least one seed")
     m, d = self._model, self._data
-    rows = {f: [] for f in START_FIELDS}
+    model_fields = {f: getattr(m, f).copy() for f in self.model_fields}
+    rows = {f: [] for f in START_FIELDS + self.model_fields}
     for s in seeds:
-      self.core.reset(m, d, s)
+      self.core.reset(m, d, s)  # writes the desk pose into m.body_pos
       for f in START_FIELDS:
         rows[f].append(np.array(getattr(d, f), np.float64))
+      for f in self.model_fields:
+        rows[f].append(np.array(getattr(m, f), np.float64))
+    for f, v in model_fields.items():  # mj_model() keeps the XML's desk pose
+      getattr(m, f)[:] = v
     bank = {f: np.stack(v) for f, v in rows.items()}
     bank["seed"] = np.asarray(seeds, np.int64)
     return bank
@@ -122,9 +130,10 @@ class KitchenJaxTask:
     return d, ts.replace(t=ts.t + 1)
 
   def observe(self, m: Any, d: Any, ts: TaskState) -> dict[str, jax.Array]:
-    """{"proprio": qpos[:9] f32[9], "state": [qpos, qvel, desk offset] f32[62]}."""
-    del m, ts
-    desk = d.mocap_pos[self.desk_mocap].astype(jnp.float32) - self.desk_pos0
+    """{"proprio": qpos[:9] f32[9], "state": [qpos, qvel, desk offset] f32[62]}; the desk offset
+    is read from this env's `m.body_pos`."""
+    del ts
+    desk = m.body_pos[self.desk_body].astype(jnp.float32) - self.desk_pos0
     state = jnp.concatenate(
       [d.qpos.astype(jnp.float32), d.qvel.astype(jnp.float32), desk.astype(jnp.float32)]
     )
