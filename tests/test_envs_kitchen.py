@@ -222,3 +222,21 @@ def test_mjx_adaptation_loads_and_keeps_native_physics():
     finals.append(data.qpos.copy())
   np.testing.assert_allclose(finals[0][:9], finals[1][:9], atol=2e-3)
   np.testing.assert_allclose(finals[0][9:23], finals[1][9:23], atol=2e-3)
+
+
+def test_batched_renders_show_each_envs_desk_pose():
+  """The desk pose is a per-env model field: in a batched native env every env renders its own
+  kitchen, equal to a single env reset with the same seed."""
+  import vipro_jax.envs as E
+
+  seeds = [0, 5]
+  kw = dict(cameras=["left_cap2"], image_size=64)
+  env = E.make("kitchen", "sdoor_open", num_envs=2, **kw)
+  px = env.reset(seeds)["pixels"]["left_cap2"].astype(int)
+  env.close()
+  assert np.abs(px[0] - px[1]).mean() > 1.0  # different desk poses, different images
+  for i, s in enumerate(seeds):
+    one = E.make("kitchen", "sdoor_open", num_envs=1, **kw)
+    ref = one.reset([s])["pixels"]["left_cap2"][0].astype(int)
+    one.close()
+    assert np.abs(px[i] - ref).mean() < 0.5
