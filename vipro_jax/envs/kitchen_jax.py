@@ -66,9 +66,15 @@ class KitchenJaxTask:
     return self._model
 
   def start_bank(self, seeds: Sequence[int]) -> dict[str, np.ndarray]:
-    """Starts of `KitchenTask.reset(seed)` for each seed, stacked: {field: f64[len(seeds), ...]}
-    for `START_FIELDS` and the model field "body_pos" (the desk's pose), plus "seed"
-    int64[len(seeds)]."""
+    """Starts of the numpy core's seeded reset, one per seed (host).
+
+    Args:
+      seeds: ints; start i is `KitchenTask.reset(seeds[i])`.
+
+    Returns:
+      {field: f64[len(seeds), ...]} for `START_FIELDS` (data) and "body_pos" (the model field
+      holding the desk's pose), plus "seed" int64[len(seeds)].
+    """
     if seeds is None:
       raise ValueError(f"kitchen/{self.task}: start_bank needs a sequence of seeds, got None")
     seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
@@ -102,8 +108,18 @@ class KitchenJaxTask:
     )
 
   def apply_action(self, m: Any, d: Any, ts: TaskState, action: jax.Array):
-    """Velocity action f32[9] -> position targets (`kitchen.velocity_action_to_ctrl`, clipped to
-    [-1, 1] and to the actuators' ctrlrange) written into `d.ctrl`; returns (d, ts)."""
+    """Writes the position targets of a velocity action into `d.ctrl`.
+
+    Args:
+      m: this env's mjx.Model (unused).
+      d: this env's mjx.Data.
+      ts: this env's TaskState.
+      action: f32[9] (one env; vmap over envs), clipped to [-1, 1], then mapped by
+        `kitchen.velocity_action_to_ctrl` and clipped to the actuators' ctrlrange.
+
+    Returns:
+      (d with the new ctrl, ts with last_action = the clipped action).
+    """
     del m
     action = jnp.asarray(action)
     if action.shape != (self.action_dim,):
