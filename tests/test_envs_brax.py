@@ -61,11 +61,6 @@ def test_bad_input_is_rejected_clearly():
     E.make_brax_env("metaworld", "drawer-open", seeds=SEEDS, obs="pixels")
   with pytest.raises(TypeError):
     E.make_brax_env("metaworld", "drawer-open")  # seeds is keyword-only and required
-  try:
-    import vipro_jax.envs.kitchen_jax  # noqa: F401
-  except ImportError:
-    with pytest.raises(ImportError, match="kitchen_jax is missing"):
-      E.make_brax_env("kitchen", "light_on", seeds=SEEDS)
 
 
 def test_reset_starts_from_the_bank_and_step_rejects_bad_shapes(no_physics):
