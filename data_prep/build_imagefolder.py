@@ -47,24 +47,24 @@ def scan(input_dir: str) -> tuple[list[str], list[tuple[str, int]]]:
 
 def process_image(args) -> tuple[dict | None, dict | None]:
   input_dir, rel, label, label_name, short_side, quality = args
-  import cv2
   import numpy as np
 
   path = os.path.join(input_dir, rel)
   try:
     data = np.fromfile(path, np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
   except OSError as e:
     return None, dict(record_id=rel, reason="image_unreadable", detail=str(e))
-  if img is None:
+  try:
+    img = rec.decode_jpeg(data, bgr=True)
+  except ValueError:
     return None, dict(
       record_id=rel,
       reason="image_unreadable",
       detail=f"{path}: {'0 bytes' if data.size == 0 else 'OpenCV cannot decode it'}",
     )
   img = rec.resize_short_side(img, short_side)
-  ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-  return dict(record_id=rel, label=int(label), label_name=label_name, frames=[buf.tobytes()]), None
+  jpeg = rec.encode_jpeg(img, quality, bgr=True)
+  return dict(record_id=rel, label=int(label), label_name=label_name, frames=[jpeg]), None
 
 
 def build(

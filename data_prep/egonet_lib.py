@@ -309,13 +309,7 @@ def clip_frame_times(ts: float, duration: float, cfg: BuildConfig) -> tuple[floa
 
 
 def _encode(bgr: np.ndarray, cfg: BuildConfig) -> bytes:
-  import cv2
-
-  bgr = rec.resize_short_side(bgr, cfg.short_side)
-  ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)])
-  if not ok:
-    raise ValueError("JPEG encoding failed")
-  return buf.tobytes()
+  return rec.encode_jpeg(rec.resize_short_side(bgr, cfg.short_side), cfg.jpeg_quality, bgr=True)
 
 
 def process_video(

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from vipro_jax import atomic_io
+
 EVAL_TASKS = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
 
 # task -> (what the hand reaches for, what the manipulation sub-action is called)
@@ -146,76 +148,77 @@ def render_video(
   az0 = 90 + rng.choice([-1, 1]) * rng.uniform(15, 45)
   el0, d0 = rng.uniform(-55, -35), rng.uniform(0.7, 0.9)
   ph = rng.uniform(0, 2 * np.pi, size=4)
-  tmp = path + ".tmp.mp4"
-  writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (size, size))
-  if not writer.isOpened():
-    renderer.close()
-    raise RuntimeError(f"cv2.VideoWriter cannot write {tmp}")
-  n_frames = int(round(seconds * fps))
-  narrations, episodes, successes = [], 0, 0
-  frame, lookat = 0, None
-  try:
-    while frame < n_frames:
-      obs, _ = env.reset()
-      episodes += 1
-      ep_start, reached_at, grasp_at, success_at = frame, None, None, None
-      prev_grab, step, after = None, 0, 0
-      while frame < n_frames and step < max_episode_steps and after < linger_steps:
-        action = np.clip(policy.get_action(obs), -1.0, 1.0)
-        grab = float(action[3])
-        if (
-          reached_at is not None
-          and grasp_at is None
-          and prev_grab is not None
-          and prev_grab < 0 <= grab
-        ):
-          grasp_at = frame
-        prev_grab = grab
-        obs, _, _, _, info = env.step(action)
-        step += 1
-        hand, obj = obs[:3], obs[4:7]
-        if reached_at is None and np.linalg.norm(hand - obj) < 0.08:
-          reached_at = frame
-        if success_at is None and info.get("success", 0) > 0:
-          success_at = frame
-        if success_at is not None:
-          after += 1
-        if step % steps_per_frame:
-          continue
-        t = frame / fps
-        target = 0.5 * (hand + obj)
-        lookat = (
-          target if lookat is None else lookat + 0.15 * (target - lookat)
-        )  # head lags the hands
-        cam.lookat[:] = lookat
-        cam.azimuth = (
-          az0 + 12 * np.sin(2 * np.pi * 0.23 * t + ph[0]) + 3 * np.sin(2 * np.pi * 0.9 * t + ph[1])
-        )
-        cam.elevation = el0 + 4 * np.sin(2 * np.pi * 0.31 * t + ph[2])
-        cam.distance = d0 + 0.05 * np.sin(2 * np.pi * 0.17 * t + ph[3])
-        renderer.update_scene(env.data, camera=cam)
-        writer.write(np.ascontiguousarray(renderer.render()[..., ::-1]))
-        frame += 1
-      end = frame
-      if reached_at is not None and reached_at > ep_start:
-        narrations.append(
-          _narr((ep_start + reached_at) / 2 / fps, f"#C C reaches for {reach_obj}", fps)
-        )
-      if grasp_at is not None:
-        narrations.append(_narr(grasp_at / fps, f"#C C grasps {reach_obj}", fps))
-      if success_at is not None:
-        successes += 1
-        m0 = reached_at if reached_at is not None else ep_start
-        narrations.append(_narr((m0 + success_at) / 2 / fps, f"#C C {manip}", fps))
-        if end - success_at > 4:
-          narrations.append(
-            _narr((success_at + end) / 2 / fps, f"#C C moves the hand away from {reach_obj}", fps)
+  with atomic_io.atomic_path(path) as tmp:
+    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (size, size))
+    if not writer.isOpened():
+      renderer.close()
+      raise RuntimeError(f"cv2.VideoWriter cannot write {tmp}")
+    n_frames = int(round(seconds * fps))
+    narrations, episodes, successes = [], 0, 0
+    frame, lookat = 0, None
+    try:
+      while frame < n_frames:
+        obs, _ = env.reset()
+        episodes += 1
+        ep_start, reached_at, grasp_at, success_at = frame, None, None, None
+        prev_grab, step, after = None, 0, 0
+        while frame < n_frames and step < max_episode_steps and after < linger_steps:
+          action = np.clip(policy.get_action(obs), -1.0, 1.0)
+          grab = float(action[3])
+          if (
+            reached_at is not None
+            and grasp_at is None
+            and prev_grab is not None
+            and prev_grab < 0 <= grab
+          ):
+            grasp_at = frame
+          prev_grab = grab
+          obs, _, _, _, info = env.step(action)
+          step += 1
+          hand, obj = obs[:3], obs[4:7]
+          if reached_at is None and np.linalg.norm(hand - obj) < 0.08:
+            reached_at = frame
+          if success_at is None and info.get("success", 0) > 0:
+            success_at = frame
+          if success_at is not None:
+            after += 1
+          if step % steps_per_frame:
+            continue
+          t = frame / fps
+          target = 0.5 * (hand + obj)
+          lookat = (
+            target if lookat is None else lookat + 0.15 * (target - lookat)
+          )  # head lags the hands
+          cam.lookat[:] = lookat
+          cam.azimuth = (
+            az0
+            + 12 * np.sin(2 * np.pi * 0.23 * t + ph[0])
+            + 3 * np.sin(2 * np.pi * 0.9 * t + ph[1])
           )
-  finally:
-    writer.release()
-    renderer.close()
-    env.close()
-  os.replace(tmp, path)
+          cam.elevation = el0 + 4 * np.sin(2 * np.pi * 0.31 * t + ph[2])
+          cam.distance = d0 + 0.05 * np.sin(2 * np.pi * 0.17 * t + ph[3])
+          renderer.update_scene(env.data, camera=cam)
+          writer.write(np.ascontiguousarray(renderer.render()[..., ::-1]))
+          frame += 1
+        end = frame
+        if reached_at is not None and reached_at > ep_start:
+          narrations.append(
+            _narr((ep_start + reached_at) / 2 / fps, f"#C C reaches for {reach_obj}", fps)
+          )
+        if grasp_at is not None:
+          narrations.append(_narr(grasp_at / fps, f"#C C grasps {reach_obj}", fps))
+        if success_at is not None:
+          successes += 1
+          m0 = reached_at if reached_at is not None else ep_start
+          narrations.append(_narr((m0 + success_at) / 2 / fps, f"#C C {manip}", fps))
+          if end - success_at > 4:
+            narrations.append(
+              _narr((success_at + end) / 2 / fps, f"#C C moves the hand away from {reach_obj}", fps)
+            )
+    finally:
+      writer.release()
+      renderer.close()
+      env.close()
   narrations = [n for n in narrations if n["timestamp_sec"] <= n_frames / fps]
   return dict(
     task=task,
@@ -238,10 +241,7 @@ def _job(args) -> tuple[str, dict]:
     with open(meta_path) as f:
       return uid, json.load(f)
   meta = render_video(task, seed, video, **kw)
-  tmp = meta_path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(meta, f)
-  os.replace(tmp, meta_path)
+  atomic_io.write_json(meta_path, meta)
   return uid, meta
 
 
@@ -304,9 +304,7 @@ def make_corpus(
       }
     }
   path = os.path.join(output_dir, "v1", "annotations", "narration.json")
-  with open(path + ".tmp", "w") as f:
-    json.dump(narration, f, indent=1)
-  os.replace(path + ".tmp", path)
+  atomic_io.write_json(path, narration, indent=1)
   n = sum(len(m["narrations"]) for m in results.values())
   eps = sum(m["episodes"] for m in results.values())
   succ = sum(m["successes"] for m in results.values())

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zlib
 from typing import Any, Sequence
 
 import numpy as np
+
+from vipro_jax import atomic_io
 
 MANIFEST = "manifest.json"
 ARRAY_KEYS = ("proprio", "state", "actions", "rewards", "success")
@@ -47,26 +48,14 @@ def episode_file(k: int) -> str:
   return f"episode_{k}.npz"
 
 
-def _atomic_write(path: str, write_fn, suffix: str) -> None:
-  d = os.path.dirname(path)
-  os.makedirs(d, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=d, suffix=suffix + ".tmp")
-  os.close(fd)
-  try:
-    write_fn(tmp)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-
-
 def write_manifest(path: str, manifest: dict) -> None:
-  def w(tmp):
-    with open(tmp, "w") as f:
-      json.dump(manifest, f, indent=1)
+  """Atomically write a task's demo manifest.
 
-  _atomic_write(path, w, ".json")
+  Args:
+    path: the manifest file.
+    manifest: the dict from :func:`new_manifest`.
+  """
+  atomic_io.write_json(path, manifest, indent=1)
 
 
 def read_manifest(tdir: str) -> dict | None:
@@ -84,7 +73,7 @@ def write_episode(path: str, episode: dict[str, np.ndarray], compress: bool = Tr
     with open(tmp, "wb") as f:
       (np.savez_compressed if compress else np.savez)(f, **episode)
 
-  _atomic_write(path, w, ".npz")
+  atomic_io.write_with(path, w)
 
 
 def new_manifest(

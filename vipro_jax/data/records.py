@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 from array_record.python import array_record_module
 
+from vipro_jax import atomic_io
 from vipro_jax.data.example_proto import Example
 
 MANIFEST = "manifest.json"
@@ -236,10 +237,13 @@ def read_shard(path: str) -> list[bytes]:
 
 
 def write_json_atomic(path: str, obj: Any) -> None:
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=1, sort_keys=True)
-  os.replace(tmp, path)
+  """Atomically write ``obj`` as indented, key-sorted JSON (manifests, plans, sidecars).
+
+  Args:
+    path: the destination file.
+    obj: a JSON-serialisable object.
+  """
+  atomic_io.write_json(path, obj, indent=1, sort_keys=True)
 
 
 def load_manifest(data_dir: str) -> dict[str, Any]:
@@ -264,28 +268,53 @@ def shard_paths(data_dir: str, manifest: dict[str, Any] | None = None) -> list[s
   return paths
 
 
-def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
-  """uint8 RGB[H,W,3] -> JPEG bytes (OpenCV, deterministic for a given build)."""
+def encode_jpeg(image: np.ndarray, quality: int, *, bgr: bool = False) -> bytes:
+  """Encode one frame as JPEG (OpenCV's libjpeg, deterministic for a given build).
+
+  Args:
+    image: uint8 [H, W, 3], RGB (or BGR, OpenCV's order, with ``bgr=True``).
+    quality: JPEG quality in [1, 100].
+    bgr: whether ``image`` is in OpenCV's BGR channel order.
+
+  Returns:
+    The JPEG file's bytes.
+  """
+  image = np.asarray(image)
+  if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+    raise ValueError(f"encode_jpeg wants uint8 [H, W, 3], got {image.dtype} {image.shape}")
+  if not 1 <= int(quality) <= 100:
+    raise ValueError(f"encode_jpeg: quality must lie in [1, 100], got {quality}")
+  pixels = image if bgr else image[..., ::-1]
   ok, buf = cv2.imencode(
-    ".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    ".jpg", np.ascontiguousarray(pixels), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
   )
   if not ok:
-    raise ValueError(f"JPEG encoding failed for an image of shape {rgb.shape}")
+    raise ValueError(f"JPEG encoding failed for an image of shape {image.shape}")
   return buf.tobytes()
 
 
-def decode_jpeg(data: bytes, reduce: int = 1) -> np.ndarray:
-  """JPEG bytes -> uint8 RGB[H,W,3]. ``reduce`` in {1, 2, 4, 8} decodes at 1/reduce scale (fast)."""
+def decode_jpeg(data: bytes | np.ndarray, reduce: int = 1, *, bgr: bool = False) -> np.ndarray:
+  """Decode a JPEG (or any image file OpenCV reads) to a uint8 frame.
+
+  Args:
+    data: the file's bytes (or a uint8 buffer holding them).
+    reduce: 1, 2, 4 or 8: decode at 1/reduce scale (libjpeg's fast DCT scaling).
+    bgr: return OpenCV's BGR channel order instead of RGB.
+
+  Returns:
+    uint8 [H, W, 3]. Raises ValueError when the bytes do not decode.
+  """
   flag = {
     1: cv2.IMREAD_COLOR,
     2: cv2.IMREAD_REDUCED_COLOR_2,
     4: cv2.IMREAD_REDUCED_COLOR_4,
     8: cv2.IMREAD_REDUCED_COLOR_8,
   }[reduce]
-  img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+  buf = np.frombuffer(data, np.uint8)
+  img = cv2.imdecode(buf, flag) if buf.size else None
   if img is None:
     raise ValueError("could not decode JPEG bytes")
-  return img[..., ::-1]
+  return img if bgr else img[..., ::-1]
 
 
 def resize_short_side(img: np.ndarray, short_side: int) -> np.ndarray:

@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from vipro_jax import atomic_io
 from vipro_jax.data import records as rec
 
 CACHE = "narration_embeddings.npy"
@@ -67,17 +68,16 @@ def build_narration_cache(
   emb = np.asarray(embed_fn(list(uniq)), np.float32) if len(uniq) else np.zeros((0, 1), np.float32)
   if emb.ndim != 2 or emb.shape[0] != len(uniq):
     raise ValueError(f"embed_fn returned shape {emb.shape} for {len(uniq)} texts; expected [N, D]")
-  tmp = os.path.join(data_dir, "narration_embeddings.tmp.npy")
-  np.save(tmp, emb[inverse])
-  np.savez(
-    os.path.join(data_dir, "narration_embeddings.ids.tmp.npz"),
-    record_ids=np.asarray(ids, dtype=str),
-    encoder=np.asarray(getattr(embed_fn, "name", "custom")),
+  atomic_io.write_with(
+    os.path.join(data_dir, IDS),
+    lambda t: np.savez(
+      t,
+      record_ids=np.asarray(ids, dtype=str),
+      encoder=np.asarray(getattr(embed_fn, "name", "custom")),
+    ),
   )
-  os.replace(
-    os.path.join(data_dir, "narration_embeddings.ids.tmp.npz"), os.path.join(data_dir, IDS)
-  )
-  os.replace(tmp, embeddings_path(data_dir))  # last: its presence marks a complete cache
+  # last: its presence marks a complete cache
+  atomic_io.write_with(embeddings_path(data_dir), lambda t: np.save(t, emb[inverse]))
   return embeddings_path(data_dir)
 
 
@@ -95,9 +95,3 @@ def cache_ids(data_dir: str) -> tuple[np.ndarray, str]:
     )
   z = np.load(path)
   return z["record_ids"].astype(str), str(z["encoder"])
-
-
-def load_narration_cache(data_dir: str) -> tuple[np.ndarray, np.ndarray, str]:
-  """(record_ids str[R], embeddings f32[R, D], encoder name); clear error when not built."""
-  ids, enc = cache_ids(data_dir)
-  return ids, np.load(embeddings_path(data_dir)).astype(np.float32), enc

@@ -18,11 +18,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from typing import Any, Callable, Sequence
 
 import jax
 import numpy as np
+
+from vipro_jax import atomic_io
 
 
 def embed_frames(
@@ -73,19 +74,6 @@ def encoder_fingerprint(spec: str, variables: Any, preprocess: Any = None) -> st
     h.update(json.dumps(pre, sort_keys=True, default=str).encode())
   _hash_update_tree(h, variables)
   return h.hexdigest()
-
-
-def _atomic_save_npy(path: str, array: np.ndarray) -> None:
-  d = os.path.dirname(path)
-  os.makedirs(d, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=d, suffix=".npy.tmp")
-  try:
-    with os.fdopen(fd, "wb") as f:
-      np.save(f, array)
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
 
 
 def _file_tag(path: str) -> str:
@@ -161,7 +149,7 @@ class FeatureCache:
       )
       self.misses += 1
       if cpath:
-        _atomic_save_npy(cpath, f)
+        atomic_io.write_with(cpath, lambda t, a=f: np.save(t, a))
       feats.append(f)
     lengths = {len(f) for f in feats}
     if len(lengths) != 1:

@@ -20,8 +20,9 @@ import glob
 import json
 import os
 import re
-import tempfile
 from typing import Any, Iterable, Sequence
+
+from vipro_jax import atomic_io
 
 PAPER_SEEDS = (100, 125, 150)
 PAPER_DEMOS = (5, 10, 25)
@@ -125,18 +126,13 @@ def result_path(workdir: str, cell: Cell) -> str:
 
 
 def atomic_write_json(path: str, obj: Any) -> None:
-  d = os.path.dirname(path) or "."
-  os.makedirs(d, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=d, suffix=".json.tmp")
-  try:
-    with os.fdopen(fd, "w") as f:
-      json.dump(obj, f, indent=1, sort_keys=True, default=_json_default)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
+  """Atomically write a result JSON (numpy scalars and arrays become JSON numbers and lists).
+
+  Args:
+    path: the destination file.
+    obj: the result dict.
+  """
+  atomic_io.write_json(path, obj, indent=1, sort_keys=True, default=_json_default)
 
 
 def _json_default(o):

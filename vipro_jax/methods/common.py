@@ -195,12 +195,6 @@ def check_image_hw(batch: dict, key: str, where: str) -> None:
     )
 
 
-def check_leading(batch: dict, keys, size: int, where: str) -> None:
-  for k in keys:
-    if k in batch and np.shape(batch[k])[0] != size:
-      raise ValueError(f"{where}[{k!r}] has leading size {np.shape(batch[k])[0]}, expected {size}")
-
-
 # ------------------------------------------------------------------------------------------- data
 def per_process_batch(config, process_count: int) -> int:
   if config.batch_size % process_count:

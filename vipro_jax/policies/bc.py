@@ -398,8 +398,3 @@ def train_bc(
     train_seconds=t_train,
     eval_seconds=t_eval,
   )
-
-
-def unstack(tree, i: int):
-  """The i-th cell of a K-stacked pytree."""
-  return jax.tree.map(lambda a: a[i], tree)

@@ -16,17 +16,10 @@ import jax
 import numpy as np
 from flax import serialization
 
+from vipro_jax import atomic_io
+
 ENCODER_FILE = "encoder.msgpack"
 META_FILE = "encoder.json"
-
-
-def _atomic_write(path: str, data: bytes) -> None:
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "wb") as f:
-    f.write(data)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
 
 
 def save_encoder(
@@ -54,8 +47,10 @@ def save_encoder(
       "value_range": 255.0,
     },
   )
-  _atomic_write(os.path.join(directory, ENCODER_FILE), serialization.msgpack_serialize(variables))
-  _atomic_write(
+  atomic_io.write_bytes(
+    os.path.join(directory, ENCODER_FILE), serialization.msgpack_serialize(variables)
+  )
+  atomic_io.write_bytes(
     os.path.join(directory, META_FILE), json.dumps(meta, indent=2, default=str).encode()
   )
   return directory
