@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 import os
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -292,6 +292,52 @@ def make_data(
 
 
 # ------------------------------------------------------------------------------- epochs -> steps
+def data_maker(kind: str, num_frames: int | Callable[[Any], int] | None = None):
+  """A method's ``make_data``: :func:`make_data` of one ``kind``.
+
+  Args:
+    kind: "frames", "clips" or "r3m" (see :func:`make_data`).
+    num_frames: frames per example (clips, r3m): an int, or a function of the config.
+
+  Returns:
+    ``make_data(config, *, start_step=0, process_index=0, process_count=1) -> Iterator[dict]``.
+  """
+
+  def method_make_data(config, *, start_step=0, process_index=0, process_count=1):
+    n = num_frames(config) if callable(num_frames) else num_frames
+    extra = {} if n is None else {"num_frames": int(n)}
+    return make_data(
+      config,
+      kind,
+      start_step=start_step,
+      process_index=process_index,
+      process_count=process_count,
+      **extra,
+    )
+
+  method_make_data.__doc__ = f"Batches of {kind!r} for this method (`common.make_data`)."
+  return method_make_data
+
+
+def epochs_resolver(unit: str):
+  """A method's ``resolve_config``: :func:`resolve_epochs` counting ``unit`` of the data.
+
+  Args:
+    unit: what one example is in the dataset manifest ("frames" or "clips").
+
+  Returns:
+    ``resolve_config(config) -> config`` with ``config.epochs`` turned into steps.
+  """
+
+  def resolve_config(config):
+    return resolve_epochs(config, unit)
+
+  resolve_config.__doc__ = (
+    f"`config.epochs` -> steps over the {unit} of config.data.data_dir (`common.resolve_epochs`)."
+  )
+  return resolve_config
+
+
 def dataset_size(data_dir: str, unit: str) -> int:
   """Examples in a built dataset, from its manifest.json: unit "frames" (every stored frame) or
   "clips" (records). Image folders: one frame per record."""

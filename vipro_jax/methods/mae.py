@@ -107,16 +107,5 @@ def encoder_variables(state: TrainState):
   return fn.arch, fn.model_kwargs, {"params": state.params["encoder"], "batch_stats": {}}
 
 
-def resolve_config(config):
-  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
-  return common.resolve_epochs(config, "frames")
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "frames",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-  )
+resolve_config = common.epochs_resolver("frames")
+make_data = common.data_maker("frames")

@@ -154,21 +154,7 @@ def train_step(state: TrainState, batch, config):
   return state, {"loss": loss, "lr": lr, "moco_momentum": m}
 
 
-def encoder_variables(state: TrainState):
-  """The base encoder's backbone (MoCo-v3 exports the base encoder, not the momentum one)."""
-  return common.backbone_export(state)
-
-
-def resolve_config(config):
-  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
-  return common.resolve_epochs(config, "frames")
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "frames",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-  )
+# encoder_variables: the loop's default, `common.backbone_export` (the base encoder's backbone;
+# MoCo-v3 exports the base encoder, not the momentum one).
+resolve_config = common.epochs_resolver("frames")
+make_data = common.data_maker("frames")

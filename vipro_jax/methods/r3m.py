@@ -203,16 +203,4 @@ def train_step(state: TrainState, batch, config):
   return state, {"loss": loss, "lr": lr, **metrics}
 
 
-def encoder_variables(state: TrainState):
-  return common.backbone_export(state)
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "r3m",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-    num_frames=NUM_FRAMES,
-  )
+make_data = common.data_maker("r3m", num_frames=NUM_FRAMES)

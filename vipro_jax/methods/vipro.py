@@ -270,21 +270,5 @@ def train_step(state: TrainState, batch, config):
   }
 
 
-def encoder_variables(state: TrainState):
-  return common.backbone_export(state)
-
-
-def resolve_config(config):
-  """`config.epochs` -> steps over the clips of config.data.data_dir (`common.resolve_epochs`)."""
-  return common.resolve_epochs(config, "clips")
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "clips",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-    num_frames=int(config.vipro.num_frames),
-  )
+resolve_config = common.epochs_resolver("clips")
+make_data = common.data_maker("clips", num_frames=lambda config: config.vipro.num_frames)

@@ -26,9 +26,11 @@ rebuilt at ``start_step`` (``method.make_data(config, start_step=...)``), so N s
 and N more give the same parameters as 2N steps straight.
 
 A method module provides ``init(rng, config, batch)``, ``train_step(state, batch, config)`` (which
-must not read the loop's ``LOOP_ONLY_KEYS``),
-``encoder_variables(state)``, ``make_data(config, *, start_step, process_index, process_count)``
-and ``validate(config, batch)``.
+must not read the loop's ``LOOP_ONLY_KEYS``), ``make_data(config, *, start_step, process_index,
+process_count)`` (``common.data_maker(kind)`` builds the usual one) and ``validate(config, batch)``;
+optionally ``resolve_config(config)`` (``common.epochs_resolver(unit)``: epochs -> steps) and
+``encoder_variables(state)`` (default: ``common.backbone_export``, the backbone its
+``common.ApplyFn`` names).
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
+from vipro_jax import atomic_io
 from vipro_jax.train import config_guard
 from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
@@ -114,19 +117,34 @@ def drop_metrics_after(workdir: str, step: int) -> int:
     lines = [s for s in f if s.strip()]
   keep = [s for s in lines if json.loads(s).get("step", 0) <= step]
   if len(keep) < len(lines):
-    with open(path + ".tmp", "w") as f:
-      f.writelines(keep)
-    os.replace(path + ".tmp", path)
+    atomic_io.write_text(path, "".join(keep))
   return len(lines) - len(keep)
 
 
 def save_config(config: ml_collections.ConfigDict, workdir: str) -> str:
   os.makedirs(workdir, exist_ok=True)
   path = os.path.join(workdir, "config.json")
-  with open(path + ".tmp", "w") as f:
-    f.write(config.to_json_best_effort(indent=2, sort_keys=True))
-  os.replace(path + ".tmp", path)
+  atomic_io.write_text(path, config.to_json_best_effort(indent=2, sort_keys=True))
   return path
+
+
+def encoder_variables(method, state) -> tuple[str, dict, dict]:
+  """The encoder to export: ``method.encoder_variables(state)`` where the method defines one.
+
+  Args:
+    method: a method module (see the module docstring).
+    state: its final train state.
+
+  Returns:
+    (arch, model_kwargs, variables); by default ``common.backbone_export(state)``, the backbone
+    that ``common.ApplyFn`` names.
+  """
+  fn = getattr(method, "encoder_variables", None)
+  if fn is None:
+    from vipro_jax.methods import common  # pylint: disable=import-outside-toplevel
+
+    fn = common.backbone_export
+  return fn(state)
 
 
 def _make_data(method, config, start_step: int):
@@ -336,7 +354,7 @@ def train(
     if writer:
       writer.close()
   if end == num_steps and jax.process_index() == 0:
-    arch, model_kwargs, variables = method.encoder_variables(state)
+    arch, model_kwargs, variables = encoder_variables(method, state)
     meta = {
       "method": config.get("method", ""),
       "steps": num_steps,
