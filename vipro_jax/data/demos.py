@@ -41,10 +41,28 @@ def episode_seed(seed: int, suite: str, task: str, attempt: int) -> int:
 
 
 def task_dir(root: str, suite: str, task: str) -> str:
+  """The demo directory of one (suite, task).
+
+  Args:
+    root: the demos root.
+    suite: the suite.
+    task: the task.
+
+  Returns:
+    ``root/suite/task``.
+  """
   return os.path.join(root, suite, task)
 
 
 def episode_file(k: int) -> str:
+  """The file name of episode ``k``.
+
+  Args:
+    k: the episode index.
+
+  Returns:
+    ``episode_<k>.npz``.
+  """
   return f"episode_{k}.npz"
 
 
@@ -59,6 +77,14 @@ def write_manifest(path: str, manifest: dict) -> None:
 
 
 def read_manifest(tdir: str) -> dict | None:
+  """A task directory's manifest.
+
+  Args:
+    tdir: the task's demo directory.
+
+  Returns:
+    The manifest dict, or None when there is none yet.
+  """
   p = os.path.join(tdir, MANIFEST)
   if not os.path.exists(p):
     return None
@@ -86,6 +112,21 @@ def new_manifest(
   pixels: bool,
   horizon: int,
 ) -> dict[str, Any]:
+  """The manifest of a demo set about to be recorded (no episodes yet).
+
+  Args:
+    suite: the suite.
+    task: the task.
+    seed: the demo seed.
+    num_demos: episodes planned.
+    cameras: cameras rendered.
+    image_size: rendered image size.
+    pixels: whether episodes store pixels.
+    horizon: steps per episode.
+
+  Returns:
+    The manifest dict.
+  """
   return {
     "suite": suite,
     "task": task,

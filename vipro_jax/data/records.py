@@ -55,6 +55,17 @@ TFDS_TEMPLATE = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
 
 
 def shard_name(prefix: str, index: int, count: int, split: str = "train") -> str:
+  """The file name of shard ``index`` of ``count``.
+
+  Args:
+    prefix: dataset prefix (e.g. "egonet").
+    index: the shard index.
+    count: the number of shards.
+    split: the split name.
+
+  Returns:
+    ``<prefix>-<split>.array_record-<index>-of-<count>`` (5-digit numbers).
+  """
   return f"{prefix}-{split}.{FILE_FORMAT}-{index:05d}-of-{count:05d}"
 
 
@@ -180,6 +191,15 @@ def validate_record(record: dict[str, Any]) -> None:
 
 
 def sha256_file(path: str, chunk: int = 1 << 22) -> str:
+  """Hex SHA-256 of a file, read in chunks.
+
+  Args:
+    path: the file.
+    chunk: bytes read at a time.
+
+  Returns:
+    The hex digest.
+  """
   h = hashlib.sha256()
   with open(path, "rb") as f:
     while True:
@@ -343,6 +363,14 @@ def resize_short_side(img: np.ndarray, short_side: int) -> np.ndarray:
 
 
 def iter_records(paths: Sequence[str]) -> Iterable[dict[str, Any]]:
+  """Every record of the shards, in order.
+
+  Args:
+    paths: shard files.
+
+  Returns:
+    An iterator of deserialised record dicts.
+  """
   for p in paths:
     for raw in read_shard(p):
       yield deserialize(raw)

@@ -82,10 +82,26 @@ def build_narration_cache(
 
 
 def embeddings_path(data_dir: str) -> str:
+  """The narration-embedding cache file of a dataset.
+
+  Args:
+    data_dir: the dataset directory.
+
+  Returns:
+    The path of the f32[R, D] embeddings.
+  """
   return os.path.join(data_dir, CACHE)
 
 
 def cache_ids(data_dir: str) -> tuple[np.ndarray, str]:
+  """The record ids and encoder name of a dataset's narration-embedding cache.
+
+  Args:
+    data_dir: the dataset directory.
+
+  Returns:
+    (record_ids str[R], encoder name); FileNotFoundError saying how to build a missing cache.
+  """
   path = os.path.join(data_dir, IDS)
   if not os.path.isfile(path) or not os.path.isfile(embeddings_path(data_dir)):
     raise FileNotFoundError(

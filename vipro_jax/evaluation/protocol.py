@@ -118,10 +118,29 @@ def parse_shard(text: str | None, environ: dict | None = None) -> tuple[int, int
 
 
 def shard(groups: Sequence[Any], index: int, count: int) -> list[Any]:
+  """Every ``count``-th group from ``index`` (round-robin split over workers).
+
+  Args:
+    groups: the groups.
+    index: this worker's index.
+    count: the number of workers.
+
+  Returns:
+    This worker's groups.
+  """
   return [g for k, g in enumerate(groups) if k % count == index]
 
 
 def result_path(workdir: str, cell: Cell) -> str:
+  """Where a cell's result JSON lives.
+
+  Args:
+    workdir: the evaluation workdir.
+    cell: the cell.
+
+  Returns:
+    ``workdir/results/<cell_id>.json``.
+  """
   return os.path.join(workdir, "results", cell.cell_id + ".json")
 
 
@@ -156,6 +175,15 @@ def read_result(path: str) -> dict | None:
 
 
 def is_done(workdir: str, cell: Cell) -> bool:
+  """Whether a cell has a readable result.
+
+  Args:
+    workdir: the evaluation workdir.
+    cell: the cell.
+
+  Returns:
+    True when its result JSON exists and holds a finished result (`read_result`).
+  """
   return read_result(result_path(workdir, cell)) is not None
 
 

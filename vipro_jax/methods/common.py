@@ -30,6 +30,14 @@ _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.floa
 
 
 def compute_dtype(config) -> Any:
+  """The compute dtype named by ``config.model.dtype``.
+
+  Args:
+    config: a method config.
+
+  Returns:
+    ``jnp.float32``, ``jnp.bfloat16`` or ``jnp.float16``; ValueError for other names.
+  """
   name = config.model.get("dtype", "float32")
   if name not in _DTYPES:
     raise ValueError(f"config.model.dtype={name!r}: expected one of {sorted(_DTYPES)}")
@@ -66,6 +74,14 @@ def weight_decay_mask(params) -> Any:
 
 
 def learning_rate(config) -> float:
+  """The peak learning rate: ``base_lr x batch_size / lr_batch_divisor`` (divisor 0: as is).
+
+  Args:
+    config: a method config (``config.optim``, ``config.batch_size``).
+
+  Returns:
+    The learning rate.
+  """
   o = config.optim
   div = o.get("lr_batch_divisor", 256)
   return float(o.base_lr) * (config.batch_size / div if div else 1.0)
@@ -173,6 +189,15 @@ def check_array(
 
 
 def check_images(batch: dict, key: str, ndim: int, image_size: int | None, where: str) -> None:
+  """Checks ``batch[key]`` is uint8 RGB images of ``ndim`` dims, at least 8 x 8.
+
+  Args:
+    batch: the batch.
+    key: the image key.
+    ndim: expected number of dims (4: [B, H, W, 3], 5: [B, F, H, W, 3]).
+    image_size: the configured size (None: do not check the size).
+    where: names the batch in the error.
+  """
   x = check_array(batch, key, ndim=ndim, dtype=np.uint8, where=where)
   if x.shape[-1] != 3:
     raise ValueError(f"{where}[{key!r}] must be RGB (last axis 3), got shape {x.shape}")
@@ -197,6 +222,15 @@ def check_image_hw(batch: dict, key: str, where: str) -> None:
 
 # ------------------------------------------------------------------------------------------- data
 def per_process_batch(config, process_count: int) -> int:
+  """This process's share of ``config.batch_size``.
+
+  Args:
+    config: a method config.
+    process_count: number of JAX processes.
+
+  Returns:
+    ``batch_size // process_count``; ValueError when it does not divide.
+  """
   if config.batch_size % process_count:
     raise ValueError(
       f"config.batch_size={config.batch_size} not divisible by {process_count} processes"

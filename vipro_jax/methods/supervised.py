@@ -32,11 +32,28 @@ class Classifier(nn.Module):
 
 
 def make_model(config) -> dict:
+  """The supervised networks.
+
+  Args:
+    config: the method config (``config.model`` picks the backbone).
+
+  Returns:
+    {"net": the flax module trained}.
+  """
   backbone, _ = common.make_backbone(config)
   return {"net": Classifier(backbone, int(config.supervised.num_classes))}
 
 
 def validate(config, batch) -> None:
+  """Checks one supervised batch against the config before any work.
+
+  Args:
+    config: the method config.
+    batch: the first batch of ``make_data``.
+
+  Raises:
+    ValueError: naming the key, its shape and the expected one.
+  """
   where = "supervised batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -49,6 +66,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
+  """A fresh supervised train state.
+
+  Args:
+    rng: PRNG key for the parameters and the state's step randomness.
+    config: the method config.
+    batch: a batch of ``make_data`` (for shapes).
+
+  Returns:
+    The ``TrainState``.
+  """
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -66,6 +93,16 @@ def init(rng, config, batch) -> TrainState:
 
 
 def train_step(state: TrainState, batch, config):
+  """One supervised optimiser step on the cross-entropy of the class labels.
+
+  Args:
+    state: the train state.
+    batch: one batch of ``make_data`` (sharded by the loop).
+    config: the method config.
+
+  Returns:
+    (new state, {metric name: scalar}).
+  """
   net = make_model(config)["net"]
   view = augment.ViewConfig(
     out_size=config.aug.out_size,

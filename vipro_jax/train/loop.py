@@ -122,6 +122,15 @@ def drop_metrics_after(workdir: str, step: int) -> int:
 
 
 def save_config(config: ml_collections.ConfigDict, workdir: str) -> str:
+  """Writes the resolved config to ``workdir/config.json`` (atomically).
+
+  Args:
+    config: the config.
+    workdir: the run directory (created if missing).
+
+  Returns:
+    The file's path.
+  """
   os.makedirs(workdir, exist_ok=True)
   path = os.path.join(workdir, "config.json")
   atomic_io.write_text(path, config.to_json_best_effort(indent=2, sort_keys=True))
@@ -197,6 +206,17 @@ def make_train_step(method, config, mesh):
 
 
 def init_state(method, config, batch, mesh):
+  """``method.init`` from ``PRNGKey(config.seed)``, replicated on ``mesh``.
+
+  Args:
+    method: the method module.
+    config: its config.
+    batch: a first batch (for shapes).
+    mesh: the device mesh.
+
+  Returns:
+    The replicated train state.
+  """
   rng = jax.random.PRNGKey(config.seed)
   state = method.init(rng, config, batch)
   return sh.replicate(state, mesh)

@@ -26,23 +26,66 @@ DATA_AXIS = "data"
 
 
 def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+  """A 1-D mesh over ``devices`` (default: all) with the axis ``data``.
+
+  Args:
+    devices: the devices, or None for ``jax.devices()``.
+
+  Returns:
+    The ``Mesh``.
+  """
   devices = list(jax.devices() if devices is None else devices)
   return Mesh(np.array(devices), (DATA_AXIS,))
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
+  """The sharding that puts a full copy on every device of ``mesh``.
+
+  Args:
+    mesh: the mesh.
+
+  Returns:
+    A ``NamedSharding``.
+  """
   return NamedSharding(mesh, P())
 
 
 def data_sharding(mesh: Mesh) -> NamedSharding:
+  """The sharding that splits the leading axis over ``data``.
+
+  Args:
+    mesh: the mesh.
+
+  Returns:
+    A ``NamedSharding``.
+  """
   return NamedSharding(mesh, P(DATA_AXIS))
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
+  """Places ``tree`` replicated on ``mesh``.
+
+  Args:
+    tree: a pytree of arrays.
+    mesh: the mesh.
+
+  Returns:
+    The placed pytree.
+  """
   return jax.device_put(tree, replicated(mesh))
 
 
 def shard_batch(batch: Any, mesh: Mesh) -> Any:
+  """Places this process's batch split over ``data`` (one global array per leaf).
+
+  Args:
+    batch: a pytree of host arrays, leading axis = this process's batch.
+    mesh: the mesh.
+
+  Returns:
+    The global sharded pytree; ValueError when a leading axis does not split over the local
+    devices.
+  """
   sharding = data_sharding(mesh)
   n_local = len([d for d in mesh.devices.flat if d.process_index == jax.process_index()])
 
