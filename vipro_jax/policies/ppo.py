@@ -1,58 +1,8 @@
-"""PPO on frozen features (the paper's PPO rows of Table IV; reward as in MVP, Xiao et al. 2022).
+"""PPO on frozen features (the paper's PPO rows of Table IV; reward and loss as in MVP).
 
-Contract
-- ``compute_gae(rewards, values, dones, last_value, gamma, lam)`` (Schulman et al. 2016, eq. 16):
-  delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t (V_T = ``last_value``),
-  A_t = delta_t + gamma lam (1 - d_t) A_{t+1}; returns = A + V. Arrays are time-major [T, ...];
-  ``dones[t]`` = the episode ended after step t (no bootstrap across it). Pure, ``lax.scan``.
-- ``ppo_loss(params, apply_fn, batch, hyper)`` (Schulman et al. 2017, eq. 7 + value + entropy):
-  ratio = exp(logp - logp_old); L_pi = -mean(min(ratio A, clip(ratio, 1-eps, 1+eps) A));
-  L_v = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)) (clipped value loss,
-  as MVP's PPO); loss = L_pi + c_v L_v - c_e H. Returns (loss, metrics).
-- ``ActorCritic``: separate policy and value MLPs over the same input ([embedding, proprio],
-  normalised by running mean/std of the collected inputs); diagonal Gaussian policy with a
-  state-independent log-std (init log 1.0, MVP's ``init_noise_std``); the evaluation uses the mean.
-- Input normalisation: brax's ``brax.training.acme.running_statistics`` (Welford over every input
-  collected so far, ``std = sqrt(var + 1e-8)``), updated after each iteration's update so that the
-  update sees the statistics the data were collected with (as brax's PPO does under its adaptive-KL
-  schedule). ``init_obs_stats(dim)``, ``update_obs_stats(state, x)``; ``state.obs_mean`` /
-  ``state.obs_var`` read them.
-- ``gaussian_kl(mean_old, log_std_old, mean_new, log_std_new)``: KL(old || new) of diagonal
-  Gaussians, summed over the last axis.
-- Learning-rate schedules (``PPOHyper.schedule``), the lr entering optax through
-  ``optax.inject_hyperparams`` (it lives in the optimizer state, changing it does not recompile):
-  * ``"fixed"``: ``learning_rate`` throughout.
-  * ``"adaptive"``: before every minibatch step, ``kl`` the mean over the minibatch of
-    ``gaussian_kl(collection policy, current policy)``: lr / 1.5 (floor ``min_lr``) when
-    kl > 2 desired_kl, lr * 1.5 (cap ``max_lr``) when 0 < kl < desired_kl / 2, else unchanged; the
-    lr carries over between iterations. This is the rule of rsl_rl's PPO (leggedrobotics/rsl_rl,
-    rsl_rl/algorithms/ppo.py, ``schedule == "adaptive"``; default desired_kl 0.01), of the
-    Isaac-Gym PPO MVP's PPO was written from (PKU-MARL/DexterousHands,
-    bidexhands/algorithms/rl/ppo/ppo.py; its configs use desired_kl 0.016) and of brax's PPO
-    (``brax.training.agents.ppo.optimizer.adaptive_kl_learning_rate``, same factor, bounds, strict
-    inequalities and ``kl > 0`` guard, with the same KL(old || new)): ``train_ppo`` calls brax's
-    function; ``adaptive_kl_lr`` is the same rule as a pure function (factor free). MVP's own
-    public PPO (ir413/mvp, mvp/ppo/ppo.py) does NOT have it: it offers ``"fixed"`` and ``"cos"``
-    and all its PPO configs (configs/ppo/train/*.yaml) say ``schedule: cos``.
-  * ``"cos"``: MVP's ``adjust_learning_rate_cos``: at epoch e of iteration i,
-    lr = learning_rate * 0.5 * (1 + cos(pi * (i + e / num_epochs) / num_iterations)).
-- ``train_ppo(collect, evaluate, input_dim, action_dim, key, hyper)``: ``num_iterations`` x
-  (collect rollouts -> GAE -> ``num_epochs`` x minibatch Adam steps, jitted + ``lax.scan``) with a
-  deterministic evaluation after each iteration; best success kept (as for BC). Per-iteration
-  metrics include ``learning_rate`` (after the update), ``kl`` (mean minibatch Gaussian KL) and
-  ``mean_return`` (mean dense return of the collected episodes). Advantages are this module's
-  ``compute_gae`` (standard GAE); brax's ``compute_ppo_loss`` is not used (its advantages are not
-  standard GAE) and the loss stays MVP's.
-
-Settings (``PPOHyper`` defaults: clip 0.2, 10 epochs, 4 minibatches, Adam 3e-4 fixed, grad norm 1.0,
-gamma 0.99, lambda 0.95, value coef 1.0 with clipping, no entropy bonus, init std 1.0, advantages
-normalised over the iteration's batch, MLPs (256, 128, 64) ELU). MVP's published PPO settings
-(ir413/mvp configs/ppo/train/*.yaml: cliprange 0.1, optim_stepsize 1e-3, schedule cos, 10 epochs,
-4 minibatches, max_grad_norm 1, gamma 0.99, lam 0.95, init_noise_std 1.0, pi/vf (256, 128, 64);
-mvp/ppo/actor_critic.py: SELU, orthogonal init with gain sqrt(2), last layers 0.01 (policy) and 1.0
-(value); value loss mean(max(...)) without the 1/2, i.e. value_coef 2 here) are what
-experiments/configs/eval_ppo.py selects (``activation="selu"``, ``orthogonal_init=True``). The
-horizon ends an episode as a terminal state (fixed-horizon tasks; the policy does not see time).
+``train_ppo(collect, evaluate, input_dim, action_dim, key, hyper)`` runs ``num_iterations`` x
+(collect -> ``compute_gae`` -> ``num_epochs`` x minibatch Adam steps on ``ppo_loss``), evaluating
+after each iteration and keeping the best success (as BC does); ``PPOHyper`` holds every setting.
 """
 
 from __future__ import annotations
@@ -75,7 +25,23 @@ OBS_STD_EPS = 1e-8
 
 
 def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
-  """Generalised advantage estimates and returns (module docstring); time-major arrays."""
+  """Generalised advantage estimates (Schulman et al. 2016, eq. 16) and returns; pure, lax.scan.
+
+  delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t (V_T = ``last_value``),
+  A_t = delta_t + gamma lam (1 - d_t) A_{t+1}; returns = A + V.
+
+  Args:
+    rewards: f[T, ...], time-major.
+    values: f[T, ...] value estimates.
+    dones: [T, ...]: the episode ended after step t (no bootstrap across it; the horizon ends an
+      episode as a terminal state).
+    last_value: f[...] value after the last step.
+    gamma: discount.
+    lam: GAE lambda.
+
+  Returns:
+    (advantages f[T, ...], returns f[T, ...]).
+  """
   rewards = jnp.asarray(rewards, jnp.float32)
   values = jnp.asarray(values, jnp.float32)
   notdone = 1.0 - jnp.asarray(dones, jnp.float32)
@@ -98,6 +64,7 @@ def gaussian_log_prob(x, mean, log_std):
 
 
 def gaussian_entropy(log_std):
+  """Entropy of a diagonal Gaussian with ``log_std`` f[..., A], summed over the last axis."""
   return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
 
 
@@ -124,7 +91,7 @@ SCHEDULES = ("fixed", "adaptive", "cos")
 def adaptive_kl_lr(
   lr, kl, desired_kl: float, factor: float = 1.5, min_lr: float = 1e-5, max_lr: float = 1e-2
 ):
-  """rsl_rl's KL-adaptive step size (module docstring); pure, works on floats and traced arrays.
+  """rsl_rl's / brax's KL-adaptive step size (``PPOHyper`` "adaptive"); pure, works on floats and traced arrays.
 
   kl > 2 desired_kl -> max(lr / factor, min_lr); 0 < kl < desired_kl / 2 -> min(lr * factor,
   max_lr); otherwise lr. (kl == 0, e.g. the first minibatch after collection, leaves lr alone.)
@@ -154,11 +121,26 @@ def _set_lr(opt_state, lr):
 
 
 def current_lr(opt_state) -> float:
+  """The learning rate held in an ``optax.inject_hyperparams`` optimizer state."""
   return float(opt_state.hyperparams["learning_rate"])
 
 
 @dataclasses.dataclass(frozen=True)
 class PPOHyper:
+  """PPO settings; defaults: clip 0.2, 10 epochs, 4 minibatches, Adam 3e-4 fixed, grad norm 1.0,
+  gamma 0.99, lambda 0.95, value coef 1.0 with clipping, no entropy bonus, init std 1.0,
+  advantages normalised over the iteration's batch, MLPs (256, 128, 64) ELU.
+
+  ``schedule`` (the lr enters optax through ``optax.inject_hyperparams``, so changing it does not
+  recompile): "fixed": ``learning_rate`` throughout; "adaptive": before every minibatch step, with
+  kl the minibatch mean of ``gaussian_kl(collection policy, current policy)``, lr / 1.5 (floor
+  ``min_lr``) when kl > 2 desired_kl, lr * 1.5 (cap ``max_lr``) when 0 < kl < desired_kl / 2,
+  carried over between iterations (brax's ``adaptive_kl_learning_rate``; ``adaptive_kl_lr`` is
+  the same rule); "cos": MVP's ``adjust_learning_rate_cos`` (``cosine_lr``).
+  ``activation="selu"`` with ``orthogonal_init=True`` gives MVP's actor-critic
+  (experiments/configs/eval_ppo.py selects MVP's published settings).
+  """
+
   num_iterations: int = 20
   num_epochs: int = 10
   num_minibatches: int = 4
@@ -172,7 +154,7 @@ class PPOHyper:
   init_std: float = 1.0
   hidden: tuple = (256, 128, 64)
   normalize_advantages: bool = True
-  schedule: str = "fixed"  # "fixed" | "adaptive" | "cos" (module docstring)
+  schedule: str = "fixed"  # "fixed" | "adaptive" | "cos" (class docstring)
   desired_kl: float = 0.016
   min_lr: float = 1e-5
   max_lr: float = 1e-2
@@ -192,7 +174,21 @@ class PPOHyper:
 
 
 def ppo_loss(params, apply_fn: Callable, batch: dict, hyper: PPOHyper):
-  """Clipped PPO objective (module docstring). batch: x, action, logp, value, adv, ret."""
+  """Clipped PPO objective (Schulman et al. 2017, eq. 7) + clipped value loss - entropy bonus.
+
+  ratio = exp(logp - logp_old); L_pi = -mean(min(ratio A, clip(ratio, 1-eps, 1+eps) A));
+  L_v = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2));
+  loss = L_pi + c_v L_v - c_e H.
+
+  Args:
+    params: actor-critic parameters.
+    apply_fn: ``make_apply``'s function.
+    batch: {"x", "action", "logp", "value", "adv", "ret"} of one minibatch.
+    hyper: the settings (clip_eps, value_coef, entropy_coef).
+
+  Returns:
+    (loss, metrics dict).
+  """
   mean, log_std, value = apply_fn(params, batch["x"])
   logp = gaussian_log_prob(batch["action"], mean, log_std)
   ratio = jnp.exp(logp - batch["logp"])
@@ -230,6 +226,9 @@ _ACTIVATIONS = {"elu": nn.elu, "selu": nn.selu, "tanh": jnp.tanh, "relu": nn.rel
 
 class ActorCritic(nn.Module):
   """(x f[B, D]) -> (mean f[B, A], log_std f[A], value f[B]); x normalised by ``obs_stats``.
+
+  Separate policy and value MLPs over the same input ([embedding, proprio]); a diagonal Gaussian
+  policy with a state-independent log-std (init log ``init_std``); evaluation uses the mean.
 
   ``orthogonal_init``: MVP's (stable-baselines) init: orthogonal weights, gain sqrt(2) on hidden
   layers, 0.01 on the policy output, 1.0 on the value output, zero biases. Otherwise flax's
@@ -325,8 +324,15 @@ def train_ppo(
   progress: bool = False,
   desc: str = "ppo",
 ) -> PPOResult:
-  """PPO loop (module docstring).
+  """PPO: ``num_iterations`` x (collect -> GAE -> ``num_epochs`` x minibatch Adam steps, jitted).
 
+  Inputs are normalised by brax's running statistics (Welford over every input collected so far,
+  std = sqrt(var + 1e-8)), updated after each iteration's update so that the update sees the
+  statistics the data were collected with. Per-iteration metrics include ``learning_rate`` (after
+  the update), ``kl`` (mean minibatch Gaussian KL) and ``mean_return`` (mean dense return of the
+  collected episodes); the best evaluation success is kept.
+
+  Args (the callables):
   collect(iteration, policy_fn, key) -> dict of time-major arrays [T, E, ...]: "x" (inputs),
     "action", "logp", "value", "reward", "done"; plus "last_value" f[E] (0 at a terminal end).
   policy_fn(x f[B, D], key) -> dict(action, logp, value) (sampling; jitted, non-blocking).
