@@ -124,7 +124,15 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
 
 
 def decode_resize(data: bytes, resize_size: int) -> np.ndarray:
-  """JPEG -> RGB uint8 with short side == resize_size (reduced-scale decode when possible)."""
+  """JPEG -> RGB uint8 with short side == resize_size (reduced-scale decode when possible).
+
+  Args:
+    data: the JPEG's bytes.
+    resize_size: the short side wanted.
+
+  Returns:
+    uint8 [H, W, 3] with min(H, W) == resize_size.
+  """
   h, w = _jpeg_size(data)
   f = _reduce_factor(h, w, resize_size) if h else 1
   img = rec.decode_jpeg(data, f)
@@ -162,6 +170,18 @@ def fit_and_pad(img: np.ndarray, frame_shape: tuple[int, int]) -> tuple[np.ndarr
 def crop_offsets(
   h: int, w: int, size: int, crop: str, rng: np.random.Generator | None
 ) -> tuple[int, int]:
+  """Top-left corner of a ``size`` x ``size`` crop of an ``h`` x ``w`` image.
+
+  Args:
+    h: image height.
+    w: image width.
+    size: crop side (at most min(h, w), else ValueError).
+    crop: "center" or "random" (uniform over every valid corner).
+    rng: the generator "random" draws from.
+
+  Returns:
+    (top, left).
+  """
   if h < size or w < size:
     raise ValueError(f"image {h}x{w} smaller than crop {size}")
   if crop == "center":
