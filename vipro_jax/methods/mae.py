@@ -22,14 +22,7 @@ from vipro_jax.train.state import TrainState
 
 
 def make_model(config) -> dict:
-  """The MAE networks.
-
-  Args:
-    config: the method config (``config.model`` picks the backbone).
-
-  Returns:
-    {"net": the flax module trained, "encoder": the ViT encoder exported}.
-  """
+  """{"net": the MAE flax module, "encoder": the ViT encoder exported}, from ``config``."""
   if not config.model.arch.startswith("vit"):
     raise ValueError(
       f"mae needs a ViT backbone (config.model.arch=vit_*), got {config.model.arch!r}"
@@ -48,15 +41,7 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """Checks one MAE batch against the config before any work.
-
-  Args:
-    config: the method config.
-    batch: the first batch of ``make_data``.
-
-  Raises:
-    ValueError: naming the key, its shape and the expected one.
-  """
+  """ValueError naming the key and shape when a MAE batch does not match ``config``."""
   where = "mae batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -71,16 +56,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh MAE train state.
-
-  Args:
-    rng: PRNG key for the parameters and the state's step randomness.
-    config: the method config.
-    batch: a batch of ``make_data`` (for shapes).
-
-  Returns:
-    The ``TrainState``.
-  """
+  """A fresh MAE ``TrainState`` from ``rng``, shaped by ``batch``."""
   models = make_model(config)
   net, enc = models["net"], models["encoder"]
   k_init, k_mask, k_state = jax.random.split(rng, 3)
@@ -102,13 +78,7 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One MAE optimiser step on the masked-patch reconstruction loss.
 
-  Args:
-    state: the train state.
-    batch: one batch of ``make_data`` (sharded by the loop).
-    config: the method config.
-
-  Returns:
-    (new state, {metric name: scalar}).
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
   """
   models = make_model(config)
   net, enc = models["net"], models["encoder"]

@@ -50,14 +50,7 @@ class MoCoV3Net(nn.Module):
 
 
 def make_model(config) -> dict:
-  """The MoCo-v3 networks.
-
-  Args:
-    config: the method config (``config.model`` picks the backbone).
-
-  Returns:
-    {"net": the flax module trained}.
-  """
+  """{"net": the MoCo-v3 flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   m = config.mocov3
   return {
@@ -68,15 +61,7 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """Checks one MoCo-v3 batch against the config before any work.
-
-  Args:
-    config: the method config.
-    batch: the first batch of ``make_data``.
-
-  Raises:
-    ValueError: naming the key, its shape and the expected one.
-  """
+  """ValueError naming the key and shape when a MoCo-v3 batch does not match ``config``."""
   where = "mocov3 batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -92,16 +77,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh MoCo-v3 train state.
-
-  Args:
-    rng: PRNG key for the parameters and the state's step randomness.
-    config: the method config.
-    batch: a batch of ``make_data`` (for shapes).
-
-  Returns:
-    The ``TrainState``.
-  """
+  """A fresh MoCo-v3 ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   x = jnp.zeros((2, config.aug.out_size, config.aug.out_size, 3), jnp.float32)
@@ -128,13 +104,7 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One MoCo-v3 optimiser step on the symmetric contrastive loss of two views against the momentum encoder.
 
-  Args:
-    state: the train state.
-    batch: one batch of ``make_data`` (sharded by the loop).
-    config: the method config.
-
-  Returns:
-    (new state, {metric name: scalar}).
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
   """
   net = make_model(config)["net"]
   m_cfg = config.mocov3

@@ -62,28 +62,13 @@ class R3MNet(nn.Module):
 
 
 def make_model(config) -> dict:
-  """The R3M networks.
-
-  Args:
-    config: the method config (``config.model`` picks the backbone).
-
-  Returns:
-    {"net": the flax module trained}.
-  """
+  """{"net": the R3M flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   return {"net": R3MNet(backbone, tuple(config.r3m.score_hidden))}
 
 
 def validate(config, batch) -> None:
-  """Checks one R3M batch against the config before any work.
-
-  Args:
-    config: the method config.
-    batch: the first batch of ``make_data``.
-
-  Raises:
-    ValueError: naming the key, its shape and the expected one.
-  """
+  """ValueError naming the key and shape when a R3M batch does not match ``config``."""
   where = "r3m batch"
   common.check_images(batch, "frames", 5, config.data.image_size, where)
   common.check_image_hw(batch, "frames", where)
@@ -115,16 +100,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh R3M train state.
-
-  Args:
-    rng: PRNG key for the parameters and the state's step randomness.
-    config: the method config.
-    batch: a batch of ``make_data`` (for shapes).
-
-  Returns:
-    The ``TrainState``.
-  """
+  """A fresh R3M ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -206,13 +182,7 @@ def r3m_objective(net, params, batch_stats, x, lang, neg_rows, config, **kw):
 def train_step(state: TrainState, batch, config):
   """One R3M optimiser step on the time-contrastive, language-alignment and L1/L2 losses.
 
-  Args:
-    state: the train state.
-    batch: one batch of ``make_data`` (sharded by the loop).
-    config: the method config.
-
-  Returns:
-    (new state, {metric name: scalar}).
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
   """
   net = make_model(config)["net"]
   k_aug, k_neg = jax.random.split(state.step_rng())

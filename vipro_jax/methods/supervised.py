@@ -32,28 +32,13 @@ class Classifier(nn.Module):
 
 
 def make_model(config) -> dict:
-  """The supervised networks.
-
-  Args:
-    config: the method config (``config.model`` picks the backbone).
-
-  Returns:
-    {"net": the flax module trained}.
-  """
+  """{"net": the supervised flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   return {"net": Classifier(backbone, int(config.supervised.num_classes))}
 
 
 def validate(config, batch) -> None:
-  """Checks one supervised batch against the config before any work.
-
-  Args:
-    config: the method config.
-    batch: the first batch of ``make_data``.
-
-  Raises:
-    ValueError: naming the key, its shape and the expected one.
-  """
+  """ValueError naming the key and shape when a supervised batch does not match ``config``."""
   where = "supervised batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -66,16 +51,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh supervised train state.
-
-  Args:
-    rng: PRNG key for the parameters and the state's step randomness.
-    config: the method config.
-    batch: a batch of ``make_data`` (for shapes).
-
-  Returns:
-    The ``TrainState``.
-  """
+  """A fresh supervised ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -95,13 +71,7 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One supervised optimiser step on the cross-entropy of the class labels.
 
-  Args:
-    state: the train state.
-    batch: one batch of ``make_data`` (sharded by the loop).
-    config: the method config.
-
-  Returns:
-    (new state, {metric name: scalar}).
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
   """
   net = make_model(config)["net"]
   view = augment.ViewConfig(

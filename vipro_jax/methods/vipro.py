@@ -71,14 +71,7 @@ class ViProNet(nn.Module):
 
 
 def make_model(config) -> dict:
-  """The Vi-PRoM networks.
-
-  Args:
-    config: the method config (``config.model`` picks the backbone).
-
-  Returns:
-    {"net": the flax module trained}.
-  """
+  """{"net": the Vi-PRoM flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   v = config.vipro
   return {
@@ -93,15 +86,7 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """Checks one Vi-PRoM batch against the config before any work.
-
-  Args:
-    config: the method config.
-    batch: the first batch of ``make_data``.
-
-  Raises:
-    ValueError: naming the key, its shape and the expected one.
-  """
+  """ValueError naming the key and shape when a Vi-PRoM batch does not match ``config``."""
   where = "vipro batch"
   v = config.vipro
   if not (v.use_vs or v.use_td):
@@ -184,16 +169,7 @@ def _graft(fresh, loaded, where: str):
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh Vi-PRoM train state.
-
-  Args:
-    rng: PRNG key for the parameters and the state's step randomness.
-    config: the method config.
-    batch: a batch of ``make_data`` (for shapes).
-
-  Returns:
-    The ``TrainState``.
-  """
+  """A fresh Vi-PRoM ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s, n = config.aug.out_size, int(config.vipro.num_frames)
@@ -240,15 +216,9 @@ def _target_keys(batch, config) -> tuple[str, str]:
 
 
 def train_step(state: TrainState, batch, config):
-  """One Vi-PRoM optimiser step on the contrastive loss plus the enabled pseudo-label and frame-order heads.
+  """One Vi-PRoM step: contrastive loss + the enabled pseudo-label and frame-order heads.
 
-  Args:
-    state: the train state.
-    batch: one batch of ``make_data`` (sharded by the loop).
-    config: the method config.
-
-  Returns:
-    (new state, {metric name: scalar}).
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
   """
   v = config.vipro
   net = make_model(config)["net"]
