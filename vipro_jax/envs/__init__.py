@@ -12,7 +12,7 @@ import os as _os
 _os.environ.setdefault("MUJOCO_GL", "egl")
 _os.environ.setdefault("PYOPENGL_PLATFORM", _os.environ["MUJOCO_GL"])
 
-from vipro_jax.envs.base import BatchedEnv, EnvSpec, TaskCore, TaskCoreBase  # noqa: E402
+from vipro_jax.envs.base import BatchedEnv, EnvSpec, TaskCore  # noqa: E402
 from vipro_jax.envs.registry import (  # noqa: E402
   BACKENDS,
   SUITES,
@@ -40,7 +40,6 @@ __all__ = [
   "EnvSpec",
   "SUITES",
   "TaskCore",
-  "TaskCoreBase",
   "check_cameras",
   "check_task",
   "default_config",

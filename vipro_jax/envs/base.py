@@ -41,64 +41,17 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import Any, Protocol, Sequence, runtime_checkable
+from typing import Any, Sequence
 
 import numpy as np
 
 
-@runtime_checkable
-class TaskCore(Protocol):
-  """One environment of one (suite, task), independent of the physics backend (see module doc)."""
+class TaskCore(abc.ABC):
+  """One environment of one (suite, task), independent of the physics backend (see module doc).
 
-  suite: str
-  task: str
-  horizon: int
-  action_dim: int
-  proprio_dim: int
-  frame_skip: int
-  cameras: tuple[str, ...]
-  per_episode_model_fields: tuple[str, ...]  # model fields reset() writes (per env), may be ()
-
-  def build_spec(self, for_mjx: bool = False) -> Any:
-    """Returns a fresh `mujoco.MjSpec` of the task's model with its cameras added.
-
-    `for_mjx=True` applies the geometry adaptation MJX needs (e.g. cylinders -> convex prisms). A suite
-    that uses one model for both backends returns the adapted model in both cases.
-    """
-
-  def bind(self, model: Any, data: Any) -> None:
-    """Attaches the core to a compiled (model, data) pair before first use (may be a no-op)."""
-
-  def reset(self, model: Any, data: Any, seed: int) -> None:
-    """Deterministic randomised start from `seed`; leaves `data` forward-computed."""
-
-  def set_action(self, model: Any, data: Any, action: np.ndarray) -> None:
-    """Clips `action` f[A] as the suite defines and writes it into data.ctrl / data.mocap_*."""
-
-  def post_step(self, model: Any, data: Any) -> None:
-    """Bookkeeping after the physics of one environment step (default: nothing)."""
-
-  def observe(self, model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Returns (proprio f32[P], state f32[S])."""
-
-  def reward(self, model: Any, data: Any) -> float:
-    """Dense reward of the current step."""
-
-  def solved(self, model: Any, data: Any) -> bool:
-    """This step's success flag (MetaWorld: env's success; kitchen: all joints near goal)."""
-
-  def episode_success(self, solved_history: np.ndarray) -> bool:
-    """Episode success from the per-step flags bool[T] of the episode so far."""
-
-  def get_task_state(self) -> Any:
-    """Snapshot of the per-episode Python-side task state (for multiplexing one core)."""
-
-  def set_task_state(self, task_state: Any) -> None:
-    """Restores a snapshot taken by `get_task_state`."""
-
-
-class TaskCoreBase(abc.ABC):
-  """Convenience base class giving the optional `TaskCore` methods their defaults."""
+  Subclasses implement the abstract methods; `bind`, `post_step` and the task-state pair have
+  do-nothing defaults.
+  """
 
   suite: str = ""
   task: str = ""
@@ -107,39 +60,54 @@ class TaskCoreBase(abc.ABC):
   proprio_dim: int = 0
   frame_skip: int = 1
   cameras: tuple[str, ...] = ()
-  per_episode_model_fields: tuple[str, ...] = ()
+  per_episode_model_fields: tuple[str, ...] = ()  # model fields reset() writes (per env), may be ()
 
   @abc.abstractmethod
-  def build_spec(self, for_mjx: bool = False) -> Any: ...
+  def build_spec(self, for_mjx: bool = False) -> Any:
+    """Returns a fresh `mujoco.MjSpec` of the task's model with its cameras added.
+
+    `for_mjx=True` applies the geometry adaptation MJX needs (e.g. cylinders -> convex prisms). A
+    suite that uses one model for both backends returns the adapted model in both cases.
+    """
 
   def bind(self, model: Any, data: Any) -> None:
+    """Attaches the core to a compiled (model, data) pair before first use (default: no-op)."""
     del model, data
 
   @abc.abstractmethod
-  def reset(self, model: Any, data: Any, seed: int) -> None: ...
+  def reset(self, model: Any, data: Any, seed: int) -> None:
+    """Deterministic randomised start from `seed`; leaves `data` forward-computed."""
 
   @abc.abstractmethod
-  def set_action(self, model: Any, data: Any, action: np.ndarray) -> None: ...
+  def set_action(self, model: Any, data: Any, action: np.ndarray) -> None:
+    """Clips `action` f[A] as the suite defines and writes it into data.ctrl / data.mocap_*."""
 
   def post_step(self, model: Any, data: Any) -> None:
+    """Bookkeeping after the physics of one environment step (default: nothing)."""
     del model, data
 
   @abc.abstractmethod
-  def observe(self, model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]: ...
+  def observe(self, model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (proprio f32[P], state f32[S])."""
 
   @abc.abstractmethod
-  def reward(self, model: Any, data: Any) -> float: ...
+  def reward(self, model: Any, data: Any) -> float:
+    """Dense reward of the current step."""
 
   @abc.abstractmethod
-  def solved(self, model: Any, data: Any) -> bool: ...
+  def solved(self, model: Any, data: Any) -> bool:
+    """This step's success flag (MetaWorld: env's success; kitchen: all joints near goal)."""
 
   @abc.abstractmethod
-  def episode_success(self, solved_history: np.ndarray) -> bool: ...
+  def episode_success(self, solved_history: np.ndarray) -> bool:
+    """Episode success from the per-step flags bool[T] of the episode so far."""
 
   def get_task_state(self) -> Any:
+    """Snapshot of the per-episode Python-side task state (default: None, no such state)."""
     return None
 
   def set_task_state(self, task_state: Any) -> None:
+    """Restores a snapshot taken by `get_task_state` (default: nothing to restore)."""
     del task_state
 
 
@@ -181,6 +149,34 @@ class EnvSpec:
   image_size: int
   render: bool
   backend: str
+
+  @classmethod
+  def of_core(cls, core: TaskCore, num_envs: int, state_dim: int, **kw) -> EnvSpec:
+    """The spec of `num_envs` copies of `core` (`kw`: cameras, image_size, render, backend)."""
+    return cls(
+      suite=core.suite,
+      task=core.task,
+      num_envs=int(num_envs),
+      horizon=int(core.horizon),
+      action_dim=int(core.action_dim),
+      proprio_dim=int(core.proprio_dim),
+      state_dim=int(state_dim),
+      cameras=tuple(kw.pop("cameras")),
+      image_size=int(kw.pop("image_size")),
+      render=bool(kw.pop("render")),
+      **kw,
+    )
+
+
+def step_info(success: np.ndarray, solved: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+  """The `info` dict of `BatchedEnv.step` (module docstring) from per-env arrays."""
+  success = np.asarray(success, bool)
+  return {
+    "success": success,
+    "solved": np.asarray(solved, bool),
+    "episode_success": success.copy(),
+    "t": np.asarray(t, np.int32).copy(),
+  }
 
 
 class BatchedEnv(abc.ABC):
@@ -235,6 +231,35 @@ class BatchedEnv(abc.ABC):
   def render(self) -> dict[str, np.ndarray]:
     """Pixels of the current state {camera: uint8[N, H, W, 3]} (even when render=False)."""
     raise NotImplementedError
+
+  # --- checks shared by the backends (they keep `_seed`, `_episode`, `_t` and `_where`) ----------
+  def _episode_seeds(self, seeds: Sequence[int] | None) -> list[int]:
+    """This reset's per-env seeds (default: seed + episode * N + [0, N)); counts the episode."""
+    if seeds is None:
+      seeds = self._seed + self._episode * self.num_envs + np.arange(self.num_envs)
+    seeds = check_seeds(seeds, self.num_envs, self._where)
+    self._episode += 1
+    return seeds
+
+  def _checked_actions(self, actions: Any, ready: bool) -> np.ndarray:
+    """`actions` as f64[N, A]; raises unless reset was called and no episode is past its end."""
+    if not ready:
+      raise RuntimeError(f"{self._where}: call reset(seeds) before step")
+    a = check_actions(actions, self.num_envs, self.action_dim, self._where)
+    if np.any(self._t >= self.horizon):
+      raise RuntimeError(f"{self._where}: episode reached the horizon ({self.horizon}); reset")
+    return a
+
+  def _record_step(self, solved: np.ndarray, episode_success) -> tuple[np.ndarray, dict]:
+    """Appends this step's flags to `_hist`; returns (done bool[N], info).
+
+    `episode_success(i, history)` applies env i's episode rule to its flags so far.
+    """
+    solved = np.asarray(solved, bool)
+    self._hist[np.arange(self.num_envs), self._t] = solved
+    self._t += 1
+    ep = [episode_success(i, self._hist[i, : self._t[i]]) for i in range(self.num_envs)]
+    return self._t >= self.horizon, step_info(np.array(ep, bool), solved, self._t)
 
   def close(self) -> None:  # noqa: B027 (an optional hook; the default frees nothing)
     """Frees renderers and worker threads."""

@@ -58,6 +58,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from vipro_jax.envs.base import TaskCore
+
 SUITE = "kitchen"
 HORIZON = 50
 FRAME_SKIP = 40
@@ -214,7 +216,7 @@ def episode_success_rule(solved_history) -> bool:
   return bool(np.sum(np.asarray(solved_history, dtype=bool)) > MIN_SOLVED_STEPS)
 
 
-class KitchenTask:
+class KitchenTask(TaskCore):
   """`TaskCore` of one kitchen task (see module docstring for every rule)."""
 
   suite = SUITE

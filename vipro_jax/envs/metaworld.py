@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs import mjx_geometry
-from vipro_jax.envs.base import TaskCoreBase
+from vipro_jax.envs.base import TaskCore
 
 TASKS = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
 # R3M's MetaWorld cameras (docs/protocol.md): name -> position; all targetbody "tablelink".
@@ -126,7 +126,7 @@ def reference_reset(env, seed: int) -> np.ndarray:
   return obs
 
 
-class MetaWorldTask(TaskCoreBase):
+class MetaWorldTask(TaskCore):
   """One MetaWorld v3 env as a `TaskCore` (see the module docstring)."""
 
   suite = "metaworld"

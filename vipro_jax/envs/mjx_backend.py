@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs import rendering
-from vipro_jax.envs.base import BatchedEnv, EnvSpec, check_actions, check_seeds
+from vipro_jax.envs.base import BatchedEnv, EnvSpec, step_info
 from vipro_jax.envs.jax_env import JaxEnv
 
 # Physics fields `physics_state()` copies back to the host.
@@ -124,10 +124,7 @@ class MjxBatchedEnv(BatchedEnv):
 
   # --- API -------------------------------------------------------------------------------------
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
-    if seeds is None:
-      seeds = self._seed + self._episode * self._n + np.arange(self._n)
-    seeds = check_seeds(seeds, self._n, self._where)
-    self._episode += 1
+    seeds = self._episode_seeds(seeds)
     bank = self.task_core.start_bank(seeds)
     self._state = self._reset_fn(self._jax.device_put(bank, self.device))
     self._t[:] = 0
@@ -135,11 +132,7 @@ class MjxBatchedEnv(BatchedEnv):
     return self._obs()
 
   def step(self, actions) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
-    if self._state is None:
-      raise RuntimeError(f"{self._where}: call reset(seeds) before step")
-    a = check_actions(actions, self._n, self.action_dim, self._where)
-    if np.any(self._t >= self.horizon):
-      raise RuntimeError(f"{self._where}: episode reached the horizon ({self.horizon}); reset")
+    a = self._checked_actions(actions, self._state is not None)
     self._state = self._step_fn(
       self._state, self._jax.device_put(a.astype(np.float32), self.device)
     )
@@ -148,13 +141,7 @@ class MjxBatchedEnv(BatchedEnv):
       {"reward": s.reward, "done": s.done, "solved": s.solved, "success": s.success, "t": s.task.t}
     )
     self._t = np.asarray(host["t"], np.int32).copy()
-    success = np.asarray(host["success"], bool)
-    info = {
-      "success": success,
-      "solved": np.asarray(host["solved"], bool),
-      "episode_success": success.copy(),
-      "t": self._t.copy(),
-    }
+    info = step_info(host["success"], host["solved"], self._t)
     reward = np.asarray(host["reward"], np.float32)
     return self._obs(), reward, np.asarray(host["done"], bool), info
 
@@ -187,22 +174,8 @@ class MjxBatchedEnv(BatchedEnv):
         "fields": self._state.fields,
       }
     )
-    m = self.host_model
-    base = {f: getattr(m, f).copy() for f in self.model_fields}
-    try:
-      for i, rd in enumerate(self._render_datas):
-        for f in self.model_fields:
-          getattr(m, f)[:] = host["fields"][f][i]
-        for f in ("qpos", "mocap_pos", "mocap_quat"):
-          getattr(rd, f)[:] = host[f][i]
-        # Positions, then the centres of mass and cameras (targetbody cameras aim at a subtree
-        # com): everything the renderer reads, without the dynamics of mj_forward.
-        mujoco.mj_kinematics(m, rd)
-        mujoco.mj_comPos(m, rd)
-        mujoco.mj_camlight(m, rd)
-    finally:
-      for f, v in base.items():
-        getattr(m, f)[:] = v
+    fields = {f: host["fields"][f] for f in self.model_fields}
+    rendering.pose_for_render(self.host_model, self._render_datas, fields, host)
     return self._renderer.render(self._render_datas)
 
   def close(self) -> None:

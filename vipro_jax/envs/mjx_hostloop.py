@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs import rendering
-from vipro_jax.envs.base import BatchedEnv, EnvSpec, check_actions, check_seeds
+from vipro_jax.envs.base import BatchedEnv, EnvSpec
 
 # Physics-state fields synced between host MjData and mjx.Data (both directions on reset).
 SYNC_FIELDS = ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart")
@@ -125,16 +125,12 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
     self._dev = None
     core.reset(self.host_model, self.host_data, 0)
     state_dim = int(core.observe(self.host_model, self.host_data)[1].shape[0])
-    self.spec = EnvSpec(
-      suite=core.suite,
-      task=core.task,
-      num_envs=n,
-      horizon=int(core.horizon),
-      action_dim=int(core.action_dim),
-      proprio_dim=int(core.proprio_dim),
-      state_dim=state_dim,
-      cameras=tuple(cameras),
-      image_size=int(image_size),
+    self.spec = EnvSpec.of_core(
+      core,
+      n,
+      state_dim,
+      cameras=cameras,
+      image_size=image_size,
       render=self._render,
       backend="mjx",
     )
@@ -199,10 +195,7 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
 
   # --- API -------------------------------------------------------------------------------------
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
-    if seeds is None:
-      seeds = self._seed + self._episode * self._n + np.arange(self._n)
-    seeds = check_seeds(seeds, self._n, self._where)
-    self._episode += 1
+    seeds = self._episode_seeds(seeds)
     m, d = self.host_model, self.host_data
     per_env = []
     for i, s in enumerate(seeds):
@@ -218,11 +211,7 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
     return self._obs(per_env)
 
   def step(self, actions) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
-    if not self._ready:
-      raise RuntimeError(f"{self._where}: call reset(seeds) before step")
-    a = check_actions(actions, self._n, self.action_dim, self._where)
-    if np.any(self._t >= self.horizon):
-      raise RuntimeError(f"{self._where}: episode reached the horizon ({self.horizon}); reset")
+    a = self._checked_actions(actions, self._ready)
     jax = self._jax
     m, d = self.host_model, self.host_data
     for i in range(self._n):
@@ -240,17 +229,9 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
       p, s = self.core.observe(m, d)
       res.append((p, s, self.core.reward(m, d), self.core.solved(m, d)))
       self._save_env(i)
-    solved = np.array([r[3] for r in res], bool)
-    self._hist[np.arange(self._n), self._t] = solved
-    self._t += 1
-    ep = np.array(
-      [self.core.episode_success(self._hist[i, : self._t[i]]) for i in range(self._n)], bool
-    )
+    done, info = self._record_step([r[3] for r in res], lambda i, h: self.core.episode_success(h))
     obs = self._obs([(r[0], r[1]) for r in res])
-    reward = np.array([r[2] for r in res], np.float32)
-    done = self._t >= self.horizon
-    info = {"success": ep, "solved": solved, "episode_success": ep, "t": self._t.copy()}
-    return obs, reward, done, info
+    return obs, np.array([r[2] for r in res], np.float32), done, info
 
   def physics_state(self) -> dict[str, np.ndarray]:
     """Host copy of the batched physics state {field: [N, ...]} (after the last reset/step)."""
@@ -267,15 +248,8 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
         extra_flip=bool(getattr(self.core, "extra_flip", False)),
       )
       self._render_datas = [mujoco.MjData(self.host_model) for _ in range(self._n)]
-    for i, rd in enumerate(self._render_datas):
-      for f in self.model_fields:
-        getattr(self.host_model, f)[:] = self._fields[f][i]
-      for f in ("qpos", "mocap_pos", "mocap_quat"):
-        getattr(rd, f)[:] = self._host[f][i]
-      mujoco.mj_kinematics(self.host_model, rd)
-      # targetbody cameras aim at a subtree com: mj_camlight needs mj_comPos first.
-      mujoco.mj_comPos(self.host_model, rd)
-      mujoco.mj_camlight(self.host_model, rd)
+    fields = {f: self._fields[f] for f in self.model_fields}
+    rendering.pose_for_render(self.host_model, self._render_datas, fields, self._host)
     return self._renderer.render(self._render_datas)
 
   def _obs(self, per_env: list) -> dict[str, Any]:

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs import rendering, suites
-from vipro_jax.envs.base import BatchedEnv, EnvSpec, check_actions, check_seeds
+from vipro_jax.envs.base import BatchedEnv, EnvSpec, check_actions
 
 
 def default_num_threads(num_envs: int) -> int:
@@ -79,16 +79,12 @@ class NativeBatchedEnv(BatchedEnv):
     if state_dim is None:
       core0.reset(self.models[0], self.datas[0], 0)
       state_dim = int(core0.observe(self.models[0], self.datas[0])[1].shape[0])
-    self.spec = EnvSpec(
-      suite=core0.suite,
-      task=core0.task,
-      num_envs=num_envs,
-      horizon=int(core0.horizon),
-      action_dim=int(core0.action_dim),
-      proprio_dim=int(core0.proprio_dim),
-      state_dim=state_dim,
-      cameras=tuple(cameras),
-      image_size=int(image_size),
+    self.spec = EnvSpec.of_core(
+      core0,
+      num_envs,
+      state_dim,
+      cameras=cameras,
+      image_size=image_size,
       render=self._render,
       backend="native",
     )
@@ -131,10 +127,7 @@ class NativeBatchedEnv(BatchedEnv):
 
   # --- API -------------------------------------------------------------------------------------
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
-    if seeds is None:
-      seeds = self._seed + self._episode * self.num_envs + np.arange(self.num_envs)
-    seeds = check_seeds(seeds, self.num_envs, self._where)
-    self._episode += 1
+    seeds = self._episode_seeds(seeds)
 
     def one(i):
       core, m, d = self.cores[i], self.models[i], self.datas[i]
@@ -149,11 +142,7 @@ class NativeBatchedEnv(BatchedEnv):
     return self._obs(per_env)
 
   def step(self, actions) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
-    if not self._ready:
-      raise RuntimeError(f"{self._where}: call reset(seeds) before step")
-    a = check_actions(actions, self.num_envs, self.action_dim, self._where)
-    if np.any(self._t >= self.horizon):
-      raise RuntimeError(f"{self._where}: episode reached the horizon ({self.horizon}); reset")
+    a = self._checked_actions(actions, self._ready)
 
     def one(i):
       core, m, d = self.cores[i], self.models[i], self.datas[i]
@@ -164,19 +153,11 @@ class NativeBatchedEnv(BatchedEnv):
       return p, s, core.reward(m, d), core.solved(m, d)
 
     res = self._map(one)
-    solved = np.array([r[3] for r in res], bool)
-    rows = np.arange(self.num_envs)
-    self._hist[rows, self._t] = solved
-    self._t += 1
-    ep = np.array(
-      [self.cores[i].episode_success(self._hist[i, : self._t[i]]) for i in range(self.num_envs)],
-      bool,
+    done, info = self._record_step(
+      [r[3] for r in res], lambda i, h: self.cores[i].episode_success(h)
     )
     obs = self._obs([(r[0], r[1]) for r in res])
-    reward = np.array([r[2] for r in res], np.float32)
-    done = self._t >= self.horizon
-    info = {"success": ep, "solved": solved, "episode_success": ep, "t": self._t.copy()}
-    return obs, reward, done, info
+    return obs, np.array([r[2] for r in res], np.float32), done, info
 
   def close(self) -> None:
     if self._renderer is not None:
@@ -292,10 +273,7 @@ class ProcessBatchedEnv(BatchedEnv):
     return obs
 
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
-    if seeds is None:
-      seeds = self._seed + self._episode * self.num_envs + np.arange(self.num_envs)
-    seeds = check_seeds(seeds, self.num_envs, self._where)
-    self._episode += 1
+    seeds = self._episode_seeds(seeds)
     b = self._bounds
     parts = self._all("reset", [seeds[b[k] : b[k + 1]] for k in range(len(self._sizes))])
     return self._cat_obs(parts)

@@ -115,3 +115,34 @@ class BatchRenderer:
       self.close()
     except Exception:  # pylint: disable=broad-except
       pass
+
+
+def pose_for_render(
+  model: mujoco.MjModel,
+  datas: Sequence[mujoco.MjData],
+  fields: dict[str, np.ndarray],
+  state: dict[str, np.ndarray],
+) -> None:
+  """Poses each render `MjData` as env i of a batch (kinematics only, no dynamics).
+
+  Args:
+    model: the shared host model; its per-episode fields are restored before returning.
+    datas: one render `MjData` per env.
+    fields: per-episode model fields {name: [N, ...]} (env i's row is set while posing env i).
+    state: {"qpos", "mocap_pos", "mocap_quat": [N, ...]} of the batch.
+  """
+  base = {f: getattr(model, f).copy() for f in fields}
+  try:
+    for i, rd in enumerate(datas):
+      for f, v in fields.items():
+        getattr(model, f)[:] = v[i]
+      for f in ("qpos", "mocap_pos", "mocap_quat"):
+        getattr(rd, f)[:] = state[f][i]
+      # Positions, then the centres of mass and cameras (targetbody cameras aim at a subtree
+      # com): everything the renderer reads, without the dynamics of mj_forward.
+      mujoco.mj_kinematics(model, rd)
+      mujoco.mj_comPos(model, rd)
+      mujoco.mj_camlight(model, rd)
+  finally:
+    for f, v in base.items():
+      getattr(model, f)[:] = v
