@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zlib
 from typing import Any, Sequence
 
 import numpy as np
+
+from vipro_jax import atomic_io
 
 MANIFEST = "manifest.json"
 ARRAY_KEYS = ("proprio", "state", "actions", "rewards", "success")
@@ -40,36 +41,50 @@ def episode_seed(seed: int, suite: str, task: str, attempt: int) -> int:
 
 
 def task_dir(root: str, suite: str, task: str) -> str:
+  """The demo directory of one (suite, task).
+
+  Args:
+    root: the demos root.
+    suite: the suite.
+    task: the task.
+
+  Returns:
+    ``root/suite/task``.
+  """
   return os.path.join(root, suite, task)
 
 
 def episode_file(k: int) -> str:
+  """The file name of episode ``k``.
+
+  Args:
+    k: the episode index.
+
+  Returns:
+    ``episode_<k>.npz``.
+  """
   return f"episode_{k}.npz"
 
 
-def _atomic_write(path: str, write_fn, suffix: str) -> None:
-  d = os.path.dirname(path)
-  os.makedirs(d, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=d, suffix=suffix + ".tmp")
-  os.close(fd)
-  try:
-    write_fn(tmp)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-
-
 def write_manifest(path: str, manifest: dict) -> None:
-  def w(tmp):
-    with open(tmp, "w") as f:
-      json.dump(manifest, f, indent=1)
+  """Atomically write a task's demo manifest.
 
-  _atomic_write(path, w, ".json")
+  Args:
+    path: the manifest file.
+    manifest: the dict from :func:`new_manifest`.
+  """
+  atomic_io.write_json(path, manifest, indent=1)
 
 
 def read_manifest(tdir: str) -> dict | None:
+  """A task directory's manifest.
+
+  Args:
+    tdir: the task's demo directory.
+
+  Returns:
+    The manifest dict, or None when there is none yet.
+  """
   p = os.path.join(tdir, MANIFEST)
   if not os.path.exists(p):
     return None
@@ -84,7 +99,7 @@ def write_episode(path: str, episode: dict[str, np.ndarray], compress: bool = Tr
     with open(tmp, "wb") as f:
       (np.savez_compressed if compress else np.savez)(f, **episode)
 
-  _atomic_write(path, w, ".npz")
+  atomic_io.write_with(path, w)
 
 
 def new_manifest(
@@ -97,6 +112,21 @@ def new_manifest(
   pixels: bool,
   horizon: int,
 ) -> dict[str, Any]:
+  """The manifest of a demo set about to be recorded (no episodes yet).
+
+  Args:
+    suite: the suite.
+    task: the task.
+    seed: the demo seed.
+    num_demos: episodes planned.
+    cameras: cameras rendered.
+    image_size: rendered image size.
+    pixels: whether episodes store pixels.
+    horizon: steps per episode.
+
+  Returns:
+    The manifest dict.
+  """
   return {
     "suite": suite,
     "task": task,

@@ -20,8 +20,9 @@ import glob
 import json
 import os
 import re
-import tempfile
 from typing import Any, Iterable, Sequence
+
+from vipro_jax import atomic_io
 
 PAPER_SEEDS = (100, 125, 150)
 PAPER_DEMOS = (5, 10, 25)
@@ -117,26 +118,40 @@ def parse_shard(text: str | None, environ: dict | None = None) -> tuple[int, int
 
 
 def shard(groups: Sequence[Any], index: int, count: int) -> list[Any]:
+  """Every ``count``-th group from ``index`` (round-robin split over workers).
+
+  Args:
+    groups: the groups.
+    index: this worker's index.
+    count: the number of workers.
+
+  Returns:
+    This worker's groups.
+  """
   return [g for k, g in enumerate(groups) if k % count == index]
 
 
 def result_path(workdir: str, cell: Cell) -> str:
+  """Where a cell's result JSON lives.
+
+  Args:
+    workdir: the evaluation workdir.
+    cell: the cell.
+
+  Returns:
+    ``workdir/results/<cell_id>.json``.
+  """
   return os.path.join(workdir, "results", cell.cell_id + ".json")
 
 
 def atomic_write_json(path: str, obj: Any) -> None:
-  d = os.path.dirname(path) or "."
-  os.makedirs(d, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=d, suffix=".json.tmp")
-  try:
-    with os.fdopen(fd, "w") as f:
-      json.dump(obj, f, indent=1, sort_keys=True, default=_json_default)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
+  """Atomically write a result JSON (numpy scalars and arrays become JSON numbers and lists).
+
+  Args:
+    path: the destination file.
+    obj: the result dict.
+  """
+  atomic_io.write_json(path, obj, indent=1, sort_keys=True, default=_json_default)
 
 
 def _json_default(o):
@@ -160,6 +175,15 @@ def read_result(path: str) -> dict | None:
 
 
 def is_done(workdir: str, cell: Cell) -> bool:
+  """Whether a cell has a readable result.
+
+  Args:
+    workdir: the evaluation workdir.
+    cell: the cell.
+
+  Returns:
+    True when its result JSON exists and holds a finished result (`read_result`).
+  """
   return read_result(result_path(workdir, cell)) is not None
 
 

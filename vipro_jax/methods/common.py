@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 import os
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +30,14 @@ _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.floa
 
 
 def compute_dtype(config) -> Any:
+  """The compute dtype named by ``config.model.dtype``.
+
+  Args:
+    config: a method config.
+
+  Returns:
+    ``jnp.float32``, ``jnp.bfloat16`` or ``jnp.float16``; ValueError for other names.
+  """
   name = config.model.get("dtype", "float32")
   if name not in _DTYPES:
     raise ValueError(f"config.model.dtype={name!r}: expected one of {sorted(_DTYPES)}")
@@ -66,6 +74,14 @@ def weight_decay_mask(params) -> Any:
 
 
 def learning_rate(config) -> float:
+  """The peak learning rate: ``base_lr x batch_size / lr_batch_divisor`` (divisor 0: as is).
+
+  Args:
+    config: a method config (``config.optim``, ``config.batch_size``).
+
+  Returns:
+    The learning rate.
+  """
   o = config.optim
   div = o.get("lr_batch_divisor", 256)
   return float(o.base_lr) * (config.batch_size / div if div else 1.0)
@@ -173,6 +189,15 @@ def check_array(
 
 
 def check_images(batch: dict, key: str, ndim: int, image_size: int | None, where: str) -> None:
+  """Checks ``batch[key]`` is uint8 RGB images of ``ndim`` dims, at least 8 x 8.
+
+  Args:
+    batch: the batch.
+    key: the image key.
+    ndim: expected number of dims (4: [B, H, W, 3], 5: [B, F, H, W, 3]).
+    image_size: the configured size (None: do not check the size).
+    where: names the batch in the error.
+  """
   x = check_array(batch, key, ndim=ndim, dtype=np.uint8, where=where)
   if x.shape[-1] != 3:
     raise ValueError(f"{where}[{key!r}] must be RGB (last axis 3), got shape {x.shape}")
@@ -195,14 +220,17 @@ def check_image_hw(batch: dict, key: str, where: str) -> None:
     )
 
 
-def check_leading(batch: dict, keys, size: int, where: str) -> None:
-  for k in keys:
-    if k in batch and np.shape(batch[k])[0] != size:
-      raise ValueError(f"{where}[{k!r}] has leading size {np.shape(batch[k])[0]}, expected {size}")
-
-
 # ------------------------------------------------------------------------------------------- data
 def per_process_batch(config, process_count: int) -> int:
+  """This process's share of ``config.batch_size``.
+
+  Args:
+    config: a method config.
+    process_count: number of JAX processes.
+
+  Returns:
+    ``batch_size // process_count``; ValueError when it does not divide.
+  """
   if config.batch_size % process_count:
     raise ValueError(
       f"config.batch_size={config.batch_size} not divisible by {process_count} processes"
@@ -298,6 +326,52 @@ def make_data(
 
 
 # ------------------------------------------------------------------------------- epochs -> steps
+def data_maker(kind: str, num_frames: int | Callable[[Any], int] | None = None):
+  """A method's ``make_data``: :func:`make_data` of one ``kind``.
+
+  Args:
+    kind: "frames", "clips" or "r3m" (see :func:`make_data`).
+    num_frames: frames per example (clips, r3m): an int, or a function of the config.
+
+  Returns:
+    ``make_data(config, *, start_step=0, process_index=0, process_count=1) -> Iterator[dict]``.
+  """
+
+  def method_make_data(config, *, start_step=0, process_index=0, process_count=1):
+    n = num_frames(config) if callable(num_frames) else num_frames
+    extra = {} if n is None else {"num_frames": int(n)}
+    return make_data(
+      config,
+      kind,
+      start_step=start_step,
+      process_index=process_index,
+      process_count=process_count,
+      **extra,
+    )
+
+  method_make_data.__doc__ = f"Batches of {kind!r} for this method (`common.make_data`)."
+  return method_make_data
+
+
+def epochs_resolver(unit: str):
+  """A method's ``resolve_config``: :func:`resolve_epochs` counting ``unit`` of the data.
+
+  Args:
+    unit: what one example is in the dataset manifest ("frames" or "clips").
+
+  Returns:
+    ``resolve_config(config) -> config`` with ``config.epochs`` turned into steps.
+  """
+
+  def resolve_config(config):
+    return resolve_epochs(config, unit)
+
+  resolve_config.__doc__ = (
+    f"`config.epochs` -> steps over the {unit} of config.data.data_dir (`common.resolve_epochs`)."
+  )
+  return resolve_config
+
+
 def dataset_size(data_dir: str, unit: str) -> int:
   """Examples in a built dataset, from its manifest.json: unit "frames" (every stored frame) or
   "clips" (records). Image folders: one frame per record."""

@@ -22,6 +22,7 @@ from vipro_jax.train.state import TrainState
 
 
 def make_model(config) -> dict:
+  """{"net": the MAE flax module, "encoder": the ViT encoder exported}, from ``config``."""
   if not config.model.arch.startswith("vit"):
     raise ValueError(
       f"mae needs a ViT backbone (config.model.arch=vit_*), got {config.model.arch!r}"
@@ -40,6 +41,7 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
+  """ValueError naming the key and shape when a MAE batch does not match ``config``."""
   where = "mae batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -54,6 +56,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
+  """A fresh MAE ``TrainState`` from ``rng``, shaped by ``batch``."""
   models = make_model(config)
   net, enc = models["net"], models["encoder"]
   k_init, k_mask, k_state = jax.random.split(rng, 3)
@@ -73,6 +76,10 @@ def init(rng, config, batch) -> TrainState:
 
 
 def train_step(state: TrainState, batch, config):
+  """One MAE optimiser step on the masked-patch reconstruction loss.
+
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  """
   models = make_model(config)
   net, enc = models["net"], models["encoder"]
   rng = state.step_rng()
@@ -107,16 +114,5 @@ def encoder_variables(state: TrainState):
   return fn.arch, fn.model_kwargs, {"params": state.params["encoder"], "batch_stats": {}}
 
 
-def resolve_config(config):
-  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
-  return common.resolve_epochs(config, "frames")
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "frames",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-  )
+resolve_config = common.epochs_resolver("frames")
+make_data = common.data_maker("frames")

@@ -50,6 +50,7 @@ class MoCoV3Net(nn.Module):
 
 
 def make_model(config) -> dict:
+  """{"net": the MoCo-v3 flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   m = config.mocov3
   return {
@@ -60,6 +61,7 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
+  """ValueError naming the key and shape when a MoCo-v3 batch does not match ``config``."""
   where = "mocov3 batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -75,6 +77,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
+  """A fresh MoCo-v3 ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   x = jnp.zeros((2, config.aug.out_size, config.aug.out_size, 3), jnp.float32)
@@ -99,6 +102,10 @@ def init(rng, config, batch) -> TrainState:
 
 
 def train_step(state: TrainState, batch, config):
+  """One MoCo-v3 optimiser step on the symmetric contrastive loss of two views against the momentum encoder.
+
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  """
   net = make_model(config)["net"]
   m_cfg = config.mocov3
   rng = state.step_rng()
@@ -154,21 +161,7 @@ def train_step(state: TrainState, batch, config):
   return state, {"loss": loss, "lr": lr, "moco_momentum": m}
 
 
-def encoder_variables(state: TrainState):
-  """The base encoder's backbone (MoCo-v3 exports the base encoder, not the momentum one)."""
-  return common.backbone_export(state)
-
-
-def resolve_config(config):
-  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
-  return common.resolve_epochs(config, "frames")
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "frames",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-  )
+# encoder_variables: the loop's default, `common.backbone_export` (the base encoder's backbone;
+# MoCo-v3 exports the base encoder, not the momentum one).
+resolve_config = common.epochs_resolver("frames")
+make_data = common.data_maker("frames")

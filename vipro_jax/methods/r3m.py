@@ -62,11 +62,13 @@ class R3MNet(nn.Module):
 
 
 def make_model(config) -> dict:
+  """{"net": the R3M flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   return {"net": R3MNet(backbone, tuple(config.r3m.score_hidden))}
 
 
 def validate(config, batch) -> None:
+  """ValueError naming the key and shape when a R3M batch does not match ``config``."""
   where = "r3m batch"
   common.check_images(batch, "frames", 5, config.data.image_size, where)
   common.check_image_hw(batch, "frames", where)
@@ -98,6 +100,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
+  """A fresh R3M ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -177,6 +180,10 @@ def r3m_objective(net, params, batch_stats, x, lang, neg_rows, config, **kw):
 
 
 def train_step(state: TrainState, batch, config):
+  """One R3M optimiser step on the time-contrastive, language-alignment and L1/L2 losses.
+
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  """
   net = make_model(config)["net"]
   k_aug, k_neg = jax.random.split(state.step_rng())
   s = config.aug.out_size
@@ -203,16 +210,4 @@ def train_step(state: TrainState, batch, config):
   return state, {"loss": loss, "lr": lr, **metrics}
 
 
-def encoder_variables(state: TrainState):
-  return common.backbone_export(state)
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "r3m",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-    num_frames=NUM_FRAMES,
-  )
+make_data = common.data_maker("r3m", num_frames=NUM_FRAMES)

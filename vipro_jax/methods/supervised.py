@@ -32,11 +32,13 @@ class Classifier(nn.Module):
 
 
 def make_model(config) -> dict:
+  """{"net": the supervised flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   return {"net": Classifier(backbone, int(config.supervised.num_classes))}
 
 
 def validate(config, batch) -> None:
+  """ValueError naming the key and shape when a supervised batch does not match ``config``."""
   where = "supervised batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -49,6 +51,7 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
+  """A fresh supervised ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -66,6 +69,10 @@ def init(rng, config, batch) -> TrainState:
 
 
 def train_step(state: TrainState, batch, config):
+  """One supervised optimiser step on the cross-entropy of the class labels.
+
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  """
   net = make_model(config)["net"]
   view = augment.ViewConfig(
     out_size=config.aug.out_size,
@@ -93,20 +100,5 @@ def train_step(state: TrainState, batch, config):
   return state, {"loss": loss, "accuracy": acc, "lr": lr}
 
 
-def encoder_variables(state: TrainState):
-  return common.backbone_export(state)
-
-
-def resolve_config(config):
-  """`config.epochs` -> steps over the frames of config.data.data_dir (`common.resolve_epochs`)."""
-  return common.resolve_epochs(config, "frames")
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "frames",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-  )
+resolve_config = common.epochs_resolver("frames")
+make_data = common.data_maker("frames")

@@ -71,6 +71,7 @@ class ViProNet(nn.Module):
 
 
 def make_model(config) -> dict:
+  """{"net": the Vi-PRoM flax module}, from ``config``."""
   backbone, _ = common.make_backbone(config)
   v = config.vipro
   return {
@@ -85,6 +86,7 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
+  """ValueError naming the key and shape when a Vi-PRoM batch does not match ``config``."""
   where = "vipro batch"
   v = config.vipro
   if not (v.use_vs or v.use_td):
@@ -167,6 +169,7 @@ def _graft(fresh, loaded, where: str):
 
 
 def init(rng, config, batch) -> TrainState:
+  """A fresh Vi-PRoM ``TrainState`` from ``rng``, shaped by ``batch``."""
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s, n = config.aug.out_size, int(config.vipro.num_frames)
@@ -213,6 +216,10 @@ def _target_keys(batch, config) -> tuple[str, str]:
 
 
 def train_step(state: TrainState, batch, config):
+  """One Vi-PRoM step: contrastive loss + the enabled pseudo-label and frame-order heads.
+
+  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  """
   v = config.vipro
   net = make_model(config)["net"]
   frames = batch["frames"]
@@ -270,21 +277,5 @@ def train_step(state: TrainState, batch, config):
   }
 
 
-def encoder_variables(state: TrainState):
-  return common.backbone_export(state)
-
-
-def resolve_config(config):
-  """`config.epochs` -> steps over the clips of config.data.data_dir (`common.resolve_epochs`)."""
-  return common.resolve_epochs(config, "clips")
-
-
-def make_data(config, *, start_step=0, process_index=0, process_count=1):
-  return common.make_data(
-    config,
-    "clips",
-    start_step=start_step,
-    process_index=process_index,
-    process_count=process_count,
-    num_frames=int(config.vipro.num_frames),
-  )
+resolve_config = common.epochs_resolver("clips")
+make_data = common.data_maker("clips", num_frames=lambda config: config.vipro.num_frames)
