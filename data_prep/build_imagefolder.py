@@ -219,6 +219,9 @@ def build(
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   from absl import flags
 
   F = flags.FLAGS

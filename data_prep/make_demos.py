@@ -216,6 +216,9 @@ def make_task_demos(
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   from vipro_jax import envs  # pylint: disable=import-outside-toplevel
 

@@ -319,6 +319,9 @@ def make_corpus(
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   from absl import flags
 
   F = flags.FLAGS

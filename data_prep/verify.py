@@ -119,6 +119,9 @@ def verify(data_dir: str, decode_frames: bool = True, progress: bool = True) -> 
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   from absl import flags
 
   F = flags.FLAGS

@@ -48,6 +48,9 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   from vipro_jax.evaluation import protocol, sweep
 

@@ -158,6 +158,9 @@ def extract_features(
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   from absl import flags
 

@@ -54,6 +54,9 @@ def load_method(name: str):
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   import jax
 

@@ -395,6 +395,9 @@ def define_flags() -> None:
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   for name in ("teacher", "data", "output"):
     if not FLAGS[name].value:

@@ -184,12 +184,12 @@ def _fmt(seconds: float) -> str:
   return f"{m}m{s:02d}s" if m else f"{s}s"
 
 
-def _relay(stream, log) -> None:
+def _relay(stream, log, show_info: bool = False) -> None:
   """Copy a child's output to the log and the terminal, keeping progress bars on one line.
 
   tqdm redraws with carriage returns: on a terminal those redraws replace each other in place;
-  elsewhere (CI logs, files) only the last state of each bar is printed. absl INFO chatter of
-  the libraries goes to the log alone.
+  elsewhere (CI logs, files) only the last state of each bar is printed. absl INFO lines go to
+  the log alone unless ``show_info`` (``--verbosity`` >= 1).
   """
   tty = sys.stdout.isatty()
   buf, pending = b"", ""
@@ -211,7 +211,7 @@ def _relay(stream, log) -> None:
             sys.stdout.flush()
         continue
       log.write(piece + "\n")
-      if _ABSL_INFO.match(piece):
+      if not show_info and _ABSL_INFO.match(piece):
         continue
       if not tty and pending and not piece.strip():
         piece = pending
@@ -232,8 +232,11 @@ def _children_cpu() -> float:
   return r.ru_utime + r.ru_stime
 
 
-def run_stage(stage: Stage, root: str, index: int, total: int) -> float:
+def run_stage(stage: Stage, root: str, index: int, total: int, verbosity: int = 0) -> float:
   """Runs one stage's commands (or reuses it when marked done); returns its wall seconds.
+
+  Each command is an entry point that quiets its libraries itself; ``verbosity`` >= 1 is passed
+  on to them as ``--verbosity`` and their INFO lines are shown.
 
   The ``.done`` marker keeps the wall and CPU seconds, the CPU time being what a shared machine's
   load does not inflate much (what the stage costs on a quiet machine of the same kind).
@@ -254,11 +257,13 @@ def run_stage(stage: Stage, root: str, index: int, total: int) -> float:
   env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
   with open(logpath, "a") as log:
     for cmd in stage.commands(root):
+      if verbosity >= 1:
+        cmd = [*cmd, f"--verbosity={verbosity}"]
       log.write(f"$ {' '.join(cmd)}\n")
       log.flush()
       # Progress bars go to the terminal (stderr); everything is also kept in the log.
       proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
-      _relay(proc.stdout, log)
+      _relay(proc.stdout, log, show_info=verbosity >= 1)
       rc = proc.wait()
       if rc != 0:
         print(
@@ -314,6 +319,9 @@ def scale_note() -> str:
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  level = verbosity.quiet()
   del argv
   root = os.path.abspath(_WORKDIR.value)
   if _FRESH.value and os.path.exists(root):
@@ -334,7 +342,7 @@ def main(argv):
   t0, load0 = time.time(), os.getloadavg()[0]
   chosen = [s for s in all_stages if s.name in wanted]
   for i, s in enumerate(chosen, 1):
-    run_stage(s, root, i, len(chosen))
+    run_stage(s, root, i, len(chosen), verbosity=level)
   tables_md = os.path.join(root, "tables", "tables.md")
   if os.path.exists(tables_md):
     text = open(tables_md).read()

@@ -26,6 +26,9 @@ flags.mark_flags_as_required(["results"])
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   from vipro_jax.evaluation import protocol, tables
 

@@ -21,6 +21,9 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   from vipro_jax.policies import brax_ppo
 

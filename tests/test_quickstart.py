@@ -54,6 +54,12 @@ def test_progress_bars_collapse_to_their_last_state_off_a_terminal(tmp_path, cap
   assert "chatter" in open(tmp_path / "logs" / "p.log").read()
 
 
+def test_verbosity_reaches_the_stages_and_brings_their_info_lines_back(tmp_path, capsys):
+  code = "import sys; print('I1213 12:00:00.1 x.py] chatter', sys.argv[1:])"
+  qs.run_stage(_stage("q", code), str(tmp_path), 1, 1, verbosity=1)
+  assert "chatter ['--verbosity=1']" in capsys.readouterr().out
+
+
 def test_every_stage_has_commands_naming_real_modules(tmp_path):
   import importlib.util
 

@@ -27,6 +27,9 @@ import time
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   import cv2
   import numpy as np
   from absl import flags

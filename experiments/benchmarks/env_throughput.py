@@ -171,6 +171,9 @@ def bench_mjx(suite, task, results, batches, steps):
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   results = {
     "suite": FLAGS.suite,

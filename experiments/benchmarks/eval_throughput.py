@@ -270,6 +270,9 @@ def estimate_cell(bc_out: dict | None, roll: dict | None):
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   part = _PART.value
   bc_out = roll = None

@@ -102,6 +102,9 @@ def time_method(method: str) -> dict:
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   rows = []
   for m in FLAGS.methods:

@@ -507,6 +507,9 @@ def evaluate(task: str, episodes: int, seed0: int = 0, progress: bool = True):
 
 
 def main(argv: Sequence[str]) -> None:
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   tasks = K.TASKS if FLAGS.task == "all" else tuple(FLAGS.task.split(","))
   for task in tasks:
