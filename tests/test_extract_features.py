@@ -1,5 +1,6 @@
-"""experiments.extract_features: one ordered pass over a tiny EgoNet build, checked against a
-direct `make_embed_fn` call on independently decoded frames; clear errors on bad inputs."""
+"""vipro_jax.evaluation.features.extract_features: one ordered pass over a tiny EgoNet build,
+checked against a direct `make_embed_fn` call on independently decoded frames; clear errors on bad
+inputs."""
 
 import json
 
@@ -7,10 +8,10 @@ import numpy as np
 import pytest
 
 from data_prep import build_egonet, egonet_lib
-from experiments.extract_features import extract_features
 from vipro_jax.convert import load_encoder, make_embed_fn
 from vipro_jax.data import fake_ego4d
 from vipro_jax.data import records as rec
+from vipro_jax.evaluation.features import extract_features
 
 CFG = egonet_lib.BuildConfig(short_side=48, jpeg_quality=95, shard_size=3)
 

@@ -1,5 +1,6 @@
-"""experiments.pseudo_labels: every frame labelled in dataset order, top-1 equal to the PyTorch
-teacher's own argmax, k-means fallback, clear errors for a missing / unreadable teacher."""
+"""vipro_jax.data.pseudo_labels and its entry point: every frame labelled in dataset order, top-1
+equal to the PyTorch teacher's own argmax, k-means fallback, clear errors for a missing /
+unreadable teacher."""
 
 import json
 import os
@@ -13,10 +14,10 @@ import pytest
 import torch
 
 from data_prep import build_egonet, egonet_lib
-from experiments import pseudo_labels as PL
 from tests.torch_resnet import TorchResNet, randomize_bn
 from vipro_jax.data import fake_ego4d
 from vipro_jax.data import loaders as L
+from vipro_jax.data import pseudo_labels as PL
 from vipro_jax.models import preprocess
 
 CFG = egonet_lib.BuildConfig(short_side=48, jpeg_quality=95, shard_size=5)

@@ -1,4 +1,4 @@
-"""Frozen-encoder feature cache for demonstration frames.
+"""Frozen-encoder features: a cache for demonstration frames, and one ordered pass over a record set.
 
 Contract
 - ``embed_frames(embed_fn, frames uint8[T, H, W, 3], batch_size)`` -> f32[T, D]: fixed-size jitted
@@ -11,6 +11,8 @@ Contract
   fingerprint, suite, task, camera, episode file name + size + mtime, image size), so the 5-, 10-
   and 25-demo sets of a task share the episodes they have in common; each entry is written
   atomically (``.npy`` via rename) and reused by later cells, runs and shards.
+- ``extract_features(spec, data_dir, output.npz)`` embeds every stored frame of an EgoNet or
+  image-folder build in dataset order (``experiments.extract_features``).
 """
 
 from __future__ import annotations
@@ -167,3 +169,155 @@ class FeatureCache:
     if len(lengths) != 1:
       raise ValueError(f"{suite}/{task}: demo episodes differ in length {sorted(lengths)}")
     return np.stack(feats)
+
+
+DTYPES = ("float32", "bfloat16")
+
+
+def _check_data_dir(data_dir: str):
+  from vipro_jax.data.loaders import DatasetIndex
+
+  if not data_dir:
+    raise ValueError("--data is required (an EgoNet or image-folder build directory)")
+  if not os.path.isdir(data_dir):
+    raise FileNotFoundError(f"--data={data_dir!r}: no such directory")
+  try:
+    return DatasetIndex(data_dir)
+  except FileNotFoundError as e:
+    raise FileNotFoundError(
+      f"--data={data_dir!r} is not a record build (data_prep.build_egonet / "
+      f"build_imagefolder write a manifest there): {e}"
+    ) from e
+
+
+def extract_features(
+  encoder: str,
+  data_dir: str,
+  output: str,
+  *,
+  batch_size: int = 64,
+  dtype: str = "float32",
+  image_size: int = 0,
+  allow_torchscript: bool = False,
+  num_workers: int = 0,
+  seed: int = 0,
+  progress: bool = True,
+) -> dict[str, Any]:
+  """Embeds every stored frame of a record set with a frozen encoder, in dataset order.
+
+  One ordered pass (record r, frame f at flat index ``r * F + f``) of ``frame_loader``: each
+  frame's shorter side resized to the encoder's ``resize_size``, the centre square taken, then
+  ``make_embed_fn``'s centre crop and normalisation (the protocol's resize-256 / centre-crop-224
+  transform scaled to the checkpoint). The last, smaller batch is padded (one compile).
+
+  Args:
+    encoder: any ``vipro_jax.convert.load_encoder`` spec.
+    data_dir: an EgoNet or image-folder build.
+    output: the ``.npz`` to write (atomically): ``record_ids`` str[N], ``frame_index`` int32[N],
+      ``features`` f32[N, D], ``labels`` int32[N] (image folders only) and ``meta`` (JSON: spec,
+      data dir, preprocess, num_features, dtype, count).
+    batch_size: frames per forward.
+    dtype: compute dtype, one of ``DTYPES``.
+    image_size: encoder input size option (ViT: resampled positions); 0 = native.
+    allow_torchscript: allow TorchScript checkpoints (they execute code).
+    num_workers: grain decode processes (0 = in this thread).
+    seed: seed of a ``scratch:ARCH`` initialisation.
+    progress: show a progress bar.
+
+  Returns:
+    The arrays written, and ``meta`` as a dict.
+
+  Raises:
+    ValueError: a bad spec, dtype, batch size or output name, or a directory that is not a build.
+    FileNotFoundError: a missing data directory, before any compile.
+  """
+  import jax.numpy as jnp
+  from tqdm import tqdm
+
+  from vipro_jax.convert import load_encoder, make_embed_fn
+  from vipro_jax.convert.spec import parse_spec
+  from vipro_jax.data import frame_loader
+
+  if batch_size < 1:
+    raise ValueError(f"--batch_size must be >= 1, got {batch_size}")
+  if dtype not in DTYPES:
+    raise ValueError(f"--dtype={dtype!r}: expected one of {DTYPES}")
+  if not output.endswith(".npz"):
+    raise ValueError(f"--output={output!r}: must end with .npz")
+  parse_spec(encoder)  # a bad spec fails here, before the data is touched
+  index = _check_data_dir(data_dir)
+  out_dir = os.path.dirname(os.path.abspath(output))
+  os.makedirs(out_dir, exist_ok=True)
+
+  options: dict[str, Any] = {}
+  if image_size:
+    options["image_size"] = int(image_size)
+  if dtype != "float32":
+    options["dtype"] = jnp.bfloat16
+  model, variables, pre = load_encoder(
+    encoder, seed=seed, allow_torchscript=allow_torchscript, **options
+  )
+  embed = make_embed_fn(model, variables, pre)
+  size = int(pre.resize_size)
+
+  total = index.num_records * index.frames_per_record
+  it = frame_loader(
+    data_dir,
+    batch_size,
+    size,
+    seed=0,
+    resize_size=size,
+    crop="center",
+    num_epochs=1,
+    shuffle=False,
+    drop_remainder=False,
+    with_ids=True,
+    process_index=0,
+    process_count=1,
+    num_workers=num_workers,
+  )
+  ids, frames, feats, labels = [], [], [], []
+  with tqdm(total=total, desc=f"features {encoder}", unit="frame", disable=not progress) as bar:
+    for batch in it:
+      x = batch["image"]
+      n = x.shape[0]
+      if n < batch_size:  # pad the last batch: one compiled shape
+        x = np.concatenate([x, np.zeros((batch_size - n,) + x.shape[1:], x.dtype)])
+      f = np.asarray(embed(x))[:n]
+      if not np.all(np.isfinite(f)):
+        raise FloatingPointError(
+          f"{encoder}: non-finite features for records {list(batch['record_id'][:3])}..."
+        )
+      feats.append(f.astype(np.float32))
+      ids.append(np.asarray(batch["record_id"]).astype(str))
+      frames.append(np.asarray(batch["frame_index"], np.int32))
+      if "label" in batch:
+        labels.append(np.asarray(batch["label"], np.int32))
+      bar.update(n)
+  result = {
+    "record_ids": np.concatenate(ids),
+    "frame_index": np.concatenate(frames),
+    "features": np.concatenate(feats),
+  }
+  if labels:
+    result["labels"] = np.concatenate(labels)
+  if len(result["features"]) != total:
+    raise RuntimeError(
+      f"{data_dir}: embedded {len(result['features'])} frames, the manifest counts {total}"
+    )
+  meta = {
+    "encoder": encoder,
+    "data_dir": os.path.abspath(data_dir),
+    "kind": index.kind,
+    "num_frames": total,
+    "frames_per_record": index.frames_per_record,
+    "num_features": int(result["features"].shape[1]),
+    "dtype": dtype,
+    "preprocess": pre.to_dict(),
+  }
+  tmp = output + ".tmp"
+  with open(tmp, "wb") as fh:
+    np.savez(fh, **result, meta=np.asarray(json.dumps(meta)))
+  os.replace(tmp, output)
+  result["meta"] = meta
+  return result
