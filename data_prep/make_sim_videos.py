@@ -29,7 +29,10 @@ from typing import Any
 
 import numpy as np
 
-EVAL_TASKS = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
+from vipro_jax.envs import suites
+
+# The corpus must not show the evaluation tasks (the tasks of MetaWorld's numpy core).
+EVAL_TASKS = suites.list_tasks("metaworld")
 
 # task -> (what the hand reaches for, what the manipulation sub-action is called)
 TASK_TEXT = {

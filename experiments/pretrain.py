@@ -14,7 +14,6 @@ your cluster does (SLURM, a TPU pod, or ``JAX_COORDINATOR_ADDRESS``/``--num_proc
 
 from __future__ import annotations
 
-import importlib
 import json
 
 from absl import app, flags, logging
@@ -42,15 +41,13 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def load_method(name: str):
+  """The method module of ``config.method`` (``vipro_jax.train.METHODS``)."""
+  from vipro_jax.train import METHODS
+
   try:
-    return importlib.import_module(f"vipro_jax.methods.{name}")
-  except ModuleNotFoundError as e:
-    import pkgutil
-
-    import vipro_jax.methods as m
-
-    valid = sorted(i.name for i in pkgutil.iter_modules(m.__path__) if not i.name.startswith("_"))
-    raise ValueError(f"config.method={name!r} is not a method; valid: {valid}") from e
+    return METHODS.get(name)
+  except ValueError as e:
+    raise ValueError(f"config.method={name!r} is not a method; valid: {METHODS.names()}") from e
 
 
 def main(argv):

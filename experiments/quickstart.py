@@ -135,13 +135,16 @@ def stages() -> list[Stage]:
   def demos(w):
     # All 5 attempts in one batch (no second round); MetaWorld renders in worker processes
     # (its expert needs only the observation; the kitchen expert reads the true state in-process).
-    size = _eval_config().image_size  # the demos must match the evaluation renders
-    common = ["--num_demos=5", "--num_envs=5", "--seed=0", f"--image_size={size}"]
+    # The tasks, cameras and render size are the evaluation config's: the demos must match them.
+    c = _eval_config()
+    common = ["--num_demos=5", "--num_envs=5", "--seed=0", f"--image_size={c.image_size}"]
+    workers = {"metaworld": ["--workers=processes"], "kitchen": []}
     return [
-      [PY, "-m", "data_prep.make_demos", "--suite=metaworld", "--tasks=drawer-open"]
-      + ["--cameras=top_cap2", "--workers=processes", *common, f"--output_dir={w}/demos"],
-      [PY, "-m", "data_prep.make_demos", "--suite=kitchen", "--tasks=ldoor_open"]
-      + ["--cameras=left_cap2", *common, f"--output_dir={w}/demos"],
+      [PY, "-m", "data_prep.make_demos", f"--suite={suite}"]
+      + [f"--tasks={','.join(c.suites[suite].tasks)}"]
+      + [f"--cameras={','.join(c.suites[suite].cameras)}", *workers[suite], *common]
+      + [f"--output_dir={w}/demos"]
+      for suite in ("metaworld", "kitchen")
     ]
 
   def evaluate(w):

@@ -65,9 +65,9 @@ def images_per_batch(method: str, batch: dict) -> int:
 
 
 def time_method(method: str) -> dict:
-  from vipro_jax.train import loop, sharding
+  from vipro_jax.train import METHODS, loop, sharding
 
-  mod = importlib.import_module(f"vipro_jax.methods.{method}")
+  mod = METHODS.get(method)
   cfg = _config(method)
   mesh = sharding.make_mesh()
   data = mod.make_data(cfg)

@@ -26,9 +26,6 @@ Common overrides: ``--config.demo_dir``, ``--config.eval.num_envs``, ``--config.
 
 import ml_collections
 
-METAWORLD_TASKS = ["assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer"]
-KITCHEN_TASKS = ["knob1_on", "light_on", "sdoor_open", "ldoor_open", "micro_open"]
-
 
 def _suites(mw_tasks, mw_cams, k_tasks, k_cams):
   s = ml_collections.ConfigDict()
@@ -45,7 +42,15 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
   c.variant = "paper"
   c.demo_dir = "demos"
   # cameras () = every camera of the suite (vipro_jax.envs.list_cameras)
-  c.suites = _suites(METAWORLD_TASKS, ["top_cap2", "left_cap2", "right_cap2"], KITCHEN_TASKS, [])
+  # Every task and camera of the suites' numpy cores (the one place those lists live).
+  from vipro_jax.envs import suites
+
+  c.suites = _suites(
+    suites.list_tasks("metaworld"),
+    suites.list_cameras("metaworld"),
+    suites.list_tasks("kitchen"),
+    [],
+  )
   c.only_suites = ""  # "kitchen": restrict the sweep (comma list; "" = every suite above)
   c.only_tasks = ""  # likewise for tasks
   c.seeds = (100, 125, 150)

@@ -369,9 +369,6 @@ def _scratch(arch: str, seed: int, **kw):
   from vipro_jax import models
   from vipro_jax.models.clip_resnet import CLIP_MEAN, CLIP_STD
 
-  models._lazy_registrations()
-  import vipro_jax.models.clip_resnet  # noqa: F401  (registers clip_rn*)
-
   size_opt = kw.pop("image_size", None)
   model_kwargs = {
     k: v for k, v in kw.items() if k not in ("dtype", "global_pool", "pool") and v is not None

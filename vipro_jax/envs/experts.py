@@ -15,12 +15,13 @@ then `actions = expert(obs)` every step. Experts are deterministic functions of 
 
 from __future__ import annotations
 
-import importlib
 from typing import Any, Protocol
 
 import numpy as np
 
-from vipro_jax.envs import registry
+from vipro_jax.envs import suites
+from vipro_jax.registry import Registry
+from vipro_jax.registry import load as registry_load
 
 
 class Expert(Protocol):
@@ -32,8 +33,9 @@ class Expert(Protocol):
 class MetaWorldExpert:
   """metaworld.policies expert for one task, applied per env (see module docstring)."""
 
-  def __init__(self, task: str):
-    registry.check_task("metaworld", task)
+  def __init__(self, task: str, env: Any = None):
+    del env  # the expert reads only the observation
+    suites.check_task("metaworld", task)
     from metaworld.policies import ENV_POLICY_MAP  # pylint: disable=import-outside-toplevel
 
     self.task = task
@@ -58,11 +60,9 @@ class KitchenBatchExpert:
 
   def __init__(self, task: str, env: Any):
     try:
-      mod = importlib.import_module("vipro_jax.envs.kitchen_expert")
+      make_kitchen_expert = registry_load("vipro_jax.envs.kitchen_expert:make_kitchen_expert")
     except ImportError as e:
-      raise NotImplementedError(
-        f"kitchen expert unavailable: cannot import vipro_jax.envs.kitchen_expert ({e})"
-      ) from e
+      raise NotImplementedError(f"kitchen expert unavailable: {e}") from e
     if env is None or not hasattr(env, "datas"):
       raise ValueError(
         "the kitchen expert reads the true state: pass the native BatchedEnv it "
@@ -70,7 +70,7 @@ class KitchenBatchExpert:
       )
     self.task = task
     self.env = env
-    self.experts = [mod.make_kitchen_expert(task) for _ in range(env.num_envs)]
+    self.experts = [make_kitchen_expert(task) for _ in range(env.num_envs)]
 
   def reset(self, obs: dict[str, Any]) -> None:
     del obs
@@ -84,14 +84,29 @@ class KitchenBatchExpert:
     return np.clip(np.stack(acts).astype(np.float32), -1.0, 1.0)
 
 
+# suite -> the expert class, `cls(task, env)`.
+EXPERTS = Registry(
+  "expert suite",
+  {
+    "metaworld": "vipro_jax.envs.experts:MetaWorldExpert",
+    "kitchen": "vipro_jax.envs.experts:KitchenBatchExpert",
+  },
+)
+
+
 def make_expert(suite: str, task: str, env: Any = None) -> Expert:
-  """The scripted expert of (suite, task); `env` is the BatchedEnv it will drive (kitchen)."""
-  registry.check_task(suite, task)
-  if suite == "metaworld":
-    return MetaWorldExpert(task)
-  if suite == "kitchen":
-    return KitchenBatchExpert(task, env)
-  raise ValueError(f"no expert for suite {suite!r}; valid suites: {list(registry.SUITES)}")
+  """The scripted expert of (suite, task).
+
+  Args:
+    suite: a suite with an entry in ``EXPERTS``.
+    task: one of the suite's tasks.
+    env: the BatchedEnv the expert will drive (required by the kitchen expert).
+
+  Returns:
+    The expert. ValueError for an unknown suite or task.
+  """
+  suites.check_task(suite, task)
+  return EXPERTS.get(suite)(task, env)
 
 
 def rollout(env, expert: Expert, seeds, record_pixels: bool = True) -> dict[str, np.ndarray]:

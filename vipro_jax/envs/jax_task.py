@@ -21,12 +21,13 @@ JAX env started from bank row i is exactly where the native backend's `reset(see
 
 from __future__ import annotations
 
-import importlib
 from typing import Any, Protocol, runtime_checkable
 
 import flax.struct
 import jax
 import numpy as np
+
+from vipro_jax.envs import suites
 
 # Physics-state fields every start bank holds (besides the task's `model_fields` and extras).
 BANK_DATA_FIELDS = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat")
@@ -88,23 +89,10 @@ class JaxTask(Protocol):
     """bool[] the suite's episode rule applied to the episode so far."""
 
 
-def _jax_core(suite: str) -> tuple[str, str]:
-  """(module, class) of a suite's JAX task core, from the suite table (`vipro_jax.envs.suites`)."""
-  from vipro_jax.envs import suites  # pylint: disable=import-outside-toplevel
-
-  if suite not in suites.SUITES:
-    raise ValueError(
-      f"unknown suite {suite!r} for JAX task cores; valid suites: {sorted(suites.SUITES)}"
-    )
-  info = suites.SUITES[suite]
-  return info.jax_module, info.jax_factory
-
-
 def jax_task_available(suite: str) -> bool:
   """Whether `suite`'s JAX task core can be imported here (False for unknown suites)."""
   try:
-    module, _ = _jax_core(suite)
-    importlib.import_module(module)
+    suites.suite_info(suite).load_jax_factory()
   except (ValueError, ImportError):
     return False
   return True
@@ -122,20 +110,6 @@ def make_jax_task(suite: str, task: str, **kw) -> JaxTask:
     The task core. Raises ValueError for an unknown suite or task, ImportError naming the
     missing module when the suite's JAX core is not in this checkout.
   """
-  from vipro_jax.envs import suites  # pylint: disable=import-outside-toplevel
-
-  module, cls = _jax_core(suite)
+  info = suites.suite_info(suite)
   suites.check_task(suite, task)
-  try:
-    mod = importlib.import_module(module)
-  except ModuleNotFoundError as e:
-    if e.name != module:
-      raise
-    raise ImportError(
-      f"suite {suite!r} has no pure-JAX task core in this checkout: module {module} is missing"
-    ) from e
-  try:
-    factory = getattr(mod, cls)
-  except AttributeError as e:
-    raise ImportError(f"suite {suite!r}: {module} defines no {cls}") from e
-  return factory(task, **kw)
+  return info.load_jax_factory()(task, **kw)

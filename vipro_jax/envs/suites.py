@@ -9,11 +9,12 @@ ValueError listing the valid names. This module imports no backend (native, MJX,
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from types import ModuleType
 from typing import Any, Callable, Sequence
 
 import ml_collections
+
+from vipro_jax import registry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,17 +26,32 @@ class SuiteInfo:
   jax_factory: str  # jax_factory(task, **kw) -> JaxTask
 
   def load_module(self) -> ModuleType:
+    """The numpy task core module (imported on first use)."""
     try:
-      return importlib.import_module(self.module)
+      return registry.load(self.module)
     except ImportError as e:
-      raise ImportError(f"suite {self.name!r}: cannot import {self.module} ({e})") from e
+      raise ImportError(f"suite {self.name!r}: {e}") from e
 
   def load_factory(self) -> Callable[..., Any]:
-    mod = self.load_module()
+    """The numpy task core's factory, ``factory(task, **kw) -> TaskCore``."""
     try:
-      return getattr(mod, self.factory)
-    except AttributeError as e:
-      raise ImportError(f"suite {self.name!r}: {self.module} has no {self.factory}") from e
+      return registry.load(f"{self.module}:{self.factory}")
+    except ImportError as e:
+      raise ImportError(f"suite {self.name!r}: {e}") from e
+
+  def load_jax_factory(self) -> Callable[..., Any]:
+    """The pure-JAX task core's class, ``jax_factory(task, **kw) -> JaxTask``."""
+    try:
+      return registry.load(f"{self.jax_module}:{self.jax_factory}")
+    except ModuleNotFoundError as e:
+      if e.name != self.jax_module:
+        raise
+      raise ImportError(
+        f"suite {self.name!r} has no pure-JAX task core in this checkout: module "
+        f"{self.jax_module} is missing"
+      ) from e
+    except ImportError as e:
+      raise ImportError(f"suite {self.name!r}: {e}") from e
 
   @property
   def tasks(self) -> tuple[str, ...]:

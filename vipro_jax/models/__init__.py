@@ -1,38 +1,50 @@
-"""Encoders and heads. ``get_model(arch, **kwargs)`` builds any registered encoder by name."""
+"""Encoders and heads. ``get_model(arch, **kwargs)`` builds any encoder of ``MODELS`` by name.
+
+``MODELS`` maps each architecture to its family builder ``"module:fn"`` (``fn(arch, **kwargs)``),
+imported on first use so that importing vipro_jax.models stays cheap.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
-
 from vipro_jax.models.resnet import RESNET_ARCHS, ResNet, resnet
+from vipro_jax.registry import Registry
 
-_REGISTRY: dict[str, Callable] = {
-  arch: (lambda a: lambda **kw: resnet(a, **kw))(arch) for arch in RESNET_ARCHS
-}
+_VIT_ARCHS = (
+  "vit_tiny_patch16",
+  "vit_small_patch16",
+  "vit_base_patch16",
+  "vit_large_patch16",
+  "vit_huge_patch14",
+)
+_CLIP_ARCHS = ("clip_rn50", "clip_rn101", "clip_rn50x4")
 
-
-def register(name: str, builder: Callable) -> None:
-  _REGISTRY[name] = builder
-
-
-def _lazy_registrations() -> None:
-  # Architectures living in optional modules register on first use so that importing
-  # vipro_jax.models stays cheap.
-  from vipro_jax.models import clip_resnet, vit  # noqa: F401
+MODELS = Registry(
+  "encoder arch",
+  {
+    **{a: "vipro_jax.models.resnet:resnet" for a in RESNET_ARCHS},
+    **{a: "vipro_jax.models.vit:vit" for a in _VIT_ARCHS},
+    **{a: "vipro_jax.models.clip_resnet:clip_resnet" for a in _CLIP_ARCHS},
+  },
+)
 
 
 def get_model(arch: str, **kwargs):
-  """Build an encoder by name (``resnet18|34|50|101``, ``vit_small|base|large_patch16``, ...)."""
-  if arch not in _REGISTRY:
-    _lazy_registrations()
-  if arch not in _REGISTRY:
-    raise ValueError(f"unknown encoder arch {arch!r}; valid: {sorted(_REGISTRY)}")
-  return _REGISTRY[arch](**kwargs)
+  """Builds an encoder by name.
+
+  Args:
+    arch: a name of ``MODELS`` (``resnet18|34|50|101``, ``vit_small|base|large_patch16``,
+      ``clip_rn50``, ...).
+    **kwargs: passed to the family's builder (e.g. ``num_classes``, ``width``, ``img_size``).
+
+  Returns:
+    The Flax module. ValueError listing the valid names for an unknown arch.
+  """
+  return MODELS.get(arch)(arch, **kwargs)
 
 
 def list_models() -> list[str]:
-  _lazy_registrations()
-  return sorted(_REGISTRY)
+  """Every registered architecture, sorted."""
+  return MODELS.names()
 
 
-__all__ = ["ResNet", "resnet", "get_model", "register", "list_models"]
+__all__ = ["MODELS", "ResNet", "resnet", "get_model", "list_models"]

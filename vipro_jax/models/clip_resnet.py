@@ -165,13 +165,3 @@ def clip_resnet(arch: str = "clip_rn50", **kwargs) -> CLIPModifiedResNet:
   return CLIPModifiedResNet(
     layers=layers, width=width, output_dim=output_dim, heads=heads, **kwargs
   )
-
-
-def _register() -> None:
-  from vipro_jax import models
-
-  for name in CLIP_RESNETS:
-    models.register(name, functools.partial(clip_resnet, name))
-
-
-_register()

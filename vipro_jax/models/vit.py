@@ -268,13 +268,3 @@ def vit(arch: str, **kwargs) -> VisionTransformer:
 
 
 VIT_ARCHS = tuple(VIT_VARIANTS)
-
-
-def _register() -> None:
-  from vipro_jax import models
-
-  for name in VIT_ARCHS:
-    models.register(name, functools.partial(vit, name))
-
-
-_register()
