@@ -59,6 +59,7 @@ import numpy as np
 from vipro_jax.convert import checkpoint_io
 from vipro_jax.convert.checkpoint_io import select_prefix, strip_prefixes
 from vipro_jax.convert.common import CheckpointMismatchError, read_checkpoint
+from vipro_jax.registry import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -405,13 +406,14 @@ def _vipro(directory: str, **_):
   )
 
 
-_FILE_LOADERS = {
-  "mocov3": _mocov3,
-  "r3m": _r3m,
-  "mae": _vit("mae"),
-  "mvp": _vit("mvp"),
-  "clip": _clip,
-}
+_mae = _vit("mae")
+_mvp = _vit("mvp")
+
+# Spec kinds whose argument is one checkpoint file: kind -> loader(path, allow_torchscript, **opts).
+_FILE_LOADERS = Registry(
+  "encoder spec kind",
+  {kind: f"vipro_jax.convert.spec:_{kind}" for kind in ("mocov3", "r3m", "mae", "mvp", "clip")},
+)
 
 
 def _bad_spec(spec: str, why: str) -> ValueError:
@@ -472,4 +474,4 @@ def load_encoder(spec: str, *, seed: int = 0, allow_torchscript: bool = False, *
     return _vipro(args[0])
   if kind == "torchvision":
     return _torchvision(args[0], args[1], allow_torchscript, **options)
-  return _FILE_LOADERS[kind](args[0], allow_torchscript, **options)
+  return _FILE_LOADERS.get(kind)(args[0], allow_torchscript, **options)
