@@ -12,14 +12,10 @@ Attempts run `num_envs` at a time but are accounted in attempt order, so the dem
 the seed. Re-running resumes (attempts already in the manifest are skipped); a manifest written
 with other settings is an error.
 
-`--action_noise=SIGMA` (default 0: off, the demos are the expert's own noise-free episodes):
-DART-style noise injection (Laskey et al. 2017). The env EXECUTES clip(a + N(0, SIGMA^2), -1, 1)
-on the arm's action dims (`NOISE_DIMS`: kitchen the 7 arm joints, MetaWorld the 3 hand xyz; never
-the gripper) while the demo RECORDS the expert's clean action a for the state it saw, so the
-demos cover the states a slightly-off policy visits, labelled with the expert's correction. The
-noise of an attempt comes from its own generator seeded by the attempt's start seed, so the demos
-still depend only on (seed, action_noise). Only successful episodes are kept, as always; SIGMA is
-stored in the manifest (`action_noise`; missing = 0 in manifests of older runs).
+`--action_noise=SIGMA` (default 0: off): DART-style noise injection. The env executes
+clip(a + N(0, SIGMA^2), -1, 1) on the arm's action dims (`NOISE_DIMS`, never the gripper) while the
+demo records the expert's clean action; the noise is seeded by each attempt's start seed, so the
+demos still depend only on (seed, action_noise), and SIGMA is stored in the manifest.
 """
 
 from __future__ import annotations

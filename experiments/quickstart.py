@@ -1,29 +1,15 @@
-"""The offline end-to-end quick-start (what ``make demo`` runs).
+"""The offline end-to-end quick-start (what ``make demo`` runs): the whole Vi-PRoM pipeline at toy
+scale on a 2-core CPU, one stage after another, each with its own progress bar and result line.
 
     python -m experiments.quickstart [--workdir=runs/quickstart] [--fresh] [--stages=all|a,b,...]
+        [--verbosity=1]
 
-On a 2-core CPU machine, offline, it runs the whole Vi-PRoM pipeline at toy scale, one stage after
-another, each with its own progress bar and a clear line when it starts and ends:
-
-1. ``corpus``   a small egocentric-style corpus: scripted MetaWorld episodes of tasks that are not
-                evaluation tasks, filmed by a moving head-like camera, as 30 fps mp4 + an Ego4D
-                ``narration.json`` (``data_prep.make_sim_videos``);
-2. ``egonet``   EgoNet shards built from it by the real builder (``data_prep.build_egonet``), then
-                verified (``data_prep.verify``);
-3. ``mocov3``   MoCo-v3 stage 1 on a small ResNet at low resolution (``experiments.pretrain``);
-4. ``labels``   pseudo-labels by k-means over the stage-1 features (the documented stand-in for the
-                ImageNet ResNet-101 teacher, whose weights cannot be fetched here);
-5. ``vipro``    Vi-PRoM stage 2 from the stage-1 checkpoint: pseudo-label + frame-order heads;
-6. ``demos``    expert demonstrations for one task per suite (``data_prep.make_demos``);
-7. ``eval``     BC on frozen features for Scratch, MoCo-v3 and Vi-PRoM, one evaluation point of
-                the protocol's 50 episodes per cell (``experiments.evaluate``,
-                ``eval_bc.py:quickstart``);
-8. ``tables``   the results in the layout of the paper's Table IV, each entry with its 95 %
-                interval, and Fig. 5 as a PNG (``experiments.tables``).
-
-Every stage writes under ``--workdir`` and marks itself done (``<stage>/.done``) only on success;
-a re-run skips finished stages and resumes an interrupted one where its own tool can. ``--fresh``
-starts over. A failing stage leaves the earlier ones intact and prints how to continue.
+Stages (``stages()``: each is one or more entry-point commands): corpus (MetaWorld episodes filmed
+by a moving head-like camera, Ego4D layout), egonet (the real builder + verify), mocov3 (stage 1),
+labels (k-means over the stage-1 features, the documented stand-in for the ImageNet teacher),
+vipro (stage 2), demos, eval (BC on frozen features, 50 episodes per cell), tables (Table IV +
+Fig. 5). Each stage marks itself done (``.<stage>.done``) only on success; a re-run reuses finished
+stages, ``--fresh`` starts over, and a failing stage keeps the earlier ones and says how to go on.
 """
 
 from __future__ import annotations
