@@ -30,8 +30,10 @@ from typing import Any
 import numpy as np
 
 from vipro_jax import atomic_io
+from vipro_jax.envs import suites
 
-EVAL_TASKS = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
+# The corpus must not show the evaluation tasks (the tasks of MetaWorld's numpy core).
+EVAL_TASKS = suites.list_tasks("metaworld")
 
 # task -> (what the hand reaches for, what the manipulation sub-action is called)
 TASK_TEXT = {
@@ -317,6 +319,9 @@ def make_corpus(
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   from absl import flags
 
   F = flags.FLAGS

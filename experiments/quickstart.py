@@ -1,29 +1,15 @@
-"""The offline end-to-end quick-start (what ``make demo`` runs).
+"""The offline end-to-end quick-start (what ``make demo`` runs): the whole Vi-PRoM pipeline at toy
+scale on a 2-core CPU, one stage after another, each with its own progress bar and result line.
 
     python -m experiments.quickstart [--workdir=runs/quickstart] [--fresh] [--stages=all|a,b,...]
+        [--verbosity=1]
 
-On a 2-core CPU machine, offline, it runs the whole Vi-PRoM pipeline at toy scale, one stage after
-another, each with its own progress bar and a clear line when it starts and ends:
-
-1. ``corpus``   a small egocentric-style corpus: scripted MetaWorld episodes of tasks that are not
-                evaluation tasks, filmed by a moving head-like camera, as 30 fps mp4 + an Ego4D
-                ``narration.json`` (``data_prep.make_sim_videos``);
-2. ``egonet``   EgoNet shards built from it by the real builder (``data_prep.build_egonet``), then
-                verified (``data_prep.verify``);
-3. ``mocov3``   MoCo-v3 stage 1 on a small ResNet at low resolution (``experiments.pretrain``);
-4. ``labels``   pseudo-labels by k-means over the stage-1 features (the documented stand-in for the
-                ImageNet ResNet-101 teacher, whose weights cannot be fetched here);
-5. ``vipro``    Vi-PRoM stage 2 from the stage-1 checkpoint: pseudo-label + frame-order heads;
-6. ``demos``    expert demonstrations for one task per suite (``data_prep.make_demos``);
-7. ``eval``     BC on frozen features for Scratch, MoCo-v3 and Vi-PRoM, one evaluation point of
-                the protocol's 50 episodes per cell (``experiments.evaluate``,
-                ``eval_bc.py:quickstart``);
-8. ``tables``   the results in the layout of the paper's Table IV, each entry with its 95 %
-                interval, and Fig. 5 as a PNG (``experiments.tables``).
-
-Every stage writes under ``--workdir`` and marks itself done (``<stage>/.done``) only on success;
-a re-run skips finished stages and resumes an interrupted one where its own tool can. ``--fresh``
-starts over. A failing stage leaves the earlier ones intact and prints how to continue.
+Stages (``stages()``: each is one or more entry-point commands): corpus (MetaWorld episodes filmed
+by a moving head-like camera, Ego4D layout), egonet (the real builder + verify), mocov3 (stage 1),
+labels (k-means over the stage-1 features, the documented stand-in for the ImageNet teacher),
+vipro (stage 2), demos, eval (BC on frozen features, 50 episodes per cell), tables (Table IV +
+Fig. 5). Each stage marks itself done (``.<stage>.done``) only on success; a re-run reuses finished
+stages, ``--fresh`` starts over, and a failing stage keeps the earlier ones and says how to go on.
 """
 
 from __future__ import annotations
@@ -135,13 +121,16 @@ def stages() -> list[Stage]:
   def demos(w):
     # All 5 attempts in one batch (no second round); MetaWorld renders in worker processes
     # (its expert needs only the observation; the kitchen expert reads the true state in-process).
-    size = _eval_config().image_size  # the demos must match the evaluation renders
-    common = ["--num_demos=5", "--num_envs=5", "--seed=0", f"--image_size={size}"]
+    # The tasks, cameras and render size are the evaluation config's: the demos must match them.
+    c = _eval_config()
+    common = ["--num_demos=5", "--num_envs=5", "--seed=0", f"--image_size={c.image_size}"]
+    workers = {"metaworld": ["--workers=processes"], "kitchen": []}
     return [
-      [PY, "-m", "data_prep.make_demos", "--suite=metaworld", "--tasks=drawer-open"]
-      + ["--cameras=top_cap2", "--workers=processes", *common, f"--output_dir={w}/demos"],
-      [PY, "-m", "data_prep.make_demos", "--suite=kitchen", "--tasks=ldoor_open"]
-      + ["--cameras=left_cap2", *common, f"--output_dir={w}/demos"],
+      [PY, "-m", "data_prep.make_demos", f"--suite={suite}"]
+      + [f"--tasks={','.join(c.suites[suite].tasks)}"]
+      + [f"--cameras={','.join(c.suites[suite].cameras)}", *workers[suite], *common]
+      + [f"--output_dir={w}/demos"]
+      for suite in ("metaworld", "kitchen")
     ]
 
   def evaluate(w):
@@ -184,12 +173,12 @@ def _fmt(seconds: float) -> str:
   return f"{m}m{s:02d}s" if m else f"{s}s"
 
 
-def _relay(stream, log) -> None:
+def _relay(stream, log, show_info: bool = False) -> None:
   """Copy a child's output to the log and the terminal, keeping progress bars on one line.
 
   tqdm redraws with carriage returns: on a terminal those redraws replace each other in place;
-  elsewhere (CI logs, files) only the last state of each bar is printed. absl INFO chatter of
-  the libraries goes to the log alone.
+  elsewhere (CI logs, files) only the last state of each bar is printed. absl INFO lines go to
+  the log alone unless ``show_info`` (``--verbosity`` >= 1).
   """
   tty = sys.stdout.isatty()
   buf, pending = b"", ""
@@ -211,7 +200,7 @@ def _relay(stream, log) -> None:
             sys.stdout.flush()
         continue
       log.write(piece + "\n")
-      if _ABSL_INFO.match(piece):
+      if not show_info and _ABSL_INFO.match(piece):
         continue
       if not tty and pending and not piece.strip():
         piece = pending
@@ -232,8 +221,11 @@ def _children_cpu() -> float:
   return r.ru_utime + r.ru_stime
 
 
-def run_stage(stage: Stage, root: str, index: int, total: int) -> float:
+def run_stage(stage: Stage, root: str, index: int, total: int, verbosity: int = 0) -> float:
   """Runs one stage's commands (or reuses it when marked done); returns its wall seconds.
+
+  Each command is an entry point that quiets its libraries itself; ``verbosity`` >= 1 is passed
+  on to them as ``--verbosity`` and their INFO lines are shown.
 
   The ``.done`` marker keeps the wall and CPU seconds, the CPU time being what a shared machine's
   load does not inflate much (what the stage costs on a quiet machine of the same kind).
@@ -254,11 +246,13 @@ def run_stage(stage: Stage, root: str, index: int, total: int) -> float:
   env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
   with open(logpath, "a") as log:
     for cmd in stage.commands(root):
+      if verbosity >= 1:
+        cmd = [*cmd, f"--verbosity={verbosity}"]
       log.write(f"$ {' '.join(cmd)}\n")
       log.flush()
       # Progress bars go to the terminal (stderr); everything is also kept in the log.
       proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
-      _relay(proc.stdout, log)
+      _relay(proc.stdout, log, show_info=verbosity >= 1)
       rc = proc.wait()
       if rc != 0:
         print(
@@ -314,6 +308,9 @@ def scale_note() -> str:
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  level = verbosity.quiet()
   del argv
   root = os.path.abspath(_WORKDIR.value)
   if _FRESH.value and os.path.exists(root):
@@ -334,7 +331,7 @@ def main(argv):
   t0, load0 = time.time(), os.getloadavg()[0]
   chosen = [s for s in all_stages if s.name in wanted]
   for i, s in enumerate(chosen, 1):
-    run_stage(s, root, i, len(chosen))
+    run_stage(s, root, i, len(chosen), verbosity=level)
   tables_md = os.path.join(root, "tables", "tables.md")
   if os.path.exists(tables_md):
     text = open(tables_md).read()

@@ -65,9 +65,9 @@ def images_per_batch(method: str, batch: dict) -> int:
 
 
 def time_method(method: str) -> dict:
-  from vipro_jax.train import loop, sharding
+  from vipro_jax.train import METHODS, loop, sharding
 
-  mod = importlib.import_module(f"vipro_jax.methods.{method}")
+  mod = METHODS.get(method)
   cfg = _config(method)
   mesh = sharding.make_mesh()
   data = mod.make_data(cfg)
@@ -102,6 +102,9 @@ def time_method(method: str) -> dict:
 
 
 def main(argv):
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   del argv
   rows = []
   for m in FLAGS.methods:

@@ -59,6 +59,7 @@ import numpy as np
 from vipro_jax.convert import checkpoint_io
 from vipro_jax.convert.checkpoint_io import select_prefix, strip_prefixes
 from vipro_jax.convert.common import CheckpointMismatchError, read_checkpoint
+from vipro_jax.registry import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -369,9 +370,6 @@ def _scratch(arch: str, seed: int, **kw):
   from vipro_jax import models
   from vipro_jax.models.clip_resnet import CLIP_MEAN, CLIP_STD
 
-  models._lazy_registrations()
-  import vipro_jax.models.clip_resnet  # noqa: F401  (registers clip_rn*)
-
   size_opt = kw.pop("image_size", None)
   model_kwargs = {
     k: v for k, v in kw.items() if k not in ("dtype", "global_pool", "pool") and v is not None
@@ -408,13 +406,14 @@ def _vipro(directory: str, **_):
   )
 
 
-_FILE_LOADERS = {
-  "mocov3": _mocov3,
-  "r3m": _r3m,
-  "mae": _vit("mae"),
-  "mvp": _vit("mvp"),
-  "clip": _clip,
-}
+_mae = _vit("mae")
+_mvp = _vit("mvp")
+
+# Spec kinds whose argument is one checkpoint file: kind -> loader(path, allow_torchscript, **opts).
+_FILE_LOADERS = Registry(
+  "encoder spec kind",
+  {kind: f"vipro_jax.convert.spec:_{kind}" for kind in ("mocov3", "r3m", "mae", "mvp", "clip")},
+)
 
 
 def _bad_spec(spec: str, why: str) -> ValueError:
@@ -475,4 +474,4 @@ def load_encoder(spec: str, *, seed: int = 0, allow_torchscript: bool = False, *
     return _vipro(args[0])
   if kind == "torchvision":
     return _torchvision(args[0], args[1], allow_torchscript, **options)
-  return _FILE_LOADERS[kind](args[0], allow_torchscript, **options)
+  return _FILE_LOADERS.get(kind)(args[0], allow_torchscript, **options)
