@@ -140,7 +140,7 @@ def test_ppo_mjx_entry_point_writes_its_files_and_its_own_table_column(
   loaded = protocol.load_results(str(tmp_path))
   assert len(loaded) == 1 and loaded[0]["best_success"] == res["best_success"]
   # Its own column: present in the all-encoders table, absent from Table IV's native PPO column.
-  _, header, rows = tables.build_all_encoders(loaded)
+  header = tables.build_all_encoders(loaded).header
   assert "MetaWorld PPO_MJX" in header and "MetaWorld PPO" not in header
-  _, header4, rows4 = tables.build_table("IV", loaded)
+  rows4 = tables.build_table("IV", loaded).rows
   assert all(c == "-" for r in rows4 for c in r[1:-1:2])

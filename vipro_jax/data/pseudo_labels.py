@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from vipro_jax import atomic_io
 from vipro_jax.data import loaders as L
 from vipro_jax.data import records as rec
 
@@ -62,9 +63,8 @@ def _padded(fn: Callable, images: np.ndarray, batch_size: int) -> np.ndarray:
 
 
 def _atomic_savez(path: str, **arrays) -> None:
-  tmp = path + ".tmp.npz"
-  np.savez(tmp, **arrays)
-  os.replace(tmp, path)
+  with atomic_io.atomic_path(path) as tmp, open(tmp, "wb") as f:
+    np.savez(f, **arrays)
 
 
 def map_shards(

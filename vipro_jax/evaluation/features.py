@@ -303,9 +303,7 @@ def extract_features(
     "dtype": dtype,
     "preprocess": pre.to_dict(),
   }
-  tmp = output + ".tmp"
-  with open(tmp, "wb") as fh:
+  with atomic_io.atomic_path(output) as tmp, open(tmp, "wb") as fh:
     np.savez(fh, **result, meta=np.asarray(json.dumps(meta)))
-  os.replace(tmp, output)
   result["meta"] = meta
   return result
