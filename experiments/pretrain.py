@@ -41,8 +41,8 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def load_method(name: str):
-  """The method module of ``config.method`` (``vipro_jax.train.METHODS``)."""
-  from vipro_jax.train import METHODS
+  """The method module of ``config.method`` (``vipro_jax.methods.METHODS``)."""
+  from vipro_jax.methods import METHODS
 
   try:
     return METHODS.get(name)

@@ -10,8 +10,8 @@ import pytest
 import vipro_jax
 from vipro_jax import registry
 from vipro_jax.envs import experts, suites
+from vipro_jax.methods import METHODS
 from vipro_jax.models import MODELS, get_model, list_models
-from vipro_jax.train import METHODS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

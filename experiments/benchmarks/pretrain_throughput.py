@@ -65,7 +65,8 @@ def images_per_batch(method: str, batch: dict) -> int:
 
 
 def time_method(method: str) -> dict:
-  from vipro_jax.train import METHODS, loop, sharding
+  from vipro_jax.methods import METHODS
+  from vipro_jax.train import loop, sharding
 
   mod = METHODS.get(method)
   cfg = _config(method)
