@@ -83,7 +83,6 @@ def _pretrain(workdir, cache, **env):
     "--config.log_every=1",
     f"--workdir={workdir}",
     "--no_progress",
-    "--verbosity=1",  # the loop's INFO lines (the resume line read below)
   ]
   # One compile for the three runs: the persistent cache gives the same executable.
   env = _env(

@@ -40,6 +40,7 @@ import itertools
 import json
 import logging
 import os
+import sys
 import time
 from typing import Iterable
 
@@ -317,7 +318,8 @@ def train(
   ckpt = Checkpointer(ckpt_dir, keep=cfg.get("keep_checkpoints", 3))
   if start_step:
     state = ckpt.restore(start_step, like=state)
-    log.info("resumed from step %d in %s", start_step, workdir)
+    if jax.process_index() == 0:  # a result line the user reads, whatever the log level
+      tqdm.write(f"resumed from step {start_step} in {workdir}", file=sys.stderr)
   step_fn = make_train_step(method, config, mesh)
 
   if jax.process_index() == 0:
