@@ -1,51 +1,5 @@
-"""Franka Kitchen task core: R3M's five kitchen tasks on gymnasium-robotics' kitchen model.
-
-Contract (`vipro_jax.envs.base.TaskCore`, docs/protocol.md; each number below is a module constant):
-
-* Model: ``kitchen_env_model.xml`` of the INSTALLED gymnasium-robotics 1.4.2 package, loaded with
-  `mujoco.MjSpec.from_file` (never copied), timestep 0.002, plus
-  - cameras ``left_cap2`` / ``right_cap2`` (world-fixed side views left and right behind the robot,
-    poses in `CAMERA_POSES`: pos + look-at point; the shipped ``left_cap`` / ``right_cap`` sit at
-    counter height and mostly see the counter top, they stay available),
-  - the ``desk`` body (counters, oven, wall, cabinets, microwave) placed per episode through the
-    MODEL field ``body_pos`` (its row `desk`; `per_episode_model_fields`), the way MetaWorld places
-    its objects. Not a mocap body: MJX 3.11's kinematics sets a mocap body's own pose from
-    ``data.mocap_pos`` only after composing the body tree from ``model.body_pos``, so the
-    children of a mocap body (every cabinet, door and knob) stay at the model pose in MJX while
-    native MuJoCo moves them with the desk.
-* Geometry adaptation (`adapt_geometry_for_mjx`, applied by default on BOTH backends so a result
-  means the same on either, docs/protocol.md): every collidable cylinder with half-height >= radius
-  becomes a capsule of the same radius and the same axial extent (half-length h - r); every
-  collidable flat cylinder (h < r: the four oven knob discs and one counter disc) becomes a box
-  with half-sizes (0.886 r, 0.886 r, h) (same face area and thickness); every geom's ``margin`` and
-  ``gap`` are set to 0 (capsule-mesh pairs reject a margin in MJX 3.11). Visual-only geoms (contype
-  = conaffinity = 0) are untouched. ``KitchenTask(task, adapt_geometry=False)`` gives the shipped
-  geometry (native only).
-* Tasks (`TASKS`): task joint -> goal: knob1_on knob_Joint_1 -> -1.57, light_on light_switch -> -0.7,
-  sdoor_open slide_cabinet -> 0.44, ldoor_open left_hinge_cabinet -> -1.25, micro_open microwave
-  -> -1.25. Tracked joints (`TRACKED_JOINTS`): the nine hinge/slide articulations; the goal of
-  every untouched one is its initial (keyframe) value.
-* Solved (per step): every tracked joint within ``SOLVE_TOLERANCE`` (0.15) x its joint range of its
-  goal. Episode success: solved on MORE than ``MIN_SOLVED_STEPS`` (5) steps.
-* Action: f[9] joint velocities (7 arm + 2 fingers), clipped to [-1, 1], scaled by
-  ``MAX_JOINT_VELOCITY`` (2 rad/s, m/s for the fingers; gymnasium-robotics' ``act_rng``) and
-  integrated into the model's POSITION actuators as in D4RL / gymnasium-robotics
-  (`FrankaRobot._ctrl_velocity_limits`): ``ctrl = clip(qpos[:9] + 2 * a * dt, ctrlrange)`` with
-  dt = frame_skip x timestep = 40 x 0.002 = 0.08 s; the true (noise-free) qpos is used.
-  `velocity_action_to_ctrl` is the same map as a pure array function (numpy or jax.numpy).
-* Horizon 50, frame skip 40. proprio = qpos[:9] (robot joints) f32[9]; state = [qpos (30), qvel
-  (29), desk offset from its default pose (3)] f32[62].
-* Randomised start (`reset`, deterministic in the seed via `np.random.default_rng(seed)`): keyframe
-  0 of the model for the objects, the arm in the ready pose `START_ARM_QPOS` (micro_open: its own
-  pose turned toward the microwave, `START_ARM_QPOS_BY_TASK`) (fingers open) +
-  U(-ROBOT_JOINT_NOISE, +ROBOT_JOINT_NOISE) per arm joint (clipped to joint ranges), the desk (and
-  the kettle standing on it) shifted by DESK_OFFSET_CENTER (0.2, -0.1) m + U(-DESK_OFFSET_RANGE,
-  +DESK_OFFSET_RANGE) (0.05 m) in x and y (R3M randomised the desk pose and the robot joints; the
-  centre shift puts the left hinge door within the arm's reach), zero velocities, ctrl = current
-  robot qpos (the servos hold the pose), then `mj_forward`. Deviations from the XML's keyframe pose
-  and desk placement are explained next to the constants and in BUILD_NOTES.md.
-* Reward (dense): ``-|q_task - g_task| / range_task - 0.5 * ||p_grip - p_handle||`` (m), with
-  p_grip the ``end_effector`` site (between the fingers) and p_handle the task's handle site.
+"""Franka Kitchen task core (`KitchenTask`, a `vipro_jax.envs.base.TaskCore`): R3M's five kitchen
+tasks on the installed gymnasium-robotics kitchen model; actions f32[9], proprio f32[9], state f32[62].
 """
 
 from __future__ import annotations
@@ -175,7 +129,19 @@ def lookat_quat(pos, target) -> np.ndarray:
 
 
 def adapt_geometry_for_mjx(spec: mujoco.MjSpec) -> dict[str, int]:
-  """Edits `spec` in place so MJX 3.11 can collide it (see module docstring); returns counts."""
+  """Edits `spec` in place so MJX 3.11 can collide it (applied on both backends by default).
+
+  Every collidable cylinder with half-height h >= radius r becomes a capsule of radius r and
+  half-length h - r (same axial extent); every collidable flat cylinder (h < r) becomes a box with
+  half-sizes (0.886 r, 0.886 r, h) (same face area and thickness); every geom's ``margin`` and
+  ``gap`` are set to 0. Visual-only geoms (contype = conaffinity = 0) keep their type.
+
+  Args:
+    spec: the kitchen `mujoco.MjSpec`, edited in place.
+
+  Returns:
+    Counts ``{"cylinder_to_capsule", "cylinder_to_box", "margin_gap_zeroed"}``.
+  """
   counts = {"cylinder_to_capsule": 0, "cylinder_to_box": 0, "margin_gap_zeroed": 0}
   for g in spec.geoms:
     collidable = g.contype != 0 or g.conaffinity != 0
@@ -217,7 +183,40 @@ def episode_success_rule(solved_history) -> bool:
 
 
 class KitchenTask(TaskCore):
-  """`TaskCore` of one kitchen task (see module docstring for every rule)."""
+  """`TaskCore` of one kitchen task; each number below is a module constant.
+
+  * Model: ``kitchen_env_model.xml`` of the installed gymnasium-robotics package (loaded with
+    `mujoco.MjSpec.from_file`, never copied), timestep 0.002, plus the world-fixed cameras
+    ``left_cap2`` / ``right_cap2`` (`CAMERA_POSES`; the shipped ``left_cap`` / ``right_cap`` stay
+    available). The ``desk`` body is placed per episode through the model field ``body_pos``
+    (`per_episode_model_fields`); it is not a mocap body because MJX would not carry a mocap body's
+    children with it.
+  * Geometry: `adapt_geometry_for_mjx` by default on both backends; ``adapt_geometry=False`` keeps
+    the shipped geometry (native only).
+  * Tasks (`TASKS`, task joint -> goal): knob1_on knob_Joint_1 -> -1.57, light_on light_switch ->
+    -0.7, sdoor_open slide_cabinet -> 0.44, ldoor_open left_hinge_cabinet -> -1.25, micro_open
+    microwave -> -1.25. The goal of every other tracked joint (`TRACKED_JOINTS`) is its keyframe
+    value.
+  * Solved (per step): every tracked joint within ``SOLVE_TOLERANCE`` (0.15) x its joint range of
+    its goal. Episode success: solved on more than ``MIN_SOLVED_STEPS`` (5) steps.
+  * Action: f32[9] joint velocities (7 arm + 2 fingers), clipped to [-1, 1], scaled by
+    ``MAX_JOINT_VELOCITY`` and integrated into the position actuators:
+    ``ctrl = clip(qpos[:9] + 2 * a * dt, ctrlrange)``, dt = 40 x 0.002 = 0.08 s
+    (`velocity_action_to_ctrl`).
+  * Horizon 50, frame skip 40. proprio = qpos[:9] f32[9]; state = [qpos (30), qvel (29), desk
+    offset from its default pose (3)] f32[62].
+  * Reset (deterministic in the seed): keyframe 0 for the objects; the arm at `START_ARM_QPOS`
+    (micro_open: `START_ARM_QPOS_BY_TASK`), fingers open, + U(-ROBOT_JOINT_NOISE,
+    +ROBOT_JOINT_NOISE) per arm joint (clipped to the joint ranges); the desk (and the kettle on
+    it) shifted by DESK_OFFSET_CENTER (0.2, -0.1) m + U(-DESK_OFFSET_RANGE, +DESK_OFFSET_RANGE)
+    (0.05 m) in x and y; zero velocities; ctrl = current robot qpos; then `mj_forward`.
+  * Reward (dense): ``-|q_task - g_task| / range_task - 0.5 * ||p_grip - p_handle||`` (m), with
+    p_grip the ``end_effector`` site and p_handle the task's handle site.
+
+  Args:
+    task: one of `TASKS`.
+    adapt_geometry: apply `adapt_geometry_for_mjx` (required for MJX).
+  """
 
   suite = SUITE
   horizon = HORIZON
@@ -225,7 +224,7 @@ class KitchenTask(TaskCore):
   proprio_dim = PROPRIO_DIM
   frame_skip = FRAME_SKIP
   cameras = CAMERAS + SHIPPED_CAMERAS
-  per_episode_model_fields = ("body_pos",)  # the desk's row (see module docstring)
+  per_episode_model_fields = ("body_pos",)  # the desk's row
 
   def __init__(self, task: str, adapt_geometry: bool = True):
     if task not in TASK_SPECS:

@@ -1,46 +1,5 @@
-"""Vision Transformer (Dosovitskiy et al. 2021) in Flax Linen, numerically matching timm's
-``VisionTransformer`` (the layout of the MAE and MVP checkpoints).
-
-Architecture (timm, ``class_token=True``, ``no_embed_class=False``, ``qkv_bias=True``):
-patch embedding = ``Conv(patch, stride patch)`` -> tokens ``[B, N, D]``; ``pos_embed[:, 1:]`` is added
-to the patch tokens and ``cls_token + pos_embed[:, :1]`` is prepended; ``depth`` pre-norm blocks
-``x += attn(LN1(x)); x += mlp(LN2(x))`` with LayerNorm eps 1e-6, a fused ``qkv`` Dense split as
-``(3, heads, head_dim)``, softmax(q k^T / sqrt(head_dim)), an MLP ``D -> 4D -> D`` with exact (erf)
-GELU; final LayerNorm ``norm``.
-
-Contract:
-- ``VisionTransformer(img_size=224, patch_size=16, embed_dim, depth, num_heads, ...)``;
-  ``model.apply(variables, x, train=False, keep_indices=None, return_tokens=False)``, ``x`` float
-  NHWC ``[B, img_size, img_size, 3]`` already normalised (ImageNet mean/std for MAE/MVP).
-- ``keep_indices`` (int32 ``[B, L_keep]``, indices into the ``N`` patches in raster order): MAE's
-  random masking (He et al. 2022, Sec. 3): the visible patches are gathered AFTER the positional
-  embedding is added and BEFORE the class token is prepended, exactly as MAE's
-  ``forward_encoder`` does. ``None`` keeps every patch.
-- ``return_tokens=True`` returns the whole normed sequence ``f32[B, 1 + L, D]`` (class token first;
-  what MAE's decoder consumes). Otherwise the pooled feature ``f32[B, D]`` chosen by
-  ``global_pool``:
-    * ``"token"``: the class token after the final norm, ``norm(x)[:, 0]``. This is how MVP
-      (Xiao et al. 2022; Radosavovic et al. 2022, ``forward_features`` returns ``x[:, 0]`` after
-      ``norm``) and MAE's linear probe (``main_linprobe.py``, ``global_pool=False`` by default: the
-      pre-trained ``norm`` followed by the class token) use a frozen encoder. Default.
-    * ``"avg"``: the mean of the normed patch tokens, ``norm(x)[:, 1:].mean(1)`` (timm
-      ``global_pool="avg", fc_norm=False``). MAE's fine-tuning recipe instead averages before a
-      newly trained ``fc_norm``, which a frozen pre-trained checkpoint does not contain.
-  ``num_classes`` adds a ``head`` Dense on the pooled feature.
-- Parameter names mirror timm's state-dict keys (``patch_embed``, ``cls_token``, ``pos_embed``,
-  ``blocks_{i}/{norm1,attn/qkv,attn/proj,norm2,mlp/fc1,mlp/fc2}``, ``norm``, ``head``) so that
-  ``vipro_jax.convert.vit`` is a renaming plus transposes.
-- ``pos_embed_init``: ``"sincos"`` (MAE's fixed 2-D sin-cos table, class position zero) or
-  ``"learned"`` (timm: truncated normal, std 0.02). ``freeze_pos_embed=True`` applies
-  ``stop_gradient`` to it (MAE keeps the table fixed); it is a parameter either way so that
-  checkpoints round-trip.
-- A checkpoint trained at another resolution is loaded with ``resample_pos_embed`` (bicubic with
-  antialiasing, as timm's ``resample_abs_pos_embed``); the tests build torch and Flax models at
-  32 px directly (a 2x2 patch grid) rather than resampling 224 px tables.
-- ``dtype`` is the compute dtype (bfloat16 on accelerators); parameters stay float32, LayerNorm
-  statistics and the softmax run in float32, and the returned features are float32.
-- Deterministic: there is no dropout or drop-path (neither MAE's encoder nor the frozen evaluation
-  uses them); ``train`` is accepted for interface uniformity with the ResNets.
+"""Vision Transformer in Flax Linen with timm's ``VisionTransformer`` layout and numerics (MAE and
+MVP checkpoints): float NHWC ``[B, H, W, 3]`` -> f32 ``[B, D]`` (or the token sequence).
 """
 
 from __future__ import annotations
@@ -71,6 +30,14 @@ def sincos_pos_embed_2d(embed_dim: int, grid_size: int, cls_token: bool = True) 
   Half of the channels encode the column (w) and half the row (h) coordinate, each as
   ``[sin(pos * omega), cos(pos * omega)]`` with ``omega_k = 1 / 10000^(k / (D/4))``
   (MAE ``util/pos_embed.py``; MoCo-v3 uses the same construction).
+
+  Args:
+    embed_dim: D, a multiple of 4.
+    grid_size: patches per side.
+    cls_token: prepend a zero row for the class token.
+
+  Returns:
+    f32 ``[grid^2 (+ 1), D]``.
   """
   if embed_dim % 4:
     raise ValueError(f"sin-cos positional embedding needs embed_dim % 4 == 0, got {embed_dim}")
@@ -93,7 +60,16 @@ def sincos_pos_embed_2d(embed_dim: int, grid_size: int, cls_token: bool = True) 
 def resample_pos_embed(pos_embed, new_grid: int, num_prefix_tokens: int = 1):
   """Bicubic resampling of a ``[1, P + g^2, D]`` table to ``[1, P + new_grid^2, D]``: timm's
   ``resample_abs_pos_embed`` defaults (``F.interpolate(mode="bicubic", antialias=True)``); the
-  prefix (class) rows are kept."""
+  prefix (class) rows are kept.
+
+  Args:
+    pos_embed: ``[1, P + g^2, D]`` table with a square grid of ``g^2`` patch rows.
+    new_grid: patches per side of the result.
+    num_prefix_tokens: P, rows copied unchanged (the class token).
+
+  Returns:
+    ``[1, P + new_grid^2, D]`` (the input itself when the grid already matches).
+  """
   pos_embed = jnp.asarray(pos_embed)
   prefix, grid = pos_embed[:, :num_prefix_tokens], pos_embed[:, num_prefix_tokens:]
   old = int(round(grid.shape[1] ** 0.5))
@@ -161,7 +137,31 @@ class Block(nn.Module):
 
 
 class VisionTransformer(nn.Module):
-  """timm-layout ViT; see the module docstring for the contract."""
+  """timm-layout ViT (``class_token=True``, ``no_embed_class=False``, ``qkv_bias=True``).
+
+  Patch embedding ``Conv(patch, stride patch)``; ``pos_embed[:, 1:]`` is added to the patch tokens
+  and ``cls_token + pos_embed[:, :1]`` prepended; ``depth`` pre-norm blocks (LayerNorm eps 1e-6,
+  exact-erf GELU MLP ``D -> 4D -> D``); final LayerNorm ``norm``. Parameter names mirror timm's
+  state-dict keys so that `vipro_jax.convert.vit` is a renaming plus transposes.
+
+  ``model.apply(variables, x, train=False, keep_indices=None, return_tokens=False)``:
+
+  * ``x``: float NHWC ``[B, img_size, img_size, 3]``, already normalised (ImageNet mean/std for
+    MAE/MVP).
+  * ``keep_indices``: int32 ``[B, L_keep]`` indices into the ``N`` patches (raster order), MAE's
+    random masking: the visible patches are gathered after the positional embedding is added and
+    before the class token is prepended. ``None`` keeps every patch.
+  * ``return_tokens=True`` returns the normed sequence ``f32[B, 1 + L, D]`` (class token first).
+    Otherwise the pooled ``f32[B, D]`` per ``global_pool``: ``"token"`` (default) ``norm(x)[:, 0]``,
+    the frozen-encoder feature of MVP and MAE's linear probe; ``"avg"`` ``norm(x)[:, 1:].mean(1)``.
+    ``num_classes`` adds a ``head`` Dense on the pooled feature.
+  * ``train`` is accepted for uniformity with the ResNets; there is no dropout or drop-path.
+
+  ``pos_embed_init`` is ``"sincos"`` (MAE's fixed table) or ``"learned"`` (truncated normal, std
+  0.02); ``freeze_pos_embed=True`` stops its gradient (it stays a parameter so checkpoints
+  round-trip). Another resolution's table is loaded with `resample_pos_embed`. ``dtype`` is the
+  compute dtype; parameters, LayerNorm statistics, the softmax and the returned features are f32.
+  """
 
   img_size: int = 224
   patch_size: int = 16
@@ -258,7 +258,15 @@ class VisionTransformer(nn.Module):
 
 
 def vit(arch: str, **kwargs) -> VisionTransformer:
-  """``vit("vit_base_patch16", img_size=224, global_pool="token")`` -> VisionTransformer."""
+  """``vit("vit_base_patch16", img_size=224, global_pool="token")`` -> VisionTransformer.
+
+  Args:
+    arch: a key of `VIT_VARIANTS` (sets width, depth, heads and the default patch size).
+    **kwargs: further `VisionTransformer` fields.
+
+  Returns:
+    The (uninitialised) `VisionTransformer`.
+  """
   if arch not in VIT_VARIANTS:
     raise ValueError(f"unknown ViT arch {arch!r}; valid: {sorted(VIT_VARIANTS)}")
   embed_dim, depth, num_heads = VIT_VARIANTS[arch]
