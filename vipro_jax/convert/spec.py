@@ -1,46 +1,6 @@
-"""One encoder spec for every entry point that takes an encoder (``--encoder=SPEC``).
-
-``load_encoder(spec, *, seed=0, allow_torchscript=False) -> (model, variables, preprocess)``;
-``model.apply(variables, preprocess(uint8 NHWC), train=False) -> f32[B, D]``. Specs:
-
-====================================  ===================================================================
-``scratch:ARCH[:K=V,...]``            random initialisation from ``PRNGKey(seed)`` of any registered arch
-                                      (``resnet50``, ``vit_base_patch16``, ``clip_rn50``...) (Scratch row);
-                                      optional model keywords, e.g. ``scratch:resnet18:width=16,image_size=48``
-                                      (``image_size`` sets the preprocessing; ints are parsed)
-``vipro:DIR``                         this project's export (``vipro_jax.train.export``), any method
-``torchvision:ARCH:FILE``             torchvision ResNet state dict (ImageNet-supervised row). A
-                                      DETR/MDETR checkpoint (``{"model": ...}``, backbone under
-                                      ``backbone.0.body.``, FrozenBatchNorm) is recognised by that prefix
-                                      and only its ResNet body is read (MDETR row: ``resnet101``)
-``mocov3:FILE``                       moco-v3 ``r-50-*.pth.tar``: ``state_dict`` -> ``module.base_encoder.``;
-                                      projector ``fc.*``, ``momentum_encoder`` and ``predictor`` ignored.
-                                      moco-v3 ViT files (same prefix, timm keys) load as ViT
-``r3m:FILE``                          R3M ``model.pt``: ``{"r3m": state dict}`` -> ``module.convnet.``
-                                      (ResNet-18/34/50), ``lang_enc``/``lang_rew`` ignored
-``mae:FILE`` / ``mvp:FILE``           timm ViT under ``model`` (MAE ViT-B/16, MVP ViT-L/16); the class
-                                      token after the final norm (``global_pool="token"``), as MVP and
-                                      MAE's linear probe use it; the MAE decoder is ignored
-``clip:FILE``                         CLIP ModifiedResNet tower (``visual.*``; OpenAI or open_clip); the
-                                      attention-pooled image embedding (``encode_image``)
-====================================  ===================================================================
-
-Architecture depth is read from the tensors, so ``mocov3:``/``r3m:`` files of other depths load too.
-
-Preprocessing (``Preprocess``): the protocol's frame transform (docs/protocol.md: resize 256,
-centre-crop 224) scaled to each checkpoint's native resolution (``resize = round(size * 256 /
-224)``), then ``(x / value_range - mean) / std`` with the checkpoint's statistics: ImageNet's for
-torchvision/MDETR/moco-v3/MAE/MVP/Scratch; for R3M the same ImageNet normalisation that R3M applies
-inside its forward to inputs in [0, 255] (``obs / 255`` then ``Normalize``), so R3M's preprocess
-takes the raw uint8 frame exactly as R3M does; CLIP's own mean/std with bicubic resizing.
-A ViT's native resolution is read from its positional table (MAE ViT-B: 224; MVP's ViT-L release
-``vitl-256-mae-egosoup`` is named for 256 px, whose preprocess is then resize 293 / crop 256);
-``load_encoder(..., image_size=224)`` instead resamples the table (bicubic, timm's rule) to run
-at the protocol's 224 crop.
-
-Any file that does not match its spec raises ``CheckpointMismatchError`` naming the missing and
-unexpected keys; a TorchScript file is refused unless ``allow_torchscript=True`` (it executes code,
-see ``vipro_jax.convert.common``); an unknown spec raises ``ValueError`` listing the valid forms.
+"""One encoder spec (``--encoder=SPEC``) for every entry point: `load_encoder(spec)` ->
+``(model, variables, preprocess)`` with ``model.apply(variables, preprocess(uint8 NHWC),
+train=False) -> f32[B, D]``.
 """
 
 from __future__ import annotations
@@ -78,7 +38,13 @@ SPEC_FORMS = (
 
 @dataclasses.dataclass(frozen=True)
 class Preprocess:
-  """uint8 NHWC frames -> the float input a checkpoint expects (see the module docstring).
+  """uint8 NHWC frames -> the float input a checkpoint expects.
+
+  The protocol's frame transform (resize 256, centre-crop 224) scaled to the checkpoint's native
+  resolution (``resize = round(size * 256 / 224)``), then ``(x / value_range - mean) / std`` with
+  the checkpoint's statistics: ImageNet's for torchvision/MDETR/moco-v3/MAE/MVP/Scratch and R3M
+  (R3M's preprocess takes the raw uint8 frame, as R3M normalises inside its forward); CLIP's own
+  mean/std with bicubic resizing.
 
   ``value_range``: the pixel scale (255 for uint8) divided out before ``(x - mean) / std``.
   ``resize_size``: the shorter side is resized to it (antialiased ``interpolation``), then the
@@ -140,7 +106,16 @@ class Preprocess:
 
 
 def make_embed_fn(model, variables, preprocess: Preprocess) -> Callable:
-  """-> ``f(uint8[B, H, W, 3]) -> f32[B, D]``: preprocess + frozen forward, jitted once per shape."""
+  """Preprocess + frozen forward as one function, jitted once per input shape.
+
+  Args:
+    model: a Flax module applied as ``model.apply(variables, x, train=False)``.
+    variables: its variables.
+    preprocess: the checkpoint's `Preprocess`.
+
+  Returns:
+    ``f(uint8[B, H, W, 3]) -> f32[B, D]``.
+  """
 
   @jax.jit
   def _embed(v, images):
@@ -421,7 +396,15 @@ def _bad_spec(spec: str, why: str) -> ValueError:
 
 
 def parse_spec(spec: str) -> tuple[str, tuple[str, ...]]:
-  """``"torchvision:resnet50:/x.pth"`` -> ``("torchvision", ("resnet50", "/x.pth"))``."""
+  """Splits a spec into its kind and arguments, e.g. ``"torchvision:resnet50:/x.pth"`` ->
+  ``("torchvision", ("resnet50", "/x.pth"))``.
+
+  Args:
+    spec: an encoder spec (see `load_encoder`).
+
+  Returns:
+    ``(kind, args)``; raises ``ValueError`` listing the valid forms for a malformed spec.
+  """
   if not isinstance(spec, str) or ":" not in spec:
     raise _bad_spec(str(spec), "expected KIND:...")
   kind, rest = spec.split(":", 1)
@@ -445,14 +428,40 @@ def parse_spec(spec: str) -> tuple[str, tuple[str, ...]]:
 
 
 def load_encoder(spec: str, *, seed: int = 0, allow_torchscript: bool = False, **options: Any):
-  """Resolve ``spec`` (module docstring) -> ``(model, variables, preprocess)``.
+  """Resolves an encoder spec to a frozen model, its variables and its preprocessing.
 
-  ``options`` (all optional): ``image_size`` (ViT: resample the positional table; Scratch: build
-  size), ``global_pool`` ("token"/"avg", ViT), ``pool`` ("attn"/"avg", CLIP), ``dtype`` (compute
-  dtype of file-loaded models, e.g. ``jnp.bfloat16`` on accelerators; parameters stay float32),
-  ``num_classes`` (torchvision only: keep the ``fc`` classifier, the model then returns logits;
-  the pseudo-label teacher's ImageNet ResNet-101 is ``torchvision:resnet101:FILE`` with 1000).
-  Unknown options raise ``TypeError``.
+  Specs:
+
+  * ``scratch:ARCH[:K=V,...]``: random initialisation from ``PRNGKey(seed)`` of any registered arch
+    (``resnet50``, ``vit_base_patch16``, ``clip_rn50``...); optional model keywords, e.g.
+    ``scratch:resnet18:width=16,image_size=48`` (``image_size`` sets the preprocessing).
+  * ``vipro:DIR``: this project's export (`vipro_jax.train.export`), any method.
+  * ``torchvision:ARCH:FILE``: torchvision ResNet state dict. A DETR/MDETR checkpoint
+    (``{"model": ...}``, backbone under ``backbone.0.body.``) is recognised by that prefix and only
+    its ResNet body is read.
+  * ``mocov3:FILE``: moco-v3 ``r-50-*.pth.tar`` (``state_dict`` -> ``module.base_encoder.``;
+    projector, momentum encoder and predictor ignored); moco-v3 ViT files load as ViT.
+  * ``r3m:FILE``: R3M ``model.pt`` (``{"r3m": ...}`` -> ``module.convnet.``, ResNet-18/34/50).
+  * ``mae:FILE`` / ``mvp:FILE``: timm ViT under ``model``; the class token after the final norm.
+  * ``clip:FILE``: CLIP ModifiedResNet tower (``visual.*``); the attention-pooled embedding.
+
+  Depth is read from the tensors. A ViT's native resolution is read from its positional table;
+  ``image_size=224`` resamples the table instead.
+
+  Args:
+    spec: one of the forms above.
+    seed: initialisation seed for ``scratch:``.
+    allow_torchscript: accept a TorchScript file (it executes code).
+    **options: all optional: ``image_size`` (ViT: resample the positional table; Scratch: build
+      size), ``global_pool`` ("token"/"avg", ViT), ``pool`` ("attn"/"avg", CLIP), ``dtype``
+      (compute dtype of file-loaded models, e.g. ``jnp.bfloat16``; parameters stay float32),
+      ``num_classes`` (torchvision only: keep the ``fc`` classifier, the model then returns
+      logits). Unknown options raise ``TypeError``.
+
+  Returns:
+    ``(model, variables, preprocess)``. A file that does not match its spec raises
+    ``CheckpointMismatchError`` naming the missing and unexpected keys; an unknown spec raises
+    ``ValueError`` listing the valid forms.
   """
   kind, args = parse_spec(spec)
   unknown = set(options) - {"image_size", "global_pool", "pool", "dtype", "num_classes"}
