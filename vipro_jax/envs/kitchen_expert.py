@@ -1,41 +1,5 @@
-"""Scripted expert for the five kitchen tasks: IK to a pre-grasp, then differential IK along the
-handle's own path.
-
-Contract::
-
-    expert = make_kitchen_expert(task)       # one per env (stateful within an episode)
-    expert.reset(model, data, seed)          # after KitchenTask.reset(model, data, seed)
-    action = expert.act(model, data)         # f32[9] in [-1, 1], feed to KitchenTask.set_action
-
-It reads the TRUE state (body/site poses and joint values) of the native MuJoCo model built by
-`vipro_jax.envs.kitchen.KitchenTask`; `seed` is accepted for interface symmetry (the controller is
-deterministic). Per task (`PLANS[task]`, a `Stage`) the phases are:
-
-0. pre-grasp: a 7-joint configuration is solved once by multi-start Levenberg-Marquardt IK
-   (`solve_ik`, preferring the solution nearest the current arm pose) for the point
-   ``pre_distance`` m from the grasp point along the approach direction, then reached by a
-   joint-space move (all joints at once: the fastest path under the arm's ~0.87 rad/s limit);
-1. insert: Cartesian move to the grasp point (gripper open, or closed for a push stage);
-2. close the fingers (grasp stages: slide door, hinge doors, microwave);
-3. drive: every step the target is the grasp point carried along the articulation's own motion
-   by ``min(|target - q|, max_joint_step)`` beyond the current joint value (rotation about the
-   joint axis through its anchor for hinges, translation for the slide), so the controller follows
-   the real handle path whatever the desk pose. Knob and light switch are PUSHED with the closed
-   fingers (knob: left side of the handle bar's upper half; switch: right side of the lever tip).
-   Every task has one `Stage` in `PLANS`.
-
-Planning (`VARIANTS`, micro_open only): at reset the expert simulates a few variants of its Stage
-on a copy of the episode's MjData and follows the first that succeeds in simulation (deterministic
-physics: the real episode replays it) -- a shooting planner over controller settings.
-
-Cartesian steps: weighted damped least squares on the 6 x 7 Jacobian of the grasp point
-(`mujoco.mj_jac`), ``dq = (Jᵀ W J + (λ + μ) I)⁻¹ (Jᵀ W e + μ (q_pre - q))`` with e = [position error
-(capped at MAX_POS_STEP), orientation error (capped)], W = diag(1, 1, 1, w, w, w); joints at a
-limit and pushed outward drop out of the solve. Action = GAIN x dq / (MAX_JOINT_VELOCITY x dt),
-scaled uniformly so that max |a| <= 1; fingers: +1 open, -1 close.
-
-Measure: ``python -m vipro_jax.envs.kitchen_expert --task=all --episodes=50`` (numbers in
-BUILD_NOTES.md).
+"""Scripted expert for the five kitchen tasks (IK to a pre-grasp, then differential IK along the
+handle's path): `make_kitchen_expert(task)`; ``expert.act(model, data) -> f32[9]`` in [-1, 1].
 """
 
 from __future__ import annotations
@@ -265,12 +229,31 @@ def solve_ik(
 
 
 class KitchenExpert:
-  """Phase-based expert for one kitchen task (see module docstring).
+  """Phase-based expert for one kitchen task, reading the true state of the native MuJoCo model
+  built by `vipro_jax.envs.kitchen.KitchenTask`.
 
-  Phases: 0 reach the pre-grasp configuration (IK solved once, then a joint-space move: every joint
-  at once, the fastest path under the arm's velocity limits); 1 move in to the grasp point
-  (Cartesian DLS); 2 close the fingers (if the plan grasps); 3 drive the articulation (Cartesian
-  DLS on the handle path); the episode ends in phase 3.
+  Use::
+
+      expert.reset(model, data, seed)   # after KitchenTask.reset(model, data, seed)
+      action = expert.act(model, data)  # f32[9] in [-1, 1], feed to KitchenTask.set_action
+
+  Phases per task (`PLANS[task]`, one `Stage`): 0 reach the pre-grasp configuration (`solve_ik`
+  once, for the point ``pre_distance`` m from the grasp point along the approach direction, then a
+  joint-space move of every joint at once); 1 Cartesian move to the grasp point; 2 close the
+  fingers (grasp stages); 3 drive: every step the target is the grasp point carried along the
+  articulation's own motion (rotation about the hinge axis, translation for the slide) by
+  ``min(|target - q|, max_joint_step)``; knob and light switch are pushed with closed fingers.
+  The episode ends in phase 3.
+
+  Planning (`VARIANTS`, micro_open only): at reset the expert simulates its Stage's variants on a
+  copy of the episode's MjData and follows the first that succeeds (physics is deterministic).
+
+  Cartesian steps: weighted damped least squares on the 6 x 7 Jacobian of the grasp point,
+  ``dq = (J^T W J + (lambda + mu) I)^-1 (J^T W e + mu (q_pre - q))``, e = [position error (capped at
+  MAX_POS_STEP), orientation error (capped)], W = diag(1, 1, 1, w, w, w); joints at a limit and
+  pushed outward drop out. Action = GAIN x dq / (MAX_JOINT_VELOCITY x dt), scaled so that
+  max |a| <= 1; fingers +1 open, -1 close. ``seed`` is accepted for interface symmetry (the
+  controller is deterministic).
   """
 
   def __init__(self, task: str, plan: bool = True, stage: Stage | None = None):
@@ -450,7 +433,14 @@ class KitchenExpert:
 
 
 def make_kitchen_expert(task: str) -> KitchenExpert:
-  """Returns a fresh expert for `task` (call `reset(model, data, seed)` at each episode start)."""
+  """A fresh expert (stateful within an episode: one per env).
+
+  Args:
+    task: a kitchen task name.
+
+  Returns:
+    A `KitchenExpert`; call ``reset(model, data, seed)`` at each episode start.
+  """
   return KitchenExpert(task)
 
 
@@ -463,9 +453,15 @@ def run_episode(
   data=None,
   expert: KitchenExpert | None = None,
 ):
-  """One native episode of the expert; returns (success, solved bool[T], final task-joint q).
+  """One native episode of the expert.
 
-  `seed` None: the episode starts from `data` as given (no `core.reset`; the planner's rollouts).
+  Args:
+    task: a kitchen task name.
+    seed: reset seed; None starts from `data` as given (no `core.reset`; the planner's rollouts).
+    core, model, data, expert: reused when given, built otherwise.
+
+  Returns:
+    ``(success, solved bool[T], final task-joint q)``.
   """
   core = core or K.KitchenTask(task)
   if model is None:
@@ -486,7 +482,17 @@ def run_episode(
 
 
 def evaluate(task: str, episodes: int, seed0: int = 0, progress: bool = True):
-  """Success rate of the expert on `episodes` randomised starts (seeds seed0 .. seed0+episodes-1)."""
+  """Success rate of the expert on `episodes` randomised starts.
+
+  Args:
+    task: a kitchen task name.
+    episodes: number of episodes, seeds ``seed0 .. seed0 + episodes - 1``.
+    seed0: first seed.
+    progress: show a progress bar.
+
+  Returns:
+    ``{"task", "episodes", "success_rate", "failed_seeds", "final_q"}``.
+  """
   core = K.KitchenTask(task)
   model = core.build_spec().compile()
   data = mujoco.MjData(model)
