@@ -1,40 +1,5 @@
-"""Backend-independent task protocol (`TaskCore`) and the batched-environment API (`BatchedEnv`).
-
-Contract (shared with the kitchen task core and the evaluation code):
-
-* A `TaskCore` is ONE environment of one (suite, task): it builds the MuJoCo model (as an
-  `mujoco.MjSpec`, cameras included) and owns the task logic - randomised start, action mapping,
-  observation, reward, per-step "solved" and the episode success rule. It never steps physics
-  itself; a backend does, in this order for every environment step::
-
-      core.set_action(model, data, action)        # clip as the suite defines + write ctrl/mocap
-      mujoco.mj_step(model, data, nstep=core.frame_skip)   # (native)  /  mjx.step x frame_skip (MJX)
-      core.post_step(model, data)                  # bookkeeping after physics (default: nothing)
-      proprio, state = core.observe(model, data)
-      reward = core.reward(model, data); solved = core.solved(model, data)
-
-  `reset(model, data, seed)` must be a deterministic function of `seed` (same seed -> same start)
-  and must leave `data` forward-computed (`mj_forward`). A core whose reset writes into the MODEL
-  (MetaWorld moves bodies and sites through `model.body_pos` / `model.site_pos`) lists those
-  fields in `per_episode_model_fields`; backends then give every env its own copy of the model
-  (native) or batch those fields over envs (MJX). Cores with `()` share one model across envs. A core may keep per-episode Python state
-  (goal positions, the last action); backends that multiplex one core over many MJX environments
-  save and restore it with `get_task_state()` / `set_task_state()` (default: no such state).
-  `episode_success(solved_history)` turns the per-step flags of one episode into the episode's
-  success (MetaWorld: flag at the last step; kitchen: solved on > 5 steps; docs/protocol.md).
-
-* `BatchedEnv` is what users get from `vipro_jax.envs.make(...)`: N environments of one task,
-  stepped together. `reset(seeds) -> obs`, `step(actions f32[N, A]) -> (obs, reward f32[N],
-  done bool[N], info)` with `obs = {"pixels": {camera: uint8[N, H, W, 3]}, "proprio": f32[N, P],
-  "state": f32[N, S]}` (no "pixels" key when `render=False`) and `info = {"success": bool[N]
-  (the episode rule applied to the episode so far: MetaWorld -> this step's flag, kitchen ->
-  solved on more than 5 steps so far), "solved": bool[N] (this step's flag), "episode_success":
-  bool[N] (same as "success"), "t": int32[N] (steps taken)}`. Episode success = info["success"]
-  at the last step.
-  `done` is True at the horizon. Stepping past the horizon without `reset` is an error.
-
-Actions of the wrong shape raise ValueError; out-of-range values are clipped by the core as the
-suite defines (MetaWorld and the kitchen both clip to [-1, 1]).
+"""Backend-independent task protocol (`TaskCore`: one env's model and task logic) and the
+batched-environment API (`BatchedEnv`: N envs of one task, numpy arrays with a leading N axis).
 """
 
 from __future__ import annotations
@@ -47,7 +12,25 @@ import numpy as np
 
 
 class TaskCore(abc.ABC):
-  """One environment of one (suite, task), independent of the physics backend (see module doc).
+  """One environment of one (suite, task), independent of the physics backend.
+
+  A core builds the MuJoCo model (a `mujoco.MjSpec`, cameras included) and owns the task logic:
+  randomised start, action mapping, observation, reward, per-step "solved" and the episode
+  success rule. It never steps physics itself; a backend does, for every environment step::
+
+      core.set_action(model, data, action)        # clip as the suite defines + write ctrl/mocap
+      mujoco.mj_step(model, data, nstep=core.frame_skip)   # (native)  /  mjx.step x frame_skip (MJX)
+      core.post_step(model, data)
+      proprio, state = core.observe(model, data)
+      reward = core.reward(model, data); solved = core.solved(model, data)
+
+  `reset(model, data, seed)` is a deterministic function of `seed` and leaves `data`
+  forward-computed. A core whose reset writes into the model (MetaWorld's ``body_pos`` /
+  ``site_pos``) lists those fields in `per_episode_model_fields`; backends then give every env its
+  own model copy (native) or batch those fields over envs (MJX); ``()`` shares one model. Per-episode
+  Python state (goals, the last action) is saved and restored with `get_task_state` /
+  `set_task_state` by backends that multiplex one core over many MJX envs.
+  `episode_success(solved_history)` turns one episode's per-step flags into its success.
 
   Subclasses implement the abstract methods; `bind`, `post_step` and the task-state pair have
   do-nothing defaults.
@@ -112,7 +95,17 @@ class TaskCore(abc.ABC):
 
 
 def check_actions(actions: Any, num_envs: int, action_dim: int, where: str) -> np.ndarray:
-  """Returns actions as f64[N, A] or raises ValueError naming the expected shape."""
+  """Validates a batch of actions.
+
+  Args:
+    actions: array-like, expected shape ``(num_envs, action_dim)``, finite.
+    num_envs: N.
+    action_dim: A.
+    where: name used in error messages.
+
+  Returns:
+    f64[N, A]; raises ValueError naming the expected shape, or on NaN/inf.
+  """
   a = np.asarray(actions, dtype=np.float64)
   if a.shape != (num_envs, action_dim):
     raise ValueError(
@@ -125,7 +118,16 @@ def check_actions(actions: Any, num_envs: int, action_dim: int, where: str) -> n
 
 
 def check_seeds(seeds: Sequence[int] | None, num_envs: int, where: str) -> list[int]:
-  """Returns the per-env seeds as a list of python ints or raises ValueError."""
+  """Validates the per-env reset seeds.
+
+  Args:
+    seeds: one integer per env.
+    num_envs: N.
+    where: name used in error messages.
+
+  Returns:
+    The seeds as a list of N python ints; raises ValueError when None or of the wrong length.
+  """
   if seeds is None:
     raise ValueError(f"{where}: reset needs one seed per env ({num_envs})")
   s = [int(x) for x in np.asarray(seeds).reshape(-1)]
@@ -169,7 +171,18 @@ class EnvSpec:
 
 
 def step_info(success: np.ndarray, solved: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
-  """The `info` dict of `BatchedEnv.step` (module docstring) from per-env arrays."""
+  """The `info` dict of `BatchedEnv.step` from per-env arrays.
+
+  Args:
+    success: bool[N], the episode rule applied to the episode so far (MetaWorld: this step's
+      flag; kitchen: solved on more than 5 steps so far).
+    solved: bool[N], this step's flag.
+    t: int[N], steps taken.
+
+  Returns:
+    ``{"success": bool[N], "solved": bool[N], "episode_success": bool[N] (same as "success"),
+    "t": int32[N]}``.
+  """
   success = np.asarray(success, bool)
   return {
     "success": success,
@@ -180,7 +193,15 @@ def step_info(success: np.ndarray, solved: np.ndarray, t: np.ndarray) -> dict[st
 
 
 class BatchedEnv(abc.ABC):
-  """N environments of one task stepped together (see the module docstring for the contract)."""
+  """N environments of one task stepped together (what `vipro_jax.envs.make` returns).
+
+  ``reset(seeds) -> obs``; ``step(actions f32[N, A]) -> (obs, reward f32[N], done bool[N], info)``
+  with ``obs = {"pixels": {camera: uint8[N, H, W, 3]}, "proprio": f32[N, P], "state": f32[N, S]}``
+  (no "pixels" key when ``render=False``) and ``info`` as built by `step_info`. Episode success is
+  ``info["success"]`` at the last step. ``done`` is True at the horizon; stepping past it without
+  `reset` is an error. Actions of the wrong shape raise ValueError; out-of-range values are clipped
+  by the core as the suite defines.
+  """
 
   spec: EnvSpec
 
