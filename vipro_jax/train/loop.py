@@ -1,36 +1,5 @@
-"""The generic training loop every pre-training method runs through.
-
-``train(method, config, workdir)``:
-1. validates the config (``validate_config``) and the first batch (``method.validate``) before any
-   work; refuses to resume a workdir whose ``config.json`` differs from the config unless every
-   difference is allowed (``config_guard.check_resume``: a new ``num_steps``, log or checkpoint
-   cadence, recorded in ``workdir/config_changes.jsonl``); refuses command-line ``overrides`` that
-   the run does not read (the config is seen through a ``config_guard.ReadRecorder`` while the data,
-   the first batch's checks, ``init`` and a trace of ``train_step`` read it) and input paths that do
-   not exist; then writes the resolved config to ``workdir/config.json``;
-2. builds the mesh (all devices, ``data`` axis), restores the latest checkpoint of ``workdir`` or
-   initialises with ``method.init``, and places the state replicated;
-3. steps ``jax.jit(method.train_step)`` over batches sharded on ``data`` (multi-host: each process
-   feeds its own slice), with a progress bar and ETA, logging metrics to JSON lines and TensorBoard;
-4. checkpoints atomically every ``config.checkpoint_every`` steps and at the end (keeping the last
-   ``config.keep_checkpoints``) — but only after checking that every loss since the last check was
-   finite; a NaN/Inf stops the run with ``NonFiniteLossError`` naming the step and metric, and the
-   last good checkpoint stays;
-5. exports the encoder alone to ``workdir/encoder`` (``vipro_jax.train.export``).
-
-On resume from step S, metric rows past S (logged by the run that died) are dropped first, so
-``metrics.jsonl`` holds one row per logged step of the trajectory the checkpoints continue.
-
-Resuming is exact: the step's randomness is ``fold_in(state.rng, step)`` and the data iterator is
-rebuilt at ``start_step`` (``method.make_data(config, start_step=...)``), so N steps, stop, resume
-and N more give the same parameters as 2N steps straight.
-
-A method module provides ``init(rng, config, batch)``, ``train_step(state, batch, config)`` (which
-must not read the loop's ``LOOP_ONLY_KEYS``), ``make_data(config, *, start_step, process_index,
-process_count)`` (``common.data_maker(kind)`` builds the usual one) and ``validate(config, batch)``;
-optionally ``resolve_config(config)`` (``common.epochs_resolver(unit)``: epochs -> steps) and
-``encoder_variables(state)`` (default: ``common.backbone_export``, the backbone its
-``common.ApplyFn`` names).
+"""The generic training loop every pre-training method runs through: `train(method, config,
+workdir)` validates, initialises or resumes, steps, checkpoints and exports the encoder.
 """
 
 from __future__ import annotations
@@ -141,7 +110,7 @@ def encoder_variables(method, state) -> tuple[str, dict, dict]:
   """The encoder to export: ``method.encoder_variables(state)`` where the method defines one.
 
   Args:
-    method: a method module (see the module docstring).
+    method: a method module (the contract is in `train`).
     state: its final train state.
 
   Returns:
@@ -259,8 +228,41 @@ def train(
 ) -> dict[str, float]:
   """Run (or resume) ``method`` for ``config.num_steps`` steps in ``workdir``.
 
+  1. Validates the config (`validate_config`) and the first batch (``method.validate``) before any
+     work; refuses to resume a workdir whose ``config.json`` differs from the config unless every
+     difference is allowed (``config_guard.check_resume``: a new ``num_steps``, log or checkpoint
+     cadence, recorded in ``workdir/config_changes.jsonl``); refuses command-line ``overrides``
+     that the run does not read (the config is seen through a ``config_guard.ReadRecorder`` while
+     the data, the first batch's checks, ``init`` and a trace of ``train_step`` read it) and input
+     paths that do not exist; then writes the resolved config to ``workdir/config.json``.
+  2. Builds the mesh (all devices, ``data`` axis), restores the latest checkpoint of ``workdir``
+     or initialises with ``method.init``, and places the state replicated.
+  3. Steps ``jax.jit(method.train_step)`` over batches sharded on ``data`` (multi-host: each
+     process feeds its own slice), logging metrics to JSON lines and TensorBoard.
+  4. Checkpoints atomically every ``config.checkpoint_every`` steps and at the end (keeping the
+     last ``config.keep_checkpoints``), only after checking that every loss since the last check
+     was finite; a NaN/Inf stops the run with `NonFiniteLossError` naming the step and metric, and
+     the last good checkpoint stays.
+  5. Exports the encoder alone to ``workdir/encoder`` (`vipro_jax.train.export`).
+
+  Resuming from step S first drops the ``metrics.jsonl`` rows past S, and is exact: the step's
+  randomness is ``fold_in(state.rng, step)`` and the data iterator is rebuilt at ``start_step``,
+  so N steps, stop, resume and N more give the same parameters as 2N steps straight.
+
+  Method contract (what a new method module implements):
+
+  * ``init(rng, config, batch)`` -> the train state;
+  * ``train_step(state, batch, config)`` -> ``(state, metrics)``; must not read the loop's
+    ``LOOP_ONLY_KEYS``;
+  * ``make_data(config, *, start_step, process_index, process_count)`` -> batch iterator
+    (``common.data_maker(kind)`` builds the usual one);
+  * ``validate(config, batch)``: raises on a config or batch the method cannot use;
+  * optional ``resolve_config(config)`` (``common.epochs_resolver(unit)``: epochs -> steps) and
+    ``encoder_variables(state)`` (default: ``common.backbone_export``, the backbone its
+    ``common.ApplyFn`` names).
+
   Args:
-    method: a method module (module docstring).
+    method: a method module implementing the contract above.
     config: the resolved config.
     workdir: run directory (checkpoints, metrics, config, encoder); resumed when it has a
       checkpoint.
