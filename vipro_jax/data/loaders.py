@@ -1,40 +1,6 @@
-"""grain pipelines over EgoNet / image-folder shards: uint8 batches for on-device augmentation.
-
-Contract
--------------------------------------------
-* ``frame_loader(data_dir, batch_size, image_size, seed, ...)`` -> iterator of
-  ``{"image": uint8[B,H,W,3], "image_hw": int32[B,2] (crop="none"),
-  "record_id": str[B] (with_ids), "frame_index": int32[B] (with_ids),
-  "label": int32[B] (image folders), "pseudo_label": int32[B] | "pseudo_probs": f32[B,K]
-  (with pseudo_labels)}``. The sample space is every stored frame (record x frame).
-* ``clip_loader(data_dir, batch_size, image_size, num_frames, seed, pseudo_labels=None, ...)`` ->
-  ``{"frames": uint8[B,N,H,W,3]`` in SHUFFLED order, ``"order": int32[B,N]`` (original temporal
-  index of each frame: ``frames[b, i]`` is frame ``order[b, i]`` of the N sampled ones),
-  ``"pseudo_label": int32[B]`` (label of the clip's middle stored frame) and
-  ``"frame_pseudo_label": int32[B,N]`` aligned with ``frames``, with ``"pseudo_mask": bool[B]`` /
-  ``"frame_pseudo_mask": bool[B,N]`` (False: no label; the label slot then holds 0), or
-  ``"pseudo_probs": f32[B,K]`` / ``"frame_pseudo_probs": f32[B,N,K]`` with
-  ``pseudo_mode="soft"``; ``"image_hw": int32[B,2]`` with crop="none"}``. Vi-PRoM Sec. III-C:
-  frames x_0..x_{N-1} sampled in order from one clip, then shuffled; the N-way head predicts
-  ``order``.
-* ``r3m_loader(data_dir, batch_size, image_size, seed, num_frames=5, ...)`` ->
-  ``{"frames": uint8[B,5,H,W,3]`` = R3M's (start, s0, s1, s2, end) draws (``r3m_frame_indices``:
-  start in the first 20 % of the clip, end in the last 20 %, s0 < s1 <= s2),
-  ``"times": f32[B,5]`` (seconds in the video), ``"frame_index": int32[B,5]``, ``"lang": f32[B,D]``
-  (cached narration embedding), ``"video_index": int32[B]``}``.
-* Every loader: deterministic order for a given ``seed`` (a fresh shuffle per epoch), disjoint
-  per-host shards (``process_index``/``process_count``, default ``jax.process_index()`` /
-  ``jax.process_count()``), ``num_workers`` decode processes (0 = in the calling thread),
-  ``num_epochs=None`` iterates forever, batches drop the remainder (frame_loader:
-  ``drop_remainder=False`` for a pass over every frame, e.g. pseudo-labelling). The returned object is a
-  grain ``DatasetIterator``: ``it.get_state()`` / ``it.set_state(state)`` make it checkpointable.
-* Host-side image work is only a cheap decode + resize (short side -> ``resize_size``, default
-  ``image_size``) and either a crop to ``image_size`` x ``image_size`` (``crop="random"`` or
-  ``"center"``: evaluation, labelling) or, with ``crop="none"`` (pre-training), the whole frame
-  edge-padded to ``frame_shape`` (default (short side, ceil(short side x 16/9)); larger frames
-  are shrunk to fit) with its true size in ``"image_hw"``; augmentation proper (RandomResizedCrop
-  over the whole frame, colour jitter, ...) runs on device. JPEGs much larger than needed are
-  decoded at 1/2, 1/4 or 1/8 scale by libjpeg directly.
+"""grain pipelines over EgoNet / image-folder shards (`frame_loader`, `clip_loader`, `r3m_loader`):
+checkpointable iterators of uint8 batches (host: decode + resize + crop or pad; augmentation on
+device).
 """
 
 from __future__ import annotations
@@ -504,7 +470,22 @@ def frame_loader(
   drop_remainder: bool = True,
   frame_shape: tuple[int, int] | None = None,
 ) -> Iterator[dict[str, np.ndarray]]:
-  """Single frames (MoCo-v3, MAE, supervised ImageNet). See the module docstring for the keys.
+  """Single frames (MoCo-v3, MAE, supervised ImageNet); the sample space is every stored frame.
+
+  Batches: ``{"image": uint8[B, H, W, 3], "image_hw": int32[B, 2] (crop="none"), "record_id":
+  str[B] and "frame_index": int32[B] (with_ids), "label": int32[B] (image folders),
+  "pseudo_label": int32[B] | "pseudo_probs": f32[B, K] (with pseudo_labels)}``.
+
+  Common to the three loaders: deterministic order for a given ``seed`` (a fresh shuffle per
+  epoch); disjoint per-host shards (``process_index`` / ``process_count``, default
+  ``jax.process_index()`` / ``jax.process_count()``); ``num_workers`` decode processes (0 = in the
+  calling thread); ``num_epochs=None`` iterates forever; batches drop the remainder unless
+  ``drop_remainder=False`` (frame_loader only). Host-side work is a decode + resize (short side ->
+  ``resize_size``, default ``image_size``) and either a crop to ``image_size`` square
+  (``crop="random"`` or ``"center"``) or, with ``crop="none"``, the whole frame edge-padded to
+  ``frame_shape`` (default `default_frame_shape`; larger frames are shrunk to fit) with its true
+  size in ``"image_hw"``. The result is a grain ``DatasetIterator``: ``it.get_state()`` /
+  ``it.set_state(state)`` make it checkpointable.
 
   For a labelling / feature pass over every frame once: ``num_epochs=1, shuffle=False,
   drop_remainder=False, crop="center", with_ids=True`` (the last batch is then smaller).
@@ -586,8 +567,17 @@ def clip_loader(
   with_ids: bool = False,
   frame_shape: tuple[int, int] | None = None,
 ) -> Iterator[dict[str, np.ndarray]]:
-  """Whole clips, frames shuffled, with their order labels (Vi-PRoM stage 2). ``crop="none"``:
-  whole frames padded to ``frame_shape``, ``"image_hw"`` int32[B, 2] alongside."""
+  """Whole clips, frames shuffled, with their order labels (Vi-PRoM stage 2).
+
+  N = ``num_frames`` frames are sampled in order from one clip, then shuffled. Batches:
+  ``{"frames": uint8[B, N, H, W, 3]`` (shuffled), ``"order": int32[B, N]`` (``frames[b, i]`` is
+  frame ``order[b, i]`` of the N sampled ones), ``"pseudo_label": int32[B]`` (label of the clip's
+  middle stored frame) and ``"frame_pseudo_label": int32[B, N]`` aligned with ``frames``, with
+  ``"pseudo_mask": bool[B]`` / ``"frame_pseudo_mask": bool[B, N]`` (False: no label, slot holds 0);
+  or ``"pseudo_probs": f32[B, K]`` / ``"frame_pseudo_probs": f32[B, N, K]`` with
+  ``pseudo_mode="soft"``; ``"image_hw": int32[B, 2]`` with ``crop="none"``}``. Sharding, order,
+  cropping and checkpointing as in `frame_loader`.
+  """
   index = DatasetIndex(data_dir)
   if index.kind != "egonet":
     raise ValueError(f"clip_loader needs an EgoNet dataset; {data_dir} is an image folder")
@@ -645,7 +635,13 @@ def r3m_loader(
   """R3M's five frames per clip (``r3m_frame_indices``) + narration embeddings. Builds the
   embedding cache if absent (with ``embed_fn``, default MiniLM; see vipro_jax.data.text).
   ``min_clip_frames``: refuse a build with fewer stored frames per clip (R3M's time-contrastive
-  draws need a dense clip: build with a smaller ``--stride``)."""
+  draws need a dense clip: build with a smaller ``--stride``).
+
+  Batches: ``{"frames": uint8[B, 5, H, W, 3]`` (R3M's start, s0, s1, s2, end draws),
+  ``"times": f32[B, 5]`` (seconds in the video), ``"frame_index": int32[B, 5]``, ``"lang":
+  f32[B, D]`` (cached narration embedding), ``"video_index": int32[B]}``. Sharding, order,
+  cropping and checkpointing as in `frame_loader`.
+  """
   from vipro_jax.data import text
 
   index = DatasetIndex(data_dir)
