@@ -78,7 +78,7 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One MAE optimiser step on the masked-patch reconstruction loss.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
   """
   models = make_model(config)
   net, enc = models["net"], models["encoder"]

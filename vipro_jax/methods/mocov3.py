@@ -104,7 +104,7 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One MoCo-v3 optimiser step on the symmetric contrastive loss of two views against the momentum encoder.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   m_cfg = config.mocov3

@@ -1,31 +1,6 @@
-"""R3M (Nair et al. 2022; R3M's `r3m/trainer.py`): ResNet-50, time-contrastive learning +
-video-language alignment with S(a, b) = -||a - b||_2, L1/L2 penalties 1e-5 on the embeddings,
-Adam 1e-4.
-
-Batches (vipro_jax.data.r3m_loader / synthetic "r3m"): {"frames": uint8[B, 5, H, W, 3] =
-(I_0 start, I_s0, I_s1, I_s2, I_g end) drawn as R3M's loader does (start in the first 20 % of the
-clip, end in the last 20 %, s0 < s1 <= s2: `vipro_jax.data.loaders.r3m_frame_indices`), "lang":
-f32[B, D] narration embeddings computed once at data time by a frozen text encoder
-(vipro_jax.data.text: sentence-transformers all-MiniLM-L6-v2, 384-d, mean-pooled; R3M uses
-DistilBERT's 768-d mean-pooled last layer), optional "times": f32[B, 5], "video_index": int32[B],
-"lang_mask": bool[B] (clips with a narration; default all), "image_hw": int32[B, 2]}.
-
-Losses (vipro_jax.losses.r3m), as R3M's trainer:
-- time contrastive over (s0, s1, s2); negatives: s0 / s2 of other clips, `r3m.num_negatives` (3)
-  random permutations of the batch each;
-- language: score G = ScoreMLP([e_0; e_t; l]) (four hidden layers of 1024, R3M's
-  `LanguageReward`); three pairs, each an InfoNCE with the clip's own narration l_i:
-    pos G(e0, e_g, l_i)   vs G(e0, e0, l_i)    and G(e0*, e_g*, l_i)  for 3 other videos *
-    pos G(e0, e_s1, l_i)  vs G(e0, e_s0, l_i)  and G(e0*, e_s1*, l_i)
-    pos G(e0, e_s2, l_i)  vs G(e0, e_s1, l_i)  and G(e0*, e_s2*, l_i)
-  i.e. later progress scores higher than earlier, and this clip's frames score higher for its
-  narration than other videos' frames; the three terms are averaged;
-- penalties: l1 * mean ||e||_1 + l2 * mean ||e||_2 over all embedded frames.
-The negatives "from other videos" are random permutations of the batch (one per negative, drawn
-from the step's key), which may map a clip to itself or to another clip of its video, exactly as
-R3M's `torch.randperm` ("video_index" is checked but not used).
-Augmentation: one RandomResizedCrop (0.2, 1), drawn over the whole frame and shared by the five
-frames of a clip, no flip (R3M `rctraj`).
+"""R3M pre-training method (time-contrastive + video-language alignment + L1/L2 penalties on a
+ResNet) over five-frame clip batches with narration embeddings; implements the training-loop
+method contract.
 """
 
 from __future__ import annotations
@@ -68,7 +43,21 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a R3M batch does not match ``config``."""
+  """Checks a R3M batch against ``config``.
+
+  Expected (`vipro_jax.data.r3m_loader` / synthetic "r3m"): ``{"frames": uint8[B, 5, H, W, 3]``
+  = (start, s0, s1, s2, end) as `vipro_jax.data.loaders.r3m_frame_indices` draws them, ``"lang":
+  f32[B, D]`` narration embeddings (computed once at data time, `vipro_jax.data.text`), optional
+  ``"times": f32[B, 5]``, ``"video_index": int32[B]``, ``"lang_mask": bool[B]`` (clips with a
+  narration; default all), ``"image_hw": int32[B, 2]}``.
+
+  Args:
+    config: the run config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "r3m batch"
   common.check_images(batch, "frames", 5, config.data.image_size, where)
   common.check_image_hw(batch, "frames", where)
@@ -182,7 +171,14 @@ def r3m_objective(net, params, batch_stats, x, lang, neg_rows, config, **kw):
 def train_step(state: TrainState, batch, config):
   """One R3M optimiser step on the time-contrastive, language-alignment and L1/L2 losses.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  Augmentation: one RandomResizedCrop (0.2, 1) over the whole frame, shared by the five frames of
+  a clip, no flip. Losses (`vipro_jax.losses.r3m`, as R3M's trainer): time contrastive over
+  (s0, s1, s2) with ``r3m.num_negatives`` random batch permutations as other-video negatives;
+  language: InfoNCE of the score MLP ``G([e_0; e_t; l])`` over three (later vs earlier progress,
+  own vs other videos) pairs, averaged; penalties ``l1 * mean ||e||_1 + l2 * mean ||e||_2``. The
+  permutations may map a clip to itself, as R3M's ``torch.randperm`` does.
+
+  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   k_aug, k_neg = jax.random.split(state.step_rng())

@@ -71,7 +71,7 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One supervised optimiser step on the cross-entropy of the class labels.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   view = augment.ViewConfig(

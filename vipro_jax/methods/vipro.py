@@ -1,29 +1,6 @@
-"""Vi-PRoM stage 2 (paper Sec. III-C): joint fine-tuning of the stage-1 (MoCo-v3) backbone with
-visual-semantics (pseudo-label) and temporal-dynamics (frame-order) prediction.
-
-  L = L_VS + lambda L_TD,  lambda = 0.33                                   (paper Eq. 4)
-  L_VS = CE(h1(f(x_i)), T(x_i)) for every frame x_i, T = ImageNet-supervised ResNet-101 (Eq. 2)
-  L_TD = CE(h2(...)_k, y_k) for each frame k of a shuffled clip of N frames         (Eq. 3)
-
-Batches (vipro_jax.data.clip_loader / synthetic "clips"): {"frames": uint8[B, N, H, W, 3] in
-shuffled order, "order": int32[B, N] (original index of each frame), pseudo-labels per frame
-("frame_pseudo_label": int32[B, N] or "frame_pseudo_probs": f32[B, N, K], with
-`vipro.per_frame_labels`, the paper recipe) or per clip ("pseudo_label": int32[B] /
-"pseudo_probs": f32[B, K], broadcast over the clip's frames), optional "frame_pseudo_mask" /
-"pseudo_mask" (bool: False = no label, left out of L_VS), optional "image_hw": int32[B, 2]
-(true size of padded whole frames)}. Labels must be in [0, K): a missing label is masked, never -1.
-Augmentation on device: one random resized crop (drawn over the whole frame) + flip per clip,
-shared by its frames (so frame order stays visible as motion); `vipro.shared_crop=False` crops
-every frame independently.
-h1 is a linear head on the pooled backbone feature f(x). h2 (`vipro.order_head`):
-- "set" (default): `SetOrderHead`, which sees the features of the whole shuffled clip and predicts
-  each frame's original position (permutation-equivariant pairwise relations);
-- "frame": the literal reading of Eq. 3, a linear head on f(x_k) alone. A single frame of a 1-s clip
-  carries no sign of its position within the clip and the shuffle changes nothing it sees, so this
-  head stays at chance (1/N) on real clips.
-`vipro.use_vs` / `vipro.use_td` switch either term off (Table V).
-`vipro.init_from`: a stage-1 export directory (`vipro_jax.train.export`, e.g. a MoCo-v3 workdir)
-whose arch/width must equal config.model; "" starts from scratch (not the paper's recipe).
+"""Vi-PRoM stage 2: fine-tunes a stage-1 (MoCo-v3) backbone with pseudo-label (visual semantics)
+and frame-order (temporal dynamics) heads, ``L = L_VS + lambda L_TD``, over shuffled-clip batches;
+implements the training-loop method contract.
 """
 
 from __future__ import annotations
@@ -86,7 +63,23 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a Vi-PRoM batch does not match ``config``."""
+  """Checks a Vi-PRoM batch against ``config``.
+
+  Expected (`vipro_jax.data.clip_loader` / synthetic "clips"): ``{"frames": uint8[B, N, H, W, 3]``
+  in shuffled order, ``"order": int32[B, N]`` (original index of each frame), pseudo-labels per
+  frame (``"frame_pseudo_label": int32[B, N]`` or ``"frame_pseudo_probs": f32[B, N, K]``, with
+  ``vipro.per_frame_labels``) or per clip (``"pseudo_label": int32[B]`` / ``"pseudo_probs":
+  f32[B, K]``, broadcast over the frames), optional ``"frame_pseudo_mask"`` / ``"pseudo_mask"``
+  (bool, False = no label, left out of L_VS), optional ``"image_hw": int32[B, 2]}``. Labels are in
+  [0, K): a missing label is masked, never -1.
+
+  Args:
+    config: the run config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "vipro batch"
   v = config.vipro
   if not (v.use_vs or v.use_td):
@@ -126,7 +119,15 @@ def validate(config, batch) -> None:
 
 
 def load_stage1(config):
-  """(variables, meta) of the stage-1 export, checked against config.model (arch and kwargs)."""
+  """Loads the stage-1 export named by ``vipro.init_from``.
+
+  Args:
+    config: the run config; ``vipro.init_from`` is a `vipro_jax.train.export` directory whose
+      arch and model kwargs must equal ``config.model``.
+
+  Returns:
+    ``(variables, meta)`` of the export.
+  """
   from vipro_jax.train.export import load_exported_encoder
 
   src = config.vipro.init_from
@@ -218,7 +219,15 @@ def _target_keys(batch, config) -> tuple[str, str]:
 def train_step(state: TrainState, batch, config):
   """One Vi-PRoM step: contrastive loss + the enabled pseudo-label and frame-order heads.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  ``L_VS = CE(h1(f(x_i)), T(x_i))`` for every frame (T: the pseudo-label teacher), ``L_TD`` = CE
+  of each shuffled frame's original position, ``L = L_VS + lambda L_TD`` (lambda = 0.33);
+  ``vipro.use_vs`` / ``vipro.use_td`` switch either term off. Augmentation on device: one random
+  resized crop (over the whole frame) + flip per clip, shared by its frames
+  (``vipro.shared_crop=False``: per frame). h1 is linear on the pooled feature; h2
+  (``vipro.order_head``) is ``"set"`` (`SetOrderHead`, sees the whole shuffled clip, default) or
+  ``"frame"`` (linear on one frame's feature).
+
+  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
   """
   v = config.vipro
   net = make_model(config)["net"]

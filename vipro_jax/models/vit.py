@@ -211,7 +211,7 @@ class VisionTransformer(nn.Module):
 
   @nn.compact
   def __call__(self, x, train: bool = False, keep_indices=None, return_tokens: bool = False):
-    del train  # no stochastic layers; see the module docstring
+    del train  # no stochastic layers
     expected = (self.img_size, self.img_size, 3)
     if x.ndim != 4 or tuple(x.shape[1:]) != expected:
       raise ValueError(
