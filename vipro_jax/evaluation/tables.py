@@ -1,29 +1,5 @@
-"""The paper's Tables I-VI and Fig. 5 from per-cell result JSONs (docs/protocol.md).
-
-Contract
-- Metric (the paper's): per cell the best success over its evaluation points; a seed's score for a
-  suite is the mean over that suite's tasks and cameras; a table entry is the mean over the seeds
-  present of those per-seed scores, in percent. Per-task entries do the same within a task.
-  Tables use ``num_demos`` = 5 (the paper's default) unless told otherwise.
-- Every entry reads ``mean [low, high] (per-seed values)``: ``[low, high]`` is the 95 % Wilson
-  interval over the evaluation episodes of each cell's best evaluation point, pooled over the
-  entry's cells (``intervals.pooled_wilson``); the per-seed values are in increasing seed order
-  (``(1 seed)`` when there is one). A cell's counts come from its ``eval_successes`` /
-  ``eval_episodes``, else from ``success_curve`` x ``num_eval_episodes`` (older files); a file
-  with neither still counts in the mean, and its entries show ``[n/a]`` for the interval.
-- Rows are encoder *labels* given at evaluation time (``--label``); each table row lists the
-  labels that fill it (``TABLES``), the first present wins, e.g. ``vipro`` for Vi-PRoM,
-  ``mocov3-r50-egonet`` for MoCo-v3 R50 on EgoNet, the Table VI rows by their
-  ``vipro_jax.convert.OFFICIAL_ENCODERS`` names. A row filled (in any column) from a *fallback*
-  label (an official checkpoint standing in for a model this project pre-trains, ``FALLBACKS``)
-  carries a marker on its row label and a footnote under the table naming the checkpoint and the
-  columns, in Markdown and CSV (CSV footnotes are lines starting with ``#``). Missing rows show
-  "-" next to the paper's number; an extra table lists every label found.
-- ``write_tables(results, out_dir)`` writes ``tables.md``, one CSV per table (``table_I.csv`` ...
-  ``table_VI.csv``, ``all_encoders.csv``, ``per_task.csv``), ``entries.csv`` (one line per table
-  entry: mean, interval, per-seed values, episodes, source) and ``fig5.png`` (success vs
-  demonstrations with 95 % interval bars, one panel per suite, matplotlib Agg). Output depends only
-  on the set of results (sorted), so a resumed sweep gives the same files as an uninterrupted one.
+"""The paper's Tables I-VI and Fig. 5 from per-cell result dicts (JSONs): `write_tables(results,
+out_dir)` writes Markdown, CSVs and the figure; entries read ``mean [low, high] (per-seed values)``.
 """
 
 from __future__ import annotations
@@ -310,7 +286,22 @@ def _table_entries(name: str, results: list[dict], num_demos: int):
 
 
 def build_table(name: str, results: list[dict], num_demos: int = 5) -> Table:
-  """-> Table: each row [row cells..., ours, paper, ours, paper, ..., labels]; footnotes."""
+  """One of the paper's tables from the results.
+
+  Rows are encoder labels given at evaluation time (``--label``); each row lists the labels that
+  fill it (``TABLES``), the first present wins. A row filled from a fallback label (an official
+  checkpoint standing in for a model this project pre-trains, ``FALLBACKS``) carries a marker and
+  a footnote naming the checkpoint and the columns. Missing rows show "-" next to the paper's
+  number.
+
+  Args:
+    name: a key of ``TABLES``.
+    results: per-cell result dicts.
+    num_demos: the demonstration-set size of BC cells (the paper's default 5).
+
+  Returns:
+    A `Table`: each row [row cells..., ours, paper, ours, paper, ..., labels], and footnotes.
+  """
   title, first, _, cols = TABLES[name]
   header = list(first)
   for h, _, _ in cols:
@@ -537,7 +528,26 @@ LEGEND = (
 def write_tables(
   results: list[dict], out_dir: str, num_demos: int = 5, figure: bool = True
 ) -> dict:
-  """Writes tables.md, the CSVs and fig5.png; returns {name: path}."""
+  """Writes every table and the figure.
+
+  Metric (the paper's): per cell the best success over its evaluation points; a seed's score for a
+  suite is the mean over that suite's tasks and cameras; an entry is the mean over the seeds
+  present, in percent. ``[low, high]`` is the 95 % Wilson interval over the evaluation episodes of
+  each cell's best point, pooled over the entry's cells (``[n/a]`` for a file without counts); the
+  per-seed values are in increasing seed order. Output depends only on the set of results, so a
+  resumed sweep gives the same files as an uninterrupted one.
+
+  Args:
+    results: per-cell result dicts.
+    out_dir: output directory.
+    num_demos: the demonstration-set size of BC cells in Tables I-VI.
+    figure: also write ``fig5.png`` (success vs demonstrations, matplotlib Agg).
+
+  Returns:
+    ``{name: path}`` of ``tables.md``, one CSV per table (``table_I.csv`` ... ``table_VI.csv``,
+    ``all_encoders.csv``, ``per_task.csv``), ``entries.csv`` (one line per entry) and ``fig5.png``.
+    CSV footnotes are lines starting with ``#``.
+  """
   os.makedirs(out_dir, exist_ok=True)
   results = sorted(results, key=lambda r: r["cell_id"])
   parts = [f"# Results ({len(results)} cells)\n", LEGEND + "\n"]
