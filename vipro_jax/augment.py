@@ -1,26 +1,6 @@
-"""Per-example image augmentations on device, driven by explicit PRNG keys.
-
-Contract:
-- Every op takes `(key, image)` for ONE image float32 [H, W, 3] with values in [0, 1] and returns an
-  image of the same kind; the same key gives the same output. Batches: `jax.vmap` over
-  `jax.random.split(key, B)` (`augment_batch`, `mocov3_two_views` do it for you).
-- `dm_pix` supplies flips, grayscale, contrast, saturation, hue, Gaussian blur and solarisation;
-  written here: the torchvision-style random resized crop (crop + resize in one
-  `jax.image.scale_and_translate`), multiplicative brightness, the random order of the colour-jitter
-  ops and apply-with-probability.
-- Crop boxes cover the whole frame (`random_resized_crop_box`: torchvision's `get_params`).
-  Frames padded at the bottom / right to one batch shape come with their true size `hw`
-  (the loaders' `image_hw`, int[B, 2]); the box is drawn inside it, so padding is never sampled
-  except by the resampler's border taps (the loaders pad by edge replication).
-- Colour jitter follows torchvision's `ColorJitter(b, c, s, h)`: factors uniform in [1-b, 1+b] etc.,
-  hue shift uniform in [-h, h] (fraction of the hue circle), the four ops in random order. Contrast and
-  saturation use dm-pix's (TF-style) definitions: contrast around the per-channel mean, saturation in
-  HSV space, which differ slightly from torchvision's grayscale blends.
-- `mocov3_two_views(key, images_uint8, out_size)`: MoCo-v3's asymmetric recipe (docs/pretraining.md;
-  MoCo-v3 `main_moco.py`, BYOL's augmentations): both views RandomResizedCrop(scale 0.2-1) ->
-  ColorJitter(0.4, 0.4, 0.2, 0.1) p 0.8 -> grayscale p 0.2 -> blur (sigma in [0.1, 2] pixels at
-  224 px, scaled by out_size / 224 for other sizes) p 1.0 (view 1)
-  / p 0.1 (view 2) -> solarise p 0 / 0.2 -> flip p 0.5 -> ImageNet normalisation.
+"""Per-example image augmentations on device, driven by explicit PRNG keys: each op maps
+``(key, float32 [H, W, 3] in [0, 1])`` to an image of the same kind (same key, same output);
+`augment_batch`, `mocov3_two_views` and `clip_crop_flip` vmap them over split keys.
 """
 
 from __future__ import annotations
@@ -114,7 +94,14 @@ def sample_crop_box(
   ratio=(3 / 4, 4 / 3),
   attempts: int = 10,
 ) -> jax.Array:
-  """`random_resized_crop_box` as one float32[4] (top, left, h, w) for `crop_and_resize`."""
+  """`random_resized_crop_box` as one array for `crop_and_resize`.
+
+  Args:
+    key, height, width, scale, ratio, attempts: as `random_resized_crop_box`.
+
+  Returns:
+    float32[4] (top, left, h, w).
+  """
   box = random_resized_crop_box(key, height, width, scale, ratio, attempts)
   return jnp.stack(box).astype(jnp.float32)
 
@@ -128,6 +115,15 @@ def crop_and_resize(
   coordinate y to y * s + t with s = out / h, t = -top * s. When downscaling, the antialiasing
   kernel of the border output pixels also sees the input pixels just outside the box (torchvision
   crops first, so there those pixels are clamped instead): a one-pixel border difference.
+
+  Args:
+    image: [H, W, C].
+    box: float[4] (top, left, h, w), may be traced.
+    out_size: output side, or (height, width).
+    antialias: antialias when downscaling.
+
+  Returns:
+    float32 [out_h, out_w, C].
   """
   oh, ow = (out_size, out_size) if isinstance(out_size, int) else out_size
   top, left, h, w = box[0], box[1], box[2], box[3]
@@ -153,10 +149,21 @@ def random_resized_crop(
   ratio=(3 / 4, 4 / 3),
   hw=None,
 ) -> jax.Array:
-  """torchvision `RandomResizedCrop(out_size, scale, ratio)` for one image [H, W, C].
+  """torchvision `RandomResizedCrop(out_size, scale, ratio)` for one image.
 
-  `hw` (int[2], may be traced): the true size of a frame padded at the bottom / right to [H, W]
-  (the loaders' `image_hw`); the box is drawn inside it. None: the whole array."""
+  Args:
+    key: PRNG key.
+    image: [H, W, C].
+    out_size: output side.
+    scale: (min, max) fraction of the frame area.
+    ratio: (min, max) aspect ratio w / h.
+    hw: int[2] (may be traced), the true size of a frame padded at the bottom / right to [H, W]
+      (the loaders' ``image_hw``); the box is drawn inside it, so padding is only seen by the
+      resampler's border taps. None: the whole array.
+
+  Returns:
+    float32 [out_size, out_size, C].
+  """
   h, w = _frame_hw(image, hw)
   box = sample_crop_box(key, h, w, scale, ratio)
   return crop_and_resize(image, box, out_size)
@@ -171,7 +178,15 @@ def _frame_hw(image: jax.Array, hw):
 
 # ------------------------------------------------------------------------------------ photometric
 def adjust_brightness(image: jax.Array, factor: jax.Array) -> jax.Array:
-  """torchvision brightness: image * factor (dm-pix's `adjust_brightness` is additive)."""
+  """torchvision brightness: image * factor (dm-pix's `adjust_brightness` is additive).
+
+  Args:
+    image: float image.
+    factor: scalar multiplier.
+
+  Returns:
+    ``image * factor`` (not clipped).
+  """
   return image * factor
 
 
@@ -183,8 +198,21 @@ def color_jitter(
   saturation: float = 0.2,
   hue: float = 0.1,
 ) -> jax.Array:
-  """torchvision `ColorJitter(brightness, contrast, saturation, hue)` with ops in random order;
-  values clipped to [0, 1] after each op."""
+  """torchvision `ColorJitter(brightness, contrast, saturation, hue)` with ops in random order.
+
+  Factors are uniform in [max(0, 1 - b), 1 + b] (likewise contrast, saturation), the hue shift
+  uniform in [-h, h] (fraction of the hue circle). Contrast and saturation use dm-pix's TF-style
+  definitions (contrast around the per-channel mean, saturation in HSV space), which differ
+  slightly from torchvision's grayscale blends.
+
+  Args:
+    key: PRNG key.
+    image: float32 [H, W, 3] in [0, 1].
+    brightness, contrast, saturation, hue: jitter strengths.
+
+  Returns:
+    The jittered image, clipped to [0, 1] after each op.
+  """
   k_perm, k_b, k_c, k_s, k_h = jax.random.split(key, 5)
   fb = jax.random.uniform(k_b, minval=max(0.0, 1 - brightness), maxval=1 + brightness)
   fc = jax.random.uniform(k_c, minval=max(0.0, 1 - contrast), maxval=1 + contrast)
@@ -204,7 +232,14 @@ def color_jitter(
 
 
 def to_grayscale(image: jax.Array) -> jax.Array:
-  """Luma 0.2989 R + 0.587 G + 0.114 B (as torchvision / TF) replicated over 3 channels (torchvision `RandomGrayscale` output)."""
+  """Luma 0.2989 R + 0.587 G + 0.114 B (as torchvision / TF), as torchvision's `RandomGrayscale`.
+
+  Args:
+    image: [H, W, 3].
+
+  Returns:
+    The luma replicated over 3 channels, same shape.
+  """
   return jnp.broadcast_to(pix.rgb_to_grayscale(image, keep_dims=True), image.shape)
 
 
@@ -214,7 +249,17 @@ def gaussian_blur(
   """Gaussian blur with sigma ~ U(sigma) pixels (MoCo-v3 / SimCLR `GaussianBlur([.1, 2.])`).
 
   kernel_size defaults to the odd size covering +-3 sigma_max (13 for sigma_max = 2); borders are
-  reflect-padded (as torchvision's `gaussian_blur`), so a constant image stays constant."""
+  reflect-padded (as torchvision's `gaussian_blur`), so a constant image stays constant.
+
+  Args:
+    key: PRNG key.
+    image: [H, W, C].
+    sigma: (min, max) of the blur sigma in pixels.
+    kernel_size: odd kernel side (None: covers +-3 sigma_max).
+
+  Returns:
+    The blurred image, same shape.
+  """
   s = jax.random.uniform(key, minval=sigma[0], maxval=sigma[1])
   if kernel_size is None:
     kernel_size = 2 * math.ceil(3 * sigma[1]) + 1
@@ -225,13 +270,30 @@ def gaussian_blur(
 
 
 def solarize(image: jax.Array, threshold: float = 0.5) -> jax.Array:
-  """Invert pixels >= threshold (torchvision `RandomSolarize(threshold=128)` on [0, 1] images)."""
+  """Invert pixels >= threshold (torchvision `RandomSolarize(threshold=128)` on [0, 1] images).
+
+  Args:
+    image: float image in [0, 1].
+    threshold: pixels at or above it become ``1 - x``.
+
+  Returns:
+    The solarised image.
+  """
   return pix.solarize(image, threshold)
 
 
 def apply_with_probability(key: jax.Array, p: float, fn, image: jax.Array) -> jax.Array:
-  """fn(image) with probability p, else image. Python p == 0 / 1 are resolved statically; p may
-  also be a traced scalar."""
+  """fn(image) with probability p, else image.
+
+  Args:
+    key: PRNG key.
+    p: probability; Python 0 / 1 are resolved statically, a traced scalar is also accepted.
+    fn: image -> image of the same shape.
+    image: the input.
+
+  Returns:
+    ``fn(image)`` or ``image``.
+  """
   if isinstance(p, (int, float)):
     if p <= 0.0:
       return image
@@ -241,12 +303,29 @@ def apply_with_probability(key: jax.Array, p: float, fn, image: jax.Array) -> ja
 
 
 def random_flip(key: jax.Array, image: jax.Array, p: float = 0.5) -> jax.Array:
-  """Horizontal flip with probability p (dm-pix)."""
+  """Horizontal flip with probability p (dm-pix).
+
+  Args:
+    key: PRNG key.
+    image: [H, W, C].
+    p: flip probability.
+
+  Returns:
+    The (possibly) flipped image.
+  """
   return pix.random_flip_left_right(key, image, probability=p)
 
 
 def normalize(image: jax.Array, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> jax.Array:
-  """[0, 1] image -> (image - mean) / std per channel (ImageNet statistics by default)."""
+  """Per-channel standardisation (ImageNet statistics by default).
+
+  Args:
+    image: [..., 3] in [0, 1].
+    mean, std: per-channel statistics.
+
+  Returns:
+    ``(image - mean) / std``.
+  """
   return (image - jnp.asarray(mean, jnp.float32)) / jnp.asarray(std, jnp.float32)
 
 
@@ -271,14 +350,29 @@ class ViewConfig:
 def mocov3_view_configs(
   out_size: int = 224, crop_scale=(0.2, 1.0)
 ) -> tuple[ViewConfig, ViewConfig]:
-  """MoCo-v3's asymmetric pair (docs/pretraining.md, MoCo-v3): blur 1.0 / 0.1, solarise 0 / 0.2."""
+  """MoCo-v3's asymmetric pair (docs/pretraining.md): blur p 1.0 / 0.1, solarise p 0 / 0.2.
+
+  Args:
+    out_size: view side.
+    crop_scale: RandomResizedCrop area range.
+
+  Returns:
+    ``(view1, view2)`` `ViewConfig`s.
+  """
   v1 = ViewConfig(out_size=out_size, crop_scale=tuple(crop_scale), blur_p=1.0, solarize_p=0.0)
   v2 = ViewConfig(out_size=out_size, crop_scale=tuple(crop_scale), blur_p=0.1, solarize_p=0.2)
   return v1, v2
 
 
 def to_unit_float(image: jax.Array) -> jax.Array:
-  """uint8 [0, 255] -> float32 [0, 1]; float inputs are assumed already in [0, 1]."""
+  """uint8 [0, 255] -> float32 [0, 1]; float inputs are assumed already in [0, 1].
+
+  Args:
+    image: uint8 or float array.
+
+  Returns:
+    float32, same shape.
+  """
   if image.dtype == jnp.uint8:
     return image.astype(jnp.float32) / 255.0
   return image.astype(jnp.float32)
@@ -287,11 +381,19 @@ def to_unit_float(image: jax.Array) -> jax.Array:
 def augment_view(
   key: jax.Array, image: jax.Array, cfg: ViewConfig, *, blur_p=None, solarize_p=None, hw=None
 ) -> jax.Array:
-  """One image (uint8 or [0,1] float, [H, W, 3]) -> augmented float32 [out, out, 3].
+  """One augmented view: crop -> jitter -> grayscale -> blur -> solarise -> flip -> normalise.
 
-  `blur_p` / `solarize_p` override the config's probabilities with (possibly traced) values, so
-  that views differing only in them can be vmapped through one trace (`mocov3_two_views`).
-  `hw`: the true size of a padded frame (`random_resized_crop`)."""
+  Args:
+    key: PRNG key.
+    image: uint8 or [0, 1] float [H, W, 3].
+    cfg: the view's `ViewConfig` (blur sigma given at 224 px, scaled by ``out_size / 224``).
+    blur_p, solarize_p: override the config's probabilities with (possibly traced) values, so
+      views differing only in them vmap through one trace (`mocov3_two_views`).
+    hw: int[2], the true size of a padded frame (`random_resized_crop`).
+
+  Returns:
+    float32 [out_size, out_size, 3] (normalised when ``cfg.normalize``).
+  """
   if image.ndim != 3 or image.shape[-1] != 3:
     raise ValueError(f"augment_view expects one [H, W, 3] image, got {image.shape}")
   blur_p = cfg.blur_p if blur_p is None else blur_p
@@ -313,9 +415,17 @@ def augment_view(
 
 
 def augment_batch(key: jax.Array, images: jax.Array, cfg: ViewConfig, hw=None) -> jax.Array:
-  """[B, H, W, 3] -> [B, out, out, 3], one independent key per example.
+  """`augment_view` over a batch, one independent key per example.
 
-  `hw` int[B, 2] (optional): true size of each padded frame; crops stay inside it."""
+  Args:
+    key: PRNG key.
+    images: [B, H, W, 3], uint8 or [0, 1] float.
+    cfg: the `ViewConfig`.
+    hw: optional int[B, 2], the true size of each padded frame; crops stay inside it.
+
+  Returns:
+    float32 [B, out_size, out_size, 3].
+  """
   if images.ndim != 4:
     raise ValueError(f"augment_batch expects [B, H, W, 3] images, got {images.shape}")
   keys = jax.random.split(key, images.shape[0])
@@ -333,9 +443,22 @@ def _check_hw(hw, b: int) -> None:
 def mocov3_two_views(
   key: jax.Array, images_uint8: jax.Array, out_size: int = 224, crop_scale=(0.2, 1.0), hw=None
 ) -> tuple[jax.Array, jax.Array]:
-  """MoCo-v3's two asymmetric views of a uint8 batch [B, H, W, 3] -> two float32
-  [B, out_size, out_size, 3] normalised batches (module docstring). `hw` int[B, 2] (optional):
-  the true size of each padded frame."""
+  """MoCo-v3's two asymmetric views of a batch.
+
+  Both views: RandomResizedCrop(crop_scale) -> ColorJitter(0.4, 0.4, 0.2, 0.1) p 0.8 ->
+  grayscale p 0.2 -> blur (sigma in [0.1, 2] px at 224, scaled by out_size / 224) p 1.0 (view 1)
+  / p 0.1 (view 2) -> solarise p 0 / 0.2 -> flip p 0.5 -> ImageNet normalisation.
+
+  Args:
+    key: PRNG key.
+    images_uint8: uint8 [B, H, W, 3].
+    out_size: view side.
+    crop_scale: RandomResizedCrop area range.
+    hw: optional int[B, 2], the true size of each padded frame.
+
+  Returns:
+    ``(view1, view2)``, each float32 [B, out_size, out_size, 3], normalised.
+  """
   if images_uint8.ndim != 4 or images_uint8.shape[-1] != 3:
     raise ValueError(f"mocov3_two_views expects uint8 [B, H, W, 3], got {images_uint8.shape}")
   c1, c2 = mocov3_view_configs(out_size, crop_scale)
@@ -371,9 +494,21 @@ def clip_crop_flip(
   hw=None,
   crop_ratio=(3 / 4, 4 / 3),
 ) -> jax.Array:
-  """Clips [B, N, H, W, 3]: one random resized crop + flip per clip, shared by its N frames (so the
-  frames keep their relative motion, the signal of frame-order prediction) -> [B, N, out, out, 3].
-  `hw` int[B, 2] (optional): the true size of each clip's padded frames."""
+  """One random resized crop + flip per clip, shared by its N frames (so the frames keep their
+  relative motion, the signal of frame-order prediction).
+
+  Args:
+    key: PRNG key.
+    frames: [B, N, H, W, 3], uint8 or [0, 1] float.
+    out_size: output side.
+    crop_scale, crop_ratio: RandomResizedCrop area and aspect ranges.
+    flip_p: flip probability per clip.
+    normalize_output: apply ImageNet normalisation.
+    hw: optional int[B, 2], the true size of each clip's padded frames.
+
+  Returns:
+    float32 [B, N, out_size, out_size, 3].
+  """
   if frames.ndim != 5:
     raise ValueError(f"clip_crop_flip expects [B, N, H, W, 3] frames, got {frames.shape}")
   b, n, h, w, _ = frames.shape
