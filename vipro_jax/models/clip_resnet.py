@@ -1,23 +1,5 @@
-"""CLIP's modified ResNet image tower (Radford et al. 2021, Sec. 2.4) in Flax Linen.
-
-Differences from a torchvision ResNet, as in OpenAI's ``clip/model.py`` ``ModifiedResNet`` (and
-open_clip's copy of it):
-- stem of three 3x3 convolutions (``conv1`` stride 2 to ``width/2``, ``conv2`` to ``width/2``,
-  ``conv3`` to ``width``), each with BN + ReLU, then a 2x2 average pool instead of the max pool;
-- anti-aliased strided blocks: a stride-s block computes its 3x3 conv at stride 1 and average-pools
-  ``s x s`` before ``conv3``; its shortcut is ``AvgPool(s) -> 1x1 conv -> BN``;
-- attention pooling: the ``[H*W, C]`` grid, prefixed with its mean, plus a learned positional table
-  ``[H*W + 1, C]``, is attended by the mean token alone (multi-head, separate ``q_proj``, ``k_proj``,
-  ``v_proj``, output ``c_proj``); the output ``[B, output_dim]`` is CLIP's image embedding
-  (``encode_image``).
-
-Contract: ``CLIPModifiedResNet(layers=(3, 4, 6, 3), width=64, output_dim=1024, heads=32,
-image_size=224)`` is RN50; ``model.apply(variables, x, train=False)`` with ``x`` float NHWC
-``[B, image_size, image_size, 3]`` normalised with CLIP's mean/std (``CLIP_MEAN``, ``CLIP_STD``)
-returns ``f32[B, output_dim]``; ``pool="avg"`` returns the mean-pooled ``[B, 32 * width]`` grid
-instead of the attention pool. BatchNorm eps 1e-5 (PyTorch default). Module names mirror the
-state-dict keys (``layer1_0/downsample_0`` <-> ``layer1.0.downsample.0``) for
-``vipro_jax.convert.clip``.
+"""CLIP's modified ResNet image tower in Flax Linen (OpenAI ``ModifiedResNet`` layout): float NHWC
+``[B, S, S, 3]`` normalised with CLIP's mean/std -> the image embedding ``f32[B, output_dim]``.
 """
 
 from __future__ import annotations
@@ -99,7 +81,19 @@ class AttentionPool2d(nn.Module):
 
 
 class CLIPModifiedResNet(nn.Module):
-  """See the module docstring."""
+  """CLIP's ModifiedResNet (RN50: ``layers=(3, 4, 6, 3), width=64, output_dim=1024, heads=32``).
+
+  Differences from a torchvision ResNet: a stem of three 3x3 convs (stride 2 to ``width/2``, then
+  ``width/2``, ``width``; each BN + ReLU) and a 2x2 average pool; anti-aliased strided blocks
+  (3x3 conv at stride 1, then ``s x s`` average pool before ``conv3``; shortcut ``AvgPool(s) ->
+  1x1 conv -> BN``); attention pooling (`AttentionPool2d`). BN eps 1e-5. Module names mirror the
+  state-dict keys (``layer1_0/downsample_0`` <-> ``layer1.0.downsample.0``) for
+  `vipro_jax.convert.clip`.
+
+  ``model.apply(variables, x, train=False)``: ``x`` float NHWC ``[B, image_size, image_size, 3]``
+  (``CLIP_MEAN``, ``CLIP_STD``) -> ``f32[B, output_dim]``; ``pool="avg"`` returns the mean-pooled
+  ``[B, 32 * width]`` grid instead.
+  """
 
   layers: Sequence[int] = (3, 4, 6, 3)
   width: int = 64
@@ -158,6 +152,15 @@ class CLIPModifiedResNet(nn.Module):
 
 
 def clip_resnet(arch: str = "clip_rn50", **kwargs) -> CLIPModifiedResNet:
+  """A registered CLIP ResNet by name.
+
+  Args:
+    arch: a key of ``CLIP_RESNETS``.
+    **kwargs: further `CLIPModifiedResNet` fields.
+
+  Returns:
+    The (uninitialised) `CLIPModifiedResNet`.
+  """
   if arch not in CLIP_RESNETS:
     raise ValueError(f"unknown CLIP ResNet arch {arch!r}; valid: {sorted(CLIP_RESNETS)}")
   layers, width, output_dim, heads, image_size = CLIP_RESNETS[arch]

@@ -1,26 +1,5 @@
-"""ResNet-18/34/50/101 in Flax Linen, laid out as torchvision's v1.5 models.
-
-Contract:
-- ``ResNet(depth, num_classes=None, ...)``; ``model.apply(variables, x, train=False)`` with ``x`` a
-  float NHWC batch already normalised with the ImageNet mean/std (``vipro_jax.models.preprocess``).
-  Returns pooled features ``f32[B, model.num_features]`` (512 for 18/34, 2048 for 50/101 at the
-  default width) or, with ``num_classes``, logits ``f32[B, num_classes]``.
-- ``train=True`` uses batch statistics and needs ``mutable=["batch_stats"]``. Under ``jax.jit`` with
-  the batch sharded over a mesh the statistics are those of the global batch (SyncBN for free);
-  ``bn_axis_name`` is only for use inside ``shard_map``/``pmap``.
-- Layout follows torchvision v1.5 (He et al. 2016, with the stride in the 3x3 conv of the
-  bottleneck): BN eps 1e-5, momentum 0.1 (Flax 0.9), explicit symmetric padding so that strided
-  convolutions match PyTorch exactly. Module names mirror torchvision's state-dict keys
-  (``layer1_0/conv1``, ``downsample_conv``...), which keeps ``vipro_jax.convert.torchvision`` a
-  renaming plus transposes.
-- ``width`` scales every stage (64 is the real model); small widths exist for fast tests.
-- ``dtype`` is the compute dtype (bfloat16 on accelerators); parameters and the outputs stay float32.
-- CPU performance options (same variables and the same numbers up to float rounding as plain
-  ``nn.Conv``/``nn.BatchNorm``; measured on XLA CPU only, docs/measurements.md):
-  ``pointwise_as_matmul`` (1x1 convs as 2-D matrix products), ``stem_as_matmul`` (7x7 stem as
-  im2col + one product), ``fused_batchnorm`` (BatchNorm with a closed-form backward;
-  ``nn.BatchNorm`` is used whenever ``bn_axis_name`` is set). ``None`` (the default) turns each on
-  when ``jax.default_backend() == "cpu"`` and off elsewhere; an explicit True/False wins.
+"""ResNet-18/34/50/101 in Flax Linen with torchvision's v1.5 layout and numerics: ImageNet-normalised
+float NHWC ``[B, H, W, 3]`` -> pooled ``f32[B, num_features]`` (or logits).
 """
 
 from __future__ import annotations
@@ -284,7 +263,21 @@ class Bottleneck(nn.Module):
 
 
 class ResNet(nn.Module):
-  """torchvision-layout ResNet; see the module docstring for the contract."""
+  """torchvision-layout ResNet (v1.5: the stride in the bottleneck's 3x3 conv).
+
+  ``model.apply(variables, x, train=False)``: ``x`` float NHWC normalised with the ImageNet mean/std
+  (`vipro_jax.models.preprocess`) -> pooled ``f32[B, num_features]`` (512 for 18/34, 2048 for
+  50/101 at width 64) or, with ``num_classes``, logits ``f32[B, num_classes]``.
+
+  ``train=True`` uses batch statistics and needs ``mutable=["batch_stats"]``; under ``jax.jit``
+  with the batch sharded over a mesh they are the global batch's (``bn_axis_name`` is only for
+  ``shard_map`` / ``pmap``). BN eps 1e-5, momentum 0.1; explicit symmetric padding so strided convs
+  match PyTorch. Module names mirror torchvision's state-dict keys (`vipro_jax.convert.torchvision`
+  is a renaming plus transposes). ``width`` scales every stage (64 is the real model). ``dtype`` is
+  the compute dtype; parameters and outputs stay f32. ``pointwise_as_matmul``, ``stem_as_matmul``
+  and ``fused_batchnorm`` are CPU performance options with the same variables and numbers
+  (`cpu_tuned_default`: None = on for XLA CPU only).
+  """
 
   depth: int = 50
   num_classes: int | None = None
@@ -379,7 +372,15 @@ class ResNet(nn.Module):
 
 
 def resnet(arch: str, **kwargs) -> ResNet:
-  """``resnet("resnet50", num_classes=1000)`` -> ResNet(depth=50, ...)."""
+  """``resnet("resnet50", num_classes=1000)`` -> ResNet(depth=50, ...).
+
+  Args:
+    arch: ``resnet18`` / ``resnet34`` / ``resnet50`` / ``resnet101``.
+    **kwargs: further `ResNet` fields.
+
+  Returns:
+    The (uninitialised) `ResNet`.
+  """
   if not arch.startswith("resnet") or not arch[6:].isdigit() or int(arch[6:]) not in STAGE_SIZES:
     raise ValueError(f"unknown ResNet arch {arch!r}; valid: {[f'resnet{d}' for d in STAGE_SIZES]}")
   return ResNet(depth=int(arch[6:]), **kwargs)

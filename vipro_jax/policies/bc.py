@@ -1,24 +1,5 @@
-"""Behaviour cloning on frozen features (R3M's protocol, which the paper follows: docs/protocol.md).
-
-Contract
-- Policy input = frozen embedding concatenated with proprioception (``policy_inputs``).
-- ``BCPolicy``: BatchNorm over the input -> Dense 256 -> tanh -> Dense 256 -> tanh -> Dense A, the
-  last layer's weights and bias multiplied by ``last_layer_scale`` (1e-2) at initialisation
-  (mjrl's MLP, which R3M's BC uses). Linear layers use PyTorch's default initialisation
-  (U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and bias) and BatchNorm follows
-  ``torch.nn.BatchNorm1d`` (momentum 0.1, eps 1e-5, biased batch variance to normalise, unbiased
-  variance in the running estimate), so the model is the reference's model, not an approximation.
-- Loss: mean squared error over batch and action dims; Adam (lr 1e-3, torch defaults); minibatches
-  of 32 drawn uniformly *with replacement*; the mean (deterministic) action at evaluation, with
-  BatchNorm in inference mode (running statistics).
-- ``train_bc``: ``jit`` + ``lax.scan`` over ``eval_every`` steps between evaluations; K cells (e.g.
-  the three seeds of one task/camera/demo set) can be trained in one ``vmap``; the evaluation
-  callback sees the parameters of all K cells at once; best success = max over evaluation points.
-
-Speed: the first layer (BatchNorm + Dense over ~2,052 inputs) is ~90% of the FLOPs. Its input is a
-frozen feature (no gradient is wanted for it), so ``bn_dense`` has a custom VJP that needs one
-matrix product instead of autodiff's two: with xhat the normalised batch, G = xhat^T g gives
-dW = gamma*G + beta*sum_b g, dgamma = rowsum(W*G), dbeta = W sum_b g (tested against autodiff).
+"""Behaviour cloning on frozen features (R3M's protocol): `BCPolicy` maps ``[embedding, proprio]``
+f32[B, D] to actions f32[B, A]; `train_bc` trains K cells at once (vmap) with periodic evaluation.
 """
 
 from __future__ import annotations
@@ -101,6 +82,10 @@ def bn_dense(
 ):
   """BatchNorm1d then Dense. ``train``: batch statistics (fused VJP; no gradient w.r.t. ``x``).
 
+  The input is a frozen feature, so the custom VJP needs one matrix product instead of autodiff's
+  two: with xhat the normalised batch and G = xhat^T g, dW = gamma*G + beta*sum_b g,
+  dgamma = rowsum(W*G), dbeta = W sum_b g.
+
   Returns (h, (batch_mean, batch_var_unbiased)) in training, (h, None) in inference.
   """
   x = jax.lax.stop_gradient(x)
@@ -116,7 +101,12 @@ def bn_dense(
 
 
 class BCPolicy(nn.Module):
-  """BatchNorm([embedding, proprio]) -> MLP(hidden, tanh) -> action (docs/protocol.md).
+  """BatchNorm([embedding, proprio]) -> Dense 256 -> tanh -> Dense 256 -> tanh -> Dense A.
+
+  mjrl's MLP, as R3M's BC uses it: the last layer's weights and bias are multiplied by
+  ``last_layer_scale`` (1e-2) at initialisation; linear layers use PyTorch's default init; the
+  BatchNorm follows ``torch.nn.BatchNorm1d`` (momentum 0.1, eps 1e-5, biased batch variance to
+  normalise, unbiased in the running estimate).
 
   ``__call__(x f32[B, D], train)``; training needs ``mutable=["batch_stats"]``.
   """
@@ -335,9 +325,22 @@ def train_bc(
 ) -> BCResult:
   """Train K BC policies at once (vmap) and evaluate every ``eval_every`` steps.
 
-  inputs: f32[N, D] shared by all cells, or f32[K, N, D] one data set per cell; targets likewise
-  with A. keys: PRNG keys [K] (one per cell: init + minibatch sampling). ``num_valid``: int or
-  int[K] rows in use (default N). ``evaluate`` gets the stacked parameters of the K cells.
+  MSE loss over batch and action dims, Adam, minibatches drawn uniformly with replacement, ``jit``
+  + ``lax.scan`` over ``eval_every`` steps between evaluations.
+
+  Args:
+    inputs: f32[N, D] shared by all cells, or f32[K, N, D] one data set per cell.
+    targets: f32[N, A] or f32[K, N, A] demonstrated actions.
+    keys: PRNG keys [K] (one per cell: init + minibatch sampling).
+    hyper: the `BCHyper`.
+    evaluate: called with the stacked parameters of the K cells at each evaluation point.
+    num_valid: int or int[K] rows in use (default N).
+    progress: show a progress bar.
+    desc: its label.
+
+  Returns:
+    A `BCResult` with K rows: success at each evaluation point, the best (max over points) and its
+    step, the loss curve and the final state.
   """
   import time
 
