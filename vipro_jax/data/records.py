@@ -1,26 +1,6 @@
-"""Record schema and shard I/O shared by the dataset builders and the loaders.
-
-Contract
---------
-* A dataset directory is a TensorFlow Datasets (TFDS) directory: ArrayRecord shards
-  ``<prefix>-<split>.array_record-XXXXX-of-YYYYY`` of serialized ``tf.train.Example`` protos, plus
-  TFDS's ``dataset_info.json`` / ``features.json``, so ``tfds.builder_from_directory(DIR)
-  .as_data_source()`` reads it (no TensorFlow needed). Our own files sit beside them:
-  ``manifest.json`` (written last by the builder: counts, shards, skips), ``build_plan.json``, and a
-  sidecar ``<shard>.json`` per shard (record ids in order, sha256).
-* Record fields (TFDS features in brackets):
-
-  - EgoNet clip: ``clip_id`` str [Text], ``video_uid`` str [Text], ``narration`` str [Text],
-    ``timestamp_sec`` float [Scalar float32], ``frame_times`` float[F] [Tensor (None,) float32],
-    ``frames`` F JPEG bytes [Sequence(Image jpeg)] (F = 3 for the paper's EgoNet).
-  - Image folder: ``record_id`` str [Text], ``label`` int [ClassLabel], ``label_name`` str [Text],
-    ``frames`` [1 JPEG] [Sequence(Image jpeg)].
-
-  :func:`deserialize` returns them as Python values (str, float, list of float, list of bytes, int);
-  ``frames`` stay JPEG bytes, decoded only when and where needed. float features are float32 on
-  disk (tf.train.Example has no float64); exact timestamps in ms are part of ``clip_id``.
-* Shards are written to ``<name>.tmp`` and renamed when complete (:class:`ShardWriter`), so a file
-  with the final name is always whole. ``group_size:1`` gives grain one record per random read.
+"""Record schema and shard I/O shared by the dataset builders and the loaders: a dataset directory
+is a TFDS directory of ArrayRecord shards of ``tf.train.Example`` records plus our manifest and
+sidecars.
 """
 
 from __future__ import annotations
@@ -70,7 +50,20 @@ def shard_name(prefix: str, index: int, count: int, split: str = "train") -> str
 
 
 def serialize(record: dict[str, Any]) -> bytes:
-  """Record dict -> serialized tf.train.Example (deterministic bytes)."""
+  """Record dict -> serialized tf.train.Example (deterministic bytes).
+
+  Record fields (TFDS features in brackets). EgoNet clip: ``clip_id`` str [Text], ``video_uid``
+  str [Text], ``narration`` str [Text], ``timestamp_sec`` float [Scalar float32], ``frame_times``
+  float[F] [Tensor (None,) float32], ``frames`` F JPEG bytes [Sequence(Image jpeg)]. Image folder:
+  ``record_id`` str [Text], ``label`` int [ClassLabel], ``label_name`` str [Text], ``frames``
+  [1 JPEG]. Floats are stored as float32 (exact timestamps in ms are part of ``clip_id``).
+
+  Args:
+    record: a dict with the fields above.
+
+  Returns:
+    The serialized bytes.
+  """
   ex = Example()
   feat = ex.features.feature
   for k, v in record.items():
@@ -90,7 +83,15 @@ def serialize(record: dict[str, Any]) -> bytes:
 
 
 def deserialize(data: bytes) -> dict[str, Any]:
-  """Serialized tf.train.Example -> record dict (str / float / list / bytes / int values)."""
+  """Serialized tf.train.Example -> record dict.
+
+  Args:
+    data: bytes written by `serialize`.
+
+  Returns:
+    The record (str / float / list of float / list of JPEG bytes / int values); frames stay JPEG
+    bytes, decoded only where needed.
+  """
   ex = Example.FromString(data)
   out: dict[str, Any] = {}
   for k, f in ex.features.feature.items():
@@ -267,7 +268,19 @@ def write_json_atomic(path: str, obj: Any) -> None:
 
 
 def load_manifest(data_dir: str) -> dict[str, Any]:
-  """Read ``data_dir/manifest.json``; a clear error when the directory is not a built dataset."""
+  """Read ``data_dir/manifest.json``; a clear error when the directory is not a built dataset.
+
+  A built directory holds ArrayRecord shards ``<prefix>-<split>.array_record-XXXXX-of-YYYYY``
+  (``tfds.builder_from_directory(DIR).as_data_source()`` reads them, no TensorFlow needed), TFDS's
+  ``dataset_info.json`` / ``features.json``, ``build_plan.json``, a sidecar ``<shard>.json`` per
+  shard (record ids in order, sha256) and ``manifest.json`` (written last: counts, shards, skips).
+
+  Args:
+    data_dir: the dataset directory.
+
+  Returns:
+    The manifest dict.
+  """
   path = os.path.join(data_dir, MANIFEST)
   if not os.path.isfile(path):
     raise FileNotFoundError(

@@ -1,26 +1,5 @@
-"""MetaWorld task core on metaworld 3.0.0's own v3 env classes (docs/protocol.md, MetaWorld).
-
-Contract (`vipro_jax.envs.base.TaskCore`):
-
-* Tasks: assembly, bin-picking, button-press-topdown, drawer-open, hammer (``<task>-v3`` classes of
-  `metaworld.env_dict.ALL_V3_ENVIRONMENTS`), goal-observable (obs[36:39] = goal), horizon 500,
-  frame skip 5, action f[4] in [-1, 1] (xyz mocap delta x 1/100, gripper), clipped to [-1, 1].
-* Randomised start: object and goal positions are re-drawn at EVERY reset from the episode's seed:
-  ``env.seed(seed); env.reset()`` with metaworld's `seeded_rand_vec` mode (the rand vec comes from
-  the env's seeded `np_random`), so the same seed gives the same start, and it equals what an
-  unmodified metaworld env seeded the same way produces.
-* Model: the env's own `model_name` XML loaded with `mujoco.MjSpec`, plus R3M's cameras
-  ``top_cap2`` (pos 0 0.9 0.6), ``left_cap2`` (-0.5 0 0.4), ``right_cap2`` (0.3 0 0.5), all
-  ``targetbody`` tracking ``tablelink``. `for_mjx=True` applies `mjx_geometry.adapt_for_mjx`:
-  every colliding cylinder becomes a 16-sided convex prism of the same radius and half-height
-  (same body inertia) and colliding box/mesh margins become 0 (MJX 3.11 lacks cylinder-box
-  collisions and box-mesh margins); drawer-open and bin-picking have no colliding cylinder, so
-  their model is unchanged.
-  The env is built from that spec by overriding gymnasium's `MujocoEnv._initialize_simulation`.
-* One env step (identical to `SawyerXYZEnv.step`): `set_action` (mocap xyz delta + gripper ctrl),
-  `mj_step(nstep=5)` by the backend, `post_step` (rnePostConstraint, target sites, mj_forward,
-  obs, metaworld's `evaluate_state`). proprio = obs[:4] (hand xyz, gripper), state = obs f32[39],
-  reward = metaworld's v3 reward, solved = info["success"]; episode success = flag at the last step.
+"""MetaWorld task core (`MetaWorldTask`, a `vipro_jax.envs.base.TaskCore`) on metaworld 3.0.0's own
+v3 env classes: actions f32[4] in [-1, 1], proprio f32[4], state f32[39] (the goal-observable obs).
 """
 
 from __future__ import annotations
@@ -59,7 +38,17 @@ def env_class(task: str) -> type:
 
 
 def add_cameras(spec: mujoco.MjSpec) -> mujoco.MjSpec:
-  """Adds R3M's three cameras (targetbody tablelink) to `spec` in place and returns it."""
+  """Adds R3M's three cameras to `spec` in place.
+
+  ``top_cap2`` (pos 0 0.9 0.6), ``left_cap2`` (-0.5 0 0.4), ``right_cap2`` (0.3 0 0.5), all
+  ``targetbody`` tracking ``tablelink``.
+
+  Args:
+    spec: a MetaWorld `mujoco.MjSpec`.
+
+  Returns:
+    The same spec.
+  """
   names = {b.name for b in spec.bodies}
   if CAMERA_TARGET_BODY not in names:
     raise ValueError(f"metaworld model has no body {CAMERA_TARGET_BODY!r} to aim cameras at")
@@ -127,7 +116,22 @@ def reference_reset(env, seed: int) -> np.ndarray:
 
 
 class MetaWorldTask(TaskCore):
-  """One MetaWorld v3 env as a `TaskCore` (see the module docstring)."""
+  """One MetaWorld v3 env as a `TaskCore`.
+
+  * Tasks: assembly, bin-picking, button-press-topdown, drawer-open, hammer (``<task>-v3`` of
+    `metaworld.env_dict.ALL_V3_ENVIRONMENTS`), goal-observable (obs[36:39] = goal), horizon 500,
+    frame skip 5, action f[4] (xyz mocap delta x 1/100, gripper) clipped to [-1, 1].
+  * Reset: object and goal positions re-drawn at every reset from the seed (``env.seed(seed);
+    env.reset()`` with metaworld's seeded rand vec), equal to what an unmodified metaworld env
+    seeded the same way produces (`reference_reset`).
+  * Model: the env's own XML plus R3M's cameras (`add_cameras`); ``for_mjx=True`` applies
+    `vipro_jax.envs.mjx_geometry.adapt_for_mjx`.
+  * Step (as `SawyerXYZEnv.step`): `set_action` (mocap xyz delta + gripper ctrl), the backend's
+    ``mj_step(nstep=5)``, `post_step` (rnePostConstraint, target sites, mj_forward, obs,
+    metaworld's ``evaluate_state``). proprio = obs[:4] (hand xyz, gripper), state = obs f32[39],
+    reward = metaworld's v3 reward, solved = ``info["success"]``; episode success = the flag at the
+    last step.
+  """
 
   suite = "metaworld"
   horizon = HORIZON
