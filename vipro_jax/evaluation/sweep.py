@@ -1,25 +1,5 @@
-"""A resumable, shardable sweep over protocol cells (used by ``experiments.evaluate``).
-
-Contract
-- ``resolve_encoders(config, encoder_flag, label_flag) -> [(label, spec)]``: ``--encoder=SPEC`` (one
-  row, label from ``--label`` or derived from the spec), ``config.encoders`` (``"LABEL=SPEC,..."``)
-  or, for the ``official`` variant, ``config.official`` (``"ROW=PATH,..."`` -> the Table VI spec
-  of that row via ``vipro_jax.convert.official_spec``).
-- ``run_sweep(config, encoders, workdir, shard=(i, n), group_runner=None)``: enumerates cells,
-  groups seeds, keeps shard i of n, validates every remaining cell's inputs *before* any work
-  (clear errors), skips cells whose result exists, writes the resolved config to
-  ``workdir/config.<method>.json`` and one JSON per finished cell (atomic), tqdm over groups.
-  ``group_runner(cells, bundle, config, cache) -> [result dicts]`` defaults to BC/PPO; tests pass
-  a fast fake. Encoders load lazily, once per encoder label.
-- Each result records the settings it was computed with (``cell_settings``: the config less the
-  keys that only choose which cells run, plus the encoder spec). A finished cell whose settings
-  differ from this run's stops the sweep with ``CellSettingsError`` naming the cells and keys,
-  unless ``recompute_changed`` (then the old result is kept as ``<cell>.json.replaced`` and the
-  cell runs again).
-- ``config_reads(config, encoders)``: the keys a sweep reads; ``check_overrides`` refuses a
-  command-line key it does not read (``--config.encoder_seed`` without a ``scratch:`` encoder,
-  ``--config.image_size`` for state input, ``--config.ppo.desired_kl`` without the adaptive
-  schedule, ``--config.variant``, ...) and a ``demo_dir`` that does not exist.
+"""A resumable, shardable sweep over protocol cells (used by ``experiments.evaluate``):
+`run_sweep` writes one result JSON per finished cell under ``workdir`` and skips cells already done.
 """
 
 from __future__ import annotations
@@ -60,6 +40,14 @@ class CellSettingsError(ValueError):
 
 
 def derive_label(spec: str) -> str:
+  """A row label for an encoder spec given without ``--label``.
+
+  Args:
+    spec: an encoder spec or ``"state"``.
+
+  Returns:
+    ``"<kind>-<basename of its last argument>"`` (e.g. ``mocov3-r-50.pth.tar``), or the kind.
+  """
   if spec == "state":
     return "state"
   kind, _, rest = spec.partition(":")
@@ -80,7 +68,19 @@ def _pairs(text: str, what: str) -> list[tuple[str, str]]:
 def resolve_encoders(
   config, encoder: str | None = None, label: str | None = None
 ) -> list[tuple[str, str]]:
-  """(label, spec) pairs to evaluate (module docstring)."""
+  """The (label, spec) pairs to evaluate, checked before any work.
+
+  Args:
+    config: the sweep config; ``config.encoders`` (``"LABEL=SPEC,..."``) and, for the ``official``
+      variant, ``config.official`` (``"ROW=PATH,..."`` -> that Table VI row's spec via
+      `vipro_jax.convert.official_spec`) add rows; ``use_state`` alone gives ``("state", "state")``.
+    encoder: ``--encoder=SPEC`` (one row).
+    label: ``--label`` for it (default `derive_label`).
+
+  Returns:
+    ``[(label, spec)]``; raises ValueError on no encoder, duplicate labels, an unparsable spec or
+    a missing file.
+  """
   from vipro_jax import convert
 
   pairs: list[tuple[str, str]] = []
@@ -112,6 +112,16 @@ def resolve_encoders(
 
 
 def resolve_suites(config) -> dict[str, dict]:
+  """The suites, tasks and cameras a sweep covers.
+
+  Args:
+    config: the sweep config (``suites``, optional ``only_suites`` / ``only_tasks``, comma lists;
+      empty task or camera lists mean every one of the suite).
+
+  Returns:
+    ``{suite: {"tasks": [...], "cameras": [...]}}``; raises ValueError on a name that matches
+    nothing.
+  """
   from vipro_jax import envs
 
   out = {}
@@ -246,7 +256,20 @@ def check_overrides(
   config, encoders: Sequence[tuple[str, str]], overrides, explicit_encoders: bool = True
 ) -> None:
   """Refuse command-line keys this sweep does not read, and a ``demo_dir`` that does not exist
-  (``ConfigError``, naming them)."""
+  (``ConfigError``, naming them).
+
+  E.g. ``--config.encoder_seed`` without a ``scratch:`` encoder, ``--config.image_size`` for state
+  input, ``--config.ppo.desired_kl`` without the adaptive schedule.
+
+  Args:
+    config: the sweep config.
+    encoders: ``[(label, spec)]``.
+    overrides: dotted keys set on the command line.
+    explicit_encoders: as in `config_reads`.
+
+  Returns:
+    None.
+  """
   overrides = list(overrides)
   config_guard.check_paths(
     config_guard.flatten(config), [k for k in ("demo_dir",) if k in overrides]
@@ -326,10 +349,29 @@ def run_sweep(
   validate: bool = True,
   recompute_changed: bool = False,
 ) -> dict:
-  """Runs this shard's unfinished cells; returns counts {"total", "skipped", "ran"}.
+  """Runs this shard's unfinished cells.
 
-  ``recompute_changed``: rerun finished cells whose recorded settings differ from this run's
-  (otherwise they stop the sweep with ``CellSettingsError``).
+  Enumerates cells, groups seeds, keeps shard i of n, validates every remaining cell's inputs
+  before any work, skips cells whose result exists, writes the resolved config to
+  ``workdir/config.<method>.json`` and one JSON per finished cell (atomic). Each result records
+  its `cell_settings`; a finished cell whose settings differ from this run's stops the sweep with
+  `CellSettingsError` naming the cells and keys.
+
+  Args:
+    config: the sweep config.
+    encoders: ``[(label, spec)]`` from `resolve_encoders`; each loads lazily, once.
+    workdir: result directory.
+    shard: ``(i, n)``.
+    group_runner: ``(cells, bundle, config, cache) -> [result dicts]`` (default
+      `DefaultGroupRunner`: BC/PPO; tests pass a fast fake).
+    encoder_loader: replaces the encoder loader of `cells.load_encoder_bundle`.
+    progress: tqdm over groups.
+    validate: check every BC cell's inputs first.
+    recompute_changed: rerun finished cells whose settings differ (the old result is kept as
+      ``<cell>.json.replaced``) instead of stopping.
+
+  Returns:
+    Counts ``{"total", "skipped", "ran"}``.
   """
   from tqdm.auto import tqdm
 
