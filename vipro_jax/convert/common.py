@@ -1,23 +1,5 @@
-"""Reading foreign checkpoint files safely and renaming their tensors into Flax variables.
-
-Contract:
-- ``read_checkpoint(path, allow_torchscript=False) -> object``: the file's top-level object.
-  ``.safetensors`` files go through ``safetensors``; every other file through
-  ``torch.load(weights_only=True)`` (both via ``checkpoint_io``), which only unpickles tensors and plain containers and never
-  runs code from the file. A TorchScript archive (OpenAI's CLIP ``.pt`` files are TorchScript) can
-  only be read by ``torch.jit.load``, which *executes the archive's code*; it is therefore refused
-  with a :class:`UnsafeCheckpointError` unless ``allow_torchscript=True``, and then only its
-  ``state_dict()`` is kept.
-- ``load_foreign_state_dict(path_or_sd, unwrap, allow_torchscript)``: the flat ``{key: ndarray}``
-  state dict nested under the first of ``unwrap`` (``"state_dict"``, ``"model"``, ``"r3m"``...).
-- ``to_safetensors(src, dst, allow_torchscript=False)``: rewrite any readable checkpoint as
-  ``.safetensors`` (nested keys joined by ``.``), e.g. OpenAI's TorchScript ``RN50.pt`` once.
-- ``convert_by_rules(state_dict, template, rule, where)``: fill a Flax variables tree whose shapes
-  are given by ``template`` (``jax.eval_shape`` of ``model.init``) from a flat torch state dict.
-  ``rule(path) -> torch key`` names the source of each Flax leaf; kernels are transposed from
-  PyTorch's layout (``Linear`` ``[out, in]`` -> ``[in, out]``; ``Conv2d`` ``OIHW`` -> ``HWIO``).
-  Any missing key, any unused key not matched by ``ignore``, and any shape mismatch raises a
-  :class:`CheckpointMismatchError` listing the missing and unexpected keys.
+"""Reading foreign checkpoint files safely (no code from the file runs unless TorchScript is allowed)
+and renaming their tensors into Flax variables (`convert_by_rules`).
 """
 
 from __future__ import annotations
@@ -79,8 +61,22 @@ def is_torchscript_archive(path: str) -> bool:
 
 
 def read_checkpoint(path: str, allow_torchscript: bool = False) -> Any:
-  """Read ``path`` without executing code from it (see the module docstring); plain files go
-  through ``vipro_jax.convert.checkpoint_io.read_checkpoint``."""
+  """Read ``path`` without executing code from it.
+
+  ``.safetensors`` files go through ``safetensors``, every other file through
+  ``torch.load(weights_only=True)`` (both via `vipro_jax.convert.checkpoint_io.read_checkpoint`),
+  which only unpickles tensors and plain containers. A TorchScript archive (OpenAI's CLIP ``.pt``)
+  can only be read by ``torch.jit.load``, which executes the archive's code: it is refused with
+  `UnsafeCheckpointError` unless ``allow_torchscript=True``, and then only its ``state_dict()`` is
+  kept.
+
+  Args:
+    path: the checkpoint file.
+    allow_torchscript: accept a TorchScript archive.
+
+  Returns:
+    The file's top-level object.
+  """
   path = os.fspath(path)
   if not os.path.isfile(path):
     raise FileNotFoundError(f"checkpoint file not found: {path!r}")
@@ -124,8 +120,17 @@ def to_safetensors(src: str, dst: str, allow_torchscript: bool = False) -> str:
 def load_foreign_state_dict(
   path_or_state_dict: Any, unwrap: Iterable[str], allow_torchscript: bool = False
 ) -> dict:
-  """A file (read as above) or an in-memory mapping -> flat ``{key: np.ndarray}``, unwrapped from
-  the first of ``unwrap`` present (``state_dict``, ``model``, ``r3m``...)."""
+  """The flat state dict of a checkpoint.
+
+  Args:
+    path_or_state_dict: a file (read by `read_checkpoint`) or an in-memory mapping.
+    unwrap: container keys tried in order (``state_dict``, ``model``, ``r3m``...); the first
+      present is descended into.
+    allow_torchscript: as in `read_checkpoint`.
+
+  Returns:
+    Flat ``{key: np.ndarray}``.
+  """
   if isinstance(path_or_state_dict, (str, os.PathLike)):
     path_or_state_dict = read_checkpoint(path_or_state_dict, allow_torchscript)
   return checkpoint_io.to_state_dict(path_or_state_dict, tuple(unwrap))
@@ -148,7 +153,22 @@ def convert_by_rules(
   where: str,
   ignore: Iterable[str] = (r".*num_batches_tracked$",),
 ) -> dict:
-  """Build Flax variables shaped like ``template`` from ``state_dict`` (module docstring)."""
+  """Build Flax variables shaped like ``template`` from a flat torch ``state_dict``.
+
+  Kernels are transposed from PyTorch's layout (``Linear`` ``[out, in]`` -> ``[in, out]``;
+  ``Conv2d`` ``OIHW`` -> ``HWIO``).
+
+  Args:
+    state_dict: flat ``{torch key: array}``.
+    template: the variables' shapes (``jax.eval_shape`` of ``model.init``).
+    rule: ``path -> torch key`` naming the source of each Flax leaf.
+    where: name used in error messages.
+    ignore: regexes of unused torch keys that are allowed.
+
+  Returns:
+    The variables tree. Any missing key, unused key not matched by ``ignore`` or shape mismatch
+    raises `CheckpointMismatchError` listing the missing and unexpected keys.
+  """
   flat = traverse_util.flatten_dict(dict(template))
   ignore_re = [re.compile(p) for p in ignore]
   out, missing, shape_errors, used = {}, [], [], set()

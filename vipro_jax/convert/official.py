@@ -1,21 +1,5 @@
-"""The paper's Table VI ("official models") as encoder-spec templates.
-
-``OFFICIAL_ENCODERS[row] = (spec template, description)``; ``{path}`` is the user's downloaded file.
-``official_spec(row, path) -> spec`` fills it in. Rows in the paper's order (Table VI; the MoCo-v3
-row is also Table IV's MoCo-v3 ImageNet baseline, and ``R3M`` is Table IV's R3M row):
-
-- ``IN-sup``  torchvision ResNet-50 supervised on ImageNet (e.g. ``resnet50-0676ba61.pth`` /
-  ``resnet50-19c8e357.pth``).
-- ``MDETR``   MDETR's ResNet-101 (``pretrained_resnet101_checkpoint.pth``), the backbone under
-  ``backbone.0.body.`` of the ``model`` state dict.
-- ``CLIP``    CLIP RN50 image tower (OpenAI ``RN50.pt``, a TorchScript archive: needs
-  ``allow_torchscript=True``; or an open_clip / converted state dict).
-- ``MAE``     MAE ViT-B/16 (``mae_pretrain_vit_base.pth``).
-- ``MVP``     MVP ViT-L/16 (``mae_pretrain_egosoup_vit_large_256.pth``), trained at 256 px.
-- ``MoCo-v3`` moco-v3 ResNet-50 (``r-50-1000ep.pth.tar`` or ``r-50-300ep.pth.tar``).
-- ``R3M``     R3M ResNet-50 (``r3m_50/model.pt``).
-
-Vi-PRoM itself is this project's own export: ``vipro:DIR``.
+"""The paper's Table VI ("official models") as encoder-spec templates: ``OFFICIAL_ENCODERS[row] =
+(spec template, description)`` and `official_spec(row, path)`.
 """
 
 from __future__ import annotations
@@ -43,7 +27,21 @@ PAPER_TABLE_VI = {
 
 
 def official_spec(row: str, path: str) -> str:
-  """``official_spec("MDETR", "/ckpt/mdetr.pth") -> "torchvision:resnet101:/ckpt/mdetr.pth"``."""
+  """``official_spec("MDETR", "/ckpt/mdetr.pth") -> "torchvision:resnet101:/ckpt/mdetr.pth"``.
+
+  Expected files: IN-sup torchvision ``resnet50-0676ba61.pth`` / ``resnet50-19c8e357.pth``; MDETR
+  ``pretrained_resnet101_checkpoint.pth``; CLIP OpenAI ``RN50.pt`` (TorchScript: needs
+  ``allow_torchscript=True``) or an open_clip / converted state dict; MAE
+  ``mae_pretrain_vit_base.pth``; MVP ``mae_pretrain_egosoup_vit_large_256.pth`` (256 px); MoCo-v3
+  ``r-50-1000ep.pth.tar`` / ``r-50-300ep.pth.tar``; R3M ``r3m_50/model.pt``.
+
+  Args:
+    row: a key of ``OFFICIAL_ENCODERS``, or ``"Vi-PRoM"`` (this project's export directory).
+    path: the downloaded file (or export directory).
+
+  Returns:
+    The encoder spec; raises ValueError on an unknown row.
+  """
   if row == "Vi-PRoM":
     return f"vipro:{path}"
   if row not in OFFICIAL_ENCODERS:

@@ -1,21 +1,5 @@
-"""Projection / prediction / classification heads of the pre-training methods.
-
-Contract: Flax Linen modules on pooled features f32[B, D] -> f32[B, out]; `train=True` uses batch
-statistics and needs `mutable=["batch_stats"]` (under jit over a sharded batch the BatchNorm
-statistics span the global batch: MoCo-v3's SyncBN for free).
-
-- `MLPHead(hidden_dim, out_dim, num_layers=2, last_bn=True)`: MoCo-v3's `_build_mlp` (Chen, Xie & He
-  2021, `moco/builder.py`): every Linear without bias; BN + ReLU after each hidden Linear; the last
-  Linear followed by BN without affine parameters when `last_bn` (projector), nothing (predictor).
-  ResNet-50: projector 2048 -> 4096 -> 256 (last_bn), predictor 256 -> 4096 -> 256 (no last BN).
-- `LinearHead(num_classes)`: a Dense classifier (Vi-PRoM's h1 / h2, the supervised classifier).
-- `ScoreMLP(hidden=(1024,) * 4)`: R3M's language reward G([e_0; e_t; l]) -> scalar score
-  (R3M's `LanguageReward`: four hidden Linear + ReLU layers, then Linear to 1).
-- `SetOrderHead(num_frames, hidden)`: Vi-PRoM's frame-order head h2 reading a whole shuffled clip,
-  f32[B, N, D] -> logits f32[B, N, N] (row k: the original position of frame k). Permutation-
-  equivariant: each frame (its feature and its deviation from the clip's mean) is compared with
-  every other frame of its clip (a pairwise relation network, mean over the others), so shuffling
-  the input only shuffles the output rows.
+"""Projection / prediction / classification heads of the pre-training methods: Flax Linen modules on
+pooled features f32[B, D] -> f32[B, out] (`SetOrderHead`: clip features f32[B, N, D]).
 """
 
 from __future__ import annotations
@@ -30,6 +14,15 @@ BN_EPS = 1e-5
 
 
 class MLPHead(nn.Module):
+  """MoCo-v3's ``_build_mlp``: f32[B, D] -> f32[B, out_dim].
+
+  Every Linear without bias; BN + ReLU after each hidden Linear; the last Linear followed by a BN
+  without affine parameters when ``last_bn`` (projector) and by nothing otherwise (predictor).
+  ResNet-50: projector 2048 -> 4096 -> 256 (last_bn), predictor 256 -> 4096 -> 256. ``train=True``
+  uses batch statistics (global under jit over a sharded batch) and needs
+  ``mutable=["batch_stats"]``.
+  """
+
   hidden_dim: int
   out_dim: int
   num_layers: int = 2
@@ -53,6 +46,9 @@ class MLPHead(nn.Module):
 
 
 class LinearHead(nn.Module):
+  """A Dense classifier f32[B, D] -> logits f32[B, num_classes] (Vi-PRoM's h1, the supervised
+  classifier); ``zero_init`` starts the kernel at zero."""
+
   num_classes: int
   zero_init: bool = False
   dtype: Any = jnp.float32
@@ -67,6 +63,11 @@ class LinearHead(nn.Module):
 
 
 class ScoreMLP(nn.Module):
+  """R3M's language reward ``G([e_0; e_t; l])``: four hidden Linear + ReLU layers, then Linear to 1.
+
+  ``__call__(e0 f32[B, D], et f32[B, D], lang f32[B, L]) -> f32[B]`` scores.
+  """
+
   hidden: Sequence[int] = (1024, 1024, 1024, 1024)
   dtype: Any = jnp.float32
 
@@ -79,6 +80,14 @@ class ScoreMLP(nn.Module):
 
 
 class SetOrderHead(nn.Module):
+  """Vi-PRoM's frame-order head h2 over a whole shuffled clip: f32[B, N, D] -> logits f32[B, N, N]
+  (row k: the original position of frame k).
+
+  Permutation-equivariant: each frame (its feature and its deviation from the clip's mean) is
+  compared with every other frame of its clip (a pairwise relation network, mean over the
+  others), so shuffling the input only shuffles the output rows.
+  """
+
   num_frames: int
   hidden: int = 256
   dtype: Any = jnp.float32
