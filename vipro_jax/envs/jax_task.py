@@ -1,22 +1,5 @@
 """Pure-JAX task protocol over `mjx.Data`: the `TaskState` pytree, the `JaxTask` protocol and the
 registry of JAX task cores (`make_jax_task(suite, task)`, found lazily by module name).
-
-One environment step of a `JaxTask` (every method but `mj_model`/`start_bank` is pure jnp and
-vmappable; the physics in between is `frame_skip` calls of `mjx.step`)::
-
-    d, ts = task.apply_action(m, d, ts, action)     # clip as the suite does, write ctrl / mocap
-    d = frame_skip x mjx.step(m, d)
-    d, ts = task.after_physics(m, d, ts)             # bookkeeping (sees t = steps BEFORE this one)
-    ts = ts.replace(t=t_before + 1)                  # the env owns both counters
-    obs = task.observe(m, d, ts); r = task.reward(m, d, ts); flag = task.solved(m, d, ts)
-    ts = ts.replace(solved_count=count_before + flag); success = task.success(ts)
-
-The env sets `t` and `solved_count` itself (overriding whatever `after_physics` wrote), so a task
-may, but need not, count steps. `m` is the base `mjx.Model` with the episode's `model_fields`
-applied (`m.replace(**fields)`, vmappable).
-
-Starts come from a host `start_bank(seeds)` built by the suite's numpy core (the reference), so a
-JAX env started from bank row i is exactly where the native backend's `reset(seeds[i])` puts it.
 """
 
 from __future__ import annotations
@@ -46,7 +29,22 @@ class TaskState:
 
 @runtime_checkable
 class JaxTask(Protocol):
-  """One (suite, task) as pure jnp functions of (mjx.Model, mjx.Data, TaskState)."""
+  """One (suite, task) as pure jnp functions of (mjx.Model, mjx.Data, TaskState).
+
+  Every method but `mj_model` / `start_bank` is pure jnp and vmappable. One env step::
+
+      d, ts = task.apply_action(m, d, ts, action)     # clip as the suite does, write ctrl / mocap
+      d = frame_skip x mjx.step(m, d)
+      d, ts = task.after_physics(m, d, ts)             # sees t = steps BEFORE this one
+      ts = ts.replace(t=t_before + 1)                  # the env owns both counters
+      obs = task.observe(m, d, ts); r = task.reward(m, d, ts); flag = task.solved(m, d, ts)
+      ts = ts.replace(solved_count=count_before + flag); success = task.success(ts)
+
+  The env sets ``t`` and ``solved_count`` itself. ``m`` is the base ``mjx.Model`` with the
+  episode's ``model_fields`` applied (``m.replace(**fields)``). Starts come from a host
+  ``start_bank(seeds)`` built by the suite's numpy core, so bank row i is exactly where the native
+  backend's ``reset(seeds[i])`` puts the env.
+  """
 
   suite: str
   task: str

@@ -1,23 +1,5 @@
-"""Legacy MJX backend for suites WITHOUT a pure-JAX task core: jitted physics, host task logic.
-
-Used by `envs.make(..., backend="mjx")` only when `jax_task.jax_task_available(suite)` is False
-(`vipro_jax.envs.mjx_backend.MjxBatchedEnv` is the pure-JAX path).
-
-Contract (API: vipro_jax/envs/base.py; same observations, rewards and flags as the native backend):
-
-* Physics on the JAX device: the model compiled from `core.build_spec(for_mjx=True)` is put on the
-  device once; the `per_episode_model_fields` a core's reset writes (MetaWorld: body/site poses of
-  object and goal) are batched over envs and vmapped together with `mjx.Data`. One env step =
-  `frame_skip` calls of `mjx.step` inside `lax.fori_loop`; the jitted function takes the model as
-  an argument, so it compiles once per (task, N) per process, shared by every env instance.
-* Task logic is the SAME code as on the native backend, run on the host by ONE task core that is
-  multiplexed over the N envs: per env its Python task state (`get_task_state`) and its model
-  fields are restored, then `reset` / `set_action` / `post_step` / `observe` / `reward` /
-  `solved` run on a host `MjData` that holds that env's physics state. Per step the device sends
-  back the physics state (qpos, qvel, act, mocap, warm start, time) and receives ctrl and mocap.
-  The host work is O(N) Python per step: fine for tests and CPU checks, the bottleneck for very
-  large N on an accelerator; `step_physics(actions_ctrl...)` is exposed for pure-physics timing.
-* Rendering (when asked) is done on the host with the native renderer from the synced states.
+"""MJX backend for suites without a pure-JAX task core: jitted, vmapped physics on device, host task
+logic; a `vipro_jax.envs.base.BatchedEnv` with the native backend's observations, rewards and flags.
 """
 
 from __future__ import annotations
@@ -76,7 +58,18 @@ def _jitted():
 
 
 class HostLoopMjxBatchedEnv(BatchedEnv):
-  """Batched MJX env with host task logic (see module docstring)."""
+  """Batched MJX env with host task logic (used by ``envs.make(..., backend="mjx")`` only when
+  `jax_task.jax_task_available(suite)` is False; `mjx_backend.MjxBatchedEnv` is the pure-JAX path).
+
+  Physics: the model from ``core.build_spec(for_mjx=True)`` is put on the device once; the core's
+  `per_episode_model_fields` are batched over envs and vmapped with ``mjx.Data``. One env step =
+  ``frame_skip`` ``mjx.step`` calls in ``lax.fori_loop``, compiled once per (task, N) per process.
+  Task logic is the native backend's code, run on the host by one core multiplexed over the N envs
+  (per env its task state and model fields are restored on a host ``MjData``); per step the device
+  sends back the physics state and receives ctrl and mocap, so host work is O(N) Python per step.
+  `step_physics` is exposed for pure-physics timing. Rendering uses the native renderer on the
+  synced states.
+  """
 
   def __init__(
     self,

@@ -1,21 +1,5 @@
-"""Batched, pipelined policy rollouts over `vipro_jax.envs` BatchedEnvs.
-
-Contract
-- ``run_episodes(envs, actor, jobs_seeds, ...)``: runs one episode per seed. Episodes are packed into
-  the N slots of each env (all slots step together: the pixels of all N envs are rendered, encoded
-  and acted on as ONE batch per step). Episode success = ``info["success"]`` at the episode's last
-  step (docs/protocol.md: MetaWorld's flag at the last step; the kitchen's "solved on more than 5
-  steps so far" rule).
-- ``actor(obs, slot_cell, key) -> dict`` of JAX arrays with at least ``"action"`` f[N, A]; it must
-  not block (JAX dispatch is asynchronous), which is what lets the loop overlap: with two env
-  groups, group B's physics + rendering runs on the host while group A's encode + policy runs
-  in XLA's threads, then the roles swap (double buffering). ``slot_cell`` int[N] says which cell
-  (policy) each slot belongs to, so K policies share one env batch and one encoder call.
-- ``record=True`` stores every step's actor outputs (except those named in ``skip_record``),
-  proprio/state, reward and success, as arrays [episodes, T, ...] (for PPO).
-- Rollout seeds: ``rollout_seeds(seed, eval_index, n)`` -> uint32 seeds from
-  ``SeedSequence([seed, eval_index, TAG])``: a cell's evaluations are reproducible and different
-  evaluation points see different start states.
+"""Batched, pipelined policy rollouts over `vipro_jax.envs` BatchedEnvs: `run_episodes` runs one
+episode per seed with K policies sharing each env batch; success = ``info["success"]`` at the last step.
 """
 
 from __future__ import annotations
@@ -30,13 +14,27 @@ _ROLLOUT_TAG = 0x5EED_E7A1
 
 
 def rollout_seeds(seed: int, eval_index: int, num_episodes: int) -> np.ndarray:
-  """Start seeds (uint32) of evaluation ``eval_index`` of a cell with training seed ``seed``."""
+  """Start seeds of evaluation ``eval_index`` of a cell with training seed ``seed``.
+
+  Drawn from ``SeedSequence([seed, eval_index, TAG])``: a cell's evaluations are reproducible and
+  different evaluation points see different start states.
+
+  Args:
+    seed: the cell's training seed.
+    eval_index: index of the evaluation point.
+    num_episodes: seeds to draw.
+
+  Returns:
+    uint32[num_episodes].
+  """
   ss = np.random.SeedSequence([int(seed), int(eval_index), _ROLLOUT_TAG])
   return ss.generate_state(int(num_episodes), np.uint32)
 
 
 @dataclasses.dataclass
 class RolloutResult:
+  """Per episode: success (``info["success"]`` at its last step), return and length."""
+
   success: np.ndarray  # bool[E]
   returns: np.ndarray  # f32[E] (sum of rewards)
   lengths: np.ndarray  # int32[E]
@@ -77,9 +75,28 @@ def run_episodes(
 ) -> RolloutResult:
   """One episode per entry of ``seeds`` (job j belongs to cell ``job_cell[j]``, default 0).
 
-  ``envs``: one or two BatchedEnvs of the same task (two -> double-buffered pipeline).
-  ``key``: PRNG key for stochastic actors (folded with round and step). Padding slots of the last
-  round replay the round's first seed and are discarded.
+  Episodes are packed into the N slots of each env; all slots step together, so the pixels of all
+  N envs are rendered, encoded and acted on as one batch per step. With two envs, one group's
+  physics + rendering runs on the host while the other's encode + policy runs in XLA's threads
+  (double buffering). Padding slots of the last round replay the round's first seed and are
+  discarded.
+
+  Args:
+    envs: one or two BatchedEnvs of the same task.
+    actor: ``actor(obs, slot_cell int[N], key) -> dict`` of JAX arrays with at least ``"action"``
+      f[N, A]; it must not block (JAX dispatch is asynchronous).
+    seeds: start seeds, one episode each (e.g. `rollout_seeds`).
+    job_cell: the cell (policy) of each episode.
+    key: PRNG key for stochastic actors (folded with round and step).
+    record: store every step's actor outputs (except ``skip_record``), proprio/state, reward and
+      success as arrays [episodes, T, ...] (for PPO).
+    skip_record: actor outputs not recorded.
+    horizon: steps per episode (default the env's).
+    progress: show a progress bar.
+    desc: its label.
+
+  Returns:
+    A `RolloutResult`.
   """
   import time
 
