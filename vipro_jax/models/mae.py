@@ -1,19 +1,5 @@
-"""MAE: per-sample random masking, patchify, and the lightweight decoder (He et al. 2022).
-
-Contract:
-- `patchify(images, p)`: [B, H, W, C] -> [B, L, p*p*C] in raster order (row-major patches, each
-  patch row-major over (py, px, c)); `unpatchify` inverts it. Same order as MAE's `patchify`
-  (`nhwpqc`), transposed to channels-last.
-- `random_masking(key, batch, num_patches, mask_ratio)` -> (keep_indices int32[B, L_keep], mask
-  f32[B, L] (1 = masked), ids_restore int32[B, L]): MAE's argsort-of-noise masking; L_keep =
-  int(L * (1 - mask_ratio)).
-- `MAEDecoder(num_patches, patch_size, embed_dim=512, depth=8, num_heads=16)`: encoder tokens
-  [B, 1 + L_keep, D_enc] (class token first) + ids_restore -> per-patch pixel predictions
-  [B, L, p*p*3]. Linear embed to 512, learned mask token, unshuffle, fixed 2-D sin-cos positions,
-  8 pre-norm blocks (the ViT blocks of `vipro_jax.models.vit`), LayerNorm, linear prediction;
-  the class token is dropped.
-- `MAE(encoder, decoder)`: `apply(variables, images, keep_indices, ids_restore)` -> predictions.
-  The encoder is `vipro_jax.models.vit.VisionTransformer`; it sees only the visible patches.
+"""MAE (He et al. 2022): per-sample random masking, patchify / unpatchify, the lightweight decoder
+and `MAE(encoder, decoder)`: images + masking indices -> per-patch pixel predictions [B, L, p*p*3].
 """
 
 from __future__ import annotations
@@ -28,6 +14,15 @@ from vipro_jax.models.vit import LN_EPS, Block, VisionTransformer, sincos_pos_em
 
 
 def patchify(images: jax.Array, p: int) -> jax.Array:
+  """MAE's ``patchify`` (``nhwpqc``), channels-last.
+
+  Args:
+    images: [B, H, W, C], H and W multiples of p.
+    p: patch size.
+
+  Returns:
+    [B, L, p*p*C] in raster order (row-major patches, each row-major over (py, px, c)).
+  """
   b, h, w, c = images.shape
   if h % p or w % p:
     raise ValueError(f"patchify: image {h}x{w} is not a multiple of the patch size {p}")
@@ -37,6 +32,16 @@ def patchify(images: jax.Array, p: int) -> jax.Array:
 
 
 def unpatchify(patches: jax.Array, p: int, channels: int = 3) -> jax.Array:
+  """Inverse of `patchify`.
+
+  Args:
+    patches: [B, L, p*p*C], L a square number.
+    p: patch size.
+    channels: C.
+
+  Returns:
+    [B, H, W, C].
+  """
   b, l, _ = patches.shape
   g = int(round(l**0.5))
   if g * g != l:
@@ -47,11 +52,22 @@ def unpatchify(patches: jax.Array, p: int, channels: int = 3) -> jax.Array:
 
 
 def num_kept(num_patches: int, mask_ratio: float) -> int:
+  """L_keep = int(L * (1 - mask_ratio)), the visible patches per image."""
   return int(num_patches * (1 - mask_ratio))
 
 
 def random_masking(key: jax.Array, batch: int, num_patches: int, mask_ratio: float = 0.75):
-  """MAE `random_masking`: shuffle by argsort of uniform noise, keep the first L_keep."""
+  """MAE `random_masking`: shuffle by argsort of uniform noise, keep the first L_keep.
+
+  Args:
+    key: PRNG key.
+    batch: B.
+    num_patches: L.
+    mask_ratio: fraction masked, in [0, 1).
+
+  Returns:
+    ``(keep_indices int32[B, L_keep], mask f32[B, L] (1 = masked), ids_restore int32[B, L])``.
+  """
   if not 0.0 <= mask_ratio < 1.0:
     raise ValueError(f"mask_ratio must be in [0, 1), got {mask_ratio}")
   keep = num_kept(num_patches, mask_ratio)
@@ -67,6 +83,13 @@ def random_masking(key: jax.Array, batch: int, num_patches: int, mask_ratio: flo
 
 
 class MAEDecoder(nn.Module):
+  """MAE's decoder: encoder tokens [B, 1 + L_keep, D_enc] (class token first) + ids_restore ->
+  per-patch pixel predictions [B, L, p*p*3].
+
+  Linear embed to ``embed_dim``, learned mask token, unshuffle, fixed 2-D sin-cos positions,
+  ``depth`` pre-norm ViT blocks, LayerNorm, linear prediction; the class token is dropped.
+  """
+
   num_patches: int
   patch_size: int
   embed_dim: int = 512
@@ -106,6 +129,9 @@ class MAEDecoder(nn.Module):
 
 
 class MAE(nn.Module):
+  """``apply(variables, images, keep_indices, ids_restore)`` -> predictions [B, L, p*p*3]; the
+  `VisionTransformer` encoder sees only the visible patches."""
+
   encoder: VisionTransformer
   decoder: MAEDecoder
 

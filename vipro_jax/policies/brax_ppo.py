@@ -1,19 +1,5 @@
-"""brax's PPO (`brax.training.agents.ppo.train`) on a pure-JAX MJX env, state observation.
-
-Contract: `train_and_evaluate(config, workdir)` (config: experiments/configs/ppo_mjx.py) writes
-  WORKDIR/config.json            the resolved config (seeds of both start banks included);
-  WORKDIR/progress.jsonl         one line per evaluation point (step, wall time, eval return and
-                                 success, training metrics brax reports);
-  WORKDIR/checkpoints/<step>/    brax's PPO checkpoints (orbax; `ppo.checkpoint.load_policy`);
-  WORKDIR/results/<cell_id>.json the result, an `evaluation.protocol` cell with method
-                                 "ppo_mjx", encoder "state", camera "none", num_demos 0 (so
-                                 `experiments.tables` shows it in its own column, never mixed
-                                 with the native PPO rows), `best_success` = max over evaluation
-                                 points of the deterministic-policy success rate (success at the
-                                 terminal step, fraction of evaluation episodes) and its curve;
-and returns that result dict. Training starts come from seeded resets disjoint from the
-evaluation starts. `config.time_limit_s` > 0 ends the run at the first evaluation point past it
-(the result then says so in "stopped_at_time_limit").
+"""brax's PPO (`brax.training.agents.ppo.train`) on a pure-JAX MJX env with state observation:
+`train_and_evaluate(config, workdir)` trains, evaluates and writes one protocol cell result.
 """
 
 from __future__ import annotations
@@ -52,6 +38,14 @@ def start_seeds(config: ml_collections.ConfigDict) -> tuple[list[int], list[int]
 
 
 def cell(config: ml_collections.ConfigDict) -> protocol.Cell:
+  """The protocol cell of a brax PPO run.
+
+  Args:
+    config: the ppo_mjx config.
+
+  Returns:
+    `protocol.Cell` with method "ppo_mjx", encoder "state", camera "none".
+  """
   return protocol.Cell(
     method=METHOD,
     encoder=ENCODER,
@@ -73,7 +67,17 @@ def _jsonable(metrics: dict) -> dict:
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
-  """Trains brax PPO on config.suite/config.task (MJX) and writes the files above.
+  """Trains brax PPO on config.suite/config.task (MJX) and writes its outputs.
+
+  Writes ``WORKDIR/config.json`` (the resolved config, seeds of both start banks included),
+  ``WORKDIR/progress.jsonl`` (one line per evaluation point: step, wall time, eval return and
+  success, brax's training metrics), ``WORKDIR/checkpoints/<step>/`` (brax's orbax checkpoints;
+  ``ppo.checkpoint.load_policy``) and ``WORKDIR/results/<cell_id>.json``: an
+  `evaluation.protocol` cell with method "ppo_mjx", encoder "state", camera "none", num_demos 0
+  (its own column in the tables), ``best_success`` = max over evaluation points of the
+  deterministic policy's success rate, and its curve. Training starts are disjoint from the
+  evaluation starts (`start_seeds`). ``config.time_limit_s`` > 0 ends the run at the first
+  evaluation point past it (``"stopped_at_time_limit"`` in the result).
 
   Args:
     config: an experiments/configs/ppo_mjx.py config.
