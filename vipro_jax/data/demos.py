@@ -1,19 +1,5 @@
-"""Expert demonstrations on disk: format, resumable writer and `load_demos`.
-
-Format, per task, under ``DIR/<suite>/<task>/``:
-
-* ``episode_<k>.npz`` (k = 0, 1, ... in the order the successful attempts occurred), keys
-  ``pixels_<camera>`` uint8[T, H, W, 3] (observation BEFORE action t; absent with --no_pixels),
-  ``proprio`` f32[T, P], ``state`` f32[T, S], ``actions`` f32[T, A], ``rewards`` f32[T],
-  ``success`` bool[T] (the env's per-step flag AFTER action t).
-* ``manifest.json``: {"suite", "task", "seed", "num_demos", "attempts", "failures",
-  "failed_seeds", "cameras", "image_size", "pixels", "horizon", "complete", "episodes":
-  [{"file", "seed", "attempt", "length", "success"}]}. It is rewritten atomically after every
-  attempt, so an interrupted job resumes from the next attempt and skips episodes already written.
-
-Attempt a of (seed, task) starts from `episode_seed(seed, suite, task, a)`; an attempt becomes a
-demo only if the episode succeeds (the suite's episode rule), so the same seed always yields the
-same demos regardless of batch size or interruptions.
+"""Expert demonstrations on disk under ``DIR/<suite>/<task>/`` (``episode_<k>.npz`` + an atomically
+rewritten ``manifest.json``): format, resumable writer and `load_demos`.
 """
 
 from __future__ import annotations
@@ -33,7 +19,19 @@ _SEED_TAG = 0xDE305  # keeps demo seeds apart from evaluation-rollout seed strea
 
 
 def episode_seed(seed: int, suite: str, task: str, attempt: int) -> int:
-  """Deterministic start seed (uint32) of attempt `attempt` of (suite, task) under `seed`."""
+  """Deterministic start seed of attempt `attempt` of (suite, task) under `seed`.
+
+  An attempt becomes a demo only if its episode succeeds, so the same seed yields the same demos
+  regardless of batch size or interruptions.
+
+  Args:
+    seed: the demo-set seed.
+    suite, task: the task.
+    attempt: attempt index a = 0, 1, ...
+
+  Returns:
+    A uint32 seed (as int).
+  """
   ss = np.random.SeedSequence(
     [int(seed), zlib.crc32(f"{suite}/{task}".encode()), int(attempt), _SEED_TAG]
   )
@@ -93,7 +91,18 @@ def read_manifest(tdir: str) -> dict | None:
 
 
 def write_episode(path: str, episode: dict[str, np.ndarray], compress: bool = True) -> None:
-  """Writes one episode npz atomically (np.savez_compressed by default)."""
+  """Writes one episode npz atomically (np.savez_compressed by default).
+
+  Args:
+    path: the ``episode_<k>.npz`` file.
+    episode: ``pixels_<camera>`` uint8[T, H, W, 3] (observation before action t; absent without
+      pixels), ``proprio`` f32[T, P], ``state`` f32[T, S], ``actions`` f32[T, A], ``rewards``
+      f32[T], ``success`` bool[T] (the per-step flag after action t).
+    compress: use ``np.savez_compressed``.
+
+  Returns:
+    None.
+  """
 
   def w(tmp):
     with open(tmp, "wb") as f:
@@ -145,7 +154,15 @@ def new_manifest(
 
 
 def check_resume(manifest: dict, **expected) -> None:
-  """Raises ValueError when an existing manifest was written with different settings."""
+  """Raises ValueError when an existing manifest was written with different settings.
+
+  Args:
+    manifest: the manifest on disk.
+    **expected: manifest keys and the values this run uses.
+
+  Returns:
+    None.
+  """
   for k, v in expected.items():
     have = manifest.get(k)
     if isinstance(v, (list, tuple)):
@@ -167,7 +184,15 @@ def load_demos(
 ) -> dict[str, Any]:
   """Loads the first `num_demos` demos of (suite, task) from `root`, stacked over episodes.
 
-  Returns {"pixels": {camera: uint8[K, T, H, W, 3]} (only the requested cameras), "proprio":
+  Args:
+    root: the demos root.
+    suite, task: the task.
+    cameras: cameras whose pixels to load.
+    num_demos: K (default every demo).
+    load_pixels: load pixels at all.
+
+  Returns:
+    {"pixels": {camera: uint8[K, T, H, W, 3]} (only the requested cameras), "proprio":
   f32[K, T, P], "state": f32[K, T, S], "actions": f32[K, T, A], "rewards": f32[K, T], "success":
   bool[K, T], "seeds": int64[K], "lengths": int32[K], "manifest": dict}. Raises FileNotFoundError
   when there are no demos, ValueError when fewer than `num_demos` exist or a camera is missing.

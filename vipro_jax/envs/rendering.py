@@ -1,19 +1,5 @@
-"""Headless, batched MuJoCo rendering with the fast settings of docs/protocol.md.
-
-Contract: `BatchRenderer(model, image_size, cameras, extra_flip=False)` owns ONE `mujoco.Renderer`
-(one GL context, used from the thread that created it) and renders a list of `MjData` of that model
-for every camera: `render(datas) -> {camera: uint8[N, H, W, 3]}`. Fast settings: shadows and
-reflections off and `model.vis.quality.offsamples = 0` set before the renderer is created
-(~10x faster on a CPU rasteriser), offscreen buffer grown to the image size.
-
-Orientation: OpenGL reads pixels bottom row first. R3M rendered with mujoco-py, which returns that
-raw buffer, and flipped it vertically (`img[::-1]`, docs/protocol.md), giving upright images.
-`mujoco.Renderer.render` performs the same vertical flip of the raw buffer itself (EGL/OSMesa), so
-its output IS R3M's flipped image; `extra_flip=True` flips once more (upside down) for a suite that
-wants it (none of ours; tests check the image equals the raw GL buffer flipped vertically).
-
-GL backend: MUJOCO_GL must name it before mujoco is first imported (`vipro_jax.envs` defaults it
-to "egl"). When no backend works, `GLUnavailableError` says how to fix it.
+"""Headless, batched MuJoCo rendering with fast settings: `BatchRenderer(model, image_size,
+cameras).render(datas) -> {camera: uint8[N, H, W, 3]}`, upright images as R3M rendered them.
 """
 
 from __future__ import annotations
@@ -75,7 +61,16 @@ def make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
 
 
 class BatchRenderer:
-  """Renders N `MjData` of one model from several cameras (see module docstring)."""
+  """Renders N `MjData` of one model from several cameras with ONE `mujoco.Renderer` (one GL
+  context, used from the thread that created it).
+
+  Fast settings (`fast_render_settings`): shadows and reflections off, no offscreen multisampling,
+  offscreen buffer grown to the image size. `mujoco.Renderer.render` already flips OpenGL's
+  bottom-first buffer vertically, which is R3M's (mujoco-py + ``img[::-1]``) upright image;
+  ``extra_flip=True`` flips once more. MUJOCO_GL must name the GL backend before mujoco is first
+  imported (`vipro_jax.envs` defaults it to "egl"); `GLUnavailableError` says how to fix a
+  missing one.
+  """
 
   def __init__(
     self, model: mujoco.MjModel, image_size: int, cameras: Sequence[str], extra_flip: bool = False

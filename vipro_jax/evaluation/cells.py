@@ -1,18 +1,6 @@
-"""Running protocol cells: frozen encoder -> cached demo features -> BC / PPO -> batched rollouts.
-
-Contract
-- ``load_encoder_bundle(spec, label, image_size)``: ``vipro_jax.convert.load_encoder`` + jitted
-  ``make_embed_fn``; ``spec="state"`` is the no-vision control (the policy sees the true state
-  instead of an embedding). The protocol's 256 -> 224 transform is scaled when the render size is
-  not 256 (tiny runs). An unresolvable spec raises ValueError naming it.
-- ``check_cell_inputs(cell, config)``: the demo set exists, has enough demos, carries the camera
-  and was rendered at the configured size; each failure a ValueError naming what and where.
-- ``run_bc_group(cells, bundle, config, cache)``: the cells differ only in seed; they train
-  together (one vmap) and evaluate together (one env batch; each slot runs its own cell's policy).
-  Returns one result dict per cell (``best_success`` in [0, 1], the curve, timings).
-- ``run_ppo_cell(cell, bundle, config)``: PPO from the env's dense reward, same evaluation.
-- Every result carries ``eval_episodes`` and ``eval_successes`` (int lists, one entry per
-  evaluation point): the counts behind ``success_curve`` that the tables' intervals need.
+"""Running protocol cells: frozen encoder -> cached demo features -> BC / PPO -> batched rollouts;
+every result dict carries ``best_success``, the curve and the per-point ``eval_episodes`` /
+``eval_successes`` counts.
 """
 
 from __future__ import annotations
@@ -64,7 +52,20 @@ def load_encoder_bundle(
   allow_torchscript: bool = False,
   loader: Callable | None = None,
 ) -> EncoderBundle:
-  """Resolve ``spec`` into a frozen embedding function (see module docstring)."""
+  """Resolve ``spec`` into a frozen embedding function.
+
+  Args:
+    spec: an encoder spec (`vipro_jax.convert.load_encoder`), or ``"state"`` for the no-vision
+      control (the policy sees the true state).
+    label: the row label.
+    image_size: render size; the protocol's 256 -> 224 transform is scaled when it is not 256.
+    seed: initialisation seed for ``scratch:`` specs.
+    allow_torchscript: as in `load_encoder`.
+    loader: replaces `load_encoder` (tests).
+
+  Returns:
+    An `EncoderBundle`; an unresolvable spec raises ValueError naming it.
+  """
   if spec == STATE_SPEC:
     return EncoderBundle(label=label, spec=spec, embed_fn=None, fingerprint="state")
   from vipro_jax import convert
@@ -97,7 +98,17 @@ def _embed_fn(model, variables, pre):
 
 # --------------------------------------------------------------------------------- input checks
 def check_cell_inputs(cell: protocol.Cell, config, needs_pixels: bool) -> dict:
-  """Validates the demo set of ``cell``; returns its manifest."""
+  """Validates the demo set of ``cell``: it exists, has enough demos, carries the camera and was
+  rendered at the configured size (each failure a ValueError naming what and where).
+
+  Args:
+    cell: the protocol cell.
+    config: the sweep config.
+    needs_pixels: the encoder reads pixels (not ``"state"``).
+
+  Returns:
+    The demo manifest.
+  """
   from vipro_jax.data import demos as demo_io
 
   tdir = demo_io.task_dir(config.demo_dir, cell.suite, cell.task)
@@ -249,7 +260,19 @@ def run_bc_group(
 ) -> list[dict]:
   """Trains and evaluates the seeds of one (encoder, suite, task, camera, demos) setting.
 
-  ``env_pool``: reuse envs across calls (the caller closes it); default: envs closed on return.
+  The cells differ only in seed: they train together (one vmap) and evaluate together (one env
+  batch, each slot running its own cell's policy).
+
+  Args:
+    cells: the protocol cells.
+    bundle: the loaded encoder.
+    config: the sweep config.
+    cache: the feature cache.
+    progress: show progress bars.
+    env_pool: reuse envs across calls (the caller closes it); default: envs closed on return.
+
+  Returns:
+    One result dict per cell (``best_success`` in [0, 1], the curve, counts, timings).
   """
   cells = list(cells)
   if len({c.group_key for c in cells}) != 1:
@@ -359,7 +382,19 @@ def run_bc_group(
 def run_ppo_cell(
   cell, bundle: EncoderBundle, config, cache: FeatureCache | None = None, progress: bool = False
 ) -> dict:
-  """PPO on frozen features from the env's dense reward (module docstring of policies.ppo)."""
+  """PPO on frozen features from the env's dense reward (`vipro_jax.policies.ppo`), evaluated as
+  the BC cells are.
+
+  Args:
+    cell: the protocol cell.
+    bundle: the loaded encoder.
+    config: the sweep config.
+    cache: unused by PPO (accepted for a uniform runner signature).
+    progress: show progress bars.
+
+  Returns:
+    The cell's result dict.
+  """
   from vipro_jax.policies import ppo as ppo_lib
 
   if bundle.uses_pixels:

@@ -1,18 +1,5 @@
-"""Frozen-encoder features: a cache for demonstration frames, and one ordered pass over a record set.
-
-Contract
-- ``embed_frames(embed_fn, frames uint8[T, H, W, 3], batch_size)`` -> f32[T, D]: fixed-size jitted
-  batches (the last one padded, so one compilation per shape); ``embed_fn`` is
-  ``vipro_jax.convert.make_embed_fn(...)`` (resize 256 -> centre crop 224 -> the encoder's
-  normalisation, frozen, inference mode).
-- ``encoder_fingerprint(spec, variables, preprocess)``: sha256 over the spec, the preprocessing and
-  every parameter's bytes, so a changed checkpoint at the same path never reuses stale features.
-- ``FeatureCache(root).demo_features(...)`` caches per demonstration *episode* (key = encoder
-  fingerprint, suite, task, camera, episode file name + size + mtime, image size), so the 5-, 10-
-  and 25-demo sets of a task share the episodes they have in common; each entry is written
-  atomically (``.npy`` via rename) and reused by later cells, runs and shards.
-- ``extract_features(spec, data_dir, output.npz)`` embeds every stored frame of an EgoNet or
-  image-folder build in dataset order (``experiments.extract_features``).
+"""Frozen-encoder features: `embed_frames` (uint8[T, H, W, 3] -> f32[T, D]), a per-episode cache for
+demonstration frames (`FeatureCache`), and one ordered pass over a record set (`extract_features`).
 """
 
 from __future__ import annotations
@@ -35,7 +22,18 @@ def embed_frames(
   progress: bool = False,
   desc: str = "embed",
 ) -> np.ndarray:
-  """Embeds ``frames`` uint8[T, H, W, 3] in batches of ``batch_size`` -> f32[T, D]."""
+  """Embeds frames in fixed-size batches (the last one padded: one compilation per shape).
+
+  Args:
+    embed_fn: ``vipro_jax.convert.make_embed_fn(...)`` (frozen, inference mode).
+    frames: uint8[T, H, W, 3].
+    batch_size: frames per call.
+    progress: show a progress bar.
+    desc: its label.
+
+  Returns:
+    f32[T, D].
+  """
   from tqdm.auto import tqdm
 
   frames = np.asarray(frames)
@@ -68,7 +66,17 @@ def _hash_update_tree(h, tree) -> None:
 
 
 def encoder_fingerprint(spec: str, variables: Any, preprocess: Any = None) -> str:
-  """sha256 hex of (spec, preprocess, parameter bytes)."""
+  """sha256 hex of (spec, preprocess, parameter bytes), so a changed checkpoint at the same path
+  never reuses stale features.
+
+  Args:
+    spec: the encoder spec.
+    variables: its variables.
+    preprocess: its `Preprocess`.
+
+  Returns:
+    The hex digest.
+  """
   h = hashlib.sha256()
   h.update(str(spec).encode())
   if preprocess is not None:
@@ -86,7 +94,12 @@ def _file_tag(path: str) -> str:
 
 
 class FeatureCache:
-  """Per-episode feature store under ``root`` (see module docstring). ``root=None``: no disk."""
+  """Per-episode feature store under ``root``; ``root=None``: no disk.
+
+  Keyed by demonstration episode (encoder fingerprint, suite, task, camera, episode file name +
+  size + mtime, image size), so the 5-, 10- and 25-demo sets of a task share their common
+  episodes; each entry is written atomically and reused by later cells, runs and shards.
+  """
 
   def __init__(self, root: str | None):
     self.root = root
