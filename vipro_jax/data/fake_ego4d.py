@@ -1,17 +1,5 @@
-"""A small synthetic Ego4D download for tests and benchmarks (moving shapes at 30 fps).
-
-``write_fake_ego4d(root, ...)`` writes ``root/v1/full_scale/<uid>.mp4`` (OpenCV ``mp4v``) and
-``root/v1/annotations/narration.json`` in Ego4D's schema (docs/pretraining.md), and returns a dict
-describing what the builder must do with each video:
-
-* ``good_*``: readable videos whose narrations (both passes, some duplicated across passes) all
-  lie inside the video,
-* ``bad_cases=True`` adds: a narration past the end of a good video, a video listed but missing,
-  a corrupt file (random bytes), a zero-length file, a truncated mp4 (cut in the middle), a
-  malformed narration (missing timestamp) and a malformed video entry (a list instead of an object).
-
-Each frame carries a solid colour band whose hue encodes the frame index, so a test can check
-which frame a stored image came from (:func:`frame_code`, :func:`decode_frame_code`).
+"""A small synthetic Ego4D download for tests and benchmarks (moving shapes at 30 fps, frame index
+coded in a colour band): `write_fake_ego4d(root)` writes videos + narrations in Ego4D's layout.
 """
 
 from __future__ import annotations
@@ -55,6 +43,18 @@ def render_frame(i: int, h: int, w: int, seed: int) -> np.ndarray:
 def write_video(
   path: str, num_frames: int, h: int = 96, w: int = 128, fps: float = 30.0, seed: int = 0
 ) -> None:
+  """Writes `num_frames` frames of `render_frame` to an ``mp4v`` file at ``path``.
+
+  Args:
+    path: the output .mp4.
+    num_frames: frames to write.
+    h, w: frame size.
+    fps: frame rate.
+    seed: shapes' motion seed.
+
+  Returns:
+    None.
+  """
   import cv2
 
   os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -85,7 +85,27 @@ def write_fake_ego4d(
   bad_cases: bool = True,
   narrations_per_video: int = 4,
 ) -> dict[str, Any]:
-  """Write the fake download; returns ``{"videos": {uid: {...}}, "expected_clips": int, ...}``."""
+  """Write the fake download: ``root/v1/full_scale/<uid>.mp4`` (OpenCV ``mp4v``) and
+  ``root/v1/annotations/narration.json`` in Ego4D's schema.
+
+  ``good_*`` videos are readable and all their narrations (both passes, some duplicated across
+  passes) lie inside the video. ``bad_cases=True`` adds a narration past the end of a good video,
+  a video listed but missing, a corrupt file, a zero-length file, a truncated mp4, a malformed
+  narration (missing timestamp) and a malformed video entry (a list instead of an object).
+
+  Args:
+    root: output directory.
+    num_videos: good videos.
+    seconds: length of each video.
+    h, w: frame size.
+    fps: frame rate.
+    bad_cases: add the broken cases above.
+    narrations_per_video: narrations per good video.
+
+  Returns:
+    ``{"videos": {uid: {...}}, "expected_clips": int, ...}``: what the builder must do with each
+    video.
+  """
   vdir = os.path.join(root, "v1", "full_scale")
   os.makedirs(vdir, exist_ok=True)
   os.makedirs(os.path.join(root, "v1", "annotations"), exist_ok=True)

@@ -1,16 +1,5 @@
-"""Scripted experts for demonstrations: `make_expert(suite, task, env=None) -> Expert`.
-
-Contract: an `Expert` maps a batched observation (the dict `BatchedEnv.reset/step` return) to
-actions f32[N, A] in the suite's action range: `expert.reset(obs)` at the start of every episode,
-then `actions = expert(obs)` every step. Experts are deterministic functions of the observation
-(and of their own per-episode memory), so demos are reproducible from the episode seeds.
-
-* metaworld: metaworld's own scripted policies (`metaworld.policies.ENV_POLICY_MAP["<task>-v3"]`)
-  applied per env to the goal-observable state obs["state"] f[39], actions clipped to [-1, 1]
-  (docs/protocol.md, MetaWorld).
-* kitchen: `vipro_jax.envs.kitchen_expert.make_kitchen_expert` (per-env scripted controller on
-  the true state, by the kitchen's owner), batched over the native env's (model, data) pairs, so
-  `env` (a native BatchedEnv) is required.
+"""Scripted experts for demonstrations: `make_expert(suite, task, env=None) -> Expert`, mapping a
+batched observation dict to actions f32[N, A] in the suite's action range (deterministic).
 """
 
 from __future__ import annotations
@@ -25,13 +14,17 @@ from vipro_jax.registry import load as registry_load
 
 
 class Expert(Protocol):
+  """``expert.reset(obs)`` at the start of every episode, then ``actions = expert(obs)`` every
+  step; a deterministic function of the observation and its own per-episode memory."""
+
   def reset(self, obs: dict[str, Any]) -> None: ...
 
   def __call__(self, obs: dict[str, Any]) -> np.ndarray: ...
 
 
 class MetaWorldExpert:
-  """metaworld.policies expert for one task, applied per env (see module docstring)."""
+  """metaworld's own scripted policy (``metaworld.policies.ENV_POLICY_MAP["<task>-v3"]``) applied
+  per env to the goal-observable state ``obs["state"]`` f[N, 39]; actions clipped to [-1, 1]."""
 
   def __init__(self, task: str, env: Any = None):
     del env  # the expert reads only the observation

@@ -1,16 +1,6 @@
-"""The evaluation protocol's bookkeeping: cells, shards, result files (docs/protocol.md).
-
-Contract
-- A ``Cell`` is one independent unit of the sweep: (method, encoder label, suite, task, camera,
-  seed, num_demos). ``cell.cell_id`` is a stable, path-safe string; its result lives at
-  ``<workdir>/results/<cell_id>.json`` and is written atomically (temp file + rename), so a killed
-  sweep leaves only whole results and a rerun skips them (``is_done``).
-- ``enumerate_cells`` orders cells deterministically; ``group_cells`` bundles cells that differ
-  only in seed (trained together in one vmap); ``shard`` splits *groups* round-robin by ``i/n``
-  (``--shard`` or SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT), so shards never overlap and their
-  union is the whole sweep.
-- Metric: a cell's ``best_success`` = max over its evaluation points of the success rate (0-1);
-  tables report percentages averaged over seeds, cameras and tasks.
+"""The evaluation protocol's bookkeeping: cells (one independent unit of the sweep), deterministic
+enumeration, seed groups, round-robin shards of groups, and atomic result files under
+``<workdir>/results/<cell_id>.json``.
 """
 
 from __future__ import annotations
@@ -34,6 +24,10 @@ def _safe(s: str) -> str:
 
 @dataclasses.dataclass(frozen=True, order=True)
 class Cell:
+  """(method, encoder label, suite, task, camera, seed, num_demos). ``cell_id`` is a stable,
+  path-safe string; the cell's ``best_success`` is the max over its evaluation points of the
+  success rate (0-1)."""
+
   method: str  # "bc" | "ppo"
   encoder: str  # label (the table row), e.g. "vipro", "IN-sup", "scratch", "state"
   suite: str

@@ -1,17 +1,5 @@
-"""MoCo-v3 (Chen, Xie & He 2021) for ResNets: Vi-PRoM's stage 1 (docs/pretraining.md, MoCo-v3).
-
-Base encoder = backbone + projector (MLP 2048-4096-256, last BN without affine) + predictor
-(256-4096-256, no last BN); momentum encoder = EMA of backbone + projector with
-m = 1 - (1 - 0.99)(1 + cos(pi k / K)) / 2 (0.99 -> 1); loss `moco_v3_loss(q1, q2, k1, k2, T)`
-(symmetrised, CE x 2T, keys over the global batch); LARS (trust 0.001, wd 1e-6, trust ratio and wd
-only on ndim > 1) with warm-up + cosine; BatchNorm statistics over the global batch (jit over the
-sharded batch). Two views per image on device (`vipro_jax.augment.mocov3_two_views`).
-
-Method-module contract (vipro_jax.train.loop): `init`, `train_step`, `encoder_variables`,
-`make_data`, `validate`. Batches: {"image": uint8[B, H, W, 3], optional "image_hw": int32[B, 2]
-(true sizes of padded whole frames: the crops are drawn over the whole frame), ...}.
-State: params {"backbone", "projector", "predictor"}; batch_stats the same keys;
-extra {"momentum_params", "momentum_batch_stats"} ({"backbone", "projector"}).
+"""MoCo-v3 for ResNets (Vi-PRoM's stage 1) over single-image batches ``{"image": uint8[B, H, W, 3],
+optional "image_hw": int32[B, 2]}``; implements the training-loop method contract.
 """
 
 from __future__ import annotations
@@ -28,6 +16,10 @@ from vipro_jax.train.state import TrainState
 
 
 class MoCoV3Net(nn.Module):
+  """Base encoder = backbone + projector (MLP 2048-4096-256, last BN without affine) + predictor
+  (256-4096-256, no last BN). State: params and batch_stats ``{"backbone", "projector",
+  "predictor"}``; extra ``{"momentum_params", "momentum_batch_stats"}`` (backbone + projector)."""
+
   backbone: nn.Module
   proj_hidden: int = 4096
   dim: int = 256
@@ -102,7 +94,13 @@ def init(rng, config, batch) -> TrainState:
 
 
 def train_step(state: TrainState, batch, config):
-  """One MoCo-v3 optimiser step on the symmetric contrastive loss of two views against the momentum encoder.
+  """One MoCo-v3 step: symmetric contrastive loss of two views against the momentum encoder.
+
+  Two views per image on device (`vipro_jax.augment.mocov3_two_views`, crops over the whole frame
+  when ``image_hw`` is given); loss `moco_v3_loss(q1, q2, k1, k2, T)` (symmetrised, CE x 2T, keys
+  over the global batch); LARS (trust 0.001, wd 1e-6, both only on ndim > 1) with warm-up +
+  cosine; momentum encoder = EMA of backbone + projector with
+  m = 1 - (1 - 0.99)(1 + cos(pi k / K)) / 2; BatchNorm statistics over the global batch.
 
   Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
   """
