@@ -1,16 +1,5 @@
-"""brax envs over the pure-JAX task cores: `make_brax_env(suite, task, seeds=...)` and the
-training wrappers brax's trainers take (`wrap_for_training`, auto-reset from the start bank).
-
-Contract (`brax.envs.base.Env`): `reset(rng)` draws a start uniformly from the bank built from
-`seeds` on the host (the numpy core's seeded resets, so a start is exactly a native
-`reset(seed)`); `step(state, action)`; `state.obs = {"state": f32[S], "proprio": f32[P]}`;
-`state.done` = 1 at the horizon (terminal); `state.metrics` keeps every key it was given and
-sets "success" (the suite's rule so far: MetaWorld this step's flag, kitchen solved on more than
-5 steps), "solved" (this step's flag) and "episode_success" (success at the terminal step, so its
-sum over an episode is the protocol's episode success). `state.pipeline_state` is the mjx.Data;
-`state.info` holds "task_state", "model_fields" and "rng" (the key the next start is drawn with).
-`wrap_for_training` = vmap -> brax's EpisodeWrapper -> `BankAutoResetWrapper`, which restarts a
-finished env from a NEW bank start (brax's AutoResetWrapper reuses the first state).
+"""brax envs over the pure-JAX task cores: `make_brax_env(suite, task, seeds=...)` (a
+`brax.envs.base.Env` started from a host-built bank of native resets) and `wrap_for_training`.
 """
 
 from __future__ import annotations
@@ -50,7 +39,17 @@ def check_seeds(seeds: Any, where: str) -> list[int]:
 
 
 class BraxTaskEnv(brax_base.Env):
-  """A `brax.envs.base.Env` of one JaxTask with a host-built start bank (module docstring)."""
+  """A `brax.envs.base.Env` of one JaxTask with a host-built start bank.
+
+  ``reset(rng)`` draws a start uniformly from the bank built from ``seeds`` on the host (the numpy
+  core's seeded resets, so a start is exactly a native ``reset(seed)``); ``step(state, action)``.
+  ``state.obs = {"state": f32[S], "proprio": f32[P]}``; ``state.done`` = 1 at the horizon
+  (terminal); ``state.metrics`` keeps every key it was given and sets "success" (the suite's rule
+  so far), "solved" (this step's flag) and "episode_success" (success at the terminal step, so its
+  sum over an episode is the protocol's episode success). ``state.pipeline_state`` is the
+  ``mjx.Data``; ``state.info`` holds "task_state", "model_fields" and "rng" (the key the next
+  start is drawn with).
+  """
 
   def __init__(self, jax_env: JaxEnv, bank: dict[str, np.ndarray], seeds: Sequence[int] = ()):
     self.jax_env = jax_env

@@ -1,15 +1,5 @@
-"""Device mesh and placement: batch sharded on the ``data`` axis, state replicated.
-
-- ``make_mesh(devices=None)``: a 1-D ``Mesh`` named ``("data",)`` over all (global) devices.
-- ``replicate(tree, mesh)``: put every leaf on every device.
-- ``shard_batch(batch, mesh)``: this process's slice of the global batch -> global arrays sharded
-  along the leading axis (``jax.make_array_from_process_local_data``, so multi-host needs nothing
-  else). Under ``jit`` BatchNorm statistics and MoCo-v3's keys then span the global batch.
-- ``initialize_distributed(coordinator_address, num_processes, process_id)``: one process of a
-  multi-host job; CPU collectives go through gloo (jax's CPU backend has no other cross-process
-  implementation; the setting does not touch GPU/TPU collectives).
-- ``maybe_initialize_distributed()``: the same when a multi-host launch is detected (coordinator
-  env vars, SLURM or a TPU pod), a no-op otherwise.
+"""Device mesh and placement: a 1-D ``("data",)`` mesh, batches sharded on ``data`` (global arrays
+from each process's slice), state replicated; multi-host initialisation.
 """
 
 from __future__ import annotations
@@ -109,17 +99,28 @@ def initialize_distributed(
   """``jax.distributed.initialize`` (arguments None: detected from the cluster environment) with
   gloo as the CPU collectives, before anything touches a device.
 
+  jax's CPU backend has no other cross-process implementation; the setting does not touch GPU/TPU
+  collectives.
+
   Args:
     coordinator_address: ``host:port`` of process 0.
     num_processes: processes in the job.
     process_id: this process's index.
+
+  Returns:
+    None.
   """
   jax.config.update("jax_cpu_collectives_implementation", "gloo")
   jax.distributed.initialize(coordinator_address, num_processes, process_id)
 
 
 def maybe_initialize_distributed() -> bool:
-  """Initialise multi-host JAX when launched as one process of many; return whether it did."""
+  """Initialise multi-host JAX when launched as one process of many (coordinator environment
+  variables, SLURM or a TPU pod); a no-op otherwise.
+
+  Returns:
+    Whether it initialised.
+  """
   if jax.distributed.is_initialized() if hasattr(jax.distributed, "is_initialized") else False:
     return True
   markers = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
