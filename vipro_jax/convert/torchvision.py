@@ -1,15 +1,5 @@
-"""torchvision ResNet checkpoints <-> Flax variables of ``vipro_jax.models.resnet.ResNet``.
-
-``model, variables = load_resnet(path_or_state_dict, arch="resnet50", num_classes=None)`` accepts a
-``.pth`` file (``torch.load(weights_only=True)``), a ``.safetensors`` file, or an in-memory state
-dict; strips ``module.``/``encoder.`` prefixes; maps every tensor or fails naming the missing and
-unexpected keys. With ``num_classes=None`` a classifier ``fc.*`` in the file is ignored (features
-only). ``export_resnet(variables, arch)`` is the inverse (a torchvision-loadable state dict of numpy
-arrays; ``num_batches_tracked`` set to 0).
-
-Layouts: PyTorch conv weight ``[O, I, kh, kw]`` <-> Flax kernel ``[kh, kw, I, O]``; Linear
-``[out, in]`` <-> Dense kernel ``[in, out]``; BN weight/bias -> scale/bias (params), running
-mean/var -> mean/var (batch_stats).
+"""torchvision ResNet checkpoints <-> Flax variables of `vipro_jax.models.resnet.ResNet`
+(`load_resnet`, `export_resnet`; conv ``OIHW`` <-> ``HWIO``, Linear ``[out, in]`` <-> ``[in, out]``).
 """
 
 from __future__ import annotations
@@ -125,7 +115,22 @@ def load_resnet(
   prefixes: Iterable[str] = ("module.", "encoder."),
   **model_kwargs,
 ):
-  """Build ``ResNet`` for ``arch`` and its variables from a torchvision-format checkpoint."""
+  """Build ``ResNet`` for ``arch`` and its variables from a torchvision-format checkpoint.
+
+  Every tensor is mapped or the load fails naming the missing and unexpected keys. BN
+  weight/bias -> scale/bias (params), running mean/var -> mean/var (batch_stats).
+
+  Args:
+    path_or_state_dict: a ``.pth`` file (``torch.load(weights_only=True)``), a ``.safetensors``
+      file, or an in-memory state dict.
+    arch: ``resnet18`` ... ``resnet101``.
+    num_classes: keep the ``fc`` classifier with that many classes; None ignores it (features).
+    prefixes: key prefixes stripped first.
+    **model_kwargs: further `ResNet` fields.
+
+  Returns:
+    ``(model, variables)``.
+  """
   source = (
     str(path_or_state_dict)
     if isinstance(path_or_state_dict, (str, bytes)) or hasattr(path_or_state_dict, "__fspath__")
@@ -139,7 +144,15 @@ def load_resnet(
 
 
 def export_resnet(variables: dict[str, Any], arch: str) -> dict[str, np.ndarray]:
-  """Flax ``{"params", "batch_stats"}`` of a ResNet -> torchvision state dict (numpy arrays)."""
+  """Inverse of `load_resnet`.
+
+  Args:
+    variables: Flax ``{"params", "batch_stats"}`` of a ResNet.
+    arch: its arch.
+
+  Returns:
+    A torchvision-loadable state dict of numpy arrays (``num_batches_tracked`` set to 0).
+  """
   depth = _arch_depth(arch)
   params = traverse_util.flatten_dict(jax.device_get(variables["params"]), sep="/")
   stats = traverse_util.flatten_dict(jax.device_get(variables.get("batch_stats", {})), sep="/")

@@ -1,15 +1,5 @@
-"""timm-layout ViT state dicts (MAE, MVP) -> ``vipro_jax.models.vit.VisionTransformer`` variables.
-
-Contract:
-- ``vit_config_from_state_dict(sd) -> dict`` infers ``embed_dim``, ``depth``, ``num_heads`` (from
-  the standard variants: head_dim 64, ViT-H 80), ``patch_size`` and the image size the positional
-  table was trained for.
-- ``load_timm_vit(sd, img_size=None, global_pool="token", where=...) -> (model, variables)``:
-  keys as timm's ``VisionTransformer.state_dict()`` (``patch_embed.proj.weight``, ``cls_token``,
-  ``pos_embed``, ``blocks.{i}.{norm1,attn.qkv,attn.proj,norm2,mlp.fc1,mlp.fc2}.*``, ``norm.*``).
-  The MAE decoder (``decoder_*``, ``mask_token``) and classification heads (``head.*``) are
-  ignored; anything else unknown is an error naming the missing and unexpected keys. A different
-  ``img_size`` resamples the positional table bicubically (timm's ``resample_abs_pos_embed``).
+"""timm-layout ViT state dicts (MAE, MVP) -> `vipro_jax.models.vit.VisionTransformer` and its
+variables (`load_timm_vit`).
 """
 
 from __future__ import annotations
@@ -34,6 +24,16 @@ def _vit_rule(path: tuple[str, ...]) -> str:
 
 
 def vit_config_from_state_dict(sd: Mapping[str, Any], where: str = "timm ViT") -> dict:
+  """Infers a timm ViT's shape from its tensors.
+
+  Args:
+    sd: flat timm ``VisionTransformer.state_dict()``.
+    where: name used in error messages.
+
+  Returns:
+    ``{embed_dim, depth, num_heads, patch_size, img_size, mlp_ratio}``; heads from the standard
+    variants (head_dim 64, ViT-H 80), img_size the resolution the positional table was trained for.
+  """
   need = ["patch_embed.proj.weight", "pos_embed", "cls_token"]
   missing = [k for k in need if k not in sd]
   if missing:
@@ -70,6 +70,23 @@ def load_timm_vit(
   dtype: Any = jnp.float32,
   where: str = "timm ViT",
 ) -> tuple[VisionTransformer, dict]:
+  """Builds the ViT of a timm state dict and converts its tensors.
+
+  Keys as timm's (``patch_embed.proj.weight``, ``cls_token``, ``pos_embed``,
+  ``blocks.{i}.{norm1,attn.qkv,attn.proj,norm2,mlp.fc1,mlp.fc2}.*``, ``norm.*``). The MAE decoder
+  (``decoder_*``, ``mask_token``) and classification heads (``head.*``) are ignored; any other
+  unknown or missing key is a `CheckpointMismatchError` naming them.
+
+  Args:
+    sd: flat timm state dict.
+    img_size: run resolution; a different one resamples the positional table bicubically.
+    global_pool: ``"token"`` or ``"avg"`` (`VisionTransformer`).
+    dtype: compute dtype.
+    where: name used in error messages.
+
+  Returns:
+    ``(model, variables)``.
+  """
   cfg = vit_config_from_state_dict(sd, where)
   native = cfg["img_size"]
   cfg["img_size"] = img_size or native

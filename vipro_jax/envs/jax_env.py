@@ -1,14 +1,5 @@
-"""A pure-JAX environment over one `JaxTask`: `JaxEnv.reset(start) -> EnvState`,
-`JaxEnv.step(state, action) -> EnvState`, both jit/vmap/scan-able (no host work per step);
-`batched_rollout(env)` scans T steps of N vmapped envs in one compiled call.
-
-Contract: `start` is one row of the task's start bank (`bank_row(bank, i)`); the row's physics
-fields go into a template `mjx.Data`, its `model_fields` travel in the state and are applied to
-the shared `mjx.Model` with `replace` at every step (so they vmap per env). One step is the
-`JaxTask` order (apply_action, frame_skip x `mjx.step`, after_physics, observe, reward, solved,
-success); `done` is True from the horizon on (the protocol's horizon is terminal). Optional
-`solver_iterations` / `ls_iterations` lower the constraint solver's iteration caps (cheap CPU
-smoke runs only; results then differ from the native model's).
+"""A pure-JAX environment over one `JaxTask`: `JaxEnv.reset(start) -> EnvState` and
+`JaxEnv.step(state, action) -> EnvState`, jit/vmap/scan-able; `batched_rollout` scans N envs x T.
 """
 
 from __future__ import annotations
@@ -54,7 +45,15 @@ def bank_size(bank: dict[str, Any]) -> int:
 
 
 class JaxEnv:
-  """Pure-JAX env of one task (see module docstring)."""
+  """Pure-JAX env of one task.
+
+  ``start`` is one row of the task's start bank (`bank_row`): its physics fields go into a
+  template ``mjx.Data``, its ``model_fields`` travel in the state and are applied to the shared
+  ``mjx.Model`` with ``replace`` at every step (so they vmap per env). One step follows the
+  `JaxTask` order; ``done`` is True from the horizon on (terminal). ``solver_iterations`` /
+  ``ls_iterations`` lower the constraint solver's iteration caps (cheap CPU smoke runs only;
+  results then differ from the native model's).
+  """
 
   def __init__(
     self,

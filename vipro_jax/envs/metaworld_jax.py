@@ -1,14 +1,5 @@
-"""MetaWorld v3 tasks as pure-JAX task cores (`MetaWorldJaxTask`, a `vipro_jax.envs.jax_task.JaxTask`).
-
-Contract: the same env step as `vipro_jax.envs.metaworld.MetaWorldTask` (the numpy reference), in
-float32 jnp over `mjx.Data`: action f[4] clipped to [-1, 1] (mocap xyz delta x action_scale,
-clipped to the mocap box, mocap quat (1, 0, 1, 0); gripper ctrl (a, -a)); after the physics the
-kinematics are recomputed (the reference runs `mj_forward`); the 39-d goal-observable observation
-is (current frame f[18], previous frame f[18], goal f[3]) clipped to the env's observation space;
-reward and success are metaworld 3.0.0's own v3 `compute_reward` / `evaluate_state` of each task
-(reward_function_version "v2"), with `tolerance`, `hamacher_product` and the gripper caging
-reward ported here. Starts come from `start_bank(seeds)`: the numpy core's seeded reset on the
-MJX-adapted model (`metaworld.build_spec(for_mjx=True)`), so bank row i is where `reset(seeds[i])` puts it.
+"""MetaWorld v3 tasks as pure-JAX task cores (`MetaWorldJaxTask`, a `vipro_jax.envs.jax_task.JaxTask`)
+with the numpy `vipro_jax.envs.metaworld.MetaWorldTask` step, observation, reward and success.
 """
 
 from __future__ import annotations
@@ -180,7 +171,17 @@ _EXTRA_KEYS = ("init_tcp", "obj_init_pos", "obj_to_target_init", "target_to_obj_
 
 
 class MetaWorldJaxTask:
-  """One MetaWorld v3 task as pure jnp functions of (mjx.Model, mjx.Data, TaskState)."""
+  """One MetaWorld v3 task as pure jnp functions of (mjx.Model, mjx.Data, TaskState).
+
+  The same env step as `MetaWorldTask` in float32 jnp: action f[4] clipped to [-1, 1] (mocap xyz
+  delta x action_scale, clipped to the mocap box, mocap quat (1, 0, 1, 0); gripper ctrl (a, -a));
+  kinematics recomputed after the physics; the 39-d observation is (current frame f[18], previous
+  frame f[18], goal f[3]) clipped to the observation space; reward and success are metaworld
+  3.0.0's v3 ``compute_reward`` / ``evaluate_state`` (reward_function_version "v2"), with
+  `tolerance`, `hamacher_product` and `gripper_caging_reward` ported. ``start_bank(seeds)`` runs
+  the numpy core's seeded reset on the MJX-adapted model, so bank row i is where
+  ``reset(seeds[i])`` puts the env.
+  """
 
   suite = "metaworld"
   action_dim = 4

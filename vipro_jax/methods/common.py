@@ -1,14 +1,5 @@
 """Pieces every pre-training method shares: backbone from config, optimisers and schedules (optax),
 batch validation, the data source switch (synthetic / records) and the encoder export.
-
-Config keys read here (each method's config file sets them):
-  config.model.{arch, width, dtype ("float32"|"bfloat16"), zero_init_last_bn}
-  config.optim.{name ("lars"|"sgd"|"adamw"|"adam"), base_lr, lr_batch_divisor (256: lr = base_lr x
-                batch / 256; 0 = use base_lr as is), warmup_steps, schedule ("cosine"|"constant"),
-                weight_decay, momentum, b1, b2, trust_coefficient}
-  config.data.{source ("synthetic"|"records"), data_dir, image_size, resize_size, num_workers,
-               crop ("none": whole frames + "image_hw", crops on device | "random" | "center"),
-               frame_shape}
 """
 
 from __future__ import annotations
@@ -443,7 +434,18 @@ def mocov3_momentum(step, total_steps: int, base: float = 0.99):
 
 
 def base_config() -> ml_collections.ConfigDict:
-  """Keys shared by every method config (the trainer's and ours)."""
+  """Keys shared by every method config (the trainer's and ours).
+
+  Read by this module: ``model.{arch, width, dtype ("float32"|"bfloat16"), zero_init_last_bn}``;
+  ``optim.{name ("lars"|"sgd"|"adamw"|"adam"), base_lr, lr_batch_divisor (256: lr = base_lr x
+  batch / 256; 0: base_lr as is), warmup_steps, schedule ("cosine"|"constant"), weight_decay,
+  momentum, b1, b2, trust_coefficient}``; ``data.{source ("synthetic"|"records"), data_dir,
+  image_size, resize_size, num_workers, crop ("none": whole frames + "image_hw", crops on device |
+  "random" | "center"), frame_shape}``.
+
+  Returns:
+    A fresh ``ml_collections.ConfigDict``.
+  """
   c = ml_collections.ConfigDict()
   c.method = ""
   c.seed = 0
