@@ -1,12 +1,5 @@
-"""CLIP ModifiedResNet image towers (OpenAI ``visual.*`` / open_clip layout) -> Flax variables.
-
-Contract: ``load_clip_resnet(sd, pool="attn") -> (model, variables)`` where ``sd`` is a flat state
-dict of the whole CLIP model (keys ``visual.conv1.weight``, ``visual.layer1.0.downsample.0.weight``,
-``visual.attnpool.positional_embedding``, ...; a ``module.`` prefix from DDP training is removed;
-the text tower and the ``logit_scale``/``input_resolution``... scalars are ignored) or of the tower
-alone (keys without ``visual.``). Depths, width, output dimension and the input resolution
-(``32 * sqrt(len(positional_embedding) - 1)``) are read from the tensors; heads follow CLIP's
-``width * 32 // 64``. A ViT tower (``visual.class_embedding``) is rejected with a clear error.
+"""CLIP ModifiedResNet image towers (OpenAI ``visual.*`` / open_clip layout) -> `CLIPModifiedResNet`
+and its Flax variables (`load_clip_resnet`).
 """
 
 from __future__ import annotations
@@ -23,6 +16,16 @@ from vipro_jax.models.clip_resnet import CLIPModifiedResNet
 
 
 def clip_visual_state_dict(sd: Mapping[str, Any], where: str = "CLIP") -> dict:
+  """The image tower's tensors, keys without ``visual.``.
+
+  Args:
+    sd: flat state dict of the whole CLIP model (a ``module.`` prefix is removed and only the
+      ``visual.*`` keys are kept) or of the tower alone.
+    where: name used in error messages.
+
+  Returns:
+    Flat ``{key: tensor}``; a ViT tower (``class_embedding``) is rejected with a clear error.
+  """
   sd = strip_prefixes(sd, ("module.",))
   if any(k.startswith("visual.") for k in sd):
     sd = {k[len("visual.") :]: v for k, v in sd.items() if k.startswith("visual.")}
@@ -35,6 +38,16 @@ def clip_visual_state_dict(sd: Mapping[str, Any], where: str = "CLIP") -> dict:
 
 
 def clip_config_from_state_dict(sd: Mapping[str, Any], where: str = "CLIP") -> dict:
+  """Reads the tower's shape from its tensors.
+
+  Args:
+    sd: the tower's state dict (`clip_visual_state_dict`).
+    where: name used in error messages.
+
+  Returns:
+    ``{layers, width, output_dim, heads (width * 32 // 64), image_size (32 * sqrt(len(positional
+    embedding) - 1))}``.
+  """
   need = ["conv1.weight", "conv3.weight", "attnpool.positional_embedding", "attnpool.c_proj.weight"]
   missing = [k for k in need if k not in sd]
   if missing:
@@ -64,6 +77,17 @@ def clip_config_from_state_dict(sd: Mapping[str, Any], where: str = "CLIP") -> d
 def load_clip_resnet(
   sd: Mapping[str, Any], pool: str = "attn", dtype: Any = jnp.float32, where: str = "CLIP"
 ) -> tuple[CLIPModifiedResNet, dict]:
+  """Builds the CLIP ResNet of a state dict and converts its tensors.
+
+  Args:
+    sd: flat state dict of the whole CLIP model or of its image tower.
+    pool: ``"attn"`` (CLIP's image embedding) or ``"avg"``.
+    dtype: compute dtype.
+    where: name used in error messages.
+
+  Returns:
+    ``(model, variables)``.
+  """
   sd = clip_visual_state_dict(sd, where)
   cfg = clip_config_from_state_dict(sd, where)
   model = CLIPModifiedResNet(pool="attn", dtype=dtype, **cfg)

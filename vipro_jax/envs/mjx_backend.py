@@ -1,13 +1,5 @@
-"""MJX backend of `BatchedEnv` over a pure-JAX task core: `jit(vmap(JaxEnv.step))` for N envs.
-
-Contract (API: vipro_jax/envs/base.py; same obs / reward / done / info keys as the native backend):
-`reset(seeds)` builds the start rows on the host with the task's `start_bank(seeds)` (the numpy
-core's seeded resets) and maps them onto the device with `jit(vmap(JaxEnv.reset))`; `step`
-checks the actions on the host, then runs one `jit(vmap(JaxEnv.step))` call (physics AND task
-logic on the device, no per-env host loop) and copies obs / reward / flags back. Pixels are
-rendered on the host (native renderer, kinematics of the device state) only when `render=True`
-or `render()` is called. The jitted functions are cached per (suite, task, options) and process,
-so every env of a task shares one compilation per batch size.
+"""MJX backend of `vipro_jax.envs.base.BatchedEnv` over a pure-JAX task core: `jit(vmap(JaxEnv.step))`
+for N envs, with the native backend's obs / reward / done / info keys.
 """
 
 from __future__ import annotations
@@ -49,7 +41,15 @@ def compiled_env(
 
 
 class MjxBatchedEnv(BatchedEnv):
-  """N envs of one task stepped by one jitted, vmapped pure-JAX step (see module docstring)."""
+  """N envs of one task stepped by one jitted, vmapped pure-JAX step.
+
+  ``reset(seeds)`` builds the start rows on the host (``start_bank(seeds)``, the numpy core's
+  seeded resets) and maps them onto the device with ``jit(vmap(JaxEnv.reset))``; ``step`` checks
+  the actions on the host, runs one ``jit(vmap(JaxEnv.step))`` call (physics and task logic on
+  the device) and copies obs / reward / flags back. Pixels are rendered on the host (native
+  renderer, kinematics of the device state) only when ``render=True`` or ``render()`` is called.
+  The jitted functions are cached per (suite, task, options) and process (`compiled_env`).
+  """
 
   def __init__(
     self,

@@ -1,13 +1,5 @@
-"""Native MuJoCo backend of `BatchedEnv`: N task cores on one shared `MjModel`, stepped in threads.
-
-Contract (see vipro_jax/envs/base.py for the API): the model is compiled ONCE from
-`core.build_spec(for_mjx=False)`; it is shared (read-only) by all N envs when the core declares no
-`per_episode_model_fields`, otherwise every env gets its own copy (`copy.copy`, MetaWorld writes
-object/goal poses into its model at reset). Each env has its own `MjData` bound to its own core. `step` splits the envs into contiguous chunks over a thread pool; MuJoCo's
-Python bindings release the GIL inside `mj_step`, so the physics of different chunks runs on
-different cores while the Python task logic interleaves. Results do not depend on the thread
-count (each env only touches its own data). Rendering is done afterwards in the calling thread
-with one `BatchRenderer` (one GL context) over all envs and cameras.
+"""Native MuJoCo backend of `vipro_jax.envs.base.BatchedEnv`: N task cores on one compiled model
+(copied per env when reset writes into it), stepped in a thread pool, rendered in the caller.
 """
 
 from __future__ import annotations
@@ -25,6 +17,14 @@ from vipro_jax.envs.base import BatchedEnv, EnvSpec, check_actions
 
 
 def default_num_threads(num_envs: int) -> int:
+  """Threads for `num_envs` envs: the CPUs this process may use, at most one per env.
+
+  Args:
+    num_envs: N.
+
+  Returns:
+    An int in [1, N].
+  """
   try:
     ncpu = len(os.sched_getaffinity(0))
   except AttributeError:
@@ -33,7 +33,15 @@ def default_num_threads(num_envs: int) -> int:
 
 
 class NativeBatchedEnv(BatchedEnv):
-  """Batched native-MuJoCo env (see module docstring)."""
+  """Batched native-MuJoCo env.
+
+  The model is compiled once from ``core.build_spec(for_mjx=False)`` and shared read-only by the N
+  envs when the core declares no `per_episode_model_fields`; otherwise every env gets its own
+  copy. Each env has its own ``MjData`` bound to its own core. ``step`` splits the envs into
+  contiguous chunks over a thread pool (MuJoCo releases the GIL inside ``mj_step``); results do
+  not depend on the thread count. Rendering runs afterwards in the calling thread with one
+  `BatchRenderer` over all envs and cameras.
+  """
 
   def __init__(
     self,

@@ -1,13 +1,5 @@
-"""MAE pre-training (He et al. 2022; docs/pretraining.md, MAE): ViT-S/B/L patch 16, mask ratio 0.75
-(per-sample random masking), decoder 512 wide, 8 blocks, 16 heads, loss = MSE on the masked patches
-against per-patch normalised pixels (norm_pix_loss), AdamW (0.9, 0.95), wd 0.05,
-lr = blr 1.5e-4 x batch / 256 with warm-up + cosine. Augmentation: RandomResizedCrop (0.2, 1) +
-flip (MAE `main_pretrain.py`), ImageNet normalisation.
-
-Batches: {"image": uint8[B, H, W, 3], optional "image_hw": int32[B, 2] (true sizes of padded
-whole frames; the crop box is drawn over the whole frame)}. The reconstruction target is the
-*normalised* crop patchified (MAE patchifies the network input). Exported encoder: the ViT (class-token pooling).
-State: params {"encoder", "decoder"}; `encoder_variables` exports params["encoder"] as the backbone.
+"""MAE pre-training of a ViT over single-image batches ``{"image": uint8[B, H, W, 3], optional
+"image_hw": int32[B, 2]}``; implements the training-loop method contract (exports the ViT encoder).
 """
 
 from __future__ import annotations
@@ -78,6 +70,12 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One MAE optimiser step on the masked-patch reconstruction loss.
 
+  Augmentation: RandomResizedCrop (0.2, 1) over the whole frame + flip, ImageNet normalisation.
+  Per-sample random masking (ratio 0.75); the target is the normalised crop patchified, with
+  per-patch normalised pixels (norm_pix_loss); loss = MSE on the masked patches. AdamW (0.9,
+  0.95), wd 0.05, lr = blr 1.5e-4 x batch / 256 with warm-up + cosine. State: params
+  ``{"encoder", "decoder"}``.
+
   Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
   """
   models = make_model(config)
@@ -110,6 +108,14 @@ def train_step(state: TrainState, batch, config):
 
 
 def encoder_variables(state: TrainState):
+  """The export: the ViT encoder alone (class-token pooling).
+
+  Args:
+    state: the MAE train state.
+
+  Returns:
+    ``(arch, model_kwargs, {"params": params["encoder"], "batch_stats": {}})``.
+  """
   fn = state.apply_fn
   return fn.arch, fn.model_kwargs, {"params": state.params["encoder"], "batch_stats": {}}
 

@@ -1,13 +1,5 @@
-"""Atomic, resumable checkpoints with orbax ``CheckpointManager``.
-
-``Checkpointer(directory, keep=3)``: ``save(step, state)`` writes a step directory atomically
-(orbax writes to a temporary name and renames when complete; an interrupted save leaves no step
-behind), keeps the last ``keep``; ``latest_step()``; ``restore(step, like=state)`` restores onto
-the shardings of ``like`` (a state already placed on the mesh).
-
-Fault injection (tests of crash recovery): with ``VIPRO_JAX_CHECKPOINT_FAULT=STEP`` in the
-environment the process kills itself (SIGKILL, no cleanup) while writing step ``STEP``: every array
-is in the temporary directory, the commit (rename) has not happened.
+"""Atomic, resumable checkpoints with orbax ``CheckpointManager``: `Checkpointer(directory, keep)`
+saves whole step directories (an interrupted save leaves no step) and restores onto placed states.
 """
 
 from __future__ import annotations
@@ -33,6 +25,15 @@ class _FaultableTemporaryPath(ocp.path.atomicity.AtomicRenameTemporaryPath):
 
 
 class Checkpointer:
+  """``save(step, state)`` writes a step directory atomically (orbax writes to a temporary name and
+  renames when complete) and keeps the last ``keep``; ``latest_step()``; ``restore(step,
+  like=state)`` restores onto the shardings of ``like`` (a state already placed on the mesh).
+
+  Fault injection (tests of crash recovery): with ``VIPRO_JAX_CHECKPOINT_FAULT=STEP`` in the
+  environment the process kills itself (SIGKILL) while writing step ``STEP``, after every array
+  is in the temporary directory and before the commit (rename).
+  """
+
   def __init__(self, directory: str, keep: int = 3, async_save: bool = False):
     self.directory = os.path.abspath(directory)
     self._mngr = ocp.CheckpointManager(
