@@ -1,14 +1,5 @@
-"""Generated data for tiny runs and tests: no files, deterministic in (seed, step, process).
-
-Images are coloured shapes (a square, a disc or a cross, one colour per class) moving over a
-smooth background, so that a classifier, a contrastive learner and a frame-order head all have
-something real to learn:
-- ``images(rng, n, size)`` -> (uint8[n, size, size, 3], label int32[n])
-- ``clips(rng, n, num_frames, size)`` -> (uint8[n, T, size, size, 3] in temporal order, label int32[n])
-- ``batches(kind, batch_size, image_size, seed, start_step=0, ...)``: an endless iterator of batch
-  dicts in the layouts of ``vipro_jax.data`` (``{"image", "label"}``, ``{"frames", "order",
-  "pseudo_label"}``, ``{"frames", "lang", "label"}``). Batch ``s`` depends only on (seed, s,
-  process_index), so a resumed run sees exactly the batches an uninterrupted one would.
+"""Generated data for tiny runs and tests (coloured shapes moving over a smooth background): no
+files, batches in the layouts of `vipro_jax.data`, deterministic in (seed, step, process).
 """
 
 from __future__ import annotations
@@ -48,6 +39,17 @@ def _draw(img: np.ndarray, label: int, cx: float, cy: float, r: float) -> None:
 
 
 def images(rng: np.random.Generator, n: int, size: int, num_classes: int = NUM_CLASSES):
+  """Still images: one shape (square, disc or cross) and colour per class.
+
+  Args:
+    rng: numpy generator.
+    n: images.
+    size: side in pixels.
+    num_classes: classes.
+
+  Returns:
+    ``(uint8[n, size, size, 3], label int32[n])``.
+  """
   out = _canvas(rng, n, size)
   labels = rng.integers(0, num_classes, n).astype(np.int32)
   for i in range(n):
@@ -60,7 +62,18 @@ def images(rng: np.random.Generator, n: int, size: int, num_classes: int = NUM_C
 def clips(
   rng: np.random.Generator, n: int, num_frames: int, size: int, num_classes: int = NUM_CLASSES
 ):
-  """Shapes moving along a straight line, so frame order is recoverable from the image alone."""
+  """Shapes moving along a straight line, so frame order is recoverable from the image alone.
+
+  Args:
+    rng: numpy generator.
+    n: clips.
+    num_frames: T.
+    size: side in pixels.
+    num_classes: classes.
+
+  Returns:
+    ``(uint8[n, T, size, size, 3] in temporal order, label int32[n])``.
+  """
   bg = _canvas(rng, n, size)
   labels = rng.integers(0, num_classes, n).astype(np.int32)
   out = np.repeat(bg[:, None], num_frames, axis=1)
@@ -88,7 +101,24 @@ def batches(
   num_classes: int = NUM_CLASSES,
   lang_dim: int = 16,
 ) -> Iterator[dict]:
-  """Endless deterministic batches; ``kind`` in {"frames", "clips", "r3m"}."""
+  """Endless deterministic batches; batch ``s`` depends only on (seed, s, process_index), so a
+  resumed run sees exactly the batches an uninterrupted one would.
+
+  Args:
+    kind: ``"frames"`` (``{"image", "label"}``), ``"clips"`` (``{"frames", "order",
+      "pseudo_label"}``) or ``"r3m"`` (``{"frames", "lang", "label"}``).
+    batch_size: B.
+    image_size: side in pixels.
+    seed: data seed.
+    start_step: first batch index.
+    process_index: this process (multi-host).
+    num_frames: frames per clip.
+    num_classes: classes.
+    lang_dim: width of the fake narration embedding.
+
+  Returns:
+    An iterator of batch dicts.
+  """
   if kind not in ("frames", "clips", "r3m"):
     raise ValueError(f"synthetic data kind must be frames|clips|r3m, got {kind!r}")
   step = start_step

@@ -1,13 +1,5 @@
-"""Contrastive objectives: InfoNCE and the symmetrised MoCo-v3 loss.
-
-Contract: pure functions of arrays, no Flax state. Shapes are [B, D] embeddings; the returned loss
-is a float32 scalar (mean over the queries of the batch).
-
-Global batch under data parallelism: call these inside `jax.jit` on arrays sharded over a mesh axis
-(`NamedSharding(mesh, P("data"))`). The arrays are *global* arrays, so `q @ k.T` already spans every
-key on every device and `arange(B)` is the global label `arange(N) + N * rank` of MoCo-v3's
-`concat_all_gather` implementation; the mean over the global batch equals the mean of the per-device
-losses. No collective is written by hand.
+"""Contrastive objectives (InfoNCE and the symmetrised MoCo-v3 loss): pure functions of [B, D]
+embeddings -> a float32 scalar (mean over the batch's queries).
 """
 
 from __future__ import annotations
@@ -87,7 +79,12 @@ def moco_v3_loss(
 
   q1, q2: predictor outputs of the base encoder on views 1 and 2, [B, D];
   k1, k2: momentum-encoder projector outputs on views 1 and 2, [B, D] (gradient stopped here).
-  Under jit over a batch sharded on a mesh the keys span the global batch (module docstring).
+  Under ``jax.jit`` on arrays sharded over a mesh axis the arrays are global, so ``q @ k.T``
+  spans every key on every device and ``arange(B)`` is the global label of MoCo-v3's
+  ``concat_all_gather``: no collective is written by hand.
+
+  Returns:
+    The float32 scalar loss.
   """
   for name, x in (("q2", q2), ("k1", k1), ("k2", k2)):
     if x.shape != q1.shape:

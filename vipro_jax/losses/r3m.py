@@ -1,13 +1,5 @@
-"""R3M objectives (Nair et al. 2022, "R3M: A Universal Visual Representation for Robot
-Manipulation", Sec. 4) as R3M's trainer computes them: time-contrastive InfoNCE and video-language
-alignment, both with S(a, b) = -||a - b||_2 for embeddings, plus L1/L2 embedding penalties.
-
-Contract: pure functions of arrays; embeddings [B, D]; scores [B] / [B, M] / [B, P, M]; float32
-scalars out. Every InfoNCE term is R3M's `-log(eps + e^pos / (eps + e^pos + sum_m e^neg_m))`
-(eps = 1e-8), computed through logsumexp so large scores cannot overflow. Negatives "from other
-videos" are rows of the batch picked by index arrays (R3M: a fresh random permutation of the batch
-per negative, `torch.randperm`; a permutation may map a row to itself, as in R3M). Leaving the
-index arrays out uses every other row instead.
+"""R3M's objectives as its trainer computes them (time-contrastive InfoNCE, video-language alignment,
+L1/L2 penalties), with S(a, b) = -||a - b||_2: pure functions of arrays -> float32 scalars.
 """
 
 from __future__ import annotations
@@ -31,7 +23,16 @@ def neg_l2_similarity(a: jax.Array, b: jax.Array) -> jax.Array:
 def r3m_nce(pos: jax.Array, negs: jax.Array, neg_mask: jax.Array | None = None) -> jax.Array:
   """Per-row R3M InfoNCE: -log(eps + e^pos / (eps + e^pos + sum_m e^negs_m)).
 
-  pos [...], negs [..., M]; neg_mask (bool [..., M], optional) drops negatives."""
+  Computed through logsumexp (eps = 1e-8), so large scores cannot overflow.
+
+  Args:
+    pos: positive scores [...].
+    negs: negative scores [..., M].
+    neg_mask: optional bool [..., M]; False drops a negative.
+
+  Returns:
+    The per-row loss [...].
+  """
   pos = pos.astype(jnp.float32)
   negs = negs.astype(jnp.float32)
   if neg_mask is not None:
