@@ -1,11 +1,5 @@
-"""Reading foreign checkpoint files safely into ``{name: np.ndarray}`` state dicts.
-
-- ``.safetensors`` files are read with ``safetensors.numpy`` (no torch needed).
-- ``.pth``, ``.pt``, ``.pth.tar``, ``.tar``, ``.bin``, ``.ckpt`` files are read with
-  ``torch.load(..., weights_only=True)``: never plain pickle, so a file cannot run code on load.
-- ``unwrap``: a checkpoint that nests its weights under a key (``state_dict``, ``model``, ``r3m``...)
-  is unwrapped; the first key found wins.
-- ``strip_prefixes`` removes wrapper prefixes (``module.``, ``encoder.``...) repeatedly.
+"""Reading foreign checkpoint files safely into ``{name: np.ndarray}`` state dicts (safetensors, or
+``torch.load(weights_only=True)``: a file never runs code on load), unwrapping and prefix stripping.
 """
 
 from __future__ import annotations
@@ -36,7 +30,18 @@ def to_numpy(value: Any, float32: bool = False) -> np.ndarray:
 
 
 def read_checkpoint(path: str | os.PathLike) -> Any:
-  """Load the raw object stored in ``path`` (a nested dict of tensors, typically)."""
+  """Load the raw object stored in ``path`` (a nested dict of tensors, typically).
+
+  ``.safetensors`` files are read with ``safetensors.numpy`` (no torch needed); ``.pth``, ``.pt``,
+  ``.pth.tar``, ``.tar``, ``.bin``, ``.ckpt`` with ``torch.load(..., weights_only=True)``, never
+  plain pickle.
+
+  Args:
+    path: the checkpoint file.
+
+  Returns:
+    The stored object.
+  """
   path = os.fspath(path)
   if not os.path.exists(path):
     raise FileNotFoundError(f"checkpoint file not found: {path}")
@@ -67,7 +72,16 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
 
 
 def to_state_dict(obj: Any, unwrap: Iterable[str] = DEFAULT_UNWRAP) -> dict[str, np.ndarray]:
-  """Turn a loaded checkpoint (or an in-memory state dict) into ``{key: np.ndarray}``."""
+  """Turn a loaded checkpoint (or an in-memory state dict) into ``{key: np.ndarray}``.
+
+  Args:
+    obj: the loaded object.
+    unwrap: container keys (``state_dict``, ``model``, ``r3m``...); the first found is descended
+      into.
+
+  Returns:
+    Flat ``{key: np.ndarray}``.
+  """
   if not isinstance(obj, Mapping):
     raise ValueError(
       f"expected a state dict (a mapping of names to tensors), got {type(obj).__name__}"
@@ -91,7 +105,15 @@ def to_state_dict(obj: Any, unwrap: Iterable[str] = DEFAULT_UNWRAP) -> dict[str,
 def strip_prefixes(
   state_dict: Mapping[str, np.ndarray], prefixes: Iterable[str] = ("module.", "encoder.")
 ) -> dict[str, np.ndarray]:
-  """Remove any of ``prefixes`` from the front of every key, repeatedly (``module.encoder.x`` -> ``x``)."""
+  """Remove any of ``prefixes`` from the front of every key, repeatedly.
+
+  Args:
+    state_dict: flat state dict.
+    prefixes: wrapper prefixes, e.g. ``module.``, ``encoder.``.
+
+  Returns:
+    The renamed dict (``module.encoder.x`` -> ``x``).
+  """
   prefixes = tuple(prefixes)
   out = {}
   for k, v in state_dict.items():
@@ -117,7 +139,15 @@ def select_prefix(state_dict: Mapping[str, np.ndarray], prefix: str) -> dict[str
 def load_state_dict(
   path_or_state_dict: Any, unwrap: Iterable[str] = DEFAULT_UNWRAP
 ) -> dict[str, np.ndarray]:
-  """A path (read safely) or an in-memory mapping -> ``{key: np.ndarray}``."""
+  """A path (read safely) or an in-memory mapping -> ``{key: np.ndarray}``.
+
+  Args:
+    path_or_state_dict: a checkpoint file or a mapping.
+    unwrap: as in `to_state_dict`.
+
+  Returns:
+    Flat ``{key: np.ndarray}``.
+  """
   if isinstance(path_or_state_dict, (str, os.PathLike)):
     return to_state_dict(read_checkpoint(path_or_state_dict), unwrap)
   return to_state_dict(path_or_state_dict, unwrap)

@@ -1,12 +1,5 @@
-"""Model adaptation that MJX 3.11 needs, as in-place edits of a `mujoco.MjSpec`.
-
-Contract: `cylinders_to_prisms(spec)` replaces every COLLIDING cylinder geom by a convex mesh
-prism (N-gon of the cylinder's radius and half-height, same frame) and pins the owning bodies'
-inertia to the unmodified model's, so masses and inertias are unchanged; MJX has no
-cylinder-box or cylinder-mesh collisions, while mesh-box/mesh-mesh pairs are supported. Visual
-cylinders (contype = conaffinity = 0) never collide and are left as they are. MJX also rejects
-a margin on box-mesh pairs, so `zero_convex_margins(spec)` sets the margin of every colliding
-box/mesh geom to 0. `adapt_for_mjx(spec)` applies both (the margins only when a prism was made).
+"""Model adaptation that MJX 3.11 needs, as in-place edits of a `mujoco.MjSpec`: colliding cylinders
+-> convex prisms with the same inertia, zero margins on colliding boxes/meshes (`adapt_for_mjx`).
 """
 
 from __future__ import annotations
@@ -33,7 +26,20 @@ def _colliding(g) -> bool:
 
 
 def cylinders_to_prisms(spec: mujoco.MjSpec, sides: int = PRISM_SIDES) -> int:
-  """Colliding cylinders -> convex prism meshes, body inertia kept; returns how many changed."""
+  """Colliding cylinders -> convex prism meshes, body inertia kept.
+
+  Each colliding cylinder geom becomes an N-gon prism of its radius and half-height in the same
+  frame, and the owning bodies' inertia is pinned to the unmodified model's (MJX has no
+  cylinder-box or cylinder-mesh collisions; mesh-box and mesh-mesh are supported). Visual
+  cylinders (contype = conaffinity = 0) are left as they are.
+
+  Args:
+    spec: edited in place.
+    sides: N.
+
+  Returns:
+    How many geoms changed.
+  """
   cyl = [g for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_CYLINDER and _colliding(g)]
   if not cyl:
     return 0
@@ -59,7 +65,14 @@ def cylinders_to_prisms(spec: mujoco.MjSpec, sides: int = PRISM_SIDES) -> int:
 
 
 def zero_convex_margins(spec: mujoco.MjSpec) -> int:
-  """Margin 0 on every colliding box / mesh geom (MJX: no margin on box-mesh); returns count."""
+  """Margin 0 on every colliding box / mesh geom (MJX rejects a margin on box-mesh pairs).
+
+  Args:
+    spec: edited in place.
+
+  Returns:
+    How many geoms changed.
+  """
   n = 0
   for g in spec.geoms:
     convex = g.type in (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_MESH)
@@ -70,7 +83,15 @@ def zero_convex_margins(spec: mujoco.MjSpec) -> int:
 
 
 def adapt_for_mjx(spec: mujoco.MjSpec, sides: int = PRISM_SIDES) -> dict[str, int]:
-  """Applies the MJX adaptation in place; returns {"prisms": n, "margins_zeroed": n}."""
+  """Applies the MJX adaptation in place (the margins only when a prism was made).
+
+  Args:
+    spec: edited in place.
+    sides: prism sides.
+
+  Returns:
+    ``{"prisms": n, "margins_zeroed": n}``.
+  """
   prisms = cylinders_to_prisms(spec, sides)
   margins = zero_convex_margins(spec) if prisms else 0
   return {"prisms": prisms, "margins_zeroed": margins}

@@ -1,12 +1,5 @@
-"""Guards that keep a run's config honest: no resume under a changed config, no ignored setting.
-
-- ``flatten(config)``: ``{dotted key: JSON value}`` of a ConfigDict or nested dict.
-- ``check_resume(config, workdir, allow, step)``: compares ``config`` with ``workdir/config.json``;
-  a difference stops with ``ConfigMismatchError`` naming every key, unless each one is listed in
-  ``allow`` and may change under a run (``SAFE_CHANGES``); such a change is then recorded.
-- ``ReadRecorder(config)``: a read-only view of a ConfigDict that records every dotted key read
-  through it; ``unread(overrides, reads)``: the keys a user set that nothing read.
-- ``check_paths(values, keys)``: every set path-valued key names something that exists.
+"""Guards that keep a run's config honest: no resume under a changed config (`check_resume`), no
+command-line setting that nothing reads (`ReadRecorder`, `check_unread`), no missing input path.
 """
 
 from __future__ import annotations
@@ -182,6 +175,14 @@ def record_change(workdir: str, diff: Mapping[str, tuple[Any, Any]], step: int |
 
 
 def read_changes(workdir: str) -> list[dict]:
+  """The config changes recorded on resume.
+
+  Args:
+    workdir: the run directory.
+
+  Returns:
+    The rows of ``workdir/config_changes.jsonl`` ([] when absent).
+  """
   path = os.path.join(workdir, "config_changes.jsonl")
   if not os.path.exists(path):
     return []
