@@ -18,7 +18,13 @@ def cross_entropy(
 ) -> jax.Array:
   """Mean softmax cross-entropy with integer labels: mean(-log softmax(logits)[label]).
 
-  logits [..., K], labels int [...] (same leading shape). Optional label smoothing (uniform).
+  Args:
+    logits: [..., K].
+    labels: int [...], the same leading shape.
+    label_smoothing: uniform label smoothing.
+
+  Returns:
+    The float32 scalar loss.
   """
   if not jnp.issubdtype(labels.dtype, jnp.integer):
     raise ValueError(f"cross_entropy: labels must be integers, got dtype {labels.dtype}")
@@ -34,7 +40,15 @@ def cross_entropy(
 
 
 def soft_cross_entropy(logits: jax.Array, probs: jax.Array) -> jax.Array:
-  """Mean cross-entropy against target distributions: mean(-sum_c p_c log softmax(logits)_c)."""
+  """Mean cross-entropy against target distributions: mean(-sum_c p_c log softmax(logits)_c).
+
+  Args:
+    logits: [..., K].
+    probs: target distributions, the same shape (gradient stopped).
+
+  Returns:
+    The float32 scalar loss.
+  """
   if logits.shape != probs.shape:
     raise ValueError(f"soft_cross_entropy: logits {logits.shape} and probs {probs.shape} differ")
   logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
@@ -46,14 +60,16 @@ def pseudo_label_loss(
 ) -> jax.Array:
   """Visual-semantics loss L_VS (paper Eq. 2): L_VS = -E_D sum_c T(x)_c log h1(f(x))_c.
 
-  logits: h1(f(x)), [B, K] or [B, N, K] (one row per frame of a clip).
-  labels_or_probs: the teacher's output T(x): hard labels int [B] / [B, N] (top-1 pseudo-labels) or
-  probabilities float [B, K] / [B, N, K] (e.g. the teacher's top-k renormalised). Per-clip targets
-  ([B] or [B, K]) are broadcast over the N frames of [B, N, K] logits: the frames of one 1-s clip
-  share the clip's label.
-  mask: optional bool / float [B] or [B, N] (broadcast like the targets): positions without a label
-  are left out, the mean runs over the labelled ones (0 when none is); their label slots are never
-  read as a class.
+  Args:
+    logits: h1(f(x)), [B, K] or [B, N, K] (one row per frame of a clip).
+    labels_or_probs: the teacher's output T(x): hard labels int [B] / [B, N] (top-1
+      pseudo-labels) or probabilities float [B, K] / [B, N, K]. Per-clip targets ([B] or [B, K])
+      are broadcast over the N frames of [B, N, K] logits.
+    mask: optional bool / float [B] or [B, N] (broadcast like the targets): positions without a
+      label are left out and their label slots never read as a class.
+
+  Returns:
+    The float32 scalar mean over the labelled positions (0 when none is).
   """
   t = labels_or_probs
   integer = jnp.issubdtype(t.dtype, jnp.integer)
@@ -92,10 +108,14 @@ def pseudo_label_loss(
 def frame_order_loss(logits: jax.Array, order: jax.Array) -> jax.Array:
   """Temporal-dynamics loss L_TD (paper Eq. 3): -E_D sum_k y_k log h2(f(x_k)).
 
-  logits: h2's N-way logits for each frame of the shuffled clip, [B, N, N] (from the frame
-  alone, the literal Eq. 3, or from the whole clip, `models.heads.SetOrderHead`); order: int
-  [B, N], the original position (0..N-1) of each shuffled frame. Returned as the mean over clips
-  *and* frames (the paper's sum over k divided by N; a constant factor absorbed in lambda).
+  Args:
+    logits: h2's N-way logits for each frame of the shuffled clip, [B, N, N] (from the frame
+      alone, the literal Eq. 3, or from the whole clip, `models.heads.SetOrderHead`).
+    order: int [B, N], the original position (0..N-1) of each shuffled frame.
+
+  Returns:
+    The float32 scalar mean over clips and frames (the paper's sum over k divided by N; a
+    constant factor absorbed in lambda).
   """
   if logits.ndim != 3 or logits.shape[1] != logits.shape[2]:
     raise ValueError(
@@ -119,9 +139,14 @@ def vipro_loss(
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
   """Vi-PRoM joint objective (paper Eq. 4): L = L_VS + lambda * L_TD, lambda = 0.33.
 
-  Either term can be switched off (`use_vs` / `use_td`; Table V ablation); its inputs may then be
-  None. `vs_mask`: which pseudo-labels exist (`pseudo_label_loss`). Returns (loss,
-  {"loss_vs", "loss_td"}) where a disabled term is reported as 0.
+  Args:
+    vs_logits, pseudo_labels, vs_mask: inputs of `pseudo_label_loss` (None when ``use_vs`` is off).
+    td_logits, order: inputs of `frame_order_loss` (None when ``use_td`` is off).
+    td_weight: lambda.
+    use_vs, use_td: switch either term off (the Table V ablation); at least one must be on.
+
+  Returns:
+    ``(loss, {"loss_vs", "loss_td"})``, a disabled term reported as 0.
   """
   if not (use_vs or use_td):
     raise ValueError("vipro_loss: at least one of use_vs / use_td must be on")

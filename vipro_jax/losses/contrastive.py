@@ -9,7 +9,16 @@ import jax.numpy as jnp
 
 
 def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-12) -> jax.Array:
-  """x / max(||x||_2, eps) along `axis` (torch.nn.functional.normalize semantics)."""
+  """x / max(||x||_2, eps) along `axis` (torch.nn.functional.normalize semantics).
+
+  Args:
+    x: any array.
+    axis: the normalised axis.
+    eps: lower bound of the norm.
+
+  Returns:
+    An array of x's shape.
+  """
   norm = jnp.sqrt(jnp.sum(jnp.square(x), axis=axis, keepdims=True))
   return x / jnp.maximum(norm, eps)
 
@@ -38,10 +47,19 @@ def info_nce(
 
     L = mean_i  -log( exp(q_i . k_{y_i} / T) / sum_j exp(q_i . k_j / T) )
 
-  query: [B, D]; keys: [M, D]; labels: int[B] index of the positive key of each query (default
-  `arange(B)`, i.e. the positive of query i is key i and every other key is a negative).
-  `normalize` L2-normalises both sides first (cosine similarity); `stop_gradient_keys` treats the keys
-  as constants (MoCo's momentum keys). Computed in float32 whatever the input dtype.
+  Computed in float32 whatever the input dtype.
+
+  Args:
+    query: [B, D].
+    keys: [M, D].
+    temperature: T.
+    labels: int[B], index of the positive key of each query (default ``arange(B)``: the positive
+      of query i is key i and every other key is a negative).
+    normalize: L2-normalise both sides first (cosine similarity).
+    stop_gradient_keys: treat the keys as constants (MoCo's momentum keys).
+
+  Returns:
+    The float32 scalar loss.
   """
   _check_pair("query", query, "keys", keys)
   q = query.astype(jnp.float32)
@@ -68,6 +86,14 @@ def moco_v3_contrastive(q: jax.Array, k: jax.Array, temperature: float = 1.0) ->
     ctr(q, k) = CE(normalize(q) . normalize(k)^T / T, arange(N)) * 2T,  k a constant.
 
   The 2T factor is MoCo-v3's (it makes the gradient scale independent of T).
+
+  Args:
+    q: queries [B, D].
+    k: keys [B, D] (gradient stopped).
+    temperature: T.
+
+  Returns:
+    The float32 scalar loss.
   """
   return info_nce(q, k, temperature, normalize=True, stop_gradient_keys=True) * (2.0 * temperature)
 
@@ -77,8 +103,11 @@ def moco_v3_loss(
 ) -> jax.Array:
   """Symmetrised MoCo-v3 loss `ctr(q1, k2) + ctr(q2, k1)` (MoCo-v3 Alg. 1; docs/pretraining.md).
 
-  q1, q2: predictor outputs of the base encoder on views 1 and 2, [B, D];
-  k1, k2: momentum-encoder projector outputs on views 1 and 2, [B, D] (gradient stopped here).
+  Args:
+    q1, q2: predictor outputs of the base encoder on views 1 and 2, [B, D].
+    k1, k2: momentum-encoder projector outputs on views 1 and 2, [B, D] (gradient stopped here).
+    temperature: T.
+
   Under ``jax.jit`` on arrays sharded over a mesh axis the arrays are global, so ``q @ k.T``
   spans every key on every device and ``arange(B)`` is the global label of MoCo-v3's
   ``concat_all_gather``: no collective is written by hand.

@@ -15,6 +15,13 @@ def normalize_patches(target: jax.Array, eps: float = 1e-6) -> jax.Array:
   """Per-patch pixel normalisation of MAE's `norm_pix_loss`: (t - mean) / sqrt(var + eps).
 
   The variance is the unbiased one (ddof = 1), as in MAE's PyTorch reference (`Tensor.var`).
+
+  Args:
+    target: [..., P] patch pixels.
+    eps: added to the variance.
+
+  Returns:
+    float32 [..., P].
   """
   t = target.astype(jnp.float32)
   mean = jnp.mean(t, axis=-1, keepdims=True)
@@ -30,6 +37,15 @@ def mae_loss(
     L = sum_{b,l} mask_{b,l} * mean_p (pred - t)^2_{b,l,p} / sum_{b,l} mask_{b,l}
 
   with t = normalize_patches(target) when `norm_pix`, else the raw target.
+
+  Args:
+    pred: [B, L, P] predicted patches.
+    target: [B, L, P] (`vipro_jax.models.mae.patchify` of the input).
+    mask: [B, L], 1 = masked.
+    norm_pix: normalise the target per patch.
+
+  Returns:
+    The float32 scalar loss.
   """
   if pred.shape != target.shape or pred.ndim != 3:
     raise ValueError(

@@ -14,7 +14,14 @@ LOG_EPS = math.log(EPS)
 
 
 def neg_l2_similarity(a: jax.Array, b: jax.Array) -> jax.Array:
-  """S(a, b) = -||a - b||_2 over the last axis (R3M's `sim` with l2dist=True)."""
+  """S(a, b) = -||a - b||_2 over the last axis (R3M's `sim` with l2dist=True).
+
+  Args:
+    a, b: [..., D] (broadcastable).
+
+  Returns:
+    float32 [...].
+  """
   return -jnp.sqrt(
     jnp.sum(jnp.square(a.astype(jnp.float32) - b.astype(jnp.float32)), axis=-1) + 1e-12
   )
@@ -98,14 +105,18 @@ def language_alignment_loss(
 ) -> jax.Array:
   """R3M's video-language alignment InfoNCE over its pairs of progress.
 
-  score_pos [B] or [B, P]: G(e_0, e_t, l) for a later frame t of the clip with its own narration;
-  score_negs [B, M] or [B, P, M]: scores that must be lower (an earlier frame of the same clip, the
-  other videos' frames with this narration; built by `vipro_jax.methods.r3m`). R3M's trainer uses
-  P = 3 pairs, (e_g vs e_0), (e_s1 vs e_s0), (e_s2 vs e_s1), and averages them.
-  mask [B] (optional): clips with a narration (R3M multiplies the per-clip loss by it, then takes
-  the mean over the whole batch).
+  R3M's trainer uses P = 3 pairs, (e_g vs e_0), (e_s1 vs e_s0), (e_s2 vs e_s1), and averages them.
 
-  Returns: mean_i mask_i * mean_p nce(pos_ip; negs_ip).
+  Args:
+    score_pos: [B] or [B, P], G(e_0, e_t, l) for a later frame t of the clip with its own
+      narration.
+    score_negs: [B, M] or [B, P, M], scores that must be lower (an earlier frame of the same clip,
+      the other videos' frames with this narration; built by `vipro_jax.methods.r3m`).
+    mask: optional [B], clips with a narration (R3M multiplies the per-clip loss by it, then
+      takes the mean over the whole batch).
+
+  Returns:
+    The float32 scalar ``mean_i mask_i * mean_p nce(pos_ip; negs_ip)``.
   """
   pos, negs = score_pos, score_negs
   if pos.ndim == 1:
@@ -122,7 +133,14 @@ def language_alignment_loss(
 
 
 def embedding_penalties(embeddings: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """R3M's sparsity / magnitude penalties: (mean_i ||e_i||_1, mean_i ||e_i||_2); weights 1e-5 each."""
+  """R3M's sparsity / magnitude penalties (weighted 1e-5 each by the method).
+
+  Args:
+    embeddings: [..., D], flattened over the leading axes.
+
+  Returns:
+    ``(mean_i ||e_i||_1, mean_i ||e_i||_2)``, float32 scalars.
+  """
   e = embeddings.astype(jnp.float32).reshape(-1, embeddings.shape[-1])
   return (
     jnp.mean(jnp.sum(jnp.abs(e), axis=-1)),
