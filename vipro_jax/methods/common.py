@@ -36,7 +36,14 @@ def compute_dtype(config) -> Any:
 
 
 def backbone_kwargs(config) -> dict:
-  """Keyword arguments of `get_model(config.model.arch, ...)` for the backbone (no head)."""
+  """Keyword arguments of `get_model(config.model.arch, ...)` for the backbone (no head).
+
+  Args:
+    config: a method config (``config.model``).
+
+  Returns:
+    The kwargs dict (no dtype).
+  """
   arch = config.model.arch
   kw: dict[str, Any] = {}
   if arch.startswith("resnet"):
@@ -53,14 +60,28 @@ def backbone_kwargs(config) -> dict:
 
 
 def make_backbone(config):
-  """(module, model_kwargs) for the backbone; the export stores model_kwargs without dtype."""
+  """The backbone module of ``config.model``.
+
+  Args:
+    config: a method config.
+
+  Returns:
+    ``(module, model_kwargs)``; the export stores model_kwargs without dtype.
+  """
   kw = backbone_kwargs(config)
   return get_model(config.model.arch, dtype=compute_dtype(config), **kw), kw
 
 
 def weight_decay_mask(params) -> Any:
   """True on tensors with ndim > 1 (conv/linear kernels): no decay and no LARS trust ratio on
-  biases and BatchNorm/LayerNorm parameters (MoCo-v3 `exclude_bias_and_bn`, MAE's param groups)."""
+  biases and BatchNorm/LayerNorm parameters (MoCo-v3 `exclude_bias_and_bn`, MAE's param groups).
+
+  Args:
+    params: a parameter pytree.
+
+  Returns:
+    A pytree of bools of the same structure.
+  """
   return jax.tree_util.tree_map(lambda p: p.ndim > 1, params)
 
 
@@ -79,7 +100,15 @@ def learning_rate(config) -> float:
 
 
 def make_schedule(config) -> optax.Schedule:
-  """Linear warm-up from 0 to the peak lr, then half-cosine to 0 (MoCo-v3 / MAE `adjust_learning_rate`)."""
+  """Linear warm-up from 0 to the peak lr, then half-cosine to 0 (MoCo-v3 / MAE
+  `adjust_learning_rate`); ``optim.schedule="constant"`` holds the peak after the warm-up.
+
+  Args:
+    config: a method config (``num_steps``, ``optim``).
+
+  Returns:
+    An optax schedule of the step.
+  """
   lr = learning_rate(config)
   o = config.optim
   warmup = int(o.get("warmup_steps", 0))
@@ -104,7 +133,15 @@ def make_optimizer(config, params) -> optax.GradientTransformation:
 
   Memoised on (config, parameter tree): `TrainState.tx` is a static pytree field compared by
   identity, so two states built from one config must share one `tx` object for a jitted step to be
-  reused rather than recompiled (resume in-process, tests, benchmarks)."""
+  reused rather than recompiled (resume in-process, tests, benchmarks).
+
+  Args:
+    config: a method config (``optim``).
+    params: the parameter pytree (for the weight-decay mask).
+
+  Returns:
+    The optax ``GradientTransformation``.
+  """
   key = (
     config.to_json_best_effort(sort_keys=True),
     jax.tree_util.tree_structure(params),
@@ -155,7 +192,17 @@ def check_array(
 ) -> np.ndarray:
   """Raise ValueError naming `key` when it is missing or has the wrong rank/dtype/shape.
 
-  `shape` entries of None are free."""
+  Args:
+    batch: the batch.
+    key: the array's key.
+    ndim: expected rank.
+    dtype: expected dtype (``"int"``: any integer dtype).
+    shape: expected shape; None entries are free.
+    where: names the batch in the error.
+
+  Returns:
+    ``batch[key]`` as a numpy array.
+  """
   if key not in batch:
     raise ValueError(f"{where}: missing key {key!r} (has {sorted(batch)})")
   x = batch[key]
@@ -188,6 +235,9 @@ def check_images(batch: dict, key: str, ndim: int, image_size: int | None, where
     ndim: expected number of dims (4: [B, H, W, 3], 5: [B, F, H, W, 3]).
     image_size: the configured size (None: do not check the size).
     where: names the batch in the error.
+
+  Returns:
+    None; raises ValueError naming the key.
   """
   x = check_array(batch, key, ndim=ndim, dtype=np.uint8, where=where)
   if x.shape[-1] != 3:
@@ -198,7 +248,16 @@ def check_images(batch: dict, key: str, ndim: int, image_size: int | None, where
 
 def check_image_hw(batch: dict, key: str, where: str) -> None:
   """The true sizes `image_hw` int[B, 2] of padded frames in `batch[key]`, when present: positive
-  and inside the padded array (a crop box is drawn inside them on device)."""
+  and inside the padded array (a crop box is drawn inside them on device).
+
+  Args:
+    batch: the batch.
+    key: the padded images' key.
+    where: names the batch in the error.
+
+  Returns:
+    None; raises ValueError naming ``image_hw``.
+  """
   if "image_hw" not in batch:
     return
   x = batch[key]
@@ -247,6 +306,16 @@ def make_data(
   synthetic: `vipro_jax.data.synthetic.batches` (seekable, exact on resume);
   records: `vipro_jax.data.{frame,clip,r3m}_loader` over config.data.data_dir, skipped forward to
   `start_step` on resume (the grain pipeline's order is deterministic in the seed).
+
+  Args:
+    config: a method config (``data``, ``seed``, ``batch_size``).
+    kind: ``"frames"``, ``"clips"`` or ``"r3m"``.
+    start_step: first step's batch (resume).
+    process_index, process_count: this process's shard of the global batch.
+    num_frames: frames per clip (clips / r3m).
+
+  Returns:
+    An iterator of host batch dicts of this process's share of ``config.batch_size``.
   """
   d = config.data
   bsz = per_process_batch(config, process_count)
@@ -365,7 +434,15 @@ def epochs_resolver(unit: str):
 
 def dataset_size(data_dir: str, unit: str) -> int:
   """Examples in a built dataset, from its manifest.json: unit "frames" (every stored frame) or
-  "clips" (records). Image folders: one frame per record."""
+  "clips" (records). Image folders: one frame per record.
+
+  Args:
+    data_dir: a built dataset.
+    unit: ``"frames"`` or ``"clips"``.
+
+  Returns:
+    The count.
+  """
   from vipro_jax.data import records as rec
 
   m = rec.load_manifest(data_dir)
@@ -392,6 +469,13 @@ def resolve_epochs(config, unit: str):
   Returns a new config (a plain ConfigDict also when given a `config_guard.ReadRecorder`, whose
   reads are recorded); the input is returned unchanged without `epochs` (fixed-step variants) or
   on synthetic data. Setting both `epochs` and `num_steps` on records data is an error.
+
+  Args:
+    config: a method config (or a ``ReadRecorder`` of one).
+    unit: ``"frames"`` or ``"clips"``, what one epoch counts.
+
+  Returns:
+    The resolved config.
   """
   epochs = int(config.get("epochs", 0) or 0)
   base = config.unwrap() if isinstance(config, config_guard.ReadRecorder) else config
@@ -428,7 +512,16 @@ def resolve_epochs(config, unit: str):
 
 # --------------------------------------------------------------------------------------- schedule
 def mocov3_momentum(step, total_steps: int, base: float = 0.99):
-  """MoCo-v3 `adjust_moco_momentum`: m = 1 - (1 - m0) * (1 + cos(pi * step / total)) / 2."""
+  """MoCo-v3 `adjust_moco_momentum`: m = 1 - (1 - m0) * (1 + cos(pi * step / total)) / 2.
+
+  Args:
+    step: the current step (may be traced).
+    total_steps: the run's length.
+    base: m0.
+
+  Returns:
+    The float32 momentum (m0 -> 1).
+  """
   frac = jnp.asarray(step, jnp.float32) / max(int(total_steps), 1)
   return 1.0 - 0.5 * (1.0 + jnp.cos(jnp.pi * frac)) * (1.0 - base)
 
@@ -520,7 +613,14 @@ class ApplyFn:
 
 
 def backbone_export(state) -> tuple[str, dict, dict]:
-  """(arch, model_kwargs, {"params", "batch_stats"}) of `state.params["backbone"]`."""
+  """The default ``encoder_variables``: the backbone its `ApplyFn` names.
+
+  Args:
+    state: a train state built by a `vipro_jax.methods` init.
+
+  Returns:
+    ``(arch, model_kwargs, {"params", "batch_stats"})`` of ``state.params["backbone"]``.
+  """
   fn = state.apply_fn
   if not isinstance(fn, ApplyFn):
     raise ValueError(

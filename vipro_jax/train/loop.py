@@ -43,7 +43,15 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def validate_config(config: ml_collections.ConfigDict, num_devices: int | None = None) -> None:
-  """Fail before any work on a missing key or a value that cannot work."""
+  """Fail before any work on a missing key or a value that cannot work.
+
+  Args:
+    config: the resolved config.
+    num_devices: devices the batch is split over (default ``jax.device_count()``).
+
+  Returns:
+    None; raises ``ConfigError`` naming the key.
+  """
   for k in REQUIRED_KEYS:
     if k not in config:
       raise ConfigError(f"config is missing required key {k!r}")
@@ -66,7 +74,14 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
 
 
 def latest_checkpoint_step(directory: str) -> int | None:
-  """The newest complete checkpoint step under ``directory`` (None: none), creating nothing."""
+  """The newest complete checkpoint step under ``directory``, creating nothing.
+
+  Args:
+    directory: a checkpoint directory (may not exist).
+
+  Returns:
+    The step, or None when there is none.
+  """
   if not os.path.isdir(directory):
     return None
   probe = Checkpointer(directory)
@@ -78,7 +93,15 @@ def latest_checkpoint_step(directory: str) -> int | None:
 
 def drop_metrics_after(workdir: str, step: int) -> int:
   """Remove the ``metrics.jsonl`` rows past ``step`` (logged by a run that died before its next
-  checkpoint: the resumed run logs those steps again). Returns how many were removed."""
+  checkpoint: the resumed run logs those steps again).
+
+  Args:
+    workdir: the run directory.
+    step: the step resumed from.
+
+  Returns:
+    How many rows were removed.
+  """
   path = os.path.join(workdir, "metrics.jsonl")
   if not os.path.exists(path):
     return 0
@@ -142,8 +165,15 @@ _STEP_CACHE: dict = {}
 def make_train_step(method, config, mesh):
   """``jit(method.train_step)`` with the state replicated and the batch sharded on ``data``.
 
-  Also returns whether every metric of the step is finite, computed on device so that the host
-  only syncs at logging and checkpoint steps.
+  Args:
+    method: a method module.
+    config: the resolved config (the loop-only keys are dropped before it enters the step).
+    mesh: the device mesh.
+
+  Returns:
+    ``step(state, batch) -> (state, metrics, finite)``; ``finite`` says whether every metric is
+    finite, computed on device so that the host only syncs at logging and checkpoint steps. One
+    compiled step is shared per (method, config, devices).
   """
 
   def step(state, batch):
@@ -193,7 +223,14 @@ def init_state(method, config, batch, mesh):
 
 def export_preprocess(config) -> dict | None:
   """The evaluation transform matching the training resolution: the protocol's resize 256 /
-  crop 224 scaled to the crop the encoder was trained on (``config.aug.out_size``)."""
+  crop 224 scaled to the crop the encoder was trained on (``config.aug.out_size``).
+
+  Args:
+    config: the resolved config.
+
+  Returns:
+    The `Preprocess` fields to export, or None without ``config.aug.out_size``.
+  """
   if "aug" not in config or "out_size" not in config.aug:
     return None
   size = int(config.aug.out_size)
@@ -207,7 +244,14 @@ def export_preprocess(config) -> dict | None:
 
 
 def describe_setting(config) -> str:
-  """The choices that decide which config keys a run reads (for error messages)."""
+  """The choices that decide which config keys a run reads (for error messages).
+
+  Args:
+    config: the config.
+
+  Returns:
+    E.g. ``"this run (method 'mocov3', data.source='records', model.arch='resnet50')"``.
+  """
   parts = [f"method {config.get('method', '')!r}"]
   for sec, key in (("data", "source"), ("model", "arch"), ("optim", "name")):
     if sec in config and key in config[sec]:
