@@ -196,7 +196,7 @@ def check_array(
     batch: the batch.
     key: the array's key.
     ndim: expected rank.
-    dtype: expected dtype (``"int"``: any integer dtype).
+    dtype: expected dtype, ``"int"`` / ``"float"`` for any of the kind, or a tuple of them.
     shape: expected shape; None entries are free.
     where: names the batch in the error.
 
