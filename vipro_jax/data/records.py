@@ -108,7 +108,15 @@ def deserialize(data: bytes) -> dict[str, Any]:
 
 
 def tfds_features(kind: str, classes: Sequence[str] | None = None):
-  """The TFDS FeaturesDict matching :func:`serialize` for ``kind`` in {"egonet", "imagefolder"}."""
+  """The TFDS FeaturesDict matching :func:`serialize`.
+
+  Args:
+    kind: ``"egonet"`` or ``"imagefolder"``.
+    classes: class names (image folders).
+
+  Returns:
+    A ``tfds.features.FeaturesDict``.
+  """
   import tensorflow_datasets as tfds
 
   frames = tfds.features.Sequence(
@@ -144,7 +152,20 @@ def write_tfds_metadata(
   classes: Sequence[str] | None = None,
   description: str = "",
 ) -> None:
-  """Write dataset_info.json + features.json so that tfds.builder_from_directory(data_dir) works."""
+  """Write dataset_info.json + features.json so that tfds.builder_from_directory(data_dir) works.
+
+  Args:
+    data_dir: the dataset directory.
+    prefix: dataset name (shard prefix).
+    split: split name.
+    shard_lengths: records per shard, in order.
+    kind: ``"egonet"`` or ``"imagefolder"``.
+    classes: class names (image folders).
+    description: free text for dataset_info.json.
+
+  Returns:
+    None.
+  """
   import tensorflow_datasets as tfds
   from tensorflow_datasets.core import naming
 
@@ -168,14 +189,28 @@ def write_tfds_metadata(
 
 
 def record_id(record: dict[str, Any]) -> str:
-  """The id of a record of either kind (EgoNet ``clip_id`` or image-folder ``record_id``)."""
+  """The id of a record of either kind.
+
+  Args:
+    record: a deserialized record.
+
+  Returns:
+    Its EgoNet ``clip_id`` or image-folder ``record_id``.
+  """
   if "clip_id" in record:
     return record["clip_id"]
   return record["record_id"]
 
 
 def validate_record(record: dict[str, Any]) -> None:
-  """Raise ValueError naming the key when a record does not follow the schema."""
+  """Raise ValueError naming the key when a record does not follow the schema.
+
+  Args:
+    record: an EgoNet or image-folder record dict (see `serialize`).
+
+  Returns:
+    None.
+  """
   keys = EGONET_KEYS if "clip_id" in record else IMAGEFOLDER_KEYS
   for k in keys:
     if k not in record:
@@ -249,7 +284,14 @@ class ShardWriter:
 
 
 def read_shard(path: str) -> list[bytes]:
-  """All raw records of one shard, in order."""
+  """All raw records of one shard, in order.
+
+  Args:
+    path: an ArrayRecord shard.
+
+  Returns:
+    The serialized records (bytes).
+  """
   reader = array_record_module.ArrayRecordReader(path)
   try:
     return list(reader.read_all())
@@ -263,6 +305,9 @@ def write_json_atomic(path: str, obj: Any) -> None:
   Args:
     path: the destination file.
     obj: a JSON-serialisable object.
+
+  Returns:
+    None.
   """
   atomic_io.write_json(path, obj, indent=1, sort_keys=True)
 
@@ -292,7 +337,15 @@ def load_manifest(data_dir: str) -> dict[str, Any]:
 
 
 def shard_paths(data_dir: str, manifest: dict[str, Any] | None = None) -> list[str]:
-  """Absolute shard paths in manifest order (only non-empty shards)."""
+  """Absolute shard paths in manifest order (only non-empty shards).
+
+  Args:
+    data_dir: the dataset directory.
+    manifest: its manifest (default: read it).
+
+  Returns:
+    The paths; FileNotFoundError when the manifest lists a missing shard.
+  """
   manifest = manifest if manifest is not None else load_manifest(data_dir)
   paths = [os.path.join(data_dir, s["file"]) for s in manifest["shards"] if s["num_records"] > 0]
   missing = [p for p in paths if not os.path.isfile(p)]
@@ -356,6 +409,13 @@ def resize_short_side(img: np.ndarray, short_side: int) -> np.ndarray:
   Shrinking halves the image with exact 2x area averaging while it stays >= 2x the target, then
   finishes with bilinear (a remaining factor < 2): within ~1 grey level of a full INTER_AREA
   resize and 4-10x faster (OpenCV's INTER_AREA is slow for non-integer factors).
+
+  Args:
+    img: uint8 [H, W, 3].
+    short_side: target of min(H, W).
+
+  Returns:
+    The resized image (the input itself when already at size or ``short_side <= 0``).
   """
   h, w = img.shape[:2]
   if short_side <= 0 or min(h, w) == short_side:

@@ -65,7 +65,18 @@ def enumerate_cells(
   seeds: Sequence[int] = PAPER_SEEDS,
   demos: Sequence[int] = PAPER_DEMOS,
 ) -> list[Cell]:
-  """suites: {suite: {"tasks": [...], "cameras": [...]}} -> sorted cells (encoder-major)."""
+  """Every cell of a sweep, in a deterministic order (encoder-major).
+
+  Args:
+    method: ``"bc"`` or ``"ppo"``.
+    encoders: encoder labels.
+    suites: ``{suite: {"tasks": [...], "cameras": [...]}}``.
+    seeds: training seeds.
+    demos: demonstration-set sizes.
+
+  Returns:
+    The list of `Cell`.
+  """
   cells = []
   for enc in encoders:
     for suite in sorted(suites):
@@ -81,7 +92,14 @@ def enumerate_cells(
 
 
 def group_cells(cells: Iterable[Cell]) -> list[list[Cell]]:
-  """Cells that differ only in seed, in first-seen order."""
+  """Cells that differ only in seed (trained together in one vmap), in first-seen order.
+
+  Args:
+    cells: the cells.
+
+  Returns:
+    A list of groups (lists of `Cell`).
+  """
   groups: dict[tuple, list[Cell]] = {}
   for c in cells:
     groups.setdefault(c.group_key, []).append(c)
@@ -89,7 +107,16 @@ def group_cells(cells: Iterable[Cell]) -> list[list[Cell]]:
 
 
 def parse_shard(text: str | None, environ: dict | None = None) -> tuple[int, int]:
-  """ "i/n" -> (i, n); None -> SLURM array variables if set, else (0, 1)."""
+  """The shard this worker runs.
+
+  Args:
+    text: ``"i/n"`` (``--shard``), or None.
+    environ: environment (default ``os.environ``); with ``text`` None, SLURM_ARRAY_TASK_ID /
+      SLURM_ARRAY_TASK_COUNT (and SLURM_ARRAY_TASK_MIN) are used when set.
+
+  Returns:
+    ``(i, n)`` with 0 <= i < n; ``(0, 1)`` when nothing is set.
+  """
   environ = os.environ if environ is None else environ
   if text:
     m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
@@ -144,6 +171,9 @@ def atomic_write_json(path: str, obj: Any) -> None:
   Args:
     path: the destination file.
     obj: the result dict.
+
+  Returns:
+    None.
   """
   atomic_io.write_json(path, obj, indent=1, sort_keys=True, default=_json_default)
 
@@ -159,7 +189,14 @@ def _json_default(o):
 
 
 def read_result(path: str) -> dict | None:
-  """A finished result, or None when missing or unreadable (then the cell is rerun)."""
+  """A finished result, or None when missing or unreadable (then the cell is rerun).
+
+  Args:
+    path: a result JSON.
+
+  Returns:
+    The result dict (with ``"cell"`` and ``"best_success"``) or None.
+  """
   try:
     with open(path) as f:
       r = json.load(f)
@@ -182,7 +219,14 @@ def is_done(workdir: str, cell: Cell) -> bool:
 
 
 def load_results(results_dir: str) -> list[dict]:
-  """Every finished result JSON under ``results_dir`` (recursively), sorted by cell id."""
+  """Every finished result JSON under ``results_dir`` (recursively), sorted by cell id.
+
+  Args:
+    results_dir: a directory of result JSONs.
+
+  Returns:
+    The list of result dicts.
+  """
   out = []
   for p in sorted(glob.glob(os.path.join(results_dir, "**", "*.json"), recursive=True)):
     r = read_result(p)

@@ -191,7 +191,19 @@ def select(
   num_demos: int | None,
   task: str | None = None,
 ) -> list[dict]:
-  """The results of one table entry (PPO cells ignore ``num_demos``)."""
+  """The results of one table entry.
+
+  Args:
+    results: per-cell result dicts.
+    method: ``"bc"`` or ``"ppo"``.
+    label: encoder label.
+    suite: suite.
+    num_demos: demo-set size (PPO cells ignore it; None: any).
+    task: one task (None: every task).
+
+  Returns:
+    The matching result dicts.
+  """
   out = []
   for r in results:
     c = r["cell"]
@@ -215,7 +227,14 @@ def per_seed_scores(
   num_demos: int | None,
   task: str | None = None,
 ) -> dict[int, float]:
-  """{seed: mean best success (percent) over the (task, camera) cells of that seed}."""
+  """Per-seed scores of one entry.
+
+  Args:
+    results, method, label, suite, num_demos, task: as in `select`.
+
+  Returns:
+    ``{seed: mean best success (percent) over the (task, camera) cells of that seed}``.
+  """
   acc: dict[int, list[float]] = {}
   for r in select(results, method, label, suite, num_demos, task):
     acc.setdefault(int(r["cell"]["seed"]), []).append(100.0 * float(r["best_success"]))
@@ -259,7 +278,14 @@ def summarize(cells: Sequence[dict]) -> Entry | None:
 
 
 def fmt(e: Entry | None) -> str:
-  """``43.8 [38.1, 49.6] (42.0 / 44.1 / 45.3)``; ``-`` for no entry."""
+  """An entry as text: ``43.8 [38.1, 49.6] (42.0 / 44.1 / 45.3)``.
+
+  Args:
+    e: an `Entry` or None.
+
+  Returns:
+    The text; ``-`` for no entry, ``[n/a]`` without an interval, ``(1 seed)`` for one seed.
+  """
   if e is None:
     return "-"
   ci = f"[{e.ci[0]:.1f}, {e.ci[1]:.1f}]" if e.ci is not None else "[n/a]"
@@ -344,7 +370,15 @@ def _demo_sizes(results, method, label):
 
 
 def build_all_encoders(results: list[dict], num_demos: int | None = None) -> Table:
-  """Every (encoder, demo-set size) found; BC and PPO columns per suite."""
+  """Every (encoder, demo-set size) found; BC and PPO columns per suite.
+
+  Args:
+    results: per-cell result dicts.
+    num_demos: not used (every demo-set size found is listed); accepted like the other builders.
+
+  Returns:
+    A `Table`.
+  """
   labels = sorted({r["cell"]["encoder"] for r in results})
   methods = sorted({r["cell"]["method"] for r in results})
   header = ["Encoder", "Demos"] + [f"{t} {m.upper()}" for m in methods for _, t in SUITE_COLUMNS]
@@ -362,6 +396,15 @@ def build_all_encoders(results: list[dict], num_demos: int | None = None) -> Tab
 
 
 def build_per_task(results: list[dict], num_demos: int | None = None) -> Table:
+  """One row per (method, encoder, suite, task, demo-set size) found.
+
+  Args:
+    results: per-cell result dicts.
+    num_demos: not used (every demo-set size found is listed); accepted like the other builders.
+
+  Returns:
+    A `Table` of success %, seeds and cameras.
+  """
   keys = sorted(
     {
       (
@@ -387,7 +430,15 @@ def build_per_task(results: list[dict], num_demos: int | None = None) -> Table:
 
 
 def build_entries(results: list[dict], num_demos: int = 5) -> Table:
-  """One line per entry of Tables I-VI, in numbers (for plotting or other tools)."""
+  """One line per entry of Tables I-VI, in numbers (for plotting or other tools).
+
+  Args:
+    results: per-cell result dicts.
+    num_demos: demo-set size of the BC entries.
+
+  Returns:
+    A `Table` (mean, interval, per-seed values, episodes, source per entry).
+  """
   header = [
     "table",
     "row",
@@ -428,6 +479,17 @@ def build_entries(results: list[dict], num_demos: int = 5) -> Table:
 
 
 def to_markdown(title, header, rows, notes: Sequence[str] = ()) -> str:
+  """A Markdown table under a ``###`` title, footnotes below.
+
+  Args:
+    title: heading.
+    header: column names.
+    rows: lists of cells.
+    notes: footnotes.
+
+  Returns:
+    The Markdown text.
+  """
   lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
   lines += ["| " + " | ".join(str(x) for x in r) + " |" for r in rows]
   if notes:
@@ -436,7 +498,16 @@ def to_markdown(title, header, rows, notes: Sequence[str] = ()) -> str:
 
 
 def to_csv(header, rows, notes: Sequence[str] = ()) -> str:
-  """CSV text; footnotes follow as lines starting with ``# `` (``pandas.read_csv(comment="#")``)."""
+  """CSV text; footnotes follow as lines starting with ``# `` (``pandas.read_csv(comment="#")``).
+
+  Args:
+    header: column names.
+    rows: lists of cells.
+    notes: footnotes.
+
+  Returns:
+    The CSV text.
+  """
   buf = io.StringIO()
   w = csv.writer(buf, lineterminator="\n")
   w.writerow(header)
@@ -447,7 +518,17 @@ def to_csv(header, rows, notes: Sequence[str] = ()) -> str:
 
 
 def demo_curve(results, method, label, suite) -> dict[int, Entry]:
-  """{num_demos: Entry} for Fig. 5."""
+  """One Fig. 5 curve.
+
+  Args:
+    results: per-cell result dicts.
+    method: ``"bc"``.
+    label: encoder label.
+    suite: suite.
+
+  Returns:
+    ``{num_demos: Entry}``.
+  """
   ns = sorted(
     {
       int(r["cell"]["num_demos"])
@@ -461,7 +542,15 @@ def demo_curve(results, method, label, suite) -> dict[int, Entry]:
 
 
 def fig5_series(results: list[dict], labels: Sequence[str] | None = None) -> dict:
-  """{suite: {label: (demos, means, lows, highs)}} as Fig. 5 plots them (NaN: no interval)."""
+  """Fig. 5's data.
+
+  Args:
+    results: per-cell result dicts.
+    labels: encoder labels (default every BC label found).
+
+  Returns:
+    ``{suite: {label: (demos, means, lows, highs)}}`` (NaN: no interval).
+  """
   labels = (
     sorted({r["cell"]["encoder"] for r in results if r["cell"]["method"] == "bc"})
     if labels is None
@@ -482,7 +571,16 @@ def fig5_series(results: list[dict], labels: Sequence[str] | None = None) -> dic
 
 
 def plot_fig5(results: list[dict], path: str, labels: Sequence[str] | None = None) -> None:
-  """Success vs demonstrations, error bars = the entries' 95 % intervals."""
+  """Success vs demonstrations, error bars = the entries' 95 % intervals (matplotlib Agg).
+
+  Args:
+    results: per-cell result dicts.
+    path: output image.
+    labels: encoder labels (default every BC label found).
+
+  Returns:
+    None.
+  """
   import matplotlib
 
   matplotlib.use("Agg")
