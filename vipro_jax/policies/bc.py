@@ -18,14 +18,29 @@ import optax
 
 
 def policy_inputs(embedding: jax.Array, proprio: jax.Array) -> jax.Array:
-  """[embedding, proprioception] along the last axis (docs/protocol.md), as float32."""
+  """The policy input (docs/protocol.md).
+
+  Args:
+    embedding: f[..., E] frozen features.
+    proprio: f[..., P] proprioception.
+
+  Returns:
+    f32[..., E + P], ``[embedding, proprio]``.
+  """
   return jnp.concatenate(
     [jnp.asarray(embedding, jnp.float32), jnp.asarray(proprio, jnp.float32)], axis=-1
   )
 
 
 def torch_linear_init(fan_in: int):
-  """PyTorch's default ``nn.Linear`` init (kaiming_uniform a=sqrt(5)): U(-1/sqrt(fan_in), ..)."""
+  """PyTorch's default ``nn.Linear`` init (kaiming_uniform a=sqrt(5)): U(-1/sqrt(fan_in), ..).
+
+  Args:
+    fan_in: the layer's input width.
+
+  Returns:
+    A Flax initializer ``init(key, shape, dtype)``.
+  """
   bound = 1.0 / math.sqrt(fan_in)
 
   def init(key, shape, dtype=jnp.float32):
@@ -86,7 +101,16 @@ def bn_dense(
   two: with xhat the normalised batch and G = xhat^T g, dW = gamma*G + beta*sum_b g,
   dgamma = rowsum(W*G), dbeta = W sum_b g.
 
-  Returns (h, (batch_mean, batch_var_unbiased)) in training, (h, None) in inference.
+  Args:
+    x: f[B, D] inputs (gradient stopped).
+    gamma, beta: BatchNorm scale and bias [D].
+    kernel, bias: Dense [D, H] and [H].
+    train: use batch statistics.
+    running_mean, running_var: the inference statistics [D].
+    eps: BatchNorm epsilon.
+
+  Returns:
+    ``(h, (batch_mean, batch_var_unbiased))`` in training, ``(h, None)`` in inference; h f[B, H].
   """
   x = jax.lax.stop_gradient(x)
   eps = jnp.asarray(eps, x.dtype)
@@ -196,6 +220,15 @@ class BCHyper:
 
 
 def make_model(action_dim: int, hyper: BCHyper) -> BCPolicy:
+  """The `BCPolicy` of ``hyper``.
+
+  Args:
+    action_dim: A.
+    hyper: the `BCHyper`.
+
+  Returns:
+    The (uninitialised) `BCPolicy`.
+  """
   return BCPolicy(
     action_dim=action_dim,
     hidden=tuple(hyper.hidden),
@@ -206,10 +239,29 @@ def make_model(action_dim: int, hyper: BCHyper) -> BCPolicy:
 
 
 def make_optimizer(hyper: BCHyper) -> optax.GradientTransformation:
+  """Adam at ``hyper.learning_rate``.
+
+  Args:
+    hyper: the `BCHyper`.
+
+  Returns:
+    The optax transformation.
+  """
   return optax.adam(hyper.learning_rate)  # b1 0.9, b2 0.999, eps 1e-8: torch.optim.Adam defaults
 
 
 def init_state(key: jax.Array, model: BCPolicy, tx, input_dim: int) -> BCState:
+  """A fresh BC state.
+
+  Args:
+    key: PRNG key of the initialisation.
+    model: the `BCPolicy`.
+    tx: its optimizer.
+    input_dim: D.
+
+  Returns:
+    `BCState` at step 0.
+  """
   variables = model.init(key, jnp.zeros((2, input_dim), jnp.float32), train=False)
   params = variables["params"]
   return BCState(
@@ -221,7 +273,17 @@ def init_state(key: jax.Array, model: BCPolicy, tx, input_dim: int) -> BCState:
 
 
 def bc_loss(params, batch_stats, model: BCPolicy, x, y):
-  """MSE of the policy output against the demonstrated action; returns (loss, new batch_stats)."""
+  """MSE of the policy output against the demonstrated action (training-mode BatchNorm).
+
+  Args:
+    params, batch_stats: the policy's variables.
+    model: the `BCPolicy`.
+    x: f32[B, D] inputs.
+    y: f32[B, A] demonstrated actions.
+
+  Returns:
+    ``(loss, new batch_stats)``.
+  """
   pred, upd = model.apply(
     {"params": params, "batch_stats": batch_stats}, x, train=True, mutable=["batch_stats"]
   )
@@ -229,7 +291,18 @@ def bc_loss(params, batch_stats, model: BCPolicy, x, y):
 
 
 def train_step(state: BCState, x, y, model: BCPolicy, tx) -> tuple[BCState, jax.Array]:
-  """One Adam step on one minibatch (pure)."""
+  """One Adam step on one minibatch (pure).
+
+  Args:
+    state: the `BCState`.
+    x: f32[B, D] inputs.
+    y: f32[B, A] actions.
+    model: the `BCPolicy`.
+    tx: its optimizer.
+
+  Returns:
+    ``(new state, loss)``.
+  """
   (loss, new_stats), grads = jax.value_and_grad(bc_loss, has_aux=True)(
     state.params, state.batch_stats, model, x, y
   )
@@ -239,7 +312,16 @@ def train_step(state: BCState, x, y, model: BCPolicy, tx) -> tuple[BCState, jax.
 
 
 def sample_indices(key: jax.Array, num_valid, batch_size: int) -> jax.Array:
-  """Uniform minibatch indices in [0, num_valid) drawn with replacement."""
+  """Uniform minibatch indices in [0, num_valid) drawn with replacement.
+
+  Args:
+    key: PRNG key.
+    num_valid: rows in use (may be traced).
+    batch_size: indices to draw.
+
+  Returns:
+    int32[batch_size].
+  """
   return jax.random.randint(key, (batch_size,), 0, num_valid)
 
 
@@ -248,6 +330,16 @@ def make_train_chunk(model: BCPolicy, tx, batch_size: int, num_steps: int, unrol
 
   Pure; ``num_valid`` may be traced (rows beyond it are padding), so demo sets of different
   sizes padded to one capacity share one compilation.
+
+  Args:
+    model: the `BCPolicy`.
+    tx: its optimizer.
+    batch_size: minibatch size.
+    num_steps: steps per chunk (a ``lax.scan``).
+    unroll: scan unroll.
+
+  Returns:
+    The chunk function above.
   """
 
   def chunk(state, key, inputs, targets, num_valid):
@@ -261,7 +353,14 @@ def make_train_chunk(model: BCPolicy, tx, batch_size: int, num_steps: int, unrol
 
 
 def make_act_fn(model: BCPolicy):
-  """f(params, batch_stats, inputs f32[B, D]) -> mean action f32[B, A] (inference-mode BN)."""
+  """The evaluation policy.
+
+  Args:
+    model: the `BCPolicy`.
+
+  Returns:
+    ``f(params, batch_stats, inputs f32[B, D]) -> mean action f32[B, A]`` (inference-mode BN).
+  """
 
   def act(params, batch_stats, x):
     return model.apply({"params": params, "batch_stats": batch_stats}, x, train=False)

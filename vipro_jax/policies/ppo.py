@@ -58,13 +58,27 @@ def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
 
 
 def gaussian_log_prob(x, mean, log_std):
-  """Sum over the last axis of log N(x; mean, exp(log_std)^2)."""
+  """Sum over the last axis of log N(x; mean, exp(log_std)^2).
+
+  Args:
+    x, mean, log_std: f[..., A] (broadcastable).
+
+  Returns:
+    f[...].
+  """
   z = (x - mean) * jnp.exp(-log_std)
   return jnp.sum(-0.5 * jnp.square(z) - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
 
 
 def gaussian_entropy(log_std):
-  """Entropy of a diagonal Gaussian with ``log_std`` f[..., A], summed over the last axis."""
+  """Entropy of a diagonal Gaussian, summed over the last axis.
+
+  Args:
+    log_std: f[..., A].
+
+  Returns:
+    f[...].
+  """
   return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
 
 
@@ -73,6 +87,13 @@ def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new):
 
   sum_i log(s_new / s_old) + (s_old^2 + (m_old - m_new)^2) / (2 s_new^2) - 1/2 (the estimate
   rsl_rl and MVP's Isaac-Gym ancestor compute per minibatch for the adaptive schedule).
+
+  Args:
+    mean_old, log_std_old: the collecting policy, f[..., A].
+    mean_new, log_std_new: the updated policy, f[..., A].
+
+  Returns:
+    f[...].
   """
   var_old = jnp.exp(2.0 * jnp.asarray(log_std_old))
   var_new = jnp.exp(2.0 * jnp.asarray(log_std_new))
@@ -95,6 +116,16 @@ def adaptive_kl_lr(
 
   kl > 2 desired_kl -> max(lr / factor, min_lr); 0 < kl < desired_kl / 2 -> min(lr * factor,
   max_lr); otherwise lr. (kl == 0, e.g. the first minibatch after collection, leaves lr alone.)
+
+  Args:
+    lr: current learning rate.
+    kl: measured KL.
+    desired_kl: target KL.
+    factor: step factor.
+    min_lr, max_lr: bounds.
+
+  Returns:
+    The new learning rate (float32).
   """
   lr = jnp.asarray(lr, jnp.float32)
   kl = jnp.asarray(kl, jnp.float32)
@@ -106,7 +137,18 @@ def adaptive_kl_lr(
 
 
 def cosine_lr(lr0, iteration, epoch, num_epochs: int, num_iterations: int):
-  """MVP's ``adjust_learning_rate_cos``: lr0 * (1 + cos(pi * (i + e / E) / N)) / 2."""
+  """MVP's ``adjust_learning_rate_cos``: lr0 * (1 + cos(pi * (i + e / E) / N)) / 2.
+
+  Args:
+    lr0: peak learning rate.
+    iteration: i.
+    epoch: e, the epoch within the iteration.
+    num_epochs: E.
+    num_iterations: N.
+
+  Returns:
+    The float32 learning rate.
+  """
   frac = (
     jnp.asarray(iteration, jnp.float32) + jnp.asarray(epoch, jnp.float32) / num_epochs
   ) / num_iterations
@@ -121,7 +163,14 @@ def _set_lr(opt_state, lr):
 
 
 def current_lr(opt_state) -> float:
-  """The learning rate held in an ``optax.inject_hyperparams`` optimizer state."""
+  """The learning rate held in an ``optax.inject_hyperparams`` optimizer state.
+
+  Args:
+    opt_state: the optimizer state.
+
+  Returns:
+    The learning rate as a Python float.
+  """
   return float(opt_state.hyperparams["learning_rate"])
 
 
@@ -286,18 +335,40 @@ class PPOState:
 
 
 def init_obs_stats(input_dim: int) -> running_statistics.RunningStatisticsState:
-  """brax running statistics of f[input_dim] inputs: mean 0, std 1 until the first update."""
+  """brax running statistics of f[input_dim] inputs: mean 0, std 1 until the first update.
+
+  Args:
+    input_dim: D.
+
+  Returns:
+    A ``RunningStatisticsState``.
+  """
   return running_statistics.init_state(jnp.zeros((input_dim,), jnp.float32), std_eps=OBS_STD_EPS)
 
 
 def update_obs_stats(state: PPOState, x) -> PPOState:
-  """Absorb a batch x f[..., D] into the running statistics (brax's Welford update)."""
+  """Absorb a batch into the running statistics (brax's Welford update).
+
+  Args:
+    state: the `PPOState`.
+    x: f[..., D] inputs.
+
+  Returns:
+    The state with updated ``obs_stats``.
+  """
   x = jnp.reshape(jnp.asarray(x, jnp.float32), (-1, x.shape[-1]))
   return state.replace(obs_stats=running_statistics.update(state.obs_stats, x))
 
 
 def make_apply(model: ActorCritic):
-  """apply(params, x, obs_stats) -> (mean, log_std, value) with x normalised by ``obs_stats``."""
+  """The actor-critic forward with input normalisation.
+
+  Args:
+    model: the `ActorCritic`.
+
+  Returns:
+    ``apply(params, x, obs_stats) -> (mean, log_std, value)`` with x normalised by ``obs_stats``.
+  """
 
   def apply(params, x, obs_stats):
     return model.apply({"params": params}, x, obs_stats.mean, obs_stats.std)
@@ -332,12 +403,23 @@ def train_ppo(
   the update), ``kl`` (mean minibatch Gaussian KL) and ``mean_return`` (mean dense return of the
   collected episodes); the best evaluation success is kept.
 
-  Args (the callables):
-  collect(iteration, policy_fn, key) -> dict of time-major arrays [T, E, ...]: "x" (inputs),
-    "action", "logp", "value", "reward", "done"; plus "last_value" f[E] (0 at a terminal end).
-  policy_fn(x f[B, D], key) -> dict(action, logp, value) (sampling; jitted, non-blocking).
-  evaluate(iteration, mean_fn) -> success rate in [0, 1], or a dict with "success" and other
-    numbers (stored as ``eval_<name>`` in the metrics); mean_fn(x) -> mean action.
+  Args:
+    collect: ``collect(iteration, policy_fn, key)`` -> dict of time-major arrays [T, E, ...]:
+      "x" (inputs), "action", "logp", "value", "reward", "done"; plus "last_value" f[E] (0 at a
+      terminal end). ``policy_fn(x f[B, D], key) -> dict(action, logp, value)`` samples (jitted,
+      non-blocking).
+    evaluate: ``evaluate(iteration, mean_fn)`` -> success rate in [0, 1], or a dict with
+      "success" and other numbers (stored as ``eval_<name>`` in the metrics); ``mean_fn(x)`` ->
+      mean action.
+    input_dim: D.
+    action_dim: A.
+    key: PRNG key (init and sampling).
+    hyper: the `PPOHyper`.
+    progress: show a progress bar.
+    desc: its label.
+
+  Returns:
+    A `PPOResult`.
   """
   from tqdm.auto import tqdm
 
