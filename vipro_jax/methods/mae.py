@@ -14,7 +14,14 @@ from vipro_jax.train.state import TrainState
 
 
 def make_model(config) -> dict:
-  """{"net": the MAE flax module, "encoder": the ViT encoder exported}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the MAE flax module, "encoder": the ViT encoder exported}``.
+  """
   if not config.model.arch.startswith("vit"):
     raise ValueError(
       f"mae needs a ViT backbone (config.model.arch=vit_*), got {config.model.arch!r}"
@@ -33,7 +40,15 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a MAE batch does not match ``config``."""
+  """Checks a MAE batch against ``config``.
+
+  Args:
+    config: the method config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "mae batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -48,7 +63,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh MAE ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh MAE ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   models = make_model(config)
   net, enc = models["net"], models["encoder"]
   k_init, k_mask, k_state = jax.random.split(rng, 3)
@@ -76,7 +100,13 @@ def train_step(state: TrainState, batch, config):
   0.95), wd 0.05, lr = blr 1.5e-4 x batch / 256 with warm-up + cosine. State: params
   ``{"encoder", "decoder"}``.
 
-  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   models = make_model(config)
   net, enc = models["net"], models["encoder"]

@@ -42,7 +42,14 @@ class MoCoV3Net(nn.Module):
 
 
 def make_model(config) -> dict:
-  """{"net": the MoCo-v3 flax module}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the MoCo-v3 flax module}``.
+  """
   backbone, _ = common.make_backbone(config)
   m = config.mocov3
   return {
@@ -53,7 +60,15 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a MoCo-v3 batch does not match ``config``."""
+  """Checks a MoCo-v3 batch against ``config``.
+
+  Args:
+    config: the method config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "mocov3 batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -69,7 +84,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh MoCo-v3 ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh MoCo-v3 ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   x = jnp.zeros((2, config.aug.out_size, config.aug.out_size, 3), jnp.float32)
@@ -102,7 +126,13 @@ def train_step(state: TrainState, batch, config):
   cosine; momentum encoder = EMA of backbone + projector with
   m = 1 - (1 - 0.99)(1 + cos(pi k / K)) / 2; BatchNorm statistics over the global batch.
 
-  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   m_cfg = config.mocov3

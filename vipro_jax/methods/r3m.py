@@ -37,7 +37,14 @@ class R3MNet(nn.Module):
 
 
 def make_model(config) -> dict:
-  """{"net": the R3M flax module}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the R3M flax module}``.
+  """
   backbone, _ = common.make_backbone(config)
   return {"net": R3MNet(backbone, tuple(config.r3m.score_hidden))}
 
@@ -89,7 +96,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh R3M ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh R3M ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -154,7 +170,18 @@ def r3m_losses(embed, score_fn, lang, neg_rows, config, lang_mask=None):
 
 
 def r3m_objective(net, params, batch_stats, x, lang, neg_rows, config, **kw):
-  """(total, (new batch_stats, metrics)) for augmented frames x [B, 5, S, S, 3]."""
+  """`r3m_losses` of the network's embeddings of augmented frames (training-mode BatchNorm).
+
+  Args:
+    net: the `R3MNet`.
+    params, batch_stats: its variables.
+    x: augmented frames [B, 5, S, S, 3].
+    lang, neg_rows, config: as in `r3m_losses`.
+    **kw: passed to `r3m_losses` (``lang_mask``).
+
+  Returns:
+    ``(total, (new batch_stats, metrics))``.
+  """
   b, t = x.shape[:2]
   e, upd = net.apply(
     {"params": params, "batch_stats": batch_stats},
@@ -178,7 +205,13 @@ def train_step(state: TrainState, batch, config):
   own vs other videos) pairs, averaged; penalties ``l1 * mean ||e||_1 + l2 * mean ||e||_2``. The
   permutations may map a clip to itself, as R3M's ``torch.randperm`` does.
 
-  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   k_aug, k_neg = jax.random.split(state.step_rng())

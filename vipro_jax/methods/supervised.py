@@ -32,13 +32,28 @@ class Classifier(nn.Module):
 
 
 def make_model(config) -> dict:
-  """{"net": the supervised flax module}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the supervised flax module}``.
+  """
   backbone, _ = common.make_backbone(config)
   return {"net": Classifier(backbone, int(config.supervised.num_classes))}
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a supervised batch does not match ``config``."""
+  """Checks a supervised batch against ``config``.
+
+  Args:
+    config: the method config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "supervised batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -51,7 +66,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh supervised ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh supervised ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -71,7 +95,13 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One supervised optimiser step on the cross-entropy of the class labels.
 
-  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   view = augment.ViewConfig(

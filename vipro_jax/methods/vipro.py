@@ -48,7 +48,14 @@ class ViProNet(nn.Module):
 
 
 def make_model(config) -> dict:
-  """{"net": the Vi-PRoM flax module}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the Vi-PRoM flax module}``.
+  """
   backbone, _ = common.make_backbone(config)
   v = config.vipro
   return {
@@ -170,7 +177,16 @@ def _graft(fresh, loaded, where: str):
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh Vi-PRoM ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh Vi-PRoM ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s, n = config.aug.out_size, int(config.vipro.num_frames)
@@ -227,7 +243,13 @@ def train_step(state: TrainState, batch, config):
   (``vipro.order_head``) is ``"set"`` (`SetOrderHead`, sees the whole shuffled clip, default) or
   ``"frame"`` (linear on one frame's feature).
 
-  Returns (new state, {metric: scalar}); the method contract is in `vipro_jax.train.loop.train`.
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   v = config.vipro
   net = make_model(config)["net"]
