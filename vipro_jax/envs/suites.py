@@ -89,30 +89,77 @@ SUITES: dict[str, SuiteInfo] = {
 
 
 def suite_info(suite: str) -> SuiteInfo:
+  """The static description of a suite.
+
+  Args:
+    suite: a key of ``SUITES``.
+
+  Returns:
+    Its `SuiteInfo`; ValueError listing the valid suites otherwise.
+  """
   if suite not in SUITES:
     raise ValueError(f"unknown suite {suite!r}; valid suites: {sorted(SUITES)}")
   return SUITES[suite]
 
 
 def list_suites() -> tuple[str, ...]:
+  """The registered suite names.
+
+  Returns:
+    A tuple of names.
+  """
   return tuple(SUITES)
 
 
 def list_tasks(suite: str) -> tuple[str, ...]:
+  """The tasks of a suite (the single source of truth for task lists).
+
+  Args:
+    suite: a suite name.
+
+  Returns:
+    A tuple of task names.
+  """
   return suite_info(suite).tasks
 
 
 def list_cameras(suite: str) -> tuple[str, ...]:
+  """The evaluation cameras of a suite.
+
+  Args:
+    suite: a suite name.
+
+  Returns:
+    A tuple of camera names.
+  """
   return suite_info(suite).cameras
 
 
 def check_task(suite: str, task: str) -> None:
+  """Raises ValueError listing the valid tasks when `task` is not one of `suite`'s.
+
+  Args:
+    suite: a suite name.
+    task: a task name.
+
+  Returns:
+    None.
+  """
   tasks = list_tasks(suite)
   if task not in tasks:
     raise ValueError(f"unknown {suite} task {task!r}; valid tasks: {list(tasks)}")
 
 
 def check_cameras(suite: str, cameras: Sequence[str]) -> tuple[str, ...]:
+  """Validates camera names (unknown or duplicate ones raise ValueError).
+
+  Args:
+    suite: a suite name.
+    cameras: a camera name or a sequence of them.
+
+  Returns:
+    The cameras as a tuple.
+  """
   valid = list_cameras(suite)
   if isinstance(cameras, str):
     cameras = (cameras,)
@@ -126,7 +173,16 @@ def check_cameras(suite: str, cameras: Sequence[str]) -> tuple[str, ...]:
 
 
 def default_config(suite: str, task: str | None = None) -> ml_collections.ConfigDict:
-  """Default env config of a suite (the fields `make` accepts)."""
+  """Default env config of a suite (the fields `make` accepts).
+
+  Args:
+    suite: a suite name.
+    task: a task (default the suite's first).
+
+  Returns:
+    A ConfigDict (suite, task, cameras, image_size 256, num_envs 1, backend "native", seed,
+    render, horizon, proprio_dim, num_threads).
+  """
   info = suite_info(suite)
   if task is not None:
     check_task(suite, task)
@@ -148,7 +204,16 @@ def default_config(suite: str, task: str | None = None) -> ml_collections.Config
 
 
 def make_core(suite: str, task: str, **core_kwargs):
-  """Builds one numpy `TaskCore` of (suite, task)."""
+  """Builds one numpy `TaskCore` of (suite, task), importing the suite's module by name.
+
+  Args:
+    suite: a suite name.
+    task: one of its tasks.
+    **core_kwargs: passed to the core's constructor.
+
+  Returns:
+    The `TaskCore`.
+  """
   info = suite_info(suite)
   check_task(suite, task)
   return info.load_factory()(task, **core_kwargs)

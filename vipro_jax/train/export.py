@@ -25,6 +25,19 @@ META_FILE = "encoder.json"
 def save_encoder(
   directory: str, arch: str, model_kwargs: dict, variables: dict, meta: dict | None = None
 ) -> str:
+  """Writes an encoder export (``encoder.msgpack`` + ``encoder.json``) atomically.
+
+  Args:
+    directory: output directory (created).
+    arch: registered model name.
+    model_kwargs: its keyword arguments (``dtype`` and ``bn_axis_name`` are dropped: the
+      evaluator chooses the compute dtype).
+    variables: ``{"params", "batch_stats"}`` (batch_stats may be absent).
+    meta: extra metadata; ``preprocess`` defaults to the protocol's 256 / 224 ImageNet transform.
+
+  Returns:
+    ``directory``.
+  """
   os.makedirs(directory, exist_ok=True)
   variables = jax.tree_util.tree_map(lambda x: np.asarray(jax.device_get(x)), dict(variables))
   variables.setdefault("batch_stats", {})
@@ -57,7 +70,14 @@ def save_encoder(
 
 
 def load_exported_encoder(directory: str):
-  """-> (model, variables, meta); a clear error if ``directory`` holds no export."""
+  """Loads an export written by `save_encoder`.
+
+  Args:
+    directory: an export directory, or a training workdir holding one under ``encoder/``.
+
+  Returns:
+    ``(model, variables, meta)``; FileNotFoundError when ``directory`` holds no export.
+  """
   if os.path.isdir(os.path.join(directory, "encoder")) and not os.path.exists(
     os.path.join(directory, META_FILE)
   ):

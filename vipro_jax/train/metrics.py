@@ -42,6 +42,14 @@ class MetricWriter:
 
 
 def read_metrics(workdir: str) -> list[dict]:
+  """The logged metric rows of a run.
+
+  Args:
+    workdir: the run directory.
+
+  Returns:
+    The rows of ``workdir/metrics.jsonl`` ([] when absent).
+  """
   path = os.path.join(workdir, "metrics.jsonl")
   if not os.path.exists(path):
     return []
