@@ -110,7 +110,14 @@ MAX_ASPECT = 16 / 9  # default padded shape: (short side, ceil(short side x 16 /
 
 
 def default_frame_shape(short_side: int) -> tuple[int, int]:
-  """(H, W) every full frame is padded to when no ``frame_shape`` is given: landscape up to 16:9."""
+  """(H, W) every full frame is padded to when no ``frame_shape`` is given: landscape up to 16:9.
+
+  Args:
+    short_side: the resized short side.
+
+  Returns:
+    ``(short_side, ceil(short_side x 16/9))``.
+  """
   return int(short_side), int(np.ceil(round(short_side * MAX_ASPECT, 6)))
 
 
@@ -120,6 +127,13 @@ def fit_and_pad(img: np.ndarray, frame_shape: tuple[int, int]) -> tuple[np.ndarr
   A frame larger than ``frame_shape`` in either side is first shrunk (aspect kept) to fit; the
   rest is filled by repeating the last row / column (edge padding), so the resampler's border taps
   of a crop touching the frame's edge see the edge pixels, as torchvision's crop-then-resize does.
+
+  Args:
+    img: uint8 [h, w, 3].
+    frame_shape: (H, W).
+
+  Returns:
+    ``(uint8[H, W, 3], true size int32[2])``.
   """
   H, W = int(frame_shape[0]), int(frame_shape[1])
   h, w = img.shape[:2]
@@ -161,7 +175,16 @@ def r3m_frame_indices(num_frames: int, rng: np.random.Generator, alpha: float = 
   """R3M's draws over a clip of ``num_frames`` frames (its Ego4D loader, 1-based there, 0-based
   here): int64[5] = (start, s0, s1, s2, end) with start in the first ``alpha`` of the clip, end in
   the last ``alpha`` (never the very last frame, as R3M), and s0 < s1 <= s2 (s1 never the first
-  or last frame). Needs at least 3 frames."""
+  or last frame). Needs at least 3 frames.
+
+  Args:
+    num_frames: frames in the clip.
+    rng: numpy generator.
+    alpha: start / end fraction.
+
+  Returns:
+    int64[5] frame indices.
+  """
   n = int(num_frames)
   if n < 3:
     raise ValueError(f"R3M's frame sampling needs clips of >= 3 frames, got {n}")
@@ -182,6 +205,14 @@ def load_pseudo_labels(path: str, index: DatasetIndex, mode: str = "hard") -> di
   Returns per stored frame (flat index ``r * F + f``): ``top1`` int32[R*F] (-1 if unlabelled) and,
   for ``mode="soft"``, ``topk_idx`` int32[R*F, k], ``topk_prob`` f32[R*F, k] and ``num_classes`` K
   (from labels.json, else max index + 1); loaders scatter them into ``pseudo_probs`` f32[K].
+
+  Args:
+    path: ``labels.npz`` or its directory.
+    index: the dataset's `DatasetIndex`.
+    mode: ``"hard"`` or ``"soft"``.
+
+  Returns:
+    The dict above.
   """
   p = path if path.endswith(".npz") else os.path.join(path, "labels.npz")
   if not os.path.isfile(p):
@@ -491,6 +522,27 @@ def frame_loader(
   drop_remainder=False, crop="center", with_ids=True`` (the last batch is then smaller).
   ``crop="none"``: whole frames (short side ``resize_size``) padded to ``frame_shape`` with
   ``"image_hw"`` alongside, for crops drawn over the whole frame on device.
+
+  Args:
+    data_dir: a built EgoNet or image-folder dataset.
+    batch_size: B, this process's batch.
+    image_size: crop side.
+    seed: shuffle seed.
+    resize_size: short side after decoding (default ``image_size``).
+    crop: ``"random"``, ``"center"`` or ``"none"``.
+    num_epochs: passes over the data (None: forever).
+    process_index, process_count: this host's shard (default jax's).
+    num_workers: decode processes (0: in the calling thread).
+    per_worker_buffer_size: grain's prefetch per worker.
+    pseudo_labels: a ``labels.npz`` (or its directory) to attach.
+    pseudo_mode: ``"hard"`` (top-1) or ``"soft"`` (top-k probabilities).
+    with_ids: add ``record_id`` / ``frame_index``.
+    shuffle: shuffle each epoch.
+    drop_remainder: drop a last partial batch.
+    frame_shape: (H, W) of the padded frames with ``crop="none"``.
+
+  Returns:
+    The checkpointable batch iterator.
   """
   index = DatasetIndex(data_dir)
   labels = load_pseudo_labels(pseudo_labels, index, pseudo_mode) if pseudo_labels else None
@@ -577,6 +629,17 @@ def clip_loader(
   or ``"pseudo_probs": f32[B, K]`` / ``"frame_pseudo_probs": f32[B, N, K]`` with
   ``pseudo_mode="soft"``; ``"image_hw": int32[B, 2]`` with ``crop="none"``}``. Sharding, order,
   cropping and checkpointing as in `frame_loader`.
+
+  Args:
+    data_dir: a built EgoNet dataset.
+    num_frames: N, 2 <= N <= stored frames per clip.
+    pseudo_labels: a ``labels.npz`` (or its directory) to attach.
+    batch_size, image_size, seed, pseudo_mode, resize_size, crop, num_epochs, process_index,
+      process_count, num_workers, per_worker_buffer_size, with_ids, frame_shape: as in
+      `frame_loader`.
+
+  Returns:
+    The checkpointable batch iterator.
   """
   index = DatasetIndex(data_dir)
   if index.kind != "egonet":
@@ -641,6 +704,18 @@ def r3m_loader(
   ``"times": f32[B, 5]`` (seconds in the video), ``"frame_index": int32[B, 5]``, ``"lang":
   f32[B, D]`` (cached narration embedding), ``"video_index": int32[B]}``. Sharding, order,
   cropping and checkpointing as in `frame_loader`.
+
+  Args:
+    data_dir: a built EgoNet dataset.
+    num_frames: frames drawn per clip (R3M: 5).
+    embed_fn: narration embedder used when the cache must be built.
+    alpha: start / end fraction of the clip (`r3m_frame_indices`).
+    min_clip_frames: see above.
+    batch_size, image_size, seed, resize_size, crop, num_epochs, process_index, process_count,
+      num_workers, per_worker_buffer_size, with_ids, frame_shape: as in `frame_loader`.
+
+  Returns:
+    The checkpointable batch iterator.
   """
   from vipro_jax.data import text
 
