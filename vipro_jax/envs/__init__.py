@@ -28,7 +28,16 @@ from vipro_jax.envs.registry import (  # noqa: E402
 
 
 def make_brax_env(suite: str, task: str, **kwargs):
-  """`vipro_jax.envs.brax_env.make_brax_env` (imported on first use: it needs jax and brax)."""
+  """`vipro_jax.envs.brax_env.make_brax_env` (imported on first use: it needs jax and brax).
+
+  Args:
+    suite: a suite with a pure-JAX core.
+    task: one of its tasks.
+    **kwargs: passed on (``seeds``, ...).
+
+  Returns:
+    The brax env.
+  """
   from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel
 
   return brax_env.make_brax_env(suite, task, **kwargs)

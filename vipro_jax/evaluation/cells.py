@@ -37,7 +37,15 @@ class EncoderBundle:
 
 
 def scaled_preprocess(preprocess, render_size: int):
-  """The encoder's preprocessing with the 256 -> 224 resize/crop scaled to ``render_size``."""
+  """The encoder's preprocessing with the 256 -> 224 resize/crop scaled to ``render_size``.
+
+  Args:
+    preprocess: a `Preprocess` (or None for ``"state"``).
+    render_size: the rendered frame side.
+
+  Returns:
+    The `Preprocess` (unchanged at 256 px).
+  """
   if render_size == 256 or preprocess is None:
     return preprocess
   crop = max(8, int(round(render_size * preprocess.image_size / preprocess.resize_size)))
@@ -172,7 +180,17 @@ def _demo_arrays(cell, config, bundle: EncoderBundle, cache: FeatureCache, progr
 
 # --------------------------------------------------------------------------------- environments
 def make_env_groups(cell, config, num_slots: int, render: bool):
-  """One or two BatchedEnvs (two when ``config.eval.pipeline``) with ``num_slots`` envs in all."""
+  """One or two BatchedEnvs (two when ``config.eval.pipeline``) with ``num_slots`` envs in all.
+
+  Args:
+    cell: the protocol cell (suite, task, camera, seed).
+    config: the sweep config.
+    num_slots: envs in all.
+    render: render pixels.
+
+  Returns:
+    The list of envs.
+  """
   from vipro_jax import envs
 
   make = config.get("env_factory_override", None) or envs.make

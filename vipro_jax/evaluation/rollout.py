@@ -194,7 +194,15 @@ def run_episodes(
 
 
 def select_cells(per_cell: jax.Array, slot_cell) -> jax.Array:
-  """per_cell f[K, N, ...] -> f[N, ...] taking, for slot n, cell ``slot_cell[n]``'s row."""
+  """For slot n, cell ``slot_cell[n]``'s row.
+
+  Args:
+    per_cell: f[K, N, ...], one output per cell (policy) for every slot.
+    slot_cell: int[N].
+
+  Returns:
+    f[N, ...].
+  """
   import jax.numpy as jnp
 
   slot_cell = jnp.asarray(slot_cell)

@@ -193,7 +193,15 @@ def _versions() -> dict:
 
 def cell_settings(config, spec: str) -> dict:
   """What a cell's result depends on: the flattened config less ``NOT_CELL_SETTINGS``, plus the
-  encoder spec (the encoder's weights are in the result's ``encoder_fingerprint``)."""
+  encoder spec (the encoder's weights are in the result's ``encoder_fingerprint``).
+
+  Args:
+    config: the sweep config.
+    spec: the cell's encoder spec.
+
+  Returns:
+    ``{dotted key: value}``.
+  """
   out = {
     k: v
     for k, v in config_guard.flatten(config).items()
@@ -325,7 +333,16 @@ def _check_settings(workdir, groups, settings, recompute: bool):
 
 
 def plan(config, encoders: Sequence[tuple[str, str]], shard: tuple[int, int] = (0, 1)):
-  """The groups of cells (lists) this shard owns, in order."""
+  """The groups of cells (lists) this shard owns, in order.
+
+  Args:
+    config: the sweep config.
+    encoders: ``[(label, spec)]``.
+    shard: ``(i, n)``.
+
+  Returns:
+    A list of groups of `Cell`.
+  """
   suites = resolve_suites(config)
   cells = protocol.enumerate_cells(
     config.method,

@@ -43,7 +43,11 @@ def get_model(arch: str, **kwargs):
 
 
 def list_models() -> list[str]:
-  """Every registered architecture, sorted."""
+  """Every registered architecture, sorted.
+
+  Returns:
+    The names.
+  """
   return MODELS.names()
 
 

@@ -17,13 +17,31 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def normalize(images, mean=IMAGENET_MEAN, std=IMAGENET_STD, value_range: float = 255.0):
-  """Scale ``images`` (values in [0, value_range]) to [0, 1] then standardise per channel."""
+  """Scale ``images`` (values in [0, value_range]) to [0, 1] then standardise per channel.
+
+  Args:
+    images: [..., 3] array.
+    mean, std: per-channel statistics.
+    value_range: the pixel scale (255 for uint8).
+
+  Returns:
+    float32, same shape.
+  """
   x = jnp.asarray(images).astype(jnp.float32) / value_range
   return (x - jnp.asarray(mean, jnp.float32)) / jnp.asarray(std, jnp.float32)
 
 
 def resize_center_crop(images, resize: int = 256, crop: int = 224):
-  """Resize the shorter side to ``resize`` keeping aspect, then centre-crop ``crop`` x ``crop``."""
+  """Resize the shorter side to ``resize`` keeping aspect, then centre-crop ``crop`` x ``crop``.
+
+  Args:
+    images: [B, H, W, C].
+    resize: target short side (bilinear, antialiased).
+    crop: output side.
+
+  Returns:
+    float32 [B, crop, crop, C].
+  """
   x = jnp.asarray(images).astype(jnp.float32)
   b, h, w, c = x.shape
   scale = resize / min(h, w)
