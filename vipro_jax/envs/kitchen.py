@@ -90,7 +90,11 @@ CAMERA_FOVY = 60.0
 
 
 def kitchen_model_path() -> str:
-  """Path of the installed gymnasium-robotics kitchen XML (found without importing the package)."""
+  """Path of the installed gymnasium-robotics kitchen XML (found without importing the package).
+
+  Returns:
+    The XML path; ImportError saying what to install when the package is missing.
+  """
   spec = importlib.util.find_spec("gymnasium_robotics")
   if spec is None or not spec.submodule_search_locations:
     raise ImportError(
@@ -116,6 +120,13 @@ def lookat_quat(pos, target) -> np.ndarray:
   """Quaternion (w x y z) of a MuJoCo camera at `pos` looking at `target` with world z up.
 
   A MuJoCo camera looks along its -z axis with +y up: z = -(target - pos)/|.|, x = f x up.
+
+  Args:
+    pos: camera position f[3].
+    target: look-at point f[3].
+
+  Returns:
+    f64[4] quaternion (w, x, y, z).
   """
   f = np.asarray(target, float) - np.asarray(pos, float)
   f /= np.linalg.norm(f)
@@ -167,18 +178,45 @@ def velocity_action_to_ctrl(robot_qpos, action, ctrl_low, ctrl_high, dt: float, 
   """D4RL / gymnasium-robotics velocity action -> position-actuator targets (pure; np or jnp).
 
   ctrl = clip(q + MAX_JOINT_VELOCITY * clip(a, -1, 1) * dt, ctrl_low, ctrl_high).
+
+  Args:
+    robot_qpos: f[..., 9] robot joint positions.
+    action: f[..., 9].
+    ctrl_low, ctrl_high: actuator ranges f[9].
+    dt: control period (frame_skip x timestep).
+    xp: ``numpy`` or ``jax.numpy``.
+
+  Returns:
+    ctrl f[..., 9].
   """
   a = xp.clip(action, -1.0, 1.0)
   return xp.clip(robot_qpos + MAX_JOINT_VELOCITY * a * dt, ctrl_low, ctrl_high)
 
 
 def solved_from_qpos(tracked_q, goal, tolerance, xp=np):
-  """Per-step solved flag: all |q - goal| <= tolerance (tolerance = 0.15 x range; np or jnp)."""
+  """Per-step solved flag: all |q - goal| <= tolerance (tolerance = 0.15 x range).
+
+  Args:
+    tracked_q: f[..., J] tracked joint values.
+    goal: f[J] goals.
+    tolerance: f[J].
+    xp: ``numpy`` or ``jax.numpy``.
+
+  Returns:
+    bool[...].
+  """
   return xp.all(xp.abs(tracked_q - goal) <= tolerance, axis=-1)
 
 
 def episode_success_rule(solved_history) -> bool:
-  """Kitchen episode success: solved on more than MIN_SOLVED_STEPS steps (docs/protocol.md)."""
+  """Kitchen episode success: solved on more than MIN_SOLVED_STEPS steps (docs/protocol.md).
+
+  Args:
+    solved_history: bool[T] per-step flags.
+
+  Returns:
+    The episode's success.
+  """
   return bool(np.sum(np.asarray(solved_history, dtype=bool)) > MIN_SOLVED_STEPS)
 
 

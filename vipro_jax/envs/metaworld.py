@@ -29,7 +29,14 @@ STATE_DIM = 39
 
 
 def env_class(task: str) -> type:
-  """metaworld's own (unmodified) v3 env class of `task`."""
+  """metaworld's own (unmodified) v3 env class of `task`.
+
+  Args:
+    task: one of `TASKS`.
+
+  Returns:
+    The class.
+  """
   from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
   if task not in TASKS:
@@ -63,7 +70,15 @@ def add_cameras(spec: mujoco.MjSpec) -> mujoco.MjSpec:
 
 
 def build_spec(task: str, for_mjx: bool = False) -> mujoco.MjSpec:
-  """MjSpec of `task`'s model (metaworld's `model_name` XML) with cameras (+ MJX adaptation)."""
+  """MjSpec of `task`'s model (metaworld's `model_name` XML) with R3M's cameras.
+
+  Args:
+    task: one of `TASKS`.
+    for_mjx: apply `vipro_jax.envs.mjx_geometry.adapt_for_mjx`.
+
+  Returns:
+    The `mujoco.MjSpec`.
+  """
   cls = env_class(task)
   # model_name is a property that only needs the class; evaluate it without constructing the env.
   path = cls.model_name.fget(None)
@@ -93,7 +108,14 @@ def _patched_class(task: str, for_mjx: bool) -> type:
 
 
 def configure_goal_observable(env) -> None:
-  """metaworld's goal-observable setup, but with the rand vec re-drawn (seeded) at every reset."""
+  """metaworld's goal-observable setup, but with the rand vec re-drawn (seeded) at every reset.
+
+  Args:
+    env: a metaworld v3 env, configured in place.
+
+  Returns:
+    None.
+  """
   env._partially_observable = False
   env.__dict__.pop("sawyer_observation_space", None)  # cached_property: recompute (39-d, goal)
   env._set_task_called = True
@@ -102,14 +124,29 @@ def configure_goal_observable(env) -> None:
 
 
 def make_reference_env(task: str):
-  """An UNMODIFIED metaworld env (its own class and XML), configured like ours: the reference."""
+  """An UNMODIFIED metaworld env (its own class and XML), configured like ours: the reference.
+
+  Args:
+    task: one of `TASKS`.
+
+  Returns:
+    The env.
+  """
   env = env_class(task)()
   configure_goal_observable(env)
   return env
 
 
 def reference_reset(env, seed: int) -> np.ndarray:
-  """Seeds and resets a metaworld env the way `MetaWorldTask.reset` does; returns obs f64[39]."""
+  """Seeds and resets a metaworld env the way `MetaWorldTask.reset` does.
+
+  Args:
+    env: a metaworld env (`make_reference_env`).
+    seed: the episode seed.
+
+  Returns:
+    obs f64[39].
+  """
   env.seed(int(seed))
   obs, _ = env.reset()
   return obs

@@ -43,7 +43,15 @@ def _plain(config) -> Any:
 
 
 def flatten(config, prefix: str = "") -> dict[str, Any]:
-  """``{dotted key: value}`` of a ConfigDict / nested dict (values in their JSON form)."""
+  """``{dotted key: value}`` of a ConfigDict / nested dict (values in their JSON form).
+
+  Args:
+    config: a ConfigDict or nested dict.
+    prefix: prepended to every key (recursion).
+
+  Returns:
+    The flat dict.
+  """
   tree = _plain(config) if not prefix else config
   out: dict[str, Any] = {}
   for k, v in tree.items():
@@ -56,7 +64,14 @@ def flatten(config, prefix: str = "") -> dict[str, Any]:
 
 
 def config_diff(old, new) -> dict[str, tuple[Any, Any]]:
-  """Keys whose values differ between two configs: ``{key: (old, new)}`` (MISSING if absent)."""
+  """Keys whose values differ between two configs.
+
+  Args:
+    old, new: ConfigDicts or nested dicts.
+
+  Returns:
+    ``{key: (old, new)}`` (``MISSING`` where absent), sorted by key.
+  """
   a, b = flatten(old), flatten(new)
   return {
     k: (a.get(k, MISSING), b.get(k, MISSING))
@@ -66,7 +81,14 @@ def config_diff(old, new) -> dict[str, tuple[Any, Any]]:
 
 
 def parse_keys(text: str | Iterable[str] | None) -> tuple[str, ...]:
-  """``"a,b.c"`` or an iterable -> ``("a", "b.c")``."""
+  """``"a,b.c"`` or an iterable -> ``("a", "b.c")``.
+
+  Args:
+    text: comma-separated keys, an iterable of keys, or None.
+
+  Returns:
+    The stripped, non-empty keys.
+  """
   if not text:
     return ()
   items = text.split(",") if isinstance(text, str) else list(text)
@@ -157,6 +179,14 @@ def record_change(workdir: str, diff: Mapping[str, tuple[Any, Any]], step: int |
   The saved ``config.json`` is copied to ``workdir/config_history/config.NNN.stepS.json`` and one
   line ``{"time", "step", "changes": {key: {"old", "new"}}}`` is appended to
   ``workdir/config_changes.jsonl``.
+
+  Args:
+    workdir: the run directory.
+    diff: ``{key: (old, new)}``.
+    step: the step resumed from.
+
+  Returns:
+    None.
   """
   with open(os.path.join(workdir, "config.json")) as f:
     saved = json.load(f)
@@ -270,13 +300,30 @@ class ReadRecorder:
 
 
 def unread(overrides: Iterable[str], reads: Iterable[str]) -> list[str]:
-  """The keys of ``overrides`` that no read covers (a read of ``a.b`` covers ``a.b`` only)."""
+  """The keys of ``overrides`` that no read covers (a read of ``a.b`` covers ``a.b`` only).
+
+  Args:
+    overrides: dotted keys set on the command line.
+    reads: dotted keys read.
+
+  Returns:
+    The unread keys, sorted.
+  """
   reads = set(reads)
   return sorted(k for k in overrides if k not in reads)
 
 
 def check_unread(overrides: Iterable[str], reads: Iterable[str], setting: str) -> None:
-  """Raise ConfigError when a key set on the command line is not read by the chosen setting."""
+  """Raise ConfigError when a key set on the command line is not read by the chosen setting.
+
+  Args:
+    overrides: dotted keys set on the command line.
+    reads: dotted keys read.
+    setting: names the setting in the error (`vipro_jax.train.loop.describe_setting`).
+
+  Returns:
+    None.
+  """
   bad = unread(overrides, reads)
   if bad:
     raise ConfigError(
@@ -288,7 +335,15 @@ def check_unread(overrides: Iterable[str], reads: Iterable[str], setting: str) -
 
 def check_paths(values: Mapping[str, Any], keys: Iterable[str]) -> None:
   """Raise ConfigError for each key of ``keys`` whose value in ``values`` is a non-empty path
-  that does not exist (``values``: a flattened config or the command-line overrides)."""
+  that does not exist.
+
+  Args:
+    values: a flattened config or the command-line overrides.
+    keys: the path-valued keys.
+
+  Returns:
+    None.
+  """
   for k in keys:
     v = values.get(k)
     if isinstance(v, str) and v and not os.path.exists(v):
