@@ -53,7 +53,14 @@ def _short(items: list[str], n: int = 12) -> str:
 
 
 def is_torchscript_archive(path: str) -> bool:
-  """TorchScript archives are zip files holding ``<name>/constants.pkl`` (and ``code/``)."""
+  """Whether ``path`` is a TorchScript archive (a zip holding ``<name>/constants.pkl``).
+
+  Args:
+    path: a file.
+
+  Returns:
+    True for a TorchScript archive.
+  """
   if not zipfile.is_zipfile(path):
     return False
   with zipfile.ZipFile(path) as z:
@@ -97,7 +104,16 @@ def read_checkpoint(path: str, allow_torchscript: bool = False) -> Any:
 
 def to_safetensors(src: str, dst: str, allow_torchscript: bool = False) -> str:
   """Rewrite a checkpoint's tensors (flattened, ``"a.b"`` keys) as ``dst`` ``.safetensors``, so a
-  TorchScript archive needs the flag (and runs its code) once, and never again."""
+  TorchScript archive needs the flag (and runs its code) once, and never again.
+
+  Args:
+    src: any readable checkpoint.
+    dst: the ``.safetensors`` file to write.
+    allow_torchscript: as in `read_checkpoint`.
+
+  Returns:
+    ``dst``.
+  """
   from safetensors.numpy import save_file
 
   obj = read_checkpoint(src, allow_torchscript)
@@ -137,7 +153,15 @@ def load_foreign_state_dict(
 
 
 def torch_to_flax_array(leaf_name: str, value: np.ndarray) -> np.ndarray:
-  """PyTorch -> Flax layout for one tensor given the Flax leaf name."""
+  """PyTorch -> Flax layout for one tensor given the Flax leaf name.
+
+  Args:
+    leaf_name: the Flax leaf (``kernel`` is transposed: OIHW -> HWIO, [out, in] -> [in, out]).
+    value: the torch tensor as numpy.
+
+  Returns:
+    The array in Flax layout.
+  """
   if leaf_name == "kernel":
     if value.ndim == 4:  # Conv2d OIHW -> HWIO
       return np.transpose(value, (2, 3, 1, 0))
@@ -193,7 +217,14 @@ def convert_by_rules(
 
 def flax_leaf_to_torch(path: tuple[str, ...]) -> str:
   """Default leaf renaming: ``kernel|scale -> weight``, ``bias``, BN ``mean|var -> running_*``;
-  module names joined by ``.`` with ``name_{i}`` -> ``name.{i}``."""
+  module names joined by ``.`` with ``name_{i}`` -> ``name.{i}``.
+
+  Args:
+    path: ``(collection, *modules, leaf)`` of a Flax variable.
+
+  Returns:
+    The torch state-dict key.
+  """
   collection, *mods, leaf = path
   leaf = {"kernel": "weight", "scale": "weight", "mean": "running_mean", "var": "running_var"}.get(
     leaf, leaf

@@ -42,7 +42,17 @@ def resnet_state_dict_to_flax(
   num_classes: int | None = None,
   source: str = "state dict",
 ) -> dict[str, Any]:
-  """Map a prefix-free torchvision ResNet state dict to ``{"params", "batch_stats"}``."""
+  """Map a prefix-free torchvision ResNet state dict to ``{"params", "batch_stats"}``.
+
+  Args:
+    state_dict: flat torchvision keys.
+    arch: ``resnet18`` ... ``resnet101``.
+    num_classes: map ``fc.*`` too; None ignores it.
+    source: names the checkpoint in errors.
+
+  Returns:
+    The Flax variables; `CheckpointMismatchError` lists missing and unexpected keys.
+  """
   depth = _arch_depth(arch)
   params, stats, used = {}, {}, set()
   missing = []
@@ -93,7 +103,16 @@ def resnet_state_dict_to_flax(
 
 
 def check_shapes(model: ResNet, variables: dict[str, Any], source: str = "checkpoint") -> None:
-  """Fail naming the first tensor whose shape differs from a freshly initialised ``model``."""
+  """Fail naming the first tensor whose shape differs from a freshly initialised ``model``.
+
+  Args:
+    model: the `ResNet`.
+    variables: converted variables.
+    source: names the checkpoint in errors.
+
+  Returns:
+    None.
+  """
   import jax.numpy as jnp
 
   ref = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))))

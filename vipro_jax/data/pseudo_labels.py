@@ -36,7 +36,17 @@ _HELP = (
 def iter_shard_frames(path: str, resize_size: int, image_size: int, batch_size: int):
   """Yield (record_ids, frame_index, uint8[b, S, S, 3]) batches over one shard, dataset order.
 
-  Same host transform as the loaders' centre crop (`decode_resize` then the centre square)."""
+  Same host transform as the loaders' centre crop (`decode_resize` then the centre square).
+
+  Args:
+    path: one ArrayRecord shard.
+    resize_size: short side after decoding.
+    image_size: S, the centre crop.
+    batch_size: frames per batch (the last may be smaller).
+
+  Yields:
+    ``(record_ids, frame_index, uint8[b, S, S, 3])``.
+  """
   ids, fidx, imgs = [], [], []
   for raw in rec.read_shard(path):
     r = rec.deserialize(raw)
@@ -78,8 +88,20 @@ def map_shards(
   batch_size: int,
   progress: bool = True,
 ) -> list[str]:
-  """For each shard, apply fn(uint8 batch) -> dict of per-frame arrays; save OUT/parts/<tag>_i.npz
-  (skipped when present). Returns the part paths in dataset order."""
+  """For each shard, apply fn(uint8 batch) -> dict of per-frame arrays; save
+  ``parts_dir/<tag>_i.npz`` (skipped when present, so an interrupted run resumes).
+
+  Args:
+    data_dir: a built dataset.
+    parts_dir: where the per-shard parts go.
+    tag: part file prefix.
+    fn: ``uint8[b, S, S, 3] -> {name: per-frame array}``.
+    resize_size, image_size, batch_size: as in `iter_shard_frames`.
+    progress: show a progress bar.
+
+  Returns:
+    The part paths in dataset order.
+  """
   index = L.DatasetIndex(data_dir)
   os.makedirs(parts_dir, exist_ok=True)
   out = []
@@ -125,7 +147,14 @@ def _load_parts(paths, keys):
 
 # ----------------------------------------------------------------------------------------- teachers
 def parse_teacher(spec: str):
-  """-> ("kmeans", K) or ("encoder", spec); TeacherError on anything else / missing files."""
+  """Parses ``--teacher``.
+
+  Args:
+    spec: ``kmeans:K`` or an encoder spec (a torchvision classifier).
+
+  Returns:
+    ``("kmeans", K)`` or ``("encoder", spec)``; TeacherError on anything else or a missing file.
+  """
   if spec.startswith("kmeans:"):
     try:
       k = int(spec.split(":", 1)[1])
@@ -145,7 +174,15 @@ def parse_teacher(spec: str):
 
 
 def load_classifier(spec: str, num_classes: int | None = None):
-  """(logits_fn(uint8[B,S,S,3]) -> f32[B,K] (jitted), preprocess, K) for a torchvision teacher."""
+  """Loads a torchvision classifier teacher.
+
+  Args:
+    spec: ``torchvision:ARCH:FILE``.
+    num_classes: K (default: read from the file's ``fc``).
+
+  Returns:
+    ``(logits_fn(uint8[B, S, S, 3]) -> f32[B, K] (jitted), preprocess, K)``.
+  """
   from vipro_jax.convert import load_encoder
   from vipro_jax.convert.common import CheckpointMismatchError
 
@@ -187,7 +224,15 @@ def _fc_classes(path: str) -> int:
 
 
 def topk_from_logits(logits: np.ndarray, k: int) -> dict[str, np.ndarray]:
-  """Full-softmax probabilities -> top1, topk_idx (descending), topk_prob."""
+  """Full-softmax probabilities -> top1, topk_idx (descending), topk_prob.
+
+  Args:
+    logits: f[N, K].
+    k: top-k kept.
+
+  Returns:
+    ``{"top1": int32[N], "topk_idx": int32[N, k], "topk_prob": f32[N, k]}``.
+  """
   z = logits - logits.max(axis=1, keepdims=True)
   p = np.exp(z)
   p /= p.sum(axis=1, keepdims=True)
@@ -202,7 +247,17 @@ def topk_from_logits(logits: np.ndarray, k: int) -> dict[str, np.ndarray]:
 # ------------------------------------------------------------------------------------------ k-means
 def spherical_kmeans(key: jax.Array, x: np.ndarray, k: int, iters: int = 20) -> np.ndarray:
   """Centroids f32[k, D] of L2-normalised x [N, D]: k-means++ seeding (D^2 sampling on
-  1 - cos), then Lloyd iterations with re-normalised means; empty clusters keep their centroid."""
+  1 - cos), then Lloyd iterations with re-normalised means; empty clusters keep their centroid.
+
+  Args:
+    key: PRNG key of the seeding.
+    x: features [N, D] (normalised here), N >= k.
+    k: clusters.
+    iters: Lloyd iterations.
+
+  Returns:
+    f32[k, D] unit centroids.
+  """
   if x.shape[0] < k:
     raise ValueError(f"k-means: {x.shape[0]} frames to fit, fewer than K={k}")
   x = jnp.asarray(x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12), jnp.float32)
@@ -229,7 +284,15 @@ def spherical_kmeans(key: jax.Array, x: np.ndarray, k: int, iters: int = 20) -> 
 
 
 def kmeans_logits(features: np.ndarray, centroids: np.ndarray) -> np.ndarray:
-  """Cosine similarity of each feature row to each centroid over the temperature, f32[N, K]."""
+  """Cosine similarity of each feature row to each centroid over the temperature.
+
+  Args:
+    features: f[N, D].
+    centroids: f[K, D], unit rows.
+
+  Returns:
+    f32[N, K] logits.
+  """
   f = features / np.maximum(np.linalg.norm(features, axis=1, keepdims=True), 1e-12)
   return (f @ centroids.T) / KMEANS_TEMPERATURE
 
