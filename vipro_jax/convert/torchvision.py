@@ -51,7 +51,7 @@ def resnet_state_dict_to_flax(
     source: names the checkpoint in errors.
 
   Returns:
-    The Flax variables; `CheckpointMismatchError` lists missing and unexpected keys.
+    The Flax variables; ValueError lists missing and unexpected keys.
   """
   depth = _arch_depth(arch)
   params, stats, used = {}, {}, set()
