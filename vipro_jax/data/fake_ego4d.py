@@ -12,20 +12,43 @@ import numpy as np
 
 
 def frame_code(i: int) -> tuple[int, int, int]:
-  """Colour (RGB) of the top band of frame ``i``: encodes i in 3 coarse levels per channel."""
+  """Colour (RGB) of the top band of frame ``i``: encodes i in 3 coarse levels per channel.
+
+  Args:
+    i: frame index.
+
+  Returns:
+    ``(r, g, b)``, i modulo 27.
+  """
   levels = (30, 130, 230)
   return levels[i % 3], levels[(i // 3) % 3], levels[(i // 9) % 3]
 
 
 def decode_frame_code(rgb: np.ndarray) -> int:
-  """Inverse of :func:`frame_code` modulo 27 from a (possibly resized) frame."""
+  """Inverse of :func:`frame_code` modulo 27 from a (possibly resized) frame.
+
+  Args:
+    rgb: uint8 [H, W, 3] frame (RGB).
+
+  Returns:
+    The frame index modulo 27.
+  """
   band = rgb[: max(1, rgb.shape[0] // 8)].reshape(-1, 3).mean(0)
   lv = [int(np.argmin([abs(c - l) for l in (30, 130, 230)])) for c in band]
   return lv[0] + 3 * lv[1] + 9 * lv[2]
 
 
 def render_frame(i: int, h: int, w: int, seed: int) -> np.ndarray:
-  """RGB frame i: a coloured band on top + a moving circle and square (deterministic)."""
+  """RGB frame i: a coloured band on top + a moving circle and square (deterministic).
+
+  Args:
+    i: frame index.
+    h, w: frame size.
+    seed: motion seed.
+
+  Returns:
+    uint8 [h, w, 3].
+  """
   import cv2
 
   img = np.full((h, w, 3), 60, np.uint8)
@@ -172,7 +195,16 @@ def write_fake_ego4d(
 
 
 def write_truncated_copy(src: str, dst: str, fraction: float = 0.5) -> None:
-  """Copy the first ``fraction`` of an mp4's bytes (a download cut short)."""
+  """Copy the first ``fraction`` of an mp4's bytes (a download cut short).
+
+  Args:
+    src: the mp4.
+    dst: the copy.
+    fraction: share of the bytes kept.
+
+  Returns:
+    None.
+  """
   with open(src, "rb") as f:
     data = f.read()
   with open(dst, "wb") as f:
@@ -181,7 +213,16 @@ def write_truncated_copy(src: str, dst: str, fraction: float = 0.5) -> None:
 
 def write_damaged_copy(src: str, dst: str, keep: float = 1 / 3) -> None:
   """Copy an mp4 zeroing its media data after the first ``keep`` of the file, index kept: the
-  container still reports every frame but decoding fails part-way (a damaged download)."""
+  container still reports every frame but decoding fails part-way (a damaged download).
+
+  Args:
+    src: the mp4.
+    dst: the copy.
+    keep: share of the file left intact.
+
+  Returns:
+    None.
+  """
   data = bytearray(open(src, "rb").read())
   moov = data.find(b"moov")
   if moov < 0:

@@ -43,7 +43,11 @@ def device_put_replicated(x: Any, devices: Sequence[Any]) -> Any:
 
 
 def brax_needs_shim() -> bool:
-  """True while this jax lacks `device_put_replicated` and brax's PPO trainer still calls it."""
+  """True while this jax lacks `device_put_replicated` and brax's PPO trainer still calls it.
+
+  Returns:
+    Whether `install` is needed.
+  """
   from brax.training.agents.ppo import train as ppo_train  # pylint: disable=import-outside-toplevel
 
   calls = "jax.device_put_replicated" in inspect.getsource(ppo_train)
@@ -51,6 +55,10 @@ def brax_needs_shim() -> bool:
 
 
 def install() -> None:
-  """Adds the replacement to `jax` when jax lacks it (idempotent; a no-op on older jax)."""
+  """Adds the replacement to `jax` when jax lacks it (idempotent; a no-op on older jax).
+
+  Returns:
+    None.
+  """
   if not hasattr(jax, "device_put_replicated"):
     jax.device_put_replicated = device_put_replicated

@@ -25,7 +25,15 @@ brax_compat.install()
 
 
 def check_seeds(seeds: Any, where: str) -> list[int]:
-  """A non-empty list of python ints, or ValueError saying what was wrong."""
+  """Validates the start-bank seeds.
+
+  Args:
+    seeds: a sequence of ints.
+    where: names the caller in errors.
+
+  Returns:
+    A non-empty list of python ints; ValueError saying what was wrong otherwise.
+  """
   if seeds is None:
     raise ValueError(f"{where}: seeds are required (the start bank is built from them)")
   if isinstance(seeds, (int, np.integer)):
@@ -174,6 +182,9 @@ def wrap_for_training(
     episode_length: defaults to the env's horizon (which is terminal either way).
     action_repeat: env steps per agent step (brax's EpisodeWrapper).
     randomization_fn: unsupported (per-episode variation comes from the start bank).
+
+  Returns:
+    The wrapped env (vmap -> EpisodeWrapper -> `BankAutoResetWrapper`).
   """
   if randomization_fn is not None:
     raise ValueError("wrap_for_training: randomization_fn is not supported; seeds vary starts")

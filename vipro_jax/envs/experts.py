@@ -105,7 +105,14 @@ def make_expert(suite: str, task: str, env: Any = None) -> Expert:
 def rollout(env, expert: Expert, seeds, record_pixels: bool = True) -> dict[str, np.ndarray]:
   """Runs one full episode (horizon steps) in every env of `env` from `seeds` with `expert`.
 
-  Returns per-env trajectories, time-major inside each env: pixels_<camera> uint8[N, T, H, W, 3]
+  Args:
+    env: a BatchedEnv.
+    expert: an `Expert` for its task.
+    seeds: one reset seed per env.
+    record_pixels: record the cameras' frames.
+
+  Returns:
+    Per-env trajectories, time-major inside each env: pixels_<camera> uint8[N, T, H, W, 3]
   (observation BEFORE action t), proprio f32[N, T, P], state f32[N, T, S], actions f32[N, T, A],
   rewards f32[N, T] and success bool[N, T] (flags AFTER action t), episode_success bool[N].
   """

@@ -33,11 +33,27 @@ class EnvState:
 
 
 def bank_row(bank: dict[str, Any], i) -> dict[str, Any]:
-  """Row `i` (int or traced int) of a stacked start bank."""
+  """Row `i` (int or traced int) of a stacked start bank.
+
+  Args:
+    bank: ``{name: array[R, ...]}``.
+    i: the row.
+
+  Returns:
+    ``{name: array[...]}``.
+  """
   return jax.tree.map(lambda x: x[i], bank)
 
 
 def bank_size(bank: dict[str, Any]) -> int:
+  """Rows of a stacked start bank.
+
+  Args:
+    bank: ``{name: array[R, ...]}``.
+
+  Returns:
+    R; ValueError when the arrays disagree.
+  """
   sizes = {int(np.shape(v)[0]) for v in bank.values()}
   if len(sizes) != 1:
     raise ValueError(f"start bank rows disagree: sizes {sorted(sizes)}")
@@ -171,6 +187,12 @@ def batched_rollout(env: JaxEnv):
   """jit((states [N], actions f32[T, N, A]) -> (states [N], {"reward", "done", "success"} [T, N])).
 
   T steps of N envs in one compiled `lax.scan` (no auto-reset: T should not pass the horizon).
+
+  Args:
+    env: the `JaxEnv`.
+
+  Returns:
+    The jitted ``run(states, actions)``.
   """
 
   def run(states: EnvState, actions: jax.Array):

@@ -88,7 +88,14 @@ class JaxTask(Protocol):
 
 
 def jax_task_available(suite: str) -> bool:
-  """Whether `suite`'s JAX task core can be imported here (False for unknown suites)."""
+  """Whether `suite`'s JAX task core can be imported here (False for unknown suites).
+
+  Args:
+    suite: a suite name.
+
+  Returns:
+    True when `make_jax_task` can build its tasks.
+  """
   try:
     suites.suite_info(suite).load_jax_factory()
   except (ValueError, ImportError):
