@@ -113,8 +113,9 @@ def rollout(env, expert: Expert, seeds, record_pixels: bool = True) -> dict[str,
 
   Returns:
     Per-env trajectories, time-major inside each env: pixels_<camera> uint8[N, T, H, W, 3]
-  (observation BEFORE action t), proprio f32[N, T, P], state f32[N, T, S], actions f32[N, T, A],
-  rewards f32[N, T] and success bool[N, T] (flags AFTER action t), episode_success bool[N].
+    (observation before action t), proprio f32[N, T, P], state f32[N, T, S], actions
+    f32[N, T, A], rewards f32[N, T] and success bool[N, T] (flags after action t),
+    episode_success bool[N].
   """
   obs = env.reset(seeds)
   expert.reset(obs)
