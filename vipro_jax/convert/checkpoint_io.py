@@ -18,6 +18,13 @@ def to_numpy(value: Any, float32: bool = False) -> np.ndarray:
 
   torch bfloat16 (which numpy lacks) becomes float32; ``float32=True`` casts every floating torch
   tensor to float32 (the importers' rule: Flax parameters are float32).
+
+  Args:
+    value: a torch tensor, numpy array or array-like.
+    float32: cast floating torch tensors to float32.
+
+  Returns:
+    The numpy array.
   """
   if isinstance(value, np.ndarray):
     return value
@@ -128,7 +135,15 @@ def strip_prefixes(
 
 
 def select_prefix(state_dict: Mapping[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
-  """Keep only keys under ``prefix`` (dropping it); error if there are none."""
+  """Keep only keys under ``prefix`` (dropping it); error if there are none.
+
+  Args:
+    state_dict: flat state dict.
+    prefix: e.g. ``backbone.0.body.``.
+
+  Returns:
+    The selected, renamed dict.
+  """
   out = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
   if not out:
     sample = sorted(state_dict)[:10]

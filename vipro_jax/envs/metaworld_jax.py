@@ -97,7 +97,14 @@ def tolerance(
 
 
 def hamacher_product(a: Any, b: Any) -> jax.Array:
-  """reward_utils.hamacher_product: a*b / (a + b - a*b), 0 when the denominator is 0."""
+  """reward_utils.hamacher_product: a*b / (a + b - a*b), 0 when the denominator is 0.
+
+  Args:
+    a, b: values in [0, 1].
+
+  Returns:
+    The product (float32).
+  """
   a = jnp.asarray(a, _F32)
   b = jnp.asarray(b, _F32)
   den = a + b - a * b
@@ -121,7 +128,19 @@ def gripper_caging_reward(
   high_density: bool = False,
   medium_density: bool = False,
 ) -> jax.Array:
-  """SawyerXYZEnv._gripper_caging_reward with the env's state passed in (see metaworld)."""
+  """SawyerXYZEnv._gripper_caging_reward with the env's state passed in (see metaworld).
+
+  Args:
+    action: f[4] (the gripper effort is action[-1]).
+    obj_pos: f[3] object position.
+    obj_init_pos, init_tcp: the episode's initial object and tool-centre positions.
+    left_pad, right_pad, tcp: current finger-pad and tool-centre positions.
+    obj_radius, pad_success_thresh, object_reach_radius, xz_thresh, desired_gripper_effort,
+      high_density, medium_density: metaworld's per-task parameters of the same names.
+
+  Returns:
+    The caging reward in [0, 1].
+  """
   if high_density and medium_density:
     raise ValueError("Can only be either high_density or medium_density")
   pad_y_lr = jnp.stack([left_pad[1], right_pad[1]])
@@ -589,5 +608,12 @@ class MetaWorldJaxTask:
 
 @functools.lru_cache(maxsize=None)
 def cached_task(task: str) -> MetaWorldJaxTask:
-  """One shared `MetaWorldJaxTask` per task and process (building one constructs a metaworld env)."""
+  """One shared `MetaWorldJaxTask` per task and process (building one constructs a metaworld env).
+
+  Args:
+    task: a MetaWorld task.
+
+  Returns:
+    The cached task core.
+  """
   return MetaWorldJaxTask(task)

@@ -26,7 +26,16 @@ def compiled_env(
   solver_iterations: int | None = None,
   ls_iterations: int | None = None,
 ) -> tuple[JaxEnv, Any, Any]:
-  """(JaxEnv, jit(vmap(reset)), jit(vmap(step))) of a task, shared within the process."""
+  """The compiled env of a task, shared within the process.
+
+  Args:
+    suite, task: the task.
+    horizon: episode length (default the task's).
+    solver_iterations, ls_iterations: solver caps (`JaxEnv`).
+
+  Returns:
+    ``(JaxEnv, jit(vmap(reset)), jit(vmap(step)))``.
+  """
   import jax  # pylint: disable=import-outside-toplevel
 
   from vipro_jax.envs.jax_task import make_jax_task  # pylint: disable=import-outside-toplevel

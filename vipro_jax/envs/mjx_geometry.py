@@ -11,7 +11,16 @@ PRISM_SIDES = 16
 
 
 def prism_vertices(radius: float, half_height: float, sides: int = PRISM_SIDES) -> np.ndarray:
-  """Vertices f64[2 * sides, 3] of a regular prism inscribed in the cylinder (axis z)."""
+  """Vertices of a regular prism inscribed in the cylinder (axis z).
+
+  Args:
+    radius: cylinder radius.
+    half_height: cylinder half-height.
+    sides: N.
+
+  Returns:
+    f64[2 * sides, 3].
+  """
   if sides < 3:
     raise ValueError(f"a prism needs >= 3 sides, got {sides}")
   ang = 2 * np.pi * np.arange(sides) / sides

@@ -264,7 +264,14 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
 
 
 def core_factory_for_mjx(core_factory: Callable[[], Any]):
-  """Builds the host core, asking for the MJX variant when the factory supports it."""
+  """Builds the host core, asking for the MJX variant when the factory supports it.
+
+  Args:
+    core_factory: ``() -> TaskCore``.
+
+  Returns:
+    The core (rebuilt with ``for_mjx=True`` when it has that option).
+  """
   core = core_factory()
   if hasattr(core, "for_mjx") and not core.for_mjx:
     # MetaWorld cores build their own env model at construction: rebuild with the MJX geometry so

@@ -183,7 +183,17 @@ class NativeBatchedEnv(BatchedEnv):
 def make_native(
   suite: str, task: str, num_envs: int, core_kwargs: dict | None = None, **kwargs
 ) -> NativeBatchedEnv:
-  """A threaded `NativeBatchedEnv` of (suite, task) from the suite table (no registry import)."""
+  """A threaded `NativeBatchedEnv` of (suite, task) from the suite table (no registry import).
+
+  Args:
+    suite, task: the task.
+    num_envs: N.
+    core_kwargs: passed to the task core.
+    **kwargs: `NativeBatchedEnv` options (cameras, image_size, render, seed, num_threads, ...).
+
+  Returns:
+    The env.
+  """
   factory = suites.suite_info(suite).load_factory()
   kw = dict(core_kwargs or {})
   return NativeBatchedEnv(lambda: factory(task, **kw), num_envs=int(num_envs), **kwargs)

@@ -23,7 +23,15 @@ class GLUnavailableError(RuntimeError):
 
 
 def fast_render_settings(model: mujoco.MjModel, image_size: int) -> None:
-  """Fast offscreen settings on `model` (in place); must precede creating the renderer."""
+  """Fast offscreen settings on `model` (in place); must precede creating the renderer.
+
+  Args:
+    model: the `mujoco.MjModel`; multisampling off, offscreen buffer grown to the image size.
+    image_size: rendered side.
+
+  Returns:
+    None.
+  """
   model.vis.quality.offsamples = 0
   model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(image_size))
   model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(image_size))
@@ -43,7 +51,16 @@ def _osmesa_renderer(model, size):
 
 
 def make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
-  """A `mujoco.Renderer` with the fast settings, or GLUnavailableError with the fix."""
+  """A `mujoco.Renderer` with the fast settings (`fast_render_settings`, shadows and reflections
+  off).
+
+  Args:
+    model: the `mujoco.MjModel`.
+    image_size: rendered side.
+
+  Returns:
+    The renderer; GLUnavailableError saying how to fix a missing GL backend.
+  """
   fast_render_settings(model, image_size)
   gl = os.environ.get("MUJOCO_GL", "")
   try:
@@ -64,7 +81,7 @@ class BatchRenderer:
   """Renders N `MjData` of one model from several cameras with ONE `mujoco.Renderer` (one GL
   context, used from the thread that created it).
 
-  Fast settings (`fast_render_settings`): shadows and reflections off, no offscreen multisampling,
+  Fast settings (`make_renderer`): shadows and reflections off, no offscreen multisampling,
   offscreen buffer grown to the image size. `mujoco.Renderer.render` already flips OpenGL's
   bottom-first buffer vertically, which is R3M's (mujoco-py + ``img[::-1]``) upright image;
   ``extra_flip=True`` flips once more. MUJOCO_GL must name the GL backend before mujoco is first

@@ -52,7 +52,15 @@ def unpatchify(patches: jax.Array, p: int, channels: int = 3) -> jax.Array:
 
 
 def num_kept(num_patches: int, mask_ratio: float) -> int:
-  """L_keep = int(L * (1 - mask_ratio)), the visible patches per image."""
+  """The visible patches per image.
+
+  Args:
+    num_patches: L.
+    mask_ratio: fraction masked.
+
+  Returns:
+    L_keep = int(L * (1 - mask_ratio)).
+  """
   return int(num_patches * (1 - mask_ratio))
 
 

@@ -27,7 +27,14 @@ class TimeLimitReached(Exception):
 
 
 def start_seeds(config: ml_collections.ConfigDict) -> tuple[list[int], list[int]]:
-  """(training start seeds, evaluation start seeds): disjoint ranges derived from config.seed."""
+  """Disjoint start-seed ranges derived from ``config.seed``.
+
+  Args:
+    config: the ppo_mjx config.
+
+  Returns:
+    ``(training start seeds, evaluation start seeds)``.
+  """
   base = int(config.seed) * 10**6
   n_train, n_eval = int(config.num_train_starts), int(config.num_eval_starts)
   if not 0 < n_train <= 500_000 or not 0 < n_eval <= 500_000:
