@@ -261,6 +261,7 @@ class ShardWriter:
     self.num_records = 0
 
   def write(self, record: dict[str, Any]) -> None:
+    """Appends one record (see `serialize`)."""
     self._writer.write(serialize(record))
     self.num_records += 1
 
@@ -269,6 +270,7 @@ class ShardWriter:
     os.replace(self.tmp_path, self.path)
 
   def abort(self) -> None:
+    """Closes and removes the temporary file; nothing with the final name appears."""
     self._writer.close()
     if os.path.exists(self.tmp_path):
       os.remove(self.tmp_path)

@@ -48,15 +48,32 @@ class Checkpointer:
     )
 
   def latest_step(self) -> int | None:
+    """The newest complete step, or None."""
     return self._mngr.latest_step()
 
   def all_steps(self) -> list[int]:
+    """Every complete step kept."""
     return list(self._mngr.all_steps())
 
   def save(self, step: int, state: Any) -> None:
+    """Saves ``state`` as step ``step`` (atomic; the oldest beyond ``keep`` is removed).
+
+    Args:
+      step: the step number.
+      state: a pytree of arrays.
+    """
     self._mngr.save(int(step), args=ocp.args.StandardSave(state))
 
   def restore(self, step: int, like: Any) -> Any:
+    """Restores step ``step`` onto the shapes, dtypes and shardings of ``like``.
+
+    Args:
+      step: a saved step.
+      like: a state of the same structure, already placed on the mesh.
+
+    Returns:
+      The restored state; RuntimeError suggesting a fresh workdir when it does not match.
+    """
     abstract = jax.tree_util.tree_map(
       lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), like
     )
@@ -69,6 +86,7 @@ class Checkpointer:
       ) from e
 
   def wait(self) -> None:
+    """Blocks until pending (async) saves are written."""
     self._mngr.wait_until_finished()
 
   def close(self) -> None:

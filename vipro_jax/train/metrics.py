@@ -27,6 +27,12 @@ class MetricWriter:
         self._tb = None
 
   def write(self, step: int, scalars: dict) -> None:
+    """Appends one row to ``metrics.jsonl`` (non-finite values as strings) and to TensorBoard.
+
+    Args:
+      step: the step.
+      scalars: ``{name: scalar}``.
+    """
     row = {"step": int(step), "time": round(time.time(), 3)}
     for k, v in scalars.items():
       v = float(v)

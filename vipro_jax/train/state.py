@@ -29,6 +29,19 @@ class TrainState:
 
   @classmethod
   def create(cls, *, apply_fn, params, tx, rng, batch_stats=None, extra=None) -> "TrainState":
+    """A state at step 0 with ``tx.init(params)``.
+
+    Args:
+      apply_fn: the model's apply (static).
+      params: parameters.
+      tx: the optax transformation (static).
+      rng: base PRNG key (each step uses ``fold_in(rng, step)``).
+      batch_stats: BatchNorm statistics (default {}).
+      extra: method-specific state, e.g. momentum parameters (default {}).
+
+    Returns:
+      The `TrainState`.
+    """
     return cls(
       step=jnp.zeros((), jnp.int32),
       params=params,
@@ -41,9 +54,19 @@ class TrainState:
     )
 
   def step_rng(self) -> jax.Array:
+    """This step's key: ``fold_in(rng, step)`` (so resuming is exact)."""
     return jax.random.fold_in(self.rng, self.step)
 
   def apply_gradients(self, grads, **changes) -> "TrainState":
+    """One optimiser update.
+
+    Args:
+      grads: gradients shaped like ``params``.
+      **changes: other fields to replace (e.g. ``batch_stats``).
+
+    Returns:
+      The state with step + 1.
+    """
     updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
     params = optax.apply_updates(self.params, updates)
     return self.replace(step=self.step + 1, params=params, opt_state=opt_state, **changes)
