@@ -60,11 +60,23 @@ class Registry(Mapping[str, str]):
     return len(self._entries)
 
   def names(self) -> list[str]:
-    """The valid names, sorted."""
+    """The valid names, sorted.
+
+    Returns:
+      A list of names.
+    """
     return sorted(self._entries)
 
   def check(self, name: str) -> str:
-    """Returns ``name``'s target; ValueError listing the valid names when it is unknown."""
+    """Checks a name without importing its target.
+
+    Args:
+      name: a registered name.
+
+    Returns:
+      ``name``'s target (``"pkg.module:attr"`` or ``"pkg.module"``); ValueError listing the
+      valid names when unknown.
+    """
     if name not in self._entries:
       raise ValueError(f"unknown {self.kind} {name!r}; valid: {self.names()}")
     return self._entries[name]

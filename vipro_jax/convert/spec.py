@@ -70,14 +70,30 @@ class Preprocess:
 
   @classmethod
   def for_size(cls, image_size: int, **kw) -> "Preprocess":
-    """The protocol's 256 -> 224 transform scaled to ``image_size``."""
+    """The protocol's 256 -> 224 transform scaled to ``image_size``.
+
+    Args:
+      image_size: crop side.
+      **kw: other fields (mean, std, value_range, interpolation).
+
+    Returns:
+      The `Preprocess` with ``resize_size = round(image_size * 256 / 224)``.
+    """
     return cls(image_size=image_size, resize_size=int(round(image_size * 256 / 224)), **kw)
 
   def to_dict(self) -> dict:
+    """The fields as a plain dict (what exports store)."""
     return dataclasses.asdict(self)
 
   def normalize(self, images):
-    """``(x / value_range - mean) / std`` only (no resize or crop)."""
+    """``(x / value_range - mean) / std`` only (no resize or crop).
+
+    Args:
+      images: [..., 3] pixels in [0, value_range].
+
+    Returns:
+      float32, same shape.
+    """
     x = jnp.asarray(images).astype(jnp.float32)
     return (x / self.value_range - jnp.asarray(self.mean, jnp.float32)) / jnp.asarray(
       self.std, jnp.float32

@@ -386,6 +386,15 @@ class KitchenExpert:
     return arm
 
   def act(self, model, data) -> np.ndarray:
+    """This step's action from the true state (advances the phase machine).
+
+    Args:
+      model: the native `MjModel` of the episode.
+      data: its `MjData`.
+
+    Returns:
+      f32[9] in [-1, 1] for `KitchenTask.set_action`.
+    """
     self._bind(model)
     self.t += 1
     if self.phase == 0:

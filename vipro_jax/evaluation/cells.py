@@ -220,6 +220,17 @@ class EnvPool:
     self._envs = None
 
   def get(self, cell, config, slots: int, render: bool):
+    """The env groups for ``cell``: reused when the setting matches the last one, else rebuilt.
+
+    Args:
+      cell: the protocol cell.
+      config: the sweep config.
+      slots: envs in all.
+      render: render pixels.
+
+    Returns:
+      The list of envs (`make_env_groups`).
+    """
     key = (
       cell.suite,
       cell.task,

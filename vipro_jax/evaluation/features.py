@@ -115,6 +115,17 @@ class FeatureCache:
     episode_path: str,
     image_size: int | None,
   ) -> str:
+    """Where one episode's features live under ``root``.
+
+    Args:
+      encoder_fp: `encoder_fingerprint`.
+      suite, task, camera: the demo set.
+      episode_path: the episode file (its name, size and mtime enter the key).
+      image_size: render size.
+
+    Returns:
+      The ``.npy`` path.
+    """
     name = os.path.splitext(os.path.basename(episode_path))[0]
     tag = _file_tag(episode_path)
     return os.path.join(
@@ -135,7 +146,21 @@ class FeatureCache:
     batch_size: int = 64,
     progress: bool = False,
   ) -> np.ndarray:
-    """Features f32[K, T, D] of the listed manifest ``episodes`` (``{"file": ...}``) of one camera."""
+    """Features of the listed manifest ``episodes`` of one camera, cached per episode.
+
+    Args:
+      embed_fn: the frozen embedder (`embed_frames`).
+      encoder_fp: `encoder_fingerprint`.
+      demo_root: the demos root.
+      suite, task, camera: the demo set.
+      episodes: manifest entries (``{"file": ...}``).
+      image_size: render size.
+      batch_size: frames per embedding call.
+      progress: show a progress bar.
+
+    Returns:
+      f32[K, T, D].
+    """
     from vipro_jax.data.demos import task_dir
 
     tdir = task_dir(demo_root, suite, task)

@@ -55,6 +55,7 @@ class Cell:
     return (self.method, self.encoder, self.suite, self.task, self.camera, self.num_demos)
 
   def to_dict(self) -> dict:
+    """The fields as a plain dict (stored in each result as ``"cell"``)."""
     return dataclasses.asdict(self)
 
 

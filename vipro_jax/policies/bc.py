@@ -208,6 +208,14 @@ class BCHyper:
 
   @classmethod
   def from_config(cls, cfg) -> "BCHyper":
+    """The fields of ``cfg`` that name a field (others ignored).
+
+    Args:
+      cfg: a ConfigDict or dict (``config.bc``).
+
+    Returns:
+      The `BCHyper`.
+    """
     names = {f.name for f in dataclasses.fields(cls)}
     kw = {k: (tuple(v) if k == "hidden" else v) for k, v in dict(cfg).items() if k in names}
     return cls(**kw)

@@ -212,6 +212,14 @@ class PPOHyper:
 
   @classmethod
   def from_config(cls, cfg) -> "PPOHyper":
+    """The fields of ``cfg`` that name a field (others ignored).
+
+    Args:
+      cfg: a ConfigDict or dict (``config.ppo``).
+
+    Returns:
+      The `PPOHyper`.
+    """
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(
       **{k: (tuple(v) if k == "hidden" else v) for k, v in dict(cfg).items() if k in names}
