@@ -49,6 +49,7 @@ class HarmlessFilter(logging.Filter):
   """Drops the records :func:`is_harmless` names (attached to the root logger's handlers)."""
 
   def filter(self, record: logging.LogRecord) -> bool:
+    """False (drop) for a known-harmless record (`is_harmless`)."""
     return not is_harmless(record)
 
 

@@ -118,6 +118,7 @@ class JaxEnv:
     return jax.lax.fori_loop(0, self.frame_skip, body, d)
 
   def check_action(self, action) -> jax.Array:
+    """One env's action as an array; ValueError unless its shape is (action_dim,)."""
     action = jnp.asarray(action)
     if action.shape != (self.task.action_dim,):
       raise ValueError(

@@ -365,6 +365,7 @@ class KitchenTask(TaskCore):
 
   # ---------------------------------------------------------------- readouts
   def desk_offset(self, model, data) -> np.ndarray:
+    """The desk's offset from its default position this episode, f64[3] (the last 3 of state)."""
     self.bind(model)
     del data
     return np.asarray(model.body_pos[self.desk_body]) - self.desk_pos0
@@ -376,6 +377,7 @@ class KitchenTask(TaskCore):
     return proprio, state
 
   def tracked_qpos(self, model, data) -> np.ndarray:
+    """The values of the tracked joints (`TRACKED_JOINTS` order)."""
     self.bind(model)
     return np.asarray(data.qpos)[self.tracked_qpos_adr]
 

@@ -322,6 +322,7 @@ class MetaWorldJaxTask:
 
   # --- pure jnp --------------------------------------------------------------------------------
   def init_state(self, m, d, start: dict[str, jax.Array]) -> TaskState:
+    """TaskState of a fresh episode from one start-bank row (`JaxTask.init_state`)."""
     del m, d
     obs = jnp.asarray(start["obs"], _F32)
     extra = {k: jnp.asarray(start[k], _F32) for k in _EXTRA_KEYS}
@@ -337,6 +338,7 @@ class MetaWorldJaxTask:
     )
 
   def check_action(self, action: jax.Array) -> jax.Array:
+    """One env's action as f32[4]; ValueError on another shape."""
     action = jnp.asarray(action, _F32)
     if action.shape != (self.action_dim,):
       raise ValueError(

@@ -35,6 +35,7 @@ class MoCoV3Net(nn.Module):
     )
 
   def project(self, x, train: bool = True):
+    """backbone + projector (what the momentum encoder computes): [B, S, S, 3] -> [B, dim]."""
     return self.projector(self.backbone(x, train=train), train=train)
 
   def __call__(self, x, train: bool = True):

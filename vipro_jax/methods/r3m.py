@@ -26,6 +26,7 @@ class R3MNet(nn.Module):
     self.score = ScoreMLP(tuple(self.score_hidden))
 
   def embed(self, x, train: bool = True):
+    """The backbone's embedding of frames [B, S, S, 3] -> [B, D]."""
     return self.backbone(x, train=train)
 
   def reward(self, e0, et, lang):

@@ -235,6 +235,7 @@ class ReadRecorder:
     object.__setattr__(self, "reads", set() if reads is None else reads)
 
   def unwrap(self):
+    """The wrapped ConfigDict (reads through it are not recorded)."""
     return self._cfg
 
   def _wrap(self, key, value):
@@ -257,6 +258,7 @@ class ReadRecorder:
     return self._wrap(key, self._cfg[key])
 
   def get(self, key, default=None):
+    """``ConfigDict.get``; the key is recorded as read even when absent."""
     if key in self._cfg:
       return self[key]
     self.reads.add(self._prefix + str(key))
@@ -266,6 +268,7 @@ class ReadRecorder:
     return key in self._cfg
 
   def keys(self):
+    """The keys (not recorded as reads)."""
     return self._cfg.keys()
 
   def __iter__(self):
@@ -275,19 +278,24 @@ class ReadRecorder:
     return len(self._cfg)
 
   def items(self):
+    """``(key, value)`` pairs, each recorded as read."""
     return [(k, self[k]) for k in self._cfg.keys()]
 
   def values(self):
+    """The values, each recorded as read."""
     return [self[k] for k in self._cfg.keys()]
 
   def to_dict(self):
+    """A plain dict of the whole config; every key is recorded as read."""
     self.reads.update(self._prefix + k for k in flatten(self._cfg))
     return self._cfg.to_dict()
 
   def to_json_best_effort(self, **kw):
+    """``ConfigDict.to_json_best_effort`` (not recorded: used for cache keys)."""
     return self._cfg.to_json_best_effort(**kw)
 
   def to_json(self, **kw):
+    """``ConfigDict.to_json`` (not recorded)."""
     return self._cfg.to_json(**kw)
 
   def __setattr__(self, name, value):
