@@ -235,7 +235,7 @@ class MetaWorldTask(TaskCore):
     self._action = np.zeros(4)
 
   def clip_action(self, action: np.ndarray) -> np.ndarray:
-    """The action as f64[4] clipped to [-1, 1]; ValueError on another shape."""
+    """The action as f64[4] clipped to the action space ([-1, 1]); ValueError on another shape."""
     a = np.asarray(action, dtype=np.float64).reshape(-1)
     if a.shape != (4,):
       raise ValueError(f"metaworld {self.task}: action must have shape (4,), got {a.shape}")
