@@ -1,5 +1,5 @@
-"""Reading foreign checkpoint files safely (no code from the file runs unless TorchScript is allowed)
-and renaming their tensors into Flax variables (`convert_by_rules`).
+"""Reading foreign checkpoint files safely (no code from the file runs unless TorchScript is
+allowed) and renaming their tensors into Flax variables (`convert_by_rules`).
 """
 
 from __future__ import annotations

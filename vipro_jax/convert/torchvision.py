@@ -1,5 +1,6 @@
 """torchvision ResNet checkpoints <-> Flax variables of `vipro_jax.models.resnet.ResNet`
-(`load_resnet`, `export_resnet`; conv ``OIHW`` <-> ``HWIO``, Linear ``[out, in]`` <-> ``[in, out]``).
+(`load_resnet`, `export_resnet`; conv ``OIHW`` <-> ``HWIO``, Linear ``[out, in]`` <->
+``[in, out]``).
 """
 
 from __future__ import annotations

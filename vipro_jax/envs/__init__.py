@@ -1,9 +1,5 @@
-"""Manipulation suites (MetaWorld, Franka Kitchen) behind one batched API.
-
-`make(suite, task, cameras=..., image_size=256, num_envs=N, backend="native"|"mjx", seed=0,
-render=True) -> BatchedEnv` (contract: vipro_jax/envs/base.py); `make_brax_env(suite, task,
-seeds=...) -> brax.envs.base.Env` over the pure-JAX task cores (vipro_jax/envs/brax_env.py);
-`SUITES`, `list_tasks(suite)`, `list_cameras(suite)`, `default_config(suite)`. Rendering is headless: MUJOCO_GL defaults to "egl"
+"""Manipulation suites (MetaWorld, Franka Kitchen) behind one batched API: `make(...) ->
+BatchedEnv`, `make_brax_env(...)`, the suite table and its lists. MUJOCO_GL defaults to "egl"
 when unset (it must be set before mujoco is first imported).
 """
 

@@ -27,8 +27,8 @@ class TaskCore(abc.ABC):
   `reset(model, data, seed)` is a deterministic function of `seed` and leaves `data`
   forward-computed. A core whose reset writes into the model (MetaWorld's ``body_pos`` /
   ``site_pos``) lists those fields in `per_episode_model_fields`; backends then give every env its
-  own model copy (native) or batch those fields over envs (MJX); ``()`` shares one model. Per-episode
-  Python state (goals, the last action) is saved and restored with `get_task_state` /
+  own model copy (native) or batch those fields over envs (MJX); ``()`` shares one model.
+  Per-episode Python state (goals, the last action) is saved and restored with `get_task_state` /
   `set_task_state` by backends that multiplex one core over many MJX envs.
   `episode_success(solved_history)` turns one episode's per-step flags into its success.
 

@@ -1,9 +1,5 @@
 """brax 0.14.2 on jax 0.10: `jax.device_put_replicated`, which brax's trainers call and jax 0.10
 removed, supplied again (`install()`); `brax_needs_shim()` says whether brax still calls it.
-
-The replacement stacks every leaf along a new leading axis of len(devices) and places it with a
-`NamedSharding` over a one-axis mesh named 'i' (brax's pmap axis name; under another name brax
-recompiles its training epoch).
 """
 
 from __future__ import annotations
@@ -27,7 +23,9 @@ def device_put_replicated(x: Any, devices: Sequence[Any]) -> Any:
     devices: the devices to replicate over (non-empty).
 
   Returns:
-    The pytree with leaves of shape (len(devices),) + leaf.shape, sharded along axis 0.
+    The pytree with leaves of shape (len(devices),) + leaf.shape, sharded along axis 0 of a
+    one-axis mesh named 'i' (brax's pmap axis name; under another name brax recompiles its
+    training epoch).
   """
   devices = list(devices)
   if not devices:

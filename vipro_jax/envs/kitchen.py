@@ -1,5 +1,6 @@
 """Franka Kitchen task core (`KitchenTask`, a `vipro_jax.envs.base.TaskCore`): R3M's five kitchen
-tasks on the installed gymnasium-robotics kitchen model; actions f32[9], proprio f32[9], state f32[62].
+tasks on the installed gymnasium-robotics kitchen model; actions f32[9], proprio f32[9],
+state f32[62].
 """
 
 from __future__ import annotations

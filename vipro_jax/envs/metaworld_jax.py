@@ -1,5 +1,6 @@
-"""MetaWorld v3 tasks as pure-JAX task cores (`MetaWorldJaxTask`, a `vipro_jax.envs.jax_task.JaxTask`)
-with the numpy `vipro_jax.envs.metaworld.MetaWorldTask` step, observation, reward and success.
+"""MetaWorld v3 tasks as pure-JAX task cores (`MetaWorldJaxTask`, a
+`vipro_jax.envs.jax_task.JaxTask`) with the numpy `vipro_jax.envs.metaworld.MetaWorldTask` step,
+observation, reward and success.
 """
 
 from __future__ import annotations

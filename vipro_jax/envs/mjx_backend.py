@@ -1,5 +1,5 @@
-"""MJX backend of `vipro_jax.envs.base.BatchedEnv` over a pure-JAX task core: `jit(vmap(JaxEnv.step))`
-for N envs, with the native backend's obs / reward / done / info keys.
+"""MJX backend of `vipro_jax.envs.base.BatchedEnv` over a pure-JAX task core:
+`jit(vmap(JaxEnv.step))` for N envs, with the native backend's obs / reward / done / info keys.
 """
 
 from __future__ import annotations

@@ -1,10 +1,6 @@
-"""`make(...)`, the one entry point to the batched task API, over the suite table (`suites`).
-
-`make(suite, task, cameras=None, image_size=256, num_envs=1, backend="native"|"mjx", seed=0,
-render=True, ...)` returns a `vipro_jax.envs.base.BatchedEnv`. backend="mjx" runs the suite's
-pure-JAX task core (`mjx_backend.MjxBatchedEnv`) when it is importable, else the legacy host-loop
-MJX env (`mjx_hostloop`). Unknown names raise ValueError listing the valid ones. The suite table
-and its checks are re-exported from `vipro_jax.envs.suites`.
+"""`make(...)`, the one entry point to the batched task API: a `vipro_jax.envs.base.BatchedEnv` of
+(suite, task) on the native or MJX backend; the suite table and its checks re-exported from
+`suites`.
 """
 
 from __future__ import annotations
@@ -42,6 +38,10 @@ def make(
   **backend_kwargs,
 ):
   """Returns a `BatchedEnv` of `num_envs` copies of (suite, task) (see vipro_jax.envs.base).
+
+  ``backend="mjx"`` runs the suite's pure-JAX task core (`mjx_backend.MjxBatchedEnv`) when it is
+  importable, else the host-loop MJX env (`mjx_hostloop`). Unknown names raise ValueError listing
+  the valid ones.
 
   Args:
     cameras: camera names (default: all of the suite's cameras); ignored pixels when render=False.

@@ -1,9 +1,5 @@
-"""The suite table: which modules hold each suite's numpy task core and pure-JAX task core.
-
-Contract: `SUITES[name]` names the numpy core module (it defines TASKS, CAMERAS, HORIZON and
-PROPRIO_DIM: the ONE place those lists live) and its factory class, and the JAX core module and
-class (imported lazily, so a checkout without one fails only when it is used). Checks raise
-ValueError listing the valid names. This module imports no backend (native, MJX, brax).
+"""The suite table (`SUITES`): which modules hold each suite's numpy and pure-JAX task cores,
+imported lazily; task and camera lists and their checks. Imports no backend (native, MJX, brax).
 """
 
 from __future__ import annotations
@@ -19,6 +15,10 @@ from vipro_jax import registry
 
 @dataclasses.dataclass(frozen=True)
 class SuiteInfo:
+  """One suite: its numpy core module (which defines TASKS, CAMERAS, HORIZON and PROPRIO_DIM, the
+  one place those lists live) and factory class, and its JAX core module and class (imported
+  lazily, so a checkout without one fails only when it is used)."""
+
   name: str
   module: str  # numpy task core: TASKS, CAMERAS, HORIZON, PROPRIO_DIM and the factory
   factory: str  # factory(task, **kw) -> TaskCore

@@ -1,5 +1,6 @@
 """Batched, pipelined policy rollouts over `vipro_jax.envs` BatchedEnvs: `run_episodes` runs one
-episode per seed with K policies sharing each env batch; success = ``info["success"]`` at the last step.
+episode per seed with K policies sharing each env batch; success = ``info["success"]`` at the
+last step.
 """
 
 from __future__ import annotations

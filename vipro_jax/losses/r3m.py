@@ -1,5 +1,6 @@
-"""R3M's objectives as its trainer computes them (time-contrastive InfoNCE, video-language alignment,
-L1/L2 penalties), with S(a, b) = -||a - b||_2: pure functions of arrays -> float32 scalars.
+"""R3M's objectives as its trainer computes them (time-contrastive InfoNCE, video-language
+alignment, L1/L2 penalties), with S(a, b) = -||a - b||_2: pure functions of arrays -> float32
+scalars.
 """
 
 from __future__ import annotations

@@ -1,10 +1,5 @@
-"""Supervised classification pre-training (the ImageNet-supervised baseline): backbone + a linear
-classifier, softmax cross-entropy, SGD momentum 0.9 + cosine (torchvision's ResNet recipe: lr 0.1 x
-batch/256, wd 1e-4, 90 epochs), RandomResizedCrop (0.08, 1) + flip.
-
-Batches: {"image": uint8[B, H, W, 3], "label": int32[B], optional "image_hw": int32[B, 2]} (image-
-folder records or synthetic frames; crops over the whole image, inside "image_hw" when given).
-Exported encoder: the backbone without the classifier.
+"""Supervised classification pre-training (the ImageNet-supervised baseline) over ``{"image":
+uint8[B, H, W, 3], "label": int32[B], optional "image_hw"}``; exports the backbone alone.
 """
 
 from __future__ import annotations
@@ -94,6 +89,10 @@ def init(rng, config, batch) -> TrainState:
 
 def train_step(state: TrainState, batch, config):
   """One supervised optimiser step on the cross-entropy of the class labels.
+
+  Backbone + a linear classifier; torchvision's ResNet recipe: SGD momentum 0.9 + cosine, lr 0.1
+  x batch / 256, wd 1e-4, 90 epochs; RandomResizedCrop (0.08, 1) over the whole image (inside
+  ``image_hw`` when given) + flip.
 
   Args:
     state: the train state.

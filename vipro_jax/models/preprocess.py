@@ -1,10 +1,5 @@
-"""Image preprocessing shared by training and evaluation.
-
-- ``normalize(images)``: uint8 (or float in [0, 255]) NHWC -> float32 normalised with the ImageNet
-  mean/std, the input every torchvision-layout encoder here expects.
-- ``resize_center_crop(images, resize=256, crop=224)``: R3M's evaluation transform (resize the short
-  side... here the square rendered frame, to ``resize``, then centre-crop ``crop``), bilinear with
-  antialiasing, done with ``jax.image`` so it runs inside the jitted embed function.
+"""Image preprocessing shared by training and evaluation, in ``jax.image`` so it runs inside jitted
+embed functions: ImageNet `normalize` and R3M's `resize_center_crop` (256 -> 224).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""ResNet-18/34/50/101 in Flax Linen with torchvision's v1.5 layout and numerics: ImageNet-normalised
-float NHWC ``[B, H, W, 3]`` -> pooled ``f32[B, num_features]`` (or logits).
+"""ResNet-18/34/50/101 in Flax Linen with torchvision's v1.5 layout and numerics:
+ImageNet-normalised float NHWC ``[B, H, W, 3]`` -> pooled ``f32[B, num_features]`` (or logits).
 """
 
 from __future__ import annotations

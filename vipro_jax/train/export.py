@@ -1,10 +1,6 @@
-"""The frozen-encoder export every method writes at the end of training.
-
-A directory with ``encoder.msgpack`` (``flax.serialization`` of ``{"params", "batch_stats"}`` as
-numpy) and ``encoder.json`` (``{"arch", "model_kwargs", "method", "num_features", "preprocess",
-...}``). ``save_encoder`` writes both atomically (temporary names, then rename);
-``load_exported_encoder(dir) -> (model, variables, meta)`` rebuilds the model through
-``vipro_jax.models.get_model``. This is what ``vipro:DIR`` encoder specs read.
+"""The frozen-encoder export every method writes at the end of training (what ``vipro:DIR`` specs
+read): ``encoder.msgpack`` (``{"params", "batch_stats"}``) + ``encoder.json`` (arch, kwargs,
+preprocess).
 """
 
 from __future__ import annotations
@@ -70,7 +66,8 @@ def save_encoder(
 
 
 def load_exported_encoder(directory: str):
-  """Loads an export written by `save_encoder`.
+  """Loads an export written by `save_encoder`, rebuilding the model with
+  `vipro_jax.models.get_model`.
 
   Args:
     directory: an export directory, or a training workdir holding one under ``encoder/``.

@@ -1,9 +1,5 @@
-"""The train state every method shares: a pytree, so it is checkpointed and sharded as a whole.
-
-``TrainState(step, params, batch_stats, opt_state, rng, extra)``; ``apply_fn`` and ``tx`` are
-static (not leaves). ``extra`` holds method-specific arrays (MoCo-v3's momentum encoder, ...).
-``rng`` is a raw ``uint32[2]`` key; a step's randomness is ``jax.random.fold_in(rng, step)``, which
-makes a resumed run draw the same numbers as an uninterrupted one.
+"""The train state every method shares (`TrainState`): a pytree, so it is checkpointed and sharded
+as a whole.
 """
 
 from __future__ import annotations
@@ -18,6 +14,11 @@ import optax
 
 @flax.struct.dataclass
 class TrainState:
+  """``TrainState(step, params, batch_stats, opt_state, rng, extra)``; ``apply_fn`` and ``tx`` are
+  static (not leaves). ``extra`` holds method-specific arrays (MoCo-v3's momentum encoder, ...).
+  ``rng`` is a raw ``uint32[2]`` key; a step's randomness is ``fold_in(rng, step)``, so a resumed
+  run draws the same numbers as an uninterrupted one."""
+
   step: jax.Array
   params: Any
   batch_stats: Any
