@@ -1,17 +1,5 @@
-"""A small synthetic Ego4D download for tests and benchmarks (moving shapes at 30 fps).
-
-``write_fake_ego4d(root, ...)`` writes ``root/v1/full_scale/<uid>.mp4`` (OpenCV ``mp4v``) and
-``root/v1/annotations/narration.json`` in Ego4D's schema (docs/pretraining.md), and returns a dict
-describing what the builder must do with each video:
-
-* ``good_*``: readable videos whose narrations (both passes, some duplicated across passes) all
-  lie inside the video,
-* ``bad_cases=True`` adds: a narration past the end of a good video, a video listed but missing,
-  a corrupt file (random bytes), a zero-length file, a truncated mp4 (cut in the middle), a
-  malformed narration (missing timestamp) and a malformed video entry (a list instead of an object).
-
-Each frame carries a solid colour band whose hue encodes the frame index, so a test can check
-which frame a stored image came from (:func:`frame_code`, :func:`decode_frame_code`).
+"""A small synthetic Ego4D download for tests and benchmarks (moving shapes at 30 fps, frame index
+coded in a colour band): `write_fake_ego4d(root)` writes videos + narrations in Ego4D's layout.
 """
 
 from __future__ import annotations
@@ -24,20 +12,43 @@ import numpy as np
 
 
 def frame_code(i: int) -> tuple[int, int, int]:
-  """Colour (RGB) of the top band of frame ``i``: encodes i in 3 coarse levels per channel."""
+  """Colour (RGB) of the top band of frame ``i``: encodes i in 3 coarse levels per channel.
+
+  Args:
+    i: frame index.
+
+  Returns:
+    ``(r, g, b)``, i modulo 27.
+  """
   levels = (30, 130, 230)
   return levels[i % 3], levels[(i // 3) % 3], levels[(i // 9) % 3]
 
 
 def decode_frame_code(rgb: np.ndarray) -> int:
-  """Inverse of :func:`frame_code` modulo 27 from a (possibly resized) frame."""
+  """Inverse of :func:`frame_code` modulo 27 from a (possibly resized) frame.
+
+  Args:
+    rgb: uint8 [H, W, 3] frame (RGB).
+
+  Returns:
+    The frame index modulo 27.
+  """
   band = rgb[: max(1, rgb.shape[0] // 8)].reshape(-1, 3).mean(0)
   lv = [int(np.argmin([abs(c - l) for l in (30, 130, 230)])) for c in band]
   return lv[0] + 3 * lv[1] + 9 * lv[2]
 
 
 def render_frame(i: int, h: int, w: int, seed: int) -> np.ndarray:
-  """RGB frame i: a coloured band on top + a moving circle and square (deterministic)."""
+  """RGB frame i: a coloured band on top + a moving circle and square (deterministic).
+
+  Args:
+    i: frame index.
+    h, w: frame size.
+    seed: motion seed.
+
+  Returns:
+    uint8 [h, w, 3].
+  """
   import cv2
 
   img = np.full((h, w, 3), 60, np.uint8)
@@ -55,6 +66,18 @@ def render_frame(i: int, h: int, w: int, seed: int) -> np.ndarray:
 def write_video(
   path: str, num_frames: int, h: int = 96, w: int = 128, fps: float = 30.0, seed: int = 0
 ) -> None:
+  """Writes `num_frames` frames of `render_frame` to an ``mp4v`` file at ``path``.
+
+  Args:
+    path: the output .mp4.
+    num_frames: frames to write.
+    h, w: frame size.
+    fps: frame rate.
+    seed: shapes' motion seed.
+
+  Returns:
+    None.
+  """
   import cv2
 
   os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -85,7 +108,27 @@ def write_fake_ego4d(
   bad_cases: bool = True,
   narrations_per_video: int = 4,
 ) -> dict[str, Any]:
-  """Write the fake download; returns ``{"videos": {uid: {...}}, "expected_clips": int, ...}``."""
+  """Write the fake download: ``root/v1/full_scale/<uid>.mp4`` (OpenCV ``mp4v``) and
+  ``root/v1/annotations/narration.json`` in Ego4D's schema.
+
+  ``good_*`` videos are readable and all their narrations (both passes, some duplicated across
+  passes) lie inside the video. ``bad_cases=True`` adds a narration past the end of a good video,
+  a video listed but missing, a corrupt file, a zero-length file, a truncated mp4, a malformed
+  narration (missing timestamp) and a malformed video entry (a list instead of an object).
+
+  Args:
+    root: output directory.
+    num_videos: good videos.
+    seconds: length of each video.
+    h, w: frame size.
+    fps: frame rate.
+    bad_cases: add the broken cases above.
+    narrations_per_video: narrations per good video.
+
+  Returns:
+    ``{"videos": {uid: {...}}, "expected_clips": int, ...}``: what the builder must do with each
+    video.
+  """
   vdir = os.path.join(root, "v1", "full_scale")
   os.makedirs(vdir, exist_ok=True)
   os.makedirs(os.path.join(root, "v1", "annotations"), exist_ok=True)
@@ -152,7 +195,16 @@ def write_fake_ego4d(
 
 
 def write_truncated_copy(src: str, dst: str, fraction: float = 0.5) -> None:
-  """Copy the first ``fraction`` of an mp4's bytes (a download cut short)."""
+  """Copy the first ``fraction`` of an mp4's bytes (a download cut short).
+
+  Args:
+    src: the mp4.
+    dst: the copy.
+    fraction: share of the bytes kept.
+
+  Returns:
+    None.
+  """
   with open(src, "rb") as f:
     data = f.read()
   with open(dst, "wb") as f:
@@ -161,7 +213,16 @@ def write_truncated_copy(src: str, dst: str, fraction: float = 0.5) -> None:
 
 def write_damaged_copy(src: str, dst: str, keep: float = 1 / 3) -> None:
   """Copy an mp4 zeroing its media data after the first ``keep`` of the file, index kept: the
-  container still reports every frame but decoding fails part-way (a damaged download)."""
+  container still reports every frame but decoding fails part-way (a damaged download).
+
+  Args:
+    src: the mp4.
+    dst: the copy.
+    keep: share of the file left intact.
+
+  Returns:
+    None.
+  """
   data = bytearray(open(src, "rb").read())
   moov = data.find(b"moov")
   if moov < 0:

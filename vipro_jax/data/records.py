@@ -1,26 +1,6 @@
-"""Record schema and shard I/O shared by the dataset builders and the loaders.
-
-Contract
---------
-* A dataset directory is a TensorFlow Datasets (TFDS) directory: ArrayRecord shards
-  ``<prefix>-<split>.array_record-XXXXX-of-YYYYY`` of serialized ``tf.train.Example`` protos, plus
-  TFDS's ``dataset_info.json`` / ``features.json``, so ``tfds.builder_from_directory(DIR)
-  .as_data_source()`` reads it (no TensorFlow needed). Our own files sit beside them:
-  ``manifest.json`` (written last by the builder: counts, shards, skips), ``build_plan.json``, and a
-  sidecar ``<shard>.json`` per shard (record ids in order, sha256).
-* Record fields (TFDS features in brackets):
-
-  - EgoNet clip: ``clip_id`` str [Text], ``video_uid`` str [Text], ``narration`` str [Text],
-    ``timestamp_sec`` float [Scalar float32], ``frame_times`` float[F] [Tensor (None,) float32],
-    ``frames`` F JPEG bytes [Sequence(Image jpeg)] (F = 3 for the paper's EgoNet).
-  - Image folder: ``record_id`` str [Text], ``label`` int [ClassLabel], ``label_name`` str [Text],
-    ``frames`` [1 JPEG] [Sequence(Image jpeg)].
-
-  :func:`deserialize` returns them as Python values (str, float, list of float, list of bytes, int);
-  ``frames`` stay JPEG bytes, decoded only when and where needed. float features are float32 on
-  disk (tf.train.Example has no float64); exact timestamps in ms are part of ``clip_id``.
-* Shards are written to ``<name>.tmp`` and renamed when complete (:class:`ShardWriter`), so a file
-  with the final name is always whole. ``group_size:1`` gives grain one record per random read.
+"""Record schema and shard I/O shared by the dataset builders and the loaders: a dataset directory
+is a TFDS directory of ArrayRecord shards of ``tf.train.Example`` records plus our manifest and
+sidecars.
 """
 
 from __future__ import annotations
@@ -70,7 +50,20 @@ def shard_name(prefix: str, index: int, count: int, split: str = "train") -> str
 
 
 def serialize(record: dict[str, Any]) -> bytes:
-  """Record dict -> serialized tf.train.Example (deterministic bytes)."""
+  """Record dict -> serialized tf.train.Example (deterministic bytes).
+
+  Record fields (TFDS features in brackets). EgoNet clip: ``clip_id`` str [Text], ``video_uid``
+  str [Text], ``narration`` str [Text], ``timestamp_sec`` float [Scalar float32], ``frame_times``
+  float[F] [Tensor (None,) float32], ``frames`` F JPEG bytes [Sequence(Image jpeg)]. Image folder:
+  ``record_id`` str [Text], ``label`` int [ClassLabel], ``label_name`` str [Text], ``frames``
+  [1 JPEG]. Floats are stored as float32 (exact timestamps in ms are part of ``clip_id``).
+
+  Args:
+    record: a dict with the fields above.
+
+  Returns:
+    The serialized bytes.
+  """
   ex = Example()
   feat = ex.features.feature
   for k, v in record.items():
@@ -90,7 +83,15 @@ def serialize(record: dict[str, Any]) -> bytes:
 
 
 def deserialize(data: bytes) -> dict[str, Any]:
-  """Serialized tf.train.Example -> record dict (str / float / list / bytes / int values)."""
+  """Serialized tf.train.Example -> record dict.
+
+  Args:
+    data: bytes written by `serialize`.
+
+  Returns:
+    The record (str / float / list of float / list of JPEG bytes / int values); frames stay JPEG
+    bytes, decoded only where needed.
+  """
   ex = Example.FromString(data)
   out: dict[str, Any] = {}
   for k, f in ex.features.feature.items():
@@ -107,7 +108,15 @@ def deserialize(data: bytes) -> dict[str, Any]:
 
 
 def tfds_features(kind: str, classes: Sequence[str] | None = None):
-  """The TFDS FeaturesDict matching :func:`serialize` for ``kind`` in {"egonet", "imagefolder"}."""
+  """The TFDS FeaturesDict matching :func:`serialize`.
+
+  Args:
+    kind: ``"egonet"`` or ``"imagefolder"``.
+    classes: class names (image folders).
+
+  Returns:
+    A ``tfds.features.FeaturesDict``.
+  """
   import tensorflow_datasets as tfds
 
   frames = tfds.features.Sequence(
@@ -143,7 +152,20 @@ def write_tfds_metadata(
   classes: Sequence[str] | None = None,
   description: str = "",
 ) -> None:
-  """Write dataset_info.json + features.json so that tfds.builder_from_directory(data_dir) works."""
+  """Write dataset_info.json + features.json so that tfds.builder_from_directory(data_dir) works.
+
+  Args:
+    data_dir: the dataset directory.
+    prefix: dataset name (shard prefix).
+    split: split name.
+    shard_lengths: records per shard, in order.
+    kind: ``"egonet"`` or ``"imagefolder"``.
+    classes: class names (image folders).
+    description: free text for dataset_info.json.
+
+  Returns:
+    None.
+  """
   import tensorflow_datasets as tfds
   from tensorflow_datasets.core import naming
 
@@ -167,14 +189,28 @@ def write_tfds_metadata(
 
 
 def record_id(record: dict[str, Any]) -> str:
-  """The id of a record of either kind (EgoNet ``clip_id`` or image-folder ``record_id``)."""
+  """The id of a record of either kind.
+
+  Args:
+    record: a deserialized record.
+
+  Returns:
+    Its EgoNet ``clip_id`` or image-folder ``record_id``.
+  """
   if "clip_id" in record:
     return record["clip_id"]
   return record["record_id"]
 
 
 def validate_record(record: dict[str, Any]) -> None:
-  """Raise ValueError naming the key when a record does not follow the schema."""
+  """Raise ValueError naming the key when a record does not follow the schema.
+
+  Args:
+    record: an EgoNet or image-folder record dict (see `serialize`).
+
+  Returns:
+    None.
+  """
   keys = EGONET_KEYS if "clip_id" in record else IMAGEFOLDER_KEYS
   for k in keys:
     if k not in record:
@@ -225,6 +261,7 @@ class ShardWriter:
     self.num_records = 0
 
   def write(self, record: dict[str, Any]) -> None:
+    """Appends one record (see `serialize`)."""
     self._writer.write(serialize(record))
     self.num_records += 1
 
@@ -233,6 +270,7 @@ class ShardWriter:
     os.replace(self.tmp_path, self.path)
 
   def abort(self) -> None:
+    """Closes and removes the temporary file; nothing with the final name appears."""
     self._writer.close()
     if os.path.exists(self.tmp_path):
       os.remove(self.tmp_path)
@@ -248,7 +286,14 @@ class ShardWriter:
 
 
 def read_shard(path: str) -> list[bytes]:
-  """All raw records of one shard, in order."""
+  """All raw records of one shard, in order.
+
+  Args:
+    path: an ArrayRecord shard.
+
+  Returns:
+    The serialized records (bytes).
+  """
   reader = array_record_module.ArrayRecordReader(path)
   try:
     return list(reader.read_all())
@@ -262,12 +307,27 @@ def write_json_atomic(path: str, obj: Any) -> None:
   Args:
     path: the destination file.
     obj: a JSON-serialisable object.
+
+  Returns:
+    None.
   """
   atomic_io.write_json(path, obj, indent=1, sort_keys=True)
 
 
 def load_manifest(data_dir: str) -> dict[str, Any]:
-  """Read ``data_dir/manifest.json``; a clear error when the directory is not a built dataset."""
+  """Read ``data_dir/manifest.json``; a clear error when the directory is not a built dataset.
+
+  A built directory holds ArrayRecord shards ``<prefix>-<split>.array_record-XXXXX-of-YYYYY``
+  (``tfds.builder_from_directory(DIR).as_data_source()`` reads them, no TensorFlow needed), TFDS's
+  ``dataset_info.json`` / ``features.json``, ``build_plan.json``, a sidecar ``<shard>.json`` per
+  shard (record ids in order, sha256) and ``manifest.json`` (written last: counts, shards, skips).
+
+  Args:
+    data_dir: the dataset directory.
+
+  Returns:
+    The manifest dict.
+  """
   path = os.path.join(data_dir, MANIFEST)
   if not os.path.isfile(path):
     raise FileNotFoundError(
@@ -279,7 +339,15 @@ def load_manifest(data_dir: str) -> dict[str, Any]:
 
 
 def shard_paths(data_dir: str, manifest: dict[str, Any] | None = None) -> list[str]:
-  """Absolute shard paths in manifest order (only non-empty shards)."""
+  """Absolute shard paths in manifest order (only non-empty shards).
+
+  Args:
+    data_dir: the dataset directory.
+    manifest: its manifest (default: read it).
+
+  Returns:
+    The paths; FileNotFoundError when the manifest lists a missing shard.
+  """
   manifest = manifest if manifest is not None else load_manifest(data_dir)
   paths = [os.path.join(data_dir, s["file"]) for s in manifest["shards"] if s["num_records"] > 0]
   missing = [p for p in paths if not os.path.isfile(p)]
@@ -343,6 +411,13 @@ def resize_short_side(img: np.ndarray, short_side: int) -> np.ndarray:
   Shrinking halves the image with exact 2x area averaging while it stays >= 2x the target, then
   finishes with bilinear (a remaining factor < 2): within ~1 grey level of a full INTER_AREA
   resize and 4-10x faster (OpenCV's INTER_AREA is slow for non-integer factors).
+
+  Args:
+    img: uint8 [H, W, 3].
+    short_side: target of min(H, W).
+
+  Returns:
+    The resized image (the input itself when already at size or ``short_side <= 0``).
   """
   h, w = img.shape[:2]
   if short_side <= 0 or min(h, w) == short_side:

@@ -1,14 +1,5 @@
-"""A pure-JAX environment over one `JaxTask`: `JaxEnv.reset(start) -> EnvState`,
-`JaxEnv.step(state, action) -> EnvState`, both jit/vmap/scan-able (no host work per step);
-`batched_rollout(env)` scans T steps of N vmapped envs in one compiled call.
-
-Contract: `start` is one row of the task's start bank (`bank_row(bank, i)`); the row's physics
-fields go into a template `mjx.Data`, its `model_fields` travel in the state and are applied to
-the shared `mjx.Model` with `replace` at every step (so they vmap per env). One step is the
-`JaxTask` order (apply_action, frame_skip x `mjx.step`, after_physics, observe, reward, solved,
-success); `done` is True from the horizon on (the protocol's horizon is terminal). Optional
-`solver_iterations` / `ls_iterations` lower the constraint solver's iteration caps (cheap CPU
-smoke runs only; results then differ from the native model's).
+"""A pure-JAX environment over one `JaxTask`: `JaxEnv.reset(start) -> EnvState` and
+`JaxEnv.step(state, action) -> EnvState`, jit/vmap/scan-able; `batched_rollout` scans N envs x T.
 """
 
 from __future__ import annotations
@@ -42,11 +33,27 @@ class EnvState:
 
 
 def bank_row(bank: dict[str, Any], i) -> dict[str, Any]:
-  """Row `i` (int or traced int) of a stacked start bank."""
+  """Row `i` (int or traced int) of a stacked start bank.
+
+  Args:
+    bank: ``{name: array[R, ...]}``.
+    i: the row.
+
+  Returns:
+    ``{name: array[...]}``.
+  """
   return jax.tree.map(lambda x: x[i], bank)
 
 
 def bank_size(bank: dict[str, Any]) -> int:
+  """Rows of a stacked start bank.
+
+  Args:
+    bank: ``{name: array[R, ...]}``.
+
+  Returns:
+    R; ValueError when the arrays disagree.
+  """
   sizes = {int(np.shape(v)[0]) for v in bank.values()}
   if len(sizes) != 1:
     raise ValueError(f"start bank rows disagree: sizes {sorted(sizes)}")
@@ -54,7 +61,15 @@ def bank_size(bank: dict[str, Any]) -> int:
 
 
 class JaxEnv:
-  """Pure-JAX env of one task (see module docstring)."""
+  """Pure-JAX env of one task.
+
+  ``start`` is one row of the task's start bank (`bank_row`): its physics fields go into a
+  template ``mjx.Data``, its ``model_fields`` travel in the state and are applied to the shared
+  ``mjx.Model`` with ``replace`` at every step (so they vmap per env). One step follows the
+  `JaxTask` order; ``done`` is True from the horizon on (terminal). ``solver_iterations`` /
+  ``ls_iterations`` lower the constraint solver's iteration caps (cheap CPU smoke runs only;
+  results then differ from the native model's).
+  """
 
   def __init__(
     self,
@@ -103,6 +118,7 @@ class JaxEnv:
     return jax.lax.fori_loop(0, self.frame_skip, body, d)
 
   def check_action(self, action) -> jax.Array:
+    """One env's action as an array; ValueError unless its shape is (action_dim,)."""
     action = jnp.asarray(action)
     if action.shape != (self.task.action_dim,):
       raise ValueError(
@@ -172,6 +188,12 @@ def batched_rollout(env: JaxEnv):
   """jit((states [N], actions f32[T, N, A]) -> (states [N], {"reward", "done", "success"} [T, N])).
 
   T steps of N envs in one compiled `lax.scan` (no auto-reset: T should not pass the horizon).
+
+  Args:
+    env: the `JaxEnv`.
+
+  Returns:
+    The jitted ``run(states, actions)``.
   """
 
   def run(states: EnvState, actions: jax.Array):

@@ -1,26 +1,5 @@
-"""MetaWorld task core on metaworld 3.0.0's own v3 env classes (docs/protocol.md, MetaWorld).
-
-Contract (`vipro_jax.envs.base.TaskCore`):
-
-* Tasks: assembly, bin-picking, button-press-topdown, drawer-open, hammer (``<task>-v3`` classes of
-  `metaworld.env_dict.ALL_V3_ENVIRONMENTS`), goal-observable (obs[36:39] = goal), horizon 500,
-  frame skip 5, action f[4] in [-1, 1] (xyz mocap delta x 1/100, gripper), clipped to [-1, 1].
-* Randomised start: object and goal positions are re-drawn at EVERY reset from the episode's seed:
-  ``env.seed(seed); env.reset()`` with metaworld's `seeded_rand_vec` mode (the rand vec comes from
-  the env's seeded `np_random`), so the same seed gives the same start, and it equals what an
-  unmodified metaworld env seeded the same way produces.
-* Model: the env's own `model_name` XML loaded with `mujoco.MjSpec`, plus R3M's cameras
-  ``top_cap2`` (pos 0 0.9 0.6), ``left_cap2`` (-0.5 0 0.4), ``right_cap2`` (0.3 0 0.5), all
-  ``targetbody`` tracking ``tablelink``. `for_mjx=True` applies `mjx_geometry.adapt_for_mjx`:
-  every colliding cylinder becomes a 16-sided convex prism of the same radius and half-height
-  (same body inertia) and colliding box/mesh margins become 0 (MJX 3.11 lacks cylinder-box
-  collisions and box-mesh margins); drawer-open and bin-picking have no colliding cylinder, so
-  their model is unchanged.
-  The env is built from that spec by overriding gymnasium's `MujocoEnv._initialize_simulation`.
-* One env step (identical to `SawyerXYZEnv.step`): `set_action` (mocap xyz delta + gripper ctrl),
-  `mj_step(nstep=5)` by the backend, `post_step` (rnePostConstraint, target sites, mj_forward,
-  obs, metaworld's `evaluate_state`). proprio = obs[:4] (hand xyz, gripper), state = obs f32[39],
-  reward = metaworld's v3 reward, solved = info["success"]; episode success = flag at the last step.
+"""MetaWorld task core (`MetaWorldTask`, a `vipro_jax.envs.base.TaskCore`) on metaworld 3.0.0's own
+v3 env classes: actions f32[4] in [-1, 1], proprio f32[4], state f32[39] (the goal-observable obs).
 """
 
 from __future__ import annotations
@@ -50,7 +29,14 @@ STATE_DIM = 39
 
 
 def env_class(task: str) -> type:
-  """metaworld's own (unmodified) v3 env class of `task`."""
+  """metaworld's own (unmodified) v3 env class of `task`.
+
+  Args:
+    task: one of `TASKS`.
+
+  Returns:
+    The class.
+  """
   from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
   if task not in TASKS:
@@ -59,7 +45,17 @@ def env_class(task: str) -> type:
 
 
 def add_cameras(spec: mujoco.MjSpec) -> mujoco.MjSpec:
-  """Adds R3M's three cameras (targetbody tablelink) to `spec` in place and returns it."""
+  """Adds R3M's three cameras to `spec` in place.
+
+  ``top_cap2`` (pos 0 0.9 0.6), ``left_cap2`` (-0.5 0 0.4), ``right_cap2`` (0.3 0 0.5), all
+  ``targetbody`` tracking ``tablelink``.
+
+  Args:
+    spec: a MetaWorld `mujoco.MjSpec`.
+
+  Returns:
+    The same spec.
+  """
   names = {b.name for b in spec.bodies}
   if CAMERA_TARGET_BODY not in names:
     raise ValueError(f"metaworld model has no body {CAMERA_TARGET_BODY!r} to aim cameras at")
@@ -74,7 +70,15 @@ def add_cameras(spec: mujoco.MjSpec) -> mujoco.MjSpec:
 
 
 def build_spec(task: str, for_mjx: bool = False) -> mujoco.MjSpec:
-  """MjSpec of `task`'s model (metaworld's `model_name` XML) with cameras (+ MJX adaptation)."""
+  """MjSpec of `task`'s model (metaworld's `model_name` XML) with R3M's cameras.
+
+  Args:
+    task: one of `TASKS`.
+    for_mjx: apply `vipro_jax.envs.mjx_geometry.adapt_for_mjx`.
+
+  Returns:
+    The `mujoco.MjSpec`.
+  """
   cls = env_class(task)
   # model_name is a property that only needs the class; evaluate it without constructing the env.
   path = cls.model_name.fget(None)
@@ -104,7 +108,14 @@ def _patched_class(task: str, for_mjx: bool) -> type:
 
 
 def configure_goal_observable(env) -> None:
-  """metaworld's goal-observable setup, but with the rand vec re-drawn (seeded) at every reset."""
+  """metaworld's goal-observable setup, but with the rand vec re-drawn (seeded) at every reset.
+
+  Args:
+    env: a metaworld v3 env, configured in place.
+
+  Returns:
+    None.
+  """
   env._partially_observable = False
   env.__dict__.pop("sawyer_observation_space", None)  # cached_property: recompute (39-d, goal)
   env._set_task_called = True
@@ -113,21 +124,51 @@ def configure_goal_observable(env) -> None:
 
 
 def make_reference_env(task: str):
-  """An UNMODIFIED metaworld env (its own class and XML), configured like ours: the reference."""
+  """An UNMODIFIED metaworld env (its own class and XML), configured like ours: the reference.
+
+  Args:
+    task: one of `TASKS`.
+
+  Returns:
+    The env.
+  """
   env = env_class(task)()
   configure_goal_observable(env)
   return env
 
 
 def reference_reset(env, seed: int) -> np.ndarray:
-  """Seeds and resets a metaworld env the way `MetaWorldTask.reset` does; returns obs f64[39]."""
+  """Seeds and resets a metaworld env the way `MetaWorldTask.reset` does.
+
+  Args:
+    env: a metaworld env (`make_reference_env`).
+    seed: the episode seed.
+
+  Returns:
+    obs f64[39].
+  """
   env.seed(int(seed))
   obs, _ = env.reset()
   return obs
 
 
 class MetaWorldTask(TaskCore):
-  """One MetaWorld v3 env as a `TaskCore` (see the module docstring)."""
+  """One MetaWorld v3 env as a `TaskCore`.
+
+  * Tasks: assembly, bin-picking, button-press-topdown, drawer-open, hammer (``<task>-v3`` of
+    `metaworld.env_dict.ALL_V3_ENVIRONMENTS`), goal-observable (obs[36:39] = goal), horizon 500,
+    frame skip 5, action f[4] (xyz mocap delta x 1/100, gripper) clipped to [-1, 1].
+  * Reset: object and goal positions re-drawn at every reset from the seed (``env.seed(seed);
+    env.reset()`` with metaworld's seeded rand vec), equal to what an unmodified metaworld env
+    seeded the same way produces (`reference_reset`).
+  * Model: the env's own XML plus R3M's cameras (`add_cameras`); ``for_mjx=True`` applies
+    `vipro_jax.envs.mjx_geometry.adapt_for_mjx`.
+  * Step (as `SawyerXYZEnv.step`): `set_action` (mocap xyz delta + gripper ctrl), the backend's
+    ``mj_step(nstep=5)``, `post_step` (rnePostConstraint, target sites, mj_forward, obs,
+    metaworld's ``evaluate_state``). proprio = obs[:4] (hand xyz, gripper), state = obs f32[39],
+    reward = metaworld's v3 reward, solved = ``info["success"]``; episode success = the flag at the
+    last step.
+  """
 
   suite = "metaworld"
   horizon = HORIZON
@@ -194,6 +235,7 @@ class MetaWorldTask(TaskCore):
     self._action = np.zeros(4)
 
   def clip_action(self, action: np.ndarray) -> np.ndarray:
+    """The action as f64[4] clipped to the action space ([-1, 1]); ValueError on another shape."""
     a = np.asarray(action, dtype=np.float64).reshape(-1)
     if a.shape != (4,):
       raise ValueError(f"metaworld {self.task}: action must have shape (4,), got {a.shape}")

@@ -1,14 +1,6 @@
-"""MetaWorld v3 tasks as pure-JAX task cores (`MetaWorldJaxTask`, a `vipro_jax.envs.jax_task.JaxTask`).
-
-Contract: the same env step as `vipro_jax.envs.metaworld.MetaWorldTask` (the numpy reference), in
-float32 jnp over `mjx.Data`: action f[4] clipped to [-1, 1] (mocap xyz delta x action_scale,
-clipped to the mocap box, mocap quat (1, 0, 1, 0); gripper ctrl (a, -a)); after the physics the
-kinematics are recomputed (the reference runs `mj_forward`); the 39-d goal-observable observation
-is (current frame f[18], previous frame f[18], goal f[3]) clipped to the env's observation space;
-reward and success are metaworld 3.0.0's own v3 `compute_reward` / `evaluate_state` of each task
-(reward_function_version "v2"), with `tolerance`, `hamacher_product` and the gripper caging
-reward ported here. Starts come from `start_bank(seeds)`: the numpy core's seeded reset on the
-MJX-adapted model (`metaworld.build_spec(for_mjx=True)`), so bank row i is where `reset(seeds[i])` puts it.
+"""MetaWorld v3 tasks as pure-JAX task cores (`MetaWorldJaxTask`, a
+`vipro_jax.envs.jax_task.JaxTask`) with the numpy `vipro_jax.envs.metaworld.MetaWorldTask` step,
+observation, reward and success.
 """
 
 from __future__ import annotations
@@ -106,7 +98,14 @@ def tolerance(
 
 
 def hamacher_product(a: Any, b: Any) -> jax.Array:
-  """reward_utils.hamacher_product: a*b / (a + b - a*b), 0 when the denominator is 0."""
+  """reward_utils.hamacher_product: a*b / (a + b - a*b), 0 when the denominator is 0.
+
+  Args:
+    a, b: values in [0, 1].
+
+  Returns:
+    The product (float32).
+  """
   a = jnp.asarray(a, _F32)
   b = jnp.asarray(b, _F32)
   den = a + b - a * b
@@ -130,7 +129,19 @@ def gripper_caging_reward(
   high_density: bool = False,
   medium_density: bool = False,
 ) -> jax.Array:
-  """SawyerXYZEnv._gripper_caging_reward with the env's state passed in (see metaworld)."""
+  """SawyerXYZEnv._gripper_caging_reward with the env's state passed in (see metaworld).
+
+  Args:
+    action: f[4] (the gripper effort is action[-1]).
+    obj_pos: f[3] object position.
+    obj_init_pos, init_tcp: the episode's initial object and tool-centre positions.
+    left_pad, right_pad, tcp: current finger-pad and tool-centre positions.
+    obj_radius, pad_success_thresh, object_reach_radius, xz_thresh, desired_gripper_effort,
+      high_density, medium_density: metaworld's per-task parameters of the same names.
+
+  Returns:
+    The caging reward in [0, 1].
+  """
   if high_density and medium_density:
     raise ValueError("Can only be either high_density or medium_density")
   pad_y_lr = jnp.stack([left_pad[1], right_pad[1]])
@@ -180,7 +191,17 @@ _EXTRA_KEYS = ("init_tcp", "obj_init_pos", "obj_to_target_init", "target_to_obj_
 
 
 class MetaWorldJaxTask:
-  """One MetaWorld v3 task as pure jnp functions of (mjx.Model, mjx.Data, TaskState)."""
+  """One MetaWorld v3 task as pure jnp functions of (mjx.Model, mjx.Data, TaskState).
+
+  The same env step as `MetaWorldTask` in float32 jnp: action f[4] clipped to [-1, 1] (mocap xyz
+  delta x action_scale, clipped to the mocap box, mocap quat (1, 0, 1, 0); gripper ctrl (a, -a));
+  kinematics recomputed after the physics; the 39-d observation is (current frame f[18], previous
+  frame f[18], goal f[3]) clipped to the observation space; reward and success are metaworld
+  3.0.0's v3 ``compute_reward`` / ``evaluate_state`` (reward_function_version "v2"), with
+  `tolerance`, `hamacher_product` and `gripper_caging_reward` ported. ``start_bank(seeds)`` runs
+  the numpy core's seeded reset on the MJX-adapted model, so bank row i is where
+  ``reset(seeds[i])`` puts the env.
+  """
 
   suite = "metaworld"
   action_dim = 4
@@ -302,6 +323,7 @@ class MetaWorldJaxTask:
 
   # --- pure jnp --------------------------------------------------------------------------------
   def init_state(self, m, d, start: dict[str, jax.Array]) -> TaskState:
+    """TaskState of a fresh episode from one start-bank row (`JaxTask.init_state`)."""
     del m, d
     obs = jnp.asarray(start["obs"], _F32)
     extra = {k: jnp.asarray(start[k], _F32) for k in _EXTRA_KEYS}
@@ -317,6 +339,7 @@ class MetaWorldJaxTask:
     )
 
   def check_action(self, action: jax.Array) -> jax.Array:
+    """One env's action as f32[4]; ValueError on another shape."""
     action = jnp.asarray(action, _F32)
     if action.shape != (self.action_dim,):
       raise ValueError(
@@ -588,5 +611,12 @@ class MetaWorldJaxTask:
 
 @functools.lru_cache(maxsize=None)
 def cached_task(task: str) -> MetaWorldJaxTask:
-  """One shared `MetaWorldJaxTask` per task and process (building one constructs a metaworld env)."""
+  """One shared `MetaWorldJaxTask` per task and process (building one constructs a metaworld env).
+
+  Args:
+    task: a MetaWorld task.
+
+  Returns:
+    The cached task core.
+  """
   return MetaWorldJaxTask(task)

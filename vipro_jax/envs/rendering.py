@@ -1,19 +1,5 @@
-"""Headless, batched MuJoCo rendering with the fast settings of docs/protocol.md.
-
-Contract: `BatchRenderer(model, image_size, cameras, extra_flip=False)` owns ONE `mujoco.Renderer`
-(one GL context, used from the thread that created it) and renders a list of `MjData` of that model
-for every camera: `render(datas) -> {camera: uint8[N, H, W, 3]}`. Fast settings: shadows and
-reflections off and `model.vis.quality.offsamples = 0` set before the renderer is created
-(~10x faster on a CPU rasteriser), offscreen buffer grown to the image size.
-
-Orientation: OpenGL reads pixels bottom row first. R3M rendered with mujoco-py, which returns that
-raw buffer, and flipped it vertically (`img[::-1]`, docs/protocol.md), giving upright images.
-`mujoco.Renderer.render` performs the same vertical flip of the raw buffer itself (EGL/OSMesa), so
-its output IS R3M's flipped image; `extra_flip=True` flips once more (upside down) for a suite that
-wants it (none of ours; tests check the image equals the raw GL buffer flipped vertically).
-
-GL backend: MUJOCO_GL must name it before mujoco is first imported (`vipro_jax.envs` defaults it
-to "egl"). When no backend works, `GLUnavailableError` says how to fix it.
+"""Headless, batched MuJoCo rendering with fast settings: `BatchRenderer(model, image_size,
+cameras).render(datas) -> {camera: uint8[N, H, W, 3]}`, upright images as R3M rendered them.
 """
 
 from __future__ import annotations
@@ -37,7 +23,15 @@ class GLUnavailableError(RuntimeError):
 
 
 def fast_render_settings(model: mujoco.MjModel, image_size: int) -> None:
-  """Fast offscreen settings on `model` (in place); must precede creating the renderer."""
+  """Fast offscreen settings on `model` (in place); must precede creating the renderer.
+
+  Args:
+    model: the `mujoco.MjModel`; multisampling off, offscreen buffer grown to the image size.
+    image_size: rendered side.
+
+  Returns:
+    None.
+  """
   model.vis.quality.offsamples = 0
   model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(image_size))
   model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(image_size))
@@ -57,7 +51,16 @@ def _osmesa_renderer(model, size):
 
 
 def make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
-  """A `mujoco.Renderer` with the fast settings, or GLUnavailableError with the fix."""
+  """A `mujoco.Renderer` with the fast settings (`fast_render_settings`, shadows and reflections
+  off).
+
+  Args:
+    model: the `mujoco.MjModel`.
+    image_size: rendered side.
+
+  Returns:
+    The renderer; GLUnavailableError saying how to fix a missing GL backend.
+  """
   fast_render_settings(model, image_size)
   gl = os.environ.get("MUJOCO_GL", "")
   try:
@@ -75,7 +78,16 @@ def make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
 
 
 class BatchRenderer:
-  """Renders N `MjData` of one model from several cameras (see module docstring)."""
+  """Renders N `MjData` of one model from several cameras with ONE `mujoco.Renderer` (one GL
+  context, used from the thread that created it).
+
+  Fast settings (`make_renderer`): shadows and reflections off, no offscreen multisampling,
+  offscreen buffer grown to the image size. `mujoco.Renderer.render` already flips OpenGL's
+  bottom-first buffer vertically, which is R3M's (mujoco-py + ``img[::-1]``) upright image;
+  ``extra_flip=True`` flips once more. MUJOCO_GL must name the GL backend before mujoco is first
+  imported (`vipro_jax.envs` defaults it to "egl"); `GLUnavailableError` says how to fix a
+  missing one.
+  """
 
   def __init__(
     self, model: mujoco.MjModel, image_size: int, cameras: Sequence[str], extra_flip: bool = False

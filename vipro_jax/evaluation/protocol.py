@@ -1,16 +1,6 @@
-"""The evaluation protocol's bookkeeping: cells, shards, result files (docs/protocol.md).
-
-Contract
-- A ``Cell`` is one independent unit of the sweep: (method, encoder label, suite, task, camera,
-  seed, num_demos). ``cell.cell_id`` is a stable, path-safe string; its result lives at
-  ``<workdir>/results/<cell_id>.json`` and is written atomically (temp file + rename), so a killed
-  sweep leaves only whole results and a rerun skips them (``is_done``).
-- ``enumerate_cells`` orders cells deterministically; ``group_cells`` bundles cells that differ
-  only in seed (trained together in one vmap); ``shard`` splits *groups* round-robin by ``i/n``
-  (``--shard`` or SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT), so shards never overlap and their
-  union is the whole sweep.
-- Metric: a cell's ``best_success`` = max over its evaluation points of the success rate (0-1);
-  tables report percentages averaged over seeds, cameras and tasks.
+"""The evaluation protocol's bookkeeping: cells (one independent unit of the sweep), deterministic
+enumeration, seed groups, round-robin shards of groups, and atomic result files under
+``<workdir>/results/<cell_id>.json``.
 """
 
 from __future__ import annotations
@@ -34,6 +24,10 @@ def _safe(s: str) -> str:
 
 @dataclasses.dataclass(frozen=True, order=True)
 class Cell:
+  """(method, encoder label, suite, task, camera, seed, num_demos). ``cell_id`` is a stable,
+  path-safe string; the cell's ``best_success`` is the max over its evaluation points of the
+  success rate (0-1)."""
+
   method: str  # "bc" | "ppo"
   encoder: str  # label (the table row), e.g. "vipro", "IN-sup", "scratch", "state"
   suite: str
@@ -61,6 +55,7 @@ class Cell:
     return (self.method, self.encoder, self.suite, self.task, self.camera, self.num_demos)
 
   def to_dict(self) -> dict:
+    """The fields as a plain dict (stored in each result as ``"cell"``)."""
     return dataclasses.asdict(self)
 
 
@@ -71,7 +66,18 @@ def enumerate_cells(
   seeds: Sequence[int] = PAPER_SEEDS,
   demos: Sequence[int] = PAPER_DEMOS,
 ) -> list[Cell]:
-  """suites: {suite: {"tasks": [...], "cameras": [...]}} -> sorted cells (encoder-major)."""
+  """Every cell of a sweep, in a deterministic order (encoder-major).
+
+  Args:
+    method: ``"bc"`` or ``"ppo"``.
+    encoders: encoder labels.
+    suites: ``{suite: {"tasks": [...], "cameras": [...]}}``.
+    seeds: training seeds.
+    demos: demonstration-set sizes.
+
+  Returns:
+    The list of `Cell`.
+  """
   cells = []
   for enc in encoders:
     for suite in sorted(suites):
@@ -87,7 +93,14 @@ def enumerate_cells(
 
 
 def group_cells(cells: Iterable[Cell]) -> list[list[Cell]]:
-  """Cells that differ only in seed, in first-seen order."""
+  """Cells that differ only in seed (trained together in one vmap), in first-seen order.
+
+  Args:
+    cells: the cells.
+
+  Returns:
+    A list of groups (lists of `Cell`).
+  """
   groups: dict[tuple, list[Cell]] = {}
   for c in cells:
     groups.setdefault(c.group_key, []).append(c)
@@ -95,7 +108,16 @@ def group_cells(cells: Iterable[Cell]) -> list[list[Cell]]:
 
 
 def parse_shard(text: str | None, environ: dict | None = None) -> tuple[int, int]:
-  """ "i/n" -> (i, n); None -> SLURM array variables if set, else (0, 1)."""
+  """The shard this worker runs.
+
+  Args:
+    text: ``"i/n"`` (``--shard``), or None.
+    environ: environment (default ``os.environ``); with ``text`` None, SLURM_ARRAY_TASK_ID /
+      SLURM_ARRAY_TASK_COUNT (and SLURM_ARRAY_TASK_MIN) are used when set.
+
+  Returns:
+    ``(i, n)`` with 0 <= i < n; ``(0, 1)`` when nothing is set.
+  """
   environ = os.environ if environ is None else environ
   if text:
     m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
@@ -150,6 +172,9 @@ def atomic_write_json(path: str, obj: Any) -> None:
   Args:
     path: the destination file.
     obj: the result dict.
+
+  Returns:
+    None.
   """
   atomic_io.write_json(path, obj, indent=1, sort_keys=True, default=_json_default)
 
@@ -165,7 +190,14 @@ def _json_default(o):
 
 
 def read_result(path: str) -> dict | None:
-  """A finished result, or None when missing or unreadable (then the cell is rerun)."""
+  """A finished result, or None when missing or unreadable (then the cell is rerun).
+
+  Args:
+    path: a result JSON.
+
+  Returns:
+    The result dict (with ``"cell"`` and ``"best_success"``) or None.
+  """
   try:
     with open(path) as f:
       r = json.load(f)
@@ -188,7 +220,14 @@ def is_done(workdir: str, cell: Cell) -> bool:
 
 
 def load_results(results_dir: str) -> list[dict]:
-  """Every finished result JSON under ``results_dir`` (recursively), sorted by cell id."""
+  """Every finished result JSON under ``results_dir`` (recursively), sorted by cell id.
+
+  Args:
+    results_dir: a directory of result JSONs.
+
+  Returns:
+    The list of result dicts.
+  """
   out = []
   for p in sorted(glob.glob(os.path.join(results_dir, "**", "*.json"), recursive=True)):
     r = read_result(p)

@@ -1,29 +1,5 @@
-"""The paper's Tables I-VI and Fig. 5 from per-cell result JSONs (docs/protocol.md).
-
-Contract
-- Metric (the paper's): per cell the best success over its evaluation points; a seed's score for a
-  suite is the mean over that suite's tasks and cameras; a table entry is the mean over the seeds
-  present of those per-seed scores, in percent. Per-task entries do the same within a task.
-  Tables use ``num_demos`` = 5 (the paper's default) unless told otherwise.
-- Every entry reads ``mean [low, high] (per-seed values)``: ``[low, high]`` is the 95 % Wilson
-  interval over the evaluation episodes of each cell's best evaluation point, pooled over the
-  entry's cells (``intervals.pooled_wilson``); the per-seed values are in increasing seed order
-  (``(1 seed)`` when there is one). A cell's counts come from its ``eval_successes`` /
-  ``eval_episodes``, else from ``success_curve`` x ``num_eval_episodes`` (older files); a file
-  with neither still counts in the mean, and its entries show ``[n/a]`` for the interval.
-- Rows are encoder *labels* given at evaluation time (``--label``); each table row lists the
-  labels that fill it (``TABLES``), the first present wins, e.g. ``vipro`` for Vi-PRoM,
-  ``mocov3-r50-egonet`` for MoCo-v3 R50 on EgoNet, the Table VI rows by their
-  ``vipro_jax.convert.OFFICIAL_ENCODERS`` names. A row filled (in any column) from a *fallback*
-  label (an official checkpoint standing in for a model this project pre-trains, ``FALLBACKS``)
-  carries a marker on its row label and a footnote under the table naming the checkpoint and the
-  columns, in Markdown and CSV (CSV footnotes are lines starting with ``#``). Missing rows show
-  "-" next to the paper's number; an extra table lists every label found.
-- ``write_tables(results, out_dir)`` writes ``tables.md``, one CSV per table (``table_I.csv`` ...
-  ``table_VI.csv``, ``all_encoders.csv``, ``per_task.csv``), ``entries.csv`` (one line per table
-  entry: mean, interval, per-seed values, episodes, source) and ``fig5.png`` (success vs
-  demonstrations with 95 % interval bars, one panel per suite, matplotlib Agg). Output depends only
-  on the set of results (sorted), so a resumed sweep gives the same files as an uninterrupted one.
+"""The paper's Tables I-VI and Fig. 5 from per-cell result dicts (JSONs): `write_tables(results,
+out_dir)` writes Markdown, CSVs and the figure; entries read ``mean [low, high] (per-seed values)``.
 """
 
 from __future__ import annotations
@@ -215,7 +191,19 @@ def select(
   num_demos: int | None,
   task: str | None = None,
 ) -> list[dict]:
-  """The results of one table entry (PPO cells ignore ``num_demos``)."""
+  """The results of one table entry.
+
+  Args:
+    results: per-cell result dicts.
+    method: ``"bc"`` or ``"ppo"``.
+    label: encoder label.
+    suite: suite.
+    num_demos: demo-set size (PPO cells ignore it; None: any).
+    task: one task (None: every task).
+
+  Returns:
+    The matching result dicts.
+  """
   out = []
   for r in results:
     c = r["cell"]
@@ -239,7 +227,14 @@ def per_seed_scores(
   num_demos: int | None,
   task: str | None = None,
 ) -> dict[int, float]:
-  """{seed: mean best success (percent) over the (task, camera) cells of that seed}."""
+  """Per-seed scores of one entry.
+
+  Args:
+    results, method, label, suite, num_demos, task: as in `select`.
+
+  Returns:
+    ``{seed: mean best success (percent) over the (task, camera) cells of that seed}``.
+  """
   acc: dict[int, list[float]] = {}
   for r in select(results, method, label, suite, num_demos, task):
     acc.setdefault(int(r["cell"]["seed"]), []).append(100.0 * float(r["best_success"]))
@@ -283,7 +278,14 @@ def summarize(cells: Sequence[dict]) -> Entry | None:
 
 
 def fmt(e: Entry | None) -> str:
-  """``43.8 [38.1, 49.6] (42.0 / 44.1 / 45.3)``; ``-`` for no entry."""
+  """An entry as text: ``43.8 [38.1, 49.6] (42.0 / 44.1 / 45.3)``.
+
+  Args:
+    e: an `Entry` or None.
+
+  Returns:
+    The text; ``-`` for no entry, ``[n/a]`` without an interval, ``(1 seed)`` for one seed.
+  """
   if e is None:
     return "-"
   ci = f"[{e.ci[0]:.1f}, {e.ci[1]:.1f}]" if e.ci is not None else "[n/a]"
@@ -310,7 +312,22 @@ def _table_entries(name: str, results: list[dict], num_demos: int):
 
 
 def build_table(name: str, results: list[dict], num_demos: int = 5) -> Table:
-  """-> Table: each row [row cells..., ours, paper, ours, paper, ..., labels]; footnotes."""
+  """One of the paper's tables from the results.
+
+  Rows are encoder labels given at evaluation time (``--label``); each row lists the labels that
+  fill it (``TABLES``), the first present wins. A row filled from a fallback label (an official
+  checkpoint standing in for a model this project pre-trains, ``FALLBACKS``) carries a marker and
+  a footnote naming the checkpoint and the columns. Missing rows show "-" next to the paper's
+  number.
+
+  Args:
+    name: a key of ``TABLES``.
+    results: per-cell result dicts.
+    num_demos: the demonstration-set size of BC cells (the paper's default 5).
+
+  Returns:
+    A `Table`: each row [row cells..., ours, paper, ours, paper, ..., labels], and footnotes.
+  """
   title, first, _, cols = TABLES[name]
   header = list(first)
   for h, _, _ in cols:
@@ -353,7 +370,15 @@ def _demo_sizes(results, method, label):
 
 
 def build_all_encoders(results: list[dict], num_demos: int | None = None) -> Table:
-  """Every (encoder, demo-set size) found; BC and PPO columns per suite."""
+  """Every (encoder, demo-set size) found; BC and PPO columns per suite.
+
+  Args:
+    results: per-cell result dicts.
+    num_demos: not used (every demo-set size found is listed); accepted like the other builders.
+
+  Returns:
+    A `Table`.
+  """
   labels = sorted({r["cell"]["encoder"] for r in results})
   methods = sorted({r["cell"]["method"] for r in results})
   header = ["Encoder", "Demos"] + [f"{t} {m.upper()}" for m in methods for _, t in SUITE_COLUMNS]
@@ -371,6 +396,15 @@ def build_all_encoders(results: list[dict], num_demos: int | None = None) -> Tab
 
 
 def build_per_task(results: list[dict], num_demos: int | None = None) -> Table:
+  """One row per (method, encoder, suite, task, demo-set size) found.
+
+  Args:
+    results: per-cell result dicts.
+    num_demos: not used (every demo-set size found is listed); accepted like the other builders.
+
+  Returns:
+    A `Table` of success %, seeds and cameras.
+  """
   keys = sorted(
     {
       (
@@ -396,7 +430,15 @@ def build_per_task(results: list[dict], num_demos: int | None = None) -> Table:
 
 
 def build_entries(results: list[dict], num_demos: int = 5) -> Table:
-  """One line per entry of Tables I-VI, in numbers (for plotting or other tools)."""
+  """One line per entry of Tables I-VI, in numbers (for plotting or other tools).
+
+  Args:
+    results: per-cell result dicts.
+    num_demos: demo-set size of the BC entries.
+
+  Returns:
+    A `Table` (mean, interval, per-seed values, episodes, source per entry).
+  """
   header = [
     "table",
     "row",
@@ -437,6 +479,17 @@ def build_entries(results: list[dict], num_demos: int = 5) -> Table:
 
 
 def to_markdown(title, header, rows, notes: Sequence[str] = ()) -> str:
+  """A Markdown table under a ``###`` title, footnotes below.
+
+  Args:
+    title: heading.
+    header: column names.
+    rows: lists of cells.
+    notes: footnotes.
+
+  Returns:
+    The Markdown text.
+  """
   lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
   lines += ["| " + " | ".join(str(x) for x in r) + " |" for r in rows]
   if notes:
@@ -445,7 +498,16 @@ def to_markdown(title, header, rows, notes: Sequence[str] = ()) -> str:
 
 
 def to_csv(header, rows, notes: Sequence[str] = ()) -> str:
-  """CSV text; footnotes follow as lines starting with ``# `` (``pandas.read_csv(comment="#")``)."""
+  """CSV text; footnotes follow as lines starting with ``# `` (``pandas.read_csv(comment="#")``).
+
+  Args:
+    header: column names.
+    rows: lists of cells.
+    notes: footnotes.
+
+  Returns:
+    The CSV text.
+  """
   buf = io.StringIO()
   w = csv.writer(buf, lineterminator="\n")
   w.writerow(header)
@@ -456,7 +518,17 @@ def to_csv(header, rows, notes: Sequence[str] = ()) -> str:
 
 
 def demo_curve(results, method, label, suite) -> dict[int, Entry]:
-  """{num_demos: Entry} for Fig. 5."""
+  """One Fig. 5 curve.
+
+  Args:
+    results: per-cell result dicts.
+    method: ``"bc"``.
+    label: encoder label.
+    suite: suite.
+
+  Returns:
+    ``{num_demos: Entry}``.
+  """
   ns = sorted(
     {
       int(r["cell"]["num_demos"])
@@ -470,7 +542,15 @@ def demo_curve(results, method, label, suite) -> dict[int, Entry]:
 
 
 def fig5_series(results: list[dict], labels: Sequence[str] | None = None) -> dict:
-  """{suite: {label: (demos, means, lows, highs)}} as Fig. 5 plots them (NaN: no interval)."""
+  """Fig. 5's data.
+
+  Args:
+    results: per-cell result dicts.
+    labels: encoder labels (default every BC label found).
+
+  Returns:
+    ``{suite: {label: (demos, means, lows, highs)}}`` (NaN: no interval).
+  """
   labels = (
     sorted({r["cell"]["encoder"] for r in results if r["cell"]["method"] == "bc"})
     if labels is None
@@ -491,7 +571,16 @@ def fig5_series(results: list[dict], labels: Sequence[str] | None = None) -> dic
 
 
 def plot_fig5(results: list[dict], path: str, labels: Sequence[str] | None = None) -> None:
-  """Success vs demonstrations, error bars = the entries' 95 % intervals."""
+  """Success vs demonstrations, error bars = the entries' 95 % intervals (matplotlib Agg).
+
+  Args:
+    results: per-cell result dicts.
+    path: output image.
+    labels: encoder labels (default every BC label found).
+
+  Returns:
+    None.
+  """
   import matplotlib
 
   matplotlib.use("Agg")
@@ -537,7 +626,26 @@ LEGEND = (
 def write_tables(
   results: list[dict], out_dir: str, num_demos: int = 5, figure: bool = True
 ) -> dict:
-  """Writes tables.md, the CSVs and fig5.png; returns {name: path}."""
+  """Writes every table and the figure.
+
+  Metric (the paper's): per cell the best success over its evaluation points; a seed's score for a
+  suite is the mean over that suite's tasks and cameras; an entry is the mean over the seeds
+  present, in percent. ``[low, high]`` is the 95 % Wilson interval over the evaluation episodes of
+  each cell's best point, pooled over the entry's cells (``[n/a]`` for a file without counts); the
+  per-seed values are in increasing seed order. Output depends only on the set of results, so a
+  resumed sweep gives the same files as an uninterrupted one.
+
+  Args:
+    results: per-cell result dicts.
+    out_dir: output directory.
+    num_demos: the demonstration-set size of BC cells in Tables I-VI.
+    figure: also write ``fig5.png`` (success vs demonstrations, matplotlib Agg).
+
+  Returns:
+    ``{name: path}`` of ``tables.md``, one CSV per table (``table_I.csv`` ... ``table_VI.csv``,
+    ``all_encoders.csv``, ``per_task.csv``), ``entries.csv`` (one line per entry) and ``fig5.png``.
+    CSV footnotes are lines starting with ``#``.
+  """
   os.makedirs(out_dir, exist_ok=True)
   results = sorted(results, key=lambda r: r["cell_id"])
   parts = [f"# Results ({len(results)} cells)\n", LEGEND + "\n"]

@@ -1,13 +1,6 @@
-"""R3M objectives (Nair et al. 2022, "R3M: A Universal Visual Representation for Robot
-Manipulation", Sec. 4) as R3M's trainer computes them: time-contrastive InfoNCE and video-language
-alignment, both with S(a, b) = -||a - b||_2 for embeddings, plus L1/L2 embedding penalties.
-
-Contract: pure functions of arrays; embeddings [B, D]; scores [B] / [B, M] / [B, P, M]; float32
-scalars out. Every InfoNCE term is R3M's `-log(eps + e^pos / (eps + e^pos + sum_m e^neg_m))`
-(eps = 1e-8), computed through logsumexp so large scores cannot overflow. Negatives "from other
-videos" are rows of the batch picked by index arrays (R3M: a fresh random permutation of the batch
-per negative, `torch.randperm`; a permutation may map a row to itself, as in R3M). Leaving the
-index arrays out uses every other row instead.
+"""R3M's objectives as its trainer computes them (time-contrastive InfoNCE, video-language
+alignment, L1/L2 penalties), with S(a, b) = -||a - b||_2: pure functions of arrays -> float32
+scalars.
 """
 
 from __future__ import annotations
@@ -22,7 +15,14 @@ LOG_EPS = math.log(EPS)
 
 
 def neg_l2_similarity(a: jax.Array, b: jax.Array) -> jax.Array:
-  """S(a, b) = -||a - b||_2 over the last axis (R3M's `sim` with l2dist=True)."""
+  """S(a, b) = -||a - b||_2 over the last axis (R3M's `sim` with l2dist=True).
+
+  Args:
+    a, b: [..., D] (broadcastable).
+
+  Returns:
+    float32 [...].
+  """
   return -jnp.sqrt(
     jnp.sum(jnp.square(a.astype(jnp.float32) - b.astype(jnp.float32)), axis=-1) + 1e-12
   )
@@ -31,7 +31,16 @@ def neg_l2_similarity(a: jax.Array, b: jax.Array) -> jax.Array:
 def r3m_nce(pos: jax.Array, negs: jax.Array, neg_mask: jax.Array | None = None) -> jax.Array:
   """Per-row R3M InfoNCE: -log(eps + e^pos / (eps + e^pos + sum_m e^negs_m)).
 
-  pos [...], negs [..., M]; neg_mask (bool [..., M], optional) drops negatives."""
+  Computed through logsumexp (eps = 1e-8), so large scores cannot overflow.
+
+  Args:
+    pos: positive scores [...].
+    negs: negative scores [..., M].
+    neg_mask: optional bool [..., M]; False drops a negative.
+
+  Returns:
+    The per-row loss [...].
+  """
   pos = pos.astype(jnp.float32)
   negs = negs.astype(jnp.float32)
   if neg_mask is not None:
@@ -97,14 +106,18 @@ def language_alignment_loss(
 ) -> jax.Array:
   """R3M's video-language alignment InfoNCE over its pairs of progress.
 
-  score_pos [B] or [B, P]: G(e_0, e_t, l) for a later frame t of the clip with its own narration;
-  score_negs [B, M] or [B, P, M]: scores that must be lower (an earlier frame of the same clip, the
-  other videos' frames with this narration; built by `vipro_jax.methods.r3m`). R3M's trainer uses
-  P = 3 pairs, (e_g vs e_0), (e_s1 vs e_s0), (e_s2 vs e_s1), and averages them.
-  mask [B] (optional): clips with a narration (R3M multiplies the per-clip loss by it, then takes
-  the mean over the whole batch).
+  R3M's trainer uses P = 3 pairs, (e_g vs e_0), (e_s1 vs e_s0), (e_s2 vs e_s1), and averages them.
 
-  Returns: mean_i mask_i * mean_p nce(pos_ip; negs_ip).
+  Args:
+    score_pos: [B] or [B, P], G(e_0, e_t, l) for a later frame t of the clip with its own
+      narration.
+    score_negs: [B, M] or [B, P, M], scores that must be lower (an earlier frame of the same clip,
+      the other videos' frames with this narration; built by `vipro_jax.methods.r3m`).
+    mask: optional [B], clips with a narration (R3M multiplies the per-clip loss by it, then
+      takes the mean over the whole batch).
+
+  Returns:
+    The float32 scalar ``mean_i mask_i * mean_p nce(pos_ip; negs_ip)``.
   """
   pos, negs = score_pos, score_negs
   if pos.ndim == 1:
@@ -121,7 +134,14 @@ def language_alignment_loss(
 
 
 def embedding_penalties(embeddings: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """R3M's sparsity / magnitude penalties: (mean_i ||e_i||_1, mean_i ||e_i||_2); weights 1e-5 each."""
+  """R3M's sparsity / magnitude penalties (weighted 1e-5 each by the method).
+
+  Args:
+    embeddings: [..., D], flattened over the leading axes.
+
+  Returns:
+    ``(mean_i ||e_i||_1, mean_i ||e_i||_2)``, float32 scalars.
+  """
   e = embeddings.astype(jnp.float32).reshape(-1, embeddings.shape[-1])
   return (
     jnp.mean(jnp.sum(jnp.abs(e), axis=-1)),

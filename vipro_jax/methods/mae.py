@@ -1,13 +1,5 @@
-"""MAE pre-training (He et al. 2022; docs/pretraining.md, MAE): ViT-S/B/L patch 16, mask ratio 0.75
-(per-sample random masking), decoder 512 wide, 8 blocks, 16 heads, loss = MSE on the masked patches
-against per-patch normalised pixels (norm_pix_loss), AdamW (0.9, 0.95), wd 0.05,
-lr = blr 1.5e-4 x batch / 256 with warm-up + cosine. Augmentation: RandomResizedCrop (0.2, 1) +
-flip (MAE `main_pretrain.py`), ImageNet normalisation.
-
-Batches: {"image": uint8[B, H, W, 3], optional "image_hw": int32[B, 2] (true sizes of padded
-whole frames; the crop box is drawn over the whole frame)}. The reconstruction target is the
-*normalised* crop patchified (MAE patchifies the network input). Exported encoder: the ViT (class-token pooling).
-State: params {"encoder", "decoder"}; `encoder_variables` exports params["encoder"] as the backbone.
+"""MAE pre-training of a ViT over single-image batches ``{"image": uint8[B, H, W, 3], optional
+"image_hw": int32[B, 2]}``; implements the training-loop method contract (exports the ViT encoder).
 """
 
 from __future__ import annotations
@@ -22,7 +14,14 @@ from vipro_jax.train.state import TrainState
 
 
 def make_model(config) -> dict:
-  """{"net": the MAE flax module, "encoder": the ViT encoder exported}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the MAE flax module, "encoder": the ViT encoder exported}``.
+  """
   if not config.model.arch.startswith("vit"):
     raise ValueError(
       f"mae needs a ViT backbone (config.model.arch=vit_*), got {config.model.arch!r}"
@@ -41,7 +40,15 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a MAE batch does not match ``config``."""
+  """Checks a MAE batch against ``config``.
+
+  Args:
+    config: the method config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "mae batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -56,7 +63,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh MAE ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh MAE ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   models = make_model(config)
   net, enc = models["net"], models["encoder"]
   k_init, k_mask, k_state = jax.random.split(rng, 3)
@@ -78,7 +94,19 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One MAE optimiser step on the masked-patch reconstruction loss.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  Augmentation: RandomResizedCrop (0.2, 1) over the whole frame + flip, ImageNet normalisation.
+  Per-sample random masking (ratio 0.75); the target is the normalised crop patchified, with
+  per-patch normalised pixels (norm_pix_loss); loss = MSE on the masked patches. AdamW (0.9,
+  0.95), wd 0.05, lr = blr 1.5e-4 x batch / 256 with warm-up + cosine. State: params
+  ``{"encoder", "decoder"}``.
+
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   models = make_model(config)
   net, enc = models["net"], models["encoder"]
@@ -110,6 +138,14 @@ def train_step(state: TrainState, batch, config):
 
 
 def encoder_variables(state: TrainState):
+  """The export: the ViT encoder alone (class-token pooling).
+
+  Args:
+    state: the MAE train state.
+
+  Returns:
+    ``(arch, model_kwargs, {"params": params["encoder"], "batch_stats": {}})``.
+  """
   fn = state.apply_fn
   return fn.arch, fn.model_kwargs, {"params": state.params["encoder"], "batch_stats": {}}
 

@@ -1,17 +1,5 @@
-"""MoCo-v3 (Chen, Xie & He 2021) for ResNets: Vi-PRoM's stage 1 (docs/pretraining.md, MoCo-v3).
-
-Base encoder = backbone + projector (MLP 2048-4096-256, last BN without affine) + predictor
-(256-4096-256, no last BN); momentum encoder = EMA of backbone + projector with
-m = 1 - (1 - 0.99)(1 + cos(pi k / K)) / 2 (0.99 -> 1); loss `moco_v3_loss(q1, q2, k1, k2, T)`
-(symmetrised, CE x 2T, keys over the global batch); LARS (trust 0.001, wd 1e-6, trust ratio and wd
-only on ndim > 1) with warm-up + cosine; BatchNorm statistics over the global batch (jit over the
-sharded batch). Two views per image on device (`vipro_jax.augment.mocov3_two_views`).
-
-Method-module contract (vipro_jax.train.loop): `init`, `train_step`, `encoder_variables`,
-`make_data`, `validate`. Batches: {"image": uint8[B, H, W, 3], optional "image_hw": int32[B, 2]
-(true sizes of padded whole frames: the crops are drawn over the whole frame), ...}.
-State: params {"backbone", "projector", "predictor"}; batch_stats the same keys;
-extra {"momentum_params", "momentum_batch_stats"} ({"backbone", "projector"}).
+"""MoCo-v3 for ResNets (Vi-PRoM's stage 1) over single-image batches ``{"image": uint8[B, H, W, 3],
+optional "image_hw": int32[B, 2]}``; implements the training-loop method contract.
 """
 
 from __future__ import annotations
@@ -28,6 +16,10 @@ from vipro_jax.train.state import TrainState
 
 
 class MoCoV3Net(nn.Module):
+  """Base encoder = backbone + projector (MLP 2048-4096-256, last BN without affine) + predictor
+  (256-4096-256, no last BN). State: params and batch_stats ``{"backbone", "projector",
+  "predictor"}``; extra ``{"momentum_params", "momentum_batch_stats"}`` (backbone + projector)."""
+
   backbone: nn.Module
   proj_hidden: int = 4096
   dim: int = 256
@@ -43,6 +35,7 @@ class MoCoV3Net(nn.Module):
     )
 
   def project(self, x, train: bool = True):
+    """backbone + projector (what the momentum encoder computes): [B, S, S, 3] -> [B, dim]."""
     return self.projector(self.backbone(x, train=train), train=train)
 
   def __call__(self, x, train: bool = True):
@@ -50,7 +43,14 @@ class MoCoV3Net(nn.Module):
 
 
 def make_model(config) -> dict:
-  """{"net": the MoCo-v3 flax module}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the MoCo-v3 flax module}``.
+  """
   backbone, _ = common.make_backbone(config)
   m = config.mocov3
   return {
@@ -61,7 +61,15 @@ def make_model(config) -> dict:
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a MoCo-v3 batch does not match ``config``."""
+  """Checks a MoCo-v3 batch against ``config``.
+
+  Args:
+    config: the method config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "mocov3 batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -77,7 +85,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh MoCo-v3 ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh MoCo-v3 ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   x = jnp.zeros((2, config.aug.out_size, config.aug.out_size, 3), jnp.float32)
@@ -102,9 +119,21 @@ def init(rng, config, batch) -> TrainState:
 
 
 def train_step(state: TrainState, batch, config):
-  """One MoCo-v3 optimiser step on the symmetric contrastive loss of two views against the momentum encoder.
+  """One MoCo-v3 step: symmetric contrastive loss of two views against the momentum encoder.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  Two views per image on device (`vipro_jax.augment.mocov3_two_views`, crops over the whole frame
+  when ``image_hw`` is given); loss `moco_v3_loss(q1, q2, k1, k2, T)` (symmetrised, CE x 2T, keys
+  over the global batch); LARS (trust 0.001, wd 1e-6, both only on ndim > 1) with warm-up +
+  cosine; momentum encoder = EMA of backbone + projector with
+  m = 1 - (1 - 0.99)(1 + cos(pi k / K)) / 2; BatchNorm statistics over the global batch.
+
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   m_cfg = config.mocov3

@@ -1,10 +1,5 @@
-"""Supervised classification pre-training (the ImageNet-supervised baseline): backbone + a linear
-classifier, softmax cross-entropy, SGD momentum 0.9 + cosine (torchvision's ResNet recipe: lr 0.1 x
-batch/256, wd 1e-4, 90 epochs), RandomResizedCrop (0.08, 1) + flip.
-
-Batches: {"image": uint8[B, H, W, 3], "label": int32[B], optional "image_hw": int32[B, 2]} (image-
-folder records or synthetic frames; crops over the whole image, inside "image_hw" when given).
-Exported encoder: the backbone without the classifier.
+"""Supervised classification pre-training (the ImageNet-supervised baseline) over ``{"image":
+uint8[B, H, W, 3], "label": int32[B], optional "image_hw"}``; exports the backbone alone.
 """
 
 from __future__ import annotations
@@ -32,13 +27,28 @@ class Classifier(nn.Module):
 
 
 def make_model(config) -> dict:
-  """{"net": the supervised flax module}, from ``config``."""
+  """The method's Flax modules.
+
+  Args:
+    config: the method config.
+
+  Returns:
+    ``{"net": the supervised flax module}``.
+  """
   backbone, _ = common.make_backbone(config)
   return {"net": Classifier(backbone, int(config.supervised.num_classes))}
 
 
 def validate(config, batch) -> None:
-  """ValueError naming the key and shape when a supervised batch does not match ``config``."""
+  """Checks a supervised batch against ``config``.
+
+  Args:
+    config: the method config.
+    batch: one host batch.
+
+  Returns:
+    None; raises ValueError naming the key and shape that do not match.
+  """
   where = "supervised batch"
   common.check_images(batch, "image", 4, config.data.image_size, where)
   common.check_image_hw(batch, "image", where)
@@ -51,7 +61,16 @@ def validate(config, batch) -> None:
 
 
 def init(rng, config, batch) -> TrainState:
-  """A fresh supervised ``TrainState`` from ``rng``, shaped by ``batch``."""
+  """A fresh supervised ``TrainState``.
+
+  Args:
+    rng: PRNG key of the initialisation.
+    config: the method config.
+    batch: a host batch (shapes only).
+
+  Returns:
+    The state, parameters initialised from ``rng``.
+  """
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
@@ -71,7 +90,17 @@ def init(rng, config, batch) -> TrainState:
 def train_step(state: TrainState, batch, config):
   """One supervised optimiser step on the cross-entropy of the class labels.
 
-  Returns (new state, {metric: scalar}); the method contract is in train/loop.py.
+  Backbone + a linear classifier; torchvision's ResNet recipe: SGD momentum 0.9 + cosine, lr 0.1
+  x batch / 256, wd 1e-4, 90 epochs; RandomResizedCrop (0.08, 1) over the whole image (inside
+  ``image_hw`` when given) + flip.
+
+  Args:
+    state: the train state.
+    batch: the device batch (sharded on ``data``).
+    config: the method config.
+
+  Returns:
+    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
   """
   net = make_model(config)["net"]
   view = augment.ViewConfig(

@@ -1,24 +1,5 @@
-"""Behaviour cloning on frozen features (R3M's protocol, which the paper follows: docs/protocol.md).
-
-Contract
-- Policy input = frozen embedding concatenated with proprioception (``policy_inputs``).
-- ``BCPolicy``: BatchNorm over the input -> Dense 256 -> tanh -> Dense 256 -> tanh -> Dense A, the
-  last layer's weights and bias multiplied by ``last_layer_scale`` (1e-2) at initialisation
-  (mjrl's MLP, which R3M's BC uses). Linear layers use PyTorch's default initialisation
-  (U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and bias) and BatchNorm follows
-  ``torch.nn.BatchNorm1d`` (momentum 0.1, eps 1e-5, biased batch variance to normalise, unbiased
-  variance in the running estimate), so the model is the reference's model, not an approximation.
-- Loss: mean squared error over batch and action dims; Adam (lr 1e-3, torch defaults); minibatches
-  of 32 drawn uniformly *with replacement*; the mean (deterministic) action at evaluation, with
-  BatchNorm in inference mode (running statistics).
-- ``train_bc``: ``jit`` + ``lax.scan`` over ``eval_every`` steps between evaluations; K cells (e.g.
-  the three seeds of one task/camera/demo set) can be trained in one ``vmap``; the evaluation
-  callback sees the parameters of all K cells at once; best success = max over evaluation points.
-
-Speed: the first layer (BatchNorm + Dense over ~2,052 inputs) is ~90% of the FLOPs. Its input is a
-frozen feature (no gradient is wanted for it), so ``bn_dense`` has a custom VJP that needs one
-matrix product instead of autodiff's two: with xhat the normalised batch, G = xhat^T g gives
-dW = gamma*G + beta*sum_b g, dgamma = rowsum(W*G), dbeta = W sum_b g (tested against autodiff).
+"""Behaviour cloning on frozen features (R3M's protocol): `BCPolicy` maps ``[embedding, proprio]``
+f32[B, D] to actions f32[B, A]; `train_bc` trains K cells at once (vmap) with periodic evaluation.
 """
 
 from __future__ import annotations
@@ -37,14 +18,29 @@ import optax
 
 
 def policy_inputs(embedding: jax.Array, proprio: jax.Array) -> jax.Array:
-  """[embedding, proprioception] along the last axis (docs/protocol.md), as float32."""
+  """The policy input (docs/protocol.md).
+
+  Args:
+    embedding: f[..., E] frozen features.
+    proprio: f[..., P] proprioception.
+
+  Returns:
+    f32[..., E + P], ``[embedding, proprio]``.
+  """
   return jnp.concatenate(
     [jnp.asarray(embedding, jnp.float32), jnp.asarray(proprio, jnp.float32)], axis=-1
   )
 
 
 def torch_linear_init(fan_in: int):
-  """PyTorch's default ``nn.Linear`` init (kaiming_uniform a=sqrt(5)): U(-1/sqrt(fan_in), ..)."""
+  """PyTorch's default ``nn.Linear`` init (kaiming_uniform a=sqrt(5)): U(-1/sqrt(fan_in), ..).
+
+  Args:
+    fan_in: the layer's input width.
+
+  Returns:
+    A Flax initializer ``init(key, shape, dtype)``.
+  """
   bound = 1.0 / math.sqrt(fan_in)
 
   def init(key, shape, dtype=jnp.float32):
@@ -101,7 +97,20 @@ def bn_dense(
 ):
   """BatchNorm1d then Dense. ``train``: batch statistics (fused VJP; no gradient w.r.t. ``x``).
 
-  Returns (h, (batch_mean, batch_var_unbiased)) in training, (h, None) in inference.
+  The input is a frozen feature, so the custom VJP needs one matrix product instead of autodiff's
+  two: with xhat the normalised batch and G = xhat^T g, dW = gamma*G + beta*sum_b g,
+  dgamma = rowsum(W*G), dbeta = W sum_b g.
+
+  Args:
+    x: f[B, D] inputs (gradient stopped).
+    gamma, beta: BatchNorm scale and bias [D].
+    kernel, bias: Dense [D, H] and [H].
+    train: use batch statistics.
+    running_mean, running_var: the inference statistics [D].
+    eps: BatchNorm epsilon.
+
+  Returns:
+    ``(h, (batch_mean, batch_var_unbiased))`` in training, ``(h, None)`` in inference; h f[B, H].
   """
   x = jax.lax.stop_gradient(x)
   eps = jnp.asarray(eps, x.dtype)
@@ -116,7 +125,12 @@ def bn_dense(
 
 
 class BCPolicy(nn.Module):
-  """BatchNorm([embedding, proprio]) -> MLP(hidden, tanh) -> action (docs/protocol.md).
+  """BatchNorm([embedding, proprio]) -> Dense 256 -> tanh -> Dense 256 -> tanh -> Dense A.
+
+  mjrl's MLP, as R3M's BC uses it: the last layer's weights and bias are multiplied by
+  ``last_layer_scale`` (1e-2) at initialisation; linear layers use PyTorch's default init; the
+  BatchNorm follows ``torch.nn.BatchNorm1d`` (momentum 0.1, eps 1e-5, biased batch variance to
+  normalise, unbiased in the running estimate).
 
   ``__call__(x f32[B, D], train)``; training needs ``mutable=["batch_stats"]``.
   """
@@ -194,6 +208,14 @@ class BCHyper:
 
   @classmethod
   def from_config(cls, cfg) -> "BCHyper":
+    """The fields of ``cfg`` that name a field (others ignored).
+
+    Args:
+      cfg: a ConfigDict or dict (``config.bc``).
+
+    Returns:
+      The `BCHyper`.
+    """
     names = {f.name for f in dataclasses.fields(cls)}
     kw = {k: (tuple(v) if k == "hidden" else v) for k, v in dict(cfg).items() if k in names}
     return cls(**kw)
@@ -206,6 +228,15 @@ class BCHyper:
 
 
 def make_model(action_dim: int, hyper: BCHyper) -> BCPolicy:
+  """The `BCPolicy` of ``hyper``.
+
+  Args:
+    action_dim: A.
+    hyper: the `BCHyper`.
+
+  Returns:
+    The (uninitialised) `BCPolicy`.
+  """
   return BCPolicy(
     action_dim=action_dim,
     hidden=tuple(hyper.hidden),
@@ -216,10 +247,29 @@ def make_model(action_dim: int, hyper: BCHyper) -> BCPolicy:
 
 
 def make_optimizer(hyper: BCHyper) -> optax.GradientTransformation:
+  """Adam at ``hyper.learning_rate``.
+
+  Args:
+    hyper: the `BCHyper`.
+
+  Returns:
+    The optax transformation.
+  """
   return optax.adam(hyper.learning_rate)  # b1 0.9, b2 0.999, eps 1e-8: torch.optim.Adam defaults
 
 
 def init_state(key: jax.Array, model: BCPolicy, tx, input_dim: int) -> BCState:
+  """A fresh BC state.
+
+  Args:
+    key: PRNG key of the initialisation.
+    model: the `BCPolicy`.
+    tx: its optimizer.
+    input_dim: D.
+
+  Returns:
+    `BCState` at step 0.
+  """
   variables = model.init(key, jnp.zeros((2, input_dim), jnp.float32), train=False)
   params = variables["params"]
   return BCState(
@@ -231,7 +281,17 @@ def init_state(key: jax.Array, model: BCPolicy, tx, input_dim: int) -> BCState:
 
 
 def bc_loss(params, batch_stats, model: BCPolicy, x, y):
-  """MSE of the policy output against the demonstrated action; returns (loss, new batch_stats)."""
+  """MSE of the policy output against the demonstrated action (training-mode BatchNorm).
+
+  Args:
+    params, batch_stats: the policy's variables.
+    model: the `BCPolicy`.
+    x: f32[B, D] inputs.
+    y: f32[B, A] demonstrated actions.
+
+  Returns:
+    ``(loss, new batch_stats)``.
+  """
   pred, upd = model.apply(
     {"params": params, "batch_stats": batch_stats}, x, train=True, mutable=["batch_stats"]
   )
@@ -239,7 +299,18 @@ def bc_loss(params, batch_stats, model: BCPolicy, x, y):
 
 
 def train_step(state: BCState, x, y, model: BCPolicy, tx) -> tuple[BCState, jax.Array]:
-  """One Adam step on one minibatch (pure)."""
+  """One Adam step on one minibatch (pure).
+
+  Args:
+    state: the `BCState`.
+    x: f32[B, D] inputs.
+    y: f32[B, A] actions.
+    model: the `BCPolicy`.
+    tx: its optimizer.
+
+  Returns:
+    ``(new state, loss)``.
+  """
   (loss, new_stats), grads = jax.value_and_grad(bc_loss, has_aux=True)(
     state.params, state.batch_stats, model, x, y
   )
@@ -249,7 +320,16 @@ def train_step(state: BCState, x, y, model: BCPolicy, tx) -> tuple[BCState, jax.
 
 
 def sample_indices(key: jax.Array, num_valid, batch_size: int) -> jax.Array:
-  """Uniform minibatch indices in [0, num_valid) drawn with replacement."""
+  """Uniform minibatch indices in [0, num_valid) drawn with replacement.
+
+  Args:
+    key: PRNG key.
+    num_valid: rows in use (may be traced).
+    batch_size: indices to draw.
+
+  Returns:
+    int32[batch_size].
+  """
   return jax.random.randint(key, (batch_size,), 0, num_valid)
 
 
@@ -258,6 +338,16 @@ def make_train_chunk(model: BCPolicy, tx, batch_size: int, num_steps: int, unrol
 
   Pure; ``num_valid`` may be traced (rows beyond it are padding), so demo sets of different
   sizes padded to one capacity share one compilation.
+
+  Args:
+    model: the `BCPolicy`.
+    tx: its optimizer.
+    batch_size: minibatch size.
+    num_steps: steps per chunk (a ``lax.scan``).
+    unroll: scan unroll.
+
+  Returns:
+    The chunk function above.
   """
 
   def chunk(state, key, inputs, targets, num_valid):
@@ -271,7 +361,14 @@ def make_train_chunk(model: BCPolicy, tx, batch_size: int, num_steps: int, unrol
 
 
 def make_act_fn(model: BCPolicy):
-  """f(params, batch_stats, inputs f32[B, D]) -> mean action f32[B, A] (inference-mode BN)."""
+  """The evaluation policy.
+
+  Args:
+    model: the `BCPolicy`.
+
+  Returns:
+    ``f(params, batch_stats, inputs f32[B, D]) -> mean action f32[B, A]`` (inference-mode BN).
+  """
 
   def act(params, batch_stats, x):
     return model.apply({"params": params, "batch_stats": batch_stats}, x, train=False)
@@ -335,9 +432,22 @@ def train_bc(
 ) -> BCResult:
   """Train K BC policies at once (vmap) and evaluate every ``eval_every`` steps.
 
-  inputs: f32[N, D] shared by all cells, or f32[K, N, D] one data set per cell; targets likewise
-  with A. keys: PRNG keys [K] (one per cell: init + minibatch sampling). ``num_valid``: int or
-  int[K] rows in use (default N). ``evaluate`` gets the stacked parameters of the K cells.
+  MSE loss over batch and action dims, Adam, minibatches drawn uniformly with replacement, ``jit``
+  + ``lax.scan`` over ``eval_every`` steps between evaluations.
+
+  Args:
+    inputs: f32[N, D] shared by all cells, or f32[K, N, D] one data set per cell.
+    targets: f32[N, A] or f32[K, N, A] demonstrated actions.
+    keys: PRNG keys [K] (one per cell: init + minibatch sampling).
+    hyper: the `BCHyper`.
+    evaluate: called with the stacked parameters of the K cells at each evaluation point.
+    num_valid: int or int[K] rows in use (default N).
+    progress: show a progress bar.
+    desc: its label.
+
+  Returns:
+    A `BCResult` with K rows: success at each evaluation point, the best (max over points) and its
+    step, the loss curve and the final state.
   """
   import time
 

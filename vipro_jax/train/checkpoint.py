@@ -1,13 +1,5 @@
-"""Atomic, resumable checkpoints with orbax ``CheckpointManager``.
-
-``Checkpointer(directory, keep=3)``: ``save(step, state)`` writes a step directory atomically
-(orbax writes to a temporary name and renames when complete; an interrupted save leaves no step
-behind), keeps the last ``keep``; ``latest_step()``; ``restore(step, like=state)`` restores onto
-the shardings of ``like`` (a state already placed on the mesh).
-
-Fault injection (tests of crash recovery): with ``VIPRO_JAX_CHECKPOINT_FAULT=STEP`` in the
-environment the process kills itself (SIGKILL, no cleanup) while writing step ``STEP``: every array
-is in the temporary directory, the commit (rename) has not happened.
+"""Atomic, resumable checkpoints with orbax ``CheckpointManager``: `Checkpointer(directory, keep)`
+saves whole step directories (an interrupted save leaves no step) and restores onto placed states.
 """
 
 from __future__ import annotations
@@ -33,6 +25,15 @@ class _FaultableTemporaryPath(ocp.path.atomicity.AtomicRenameTemporaryPath):
 
 
 class Checkpointer:
+  """``save(step, state)`` writes a step directory atomically (orbax writes to a temporary name and
+  renames when complete) and keeps the last ``keep``; ``latest_step()``; ``restore(step,
+  like=state)`` restores onto the shardings of ``like`` (a state already placed on the mesh).
+
+  Fault injection (tests of crash recovery): with ``VIPRO_JAX_CHECKPOINT_FAULT=STEP`` in the
+  environment the process kills itself (SIGKILL) while writing step ``STEP``, after every array
+  is in the temporary directory and before the commit (rename).
+  """
+
   def __init__(self, directory: str, keep: int = 3, async_save: bool = False):
     self.directory = os.path.abspath(directory)
     self._mngr = ocp.CheckpointManager(
@@ -47,15 +48,32 @@ class Checkpointer:
     )
 
   def latest_step(self) -> int | None:
+    """The newest complete step, or None."""
     return self._mngr.latest_step()
 
   def all_steps(self) -> list[int]:
+    """Every complete step kept."""
     return list(self._mngr.all_steps())
 
   def save(self, step: int, state: Any) -> None:
+    """Saves ``state`` as step ``step`` (atomic; the oldest beyond ``keep`` is removed).
+
+    Args:
+      step: the step number.
+      state: a pytree of arrays.
+    """
     self._mngr.save(int(step), args=ocp.args.StandardSave(state))
 
   def restore(self, step: int, like: Any) -> Any:
+    """Restores step ``step`` onto the shapes, dtypes and shardings of ``like``.
+
+    Args:
+      step: a saved step.
+      like: a state of the same structure, already placed on the mesh.
+
+    Returns:
+      The restored state; RuntimeError suggesting a fresh workdir when it does not match.
+    """
     abstract = jax.tree_util.tree_map(
       lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), like
     )
@@ -68,6 +86,7 @@ class Checkpointer:
       ) from e
 
   def wait(self) -> None:
+    """Blocks until pending (async) saves are written."""
     self._mngr.wait_until_finished()
 
   def close(self) -> None:

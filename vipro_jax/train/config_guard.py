@@ -1,12 +1,5 @@
-"""Guards that keep a run's config honest: no resume under a changed config, no ignored setting.
-
-- ``flatten(config)``: ``{dotted key: JSON value}`` of a ConfigDict or nested dict.
-- ``check_resume(config, workdir, allow, step)``: compares ``config`` with ``workdir/config.json``;
-  a difference stops with ``ConfigMismatchError`` naming every key, unless each one is listed in
-  ``allow`` and may change under a run (``SAFE_CHANGES``); such a change is then recorded.
-- ``ReadRecorder(config)``: a read-only view of a ConfigDict that records every dotted key read
-  through it; ``unread(overrides, reads)``: the keys a user set that nothing read.
-- ``check_paths(values, keys)``: every set path-valued key names something that exists.
+"""Guards that keep a run's config honest: no resume under a changed config (`check_resume`), no
+command-line setting that nothing reads (`ReadRecorder`, `check_unread`), no missing input path.
 """
 
 from __future__ import annotations
@@ -50,7 +43,15 @@ def _plain(config) -> Any:
 
 
 def flatten(config, prefix: str = "") -> dict[str, Any]:
-  """``{dotted key: value}`` of a ConfigDict / nested dict (values in their JSON form)."""
+  """``{dotted key: value}`` of a ConfigDict / nested dict (values in their JSON form).
+
+  Args:
+    config: a ConfigDict or nested dict.
+    prefix: prepended to every key (recursion).
+
+  Returns:
+    The flat dict.
+  """
   tree = _plain(config) if not prefix else config
   out: dict[str, Any] = {}
   for k, v in tree.items():
@@ -63,7 +64,14 @@ def flatten(config, prefix: str = "") -> dict[str, Any]:
 
 
 def config_diff(old, new) -> dict[str, tuple[Any, Any]]:
-  """Keys whose values differ between two configs: ``{key: (old, new)}`` (MISSING if absent)."""
+  """Keys whose values differ between two configs.
+
+  Args:
+    old, new: ConfigDicts or nested dicts.
+
+  Returns:
+    ``{key: (old, new)}`` (``MISSING`` where absent), sorted by key.
+  """
   a, b = flatten(old), flatten(new)
   return {
     k: (a.get(k, MISSING), b.get(k, MISSING))
@@ -73,7 +81,14 @@ def config_diff(old, new) -> dict[str, tuple[Any, Any]]:
 
 
 def parse_keys(text: str | Iterable[str] | None) -> tuple[str, ...]:
-  """``"a,b.c"`` or an iterable -> ``("a", "b.c")``."""
+  """``"a,b.c"`` or an iterable -> ``("a", "b.c")``.
+
+  Args:
+    text: comma-separated keys, an iterable of keys, or None.
+
+  Returns:
+    The stripped, non-empty keys.
+  """
   if not text:
     return ()
   items = text.split(",") if isinstance(text, str) else list(text)
@@ -164,6 +179,14 @@ def record_change(workdir: str, diff: Mapping[str, tuple[Any, Any]], step: int |
   The saved ``config.json`` is copied to ``workdir/config_history/config.NNN.stepS.json`` and one
   line ``{"time", "step", "changes": {key: {"old", "new"}}}`` is appended to
   ``workdir/config_changes.jsonl``.
+
+  Args:
+    workdir: the run directory.
+    diff: ``{key: (old, new)}``.
+    step: the step resumed from.
+
+  Returns:
+    None.
   """
   with open(os.path.join(workdir, "config.json")) as f:
     saved = json.load(f)
@@ -182,6 +205,14 @@ def record_change(workdir: str, diff: Mapping[str, tuple[Any, Any]], step: int |
 
 
 def read_changes(workdir: str) -> list[dict]:
+  """The config changes recorded on resume.
+
+  Args:
+    workdir: the run directory.
+
+  Returns:
+    The rows of ``workdir/config_changes.jsonl`` ([] when absent).
+  """
   path = os.path.join(workdir, "config_changes.jsonl")
   if not os.path.exists(path):
     return []
@@ -204,6 +235,7 @@ class ReadRecorder:
     object.__setattr__(self, "reads", set() if reads is None else reads)
 
   def unwrap(self):
+    """The wrapped ConfigDict (reads through it are not recorded)."""
     return self._cfg
 
   def _wrap(self, key, value):
@@ -226,6 +258,7 @@ class ReadRecorder:
     return self._wrap(key, self._cfg[key])
 
   def get(self, key, default=None):
+    """``ConfigDict.get``; the key is recorded as read even when absent."""
     if key in self._cfg:
       return self[key]
     self.reads.add(self._prefix + str(key))
@@ -235,6 +268,7 @@ class ReadRecorder:
     return key in self._cfg
 
   def keys(self):
+    """The keys (not recorded as reads)."""
     return self._cfg.keys()
 
   def __iter__(self):
@@ -244,19 +278,24 @@ class ReadRecorder:
     return len(self._cfg)
 
   def items(self):
+    """``(key, value)`` pairs, each recorded as read."""
     return [(k, self[k]) for k in self._cfg.keys()]
 
   def values(self):
+    """The values, each recorded as read."""
     return [self[k] for k in self._cfg.keys()]
 
   def to_dict(self):
+    """A plain dict of the whole config; every key is recorded as read."""
     self.reads.update(self._prefix + k for k in flatten(self._cfg))
     return self._cfg.to_dict()
 
   def to_json_best_effort(self, **kw):
+    """``ConfigDict.to_json_best_effort`` (not recorded: used for cache keys)."""
     return self._cfg.to_json_best_effort(**kw)
 
   def to_json(self, **kw):
+    """``ConfigDict.to_json`` (not recorded)."""
     return self._cfg.to_json(**kw)
 
   def __setattr__(self, name, value):
@@ -269,13 +308,30 @@ class ReadRecorder:
 
 
 def unread(overrides: Iterable[str], reads: Iterable[str]) -> list[str]:
-  """The keys of ``overrides`` that no read covers (a read of ``a.b`` covers ``a.b`` only)."""
+  """The keys of ``overrides`` that no read covers (a read of ``a.b`` covers ``a.b`` only).
+
+  Args:
+    overrides: dotted keys set on the command line.
+    reads: dotted keys read.
+
+  Returns:
+    The unread keys, sorted.
+  """
   reads = set(reads)
   return sorted(k for k in overrides if k not in reads)
 
 
 def check_unread(overrides: Iterable[str], reads: Iterable[str], setting: str) -> None:
-  """Raise ConfigError when a key set on the command line is not read by the chosen setting."""
+  """Raise ConfigError when a key set on the command line is not read by the chosen setting.
+
+  Args:
+    overrides: dotted keys set on the command line.
+    reads: dotted keys read.
+    setting: names the setting in the error (`vipro_jax.train.loop.describe_setting`).
+
+  Returns:
+    None.
+  """
   bad = unread(overrides, reads)
   if bad:
     raise ConfigError(
@@ -287,7 +343,15 @@ def check_unread(overrides: Iterable[str], reads: Iterable[str], setting: str) -
 
 def check_paths(values: Mapping[str, Any], keys: Iterable[str]) -> None:
   """Raise ConfigError for each key of ``keys`` whose value in ``values`` is a non-empty path
-  that does not exist (``values``: a flattened config or the command-line overrides)."""
+  that does not exist.
+
+  Args:
+    values: a flattened config or the command-line overrides.
+    keys: the path-valued keys.
+
+  Returns:
+    None.
+  """
   for k in keys:
     v = values.get(k)
     if isinstance(v, str) and v and not os.path.exists(v):

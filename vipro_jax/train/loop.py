@@ -1,36 +1,5 @@
-"""The generic training loop every pre-training method runs through.
-
-``train(method, config, workdir)``:
-1. validates the config (``validate_config``) and the first batch (``method.validate``) before any
-   work; refuses to resume a workdir whose ``config.json`` differs from the config unless every
-   difference is allowed (``config_guard.check_resume``: a new ``num_steps``, log or checkpoint
-   cadence, recorded in ``workdir/config_changes.jsonl``); refuses command-line ``overrides`` that
-   the run does not read (the config is seen through a ``config_guard.ReadRecorder`` while the data,
-   the first batch's checks, ``init`` and a trace of ``train_step`` read it) and input paths that do
-   not exist; then writes the resolved config to ``workdir/config.json``;
-2. builds the mesh (all devices, ``data`` axis), restores the latest checkpoint of ``workdir`` or
-   initialises with ``method.init``, and places the state replicated;
-3. steps ``jax.jit(method.train_step)`` over batches sharded on ``data`` (multi-host: each process
-   feeds its own slice), with a progress bar and ETA, logging metrics to JSON lines and TensorBoard;
-4. checkpoints atomically every ``config.checkpoint_every`` steps and at the end (keeping the last
-   ``config.keep_checkpoints``) — but only after checking that every loss since the last check was
-   finite; a NaN/Inf stops the run with ``NonFiniteLossError`` naming the step and metric, and the
-   last good checkpoint stays;
-5. exports the encoder alone to ``workdir/encoder`` (``vipro_jax.train.export``).
-
-On resume from step S, metric rows past S (logged by the run that died) are dropped first, so
-``metrics.jsonl`` holds one row per logged step of the trajectory the checkpoints continue.
-
-Resuming is exact: the step's randomness is ``fold_in(state.rng, step)`` and the data iterator is
-rebuilt at ``start_step`` (``method.make_data(config, start_step=...)``), so N steps, stop, resume
-and N more give the same parameters as 2N steps straight.
-
-A method module provides ``init(rng, config, batch)``, ``train_step(state, batch, config)`` (which
-must not read the loop's ``LOOP_ONLY_KEYS``), ``make_data(config, *, start_step, process_index,
-process_count)`` (``common.data_maker(kind)`` builds the usual one) and ``validate(config, batch)``;
-optionally ``resolve_config(config)`` (``common.epochs_resolver(unit)``: epochs -> steps) and
-``encoder_variables(state)`` (default: ``common.backbone_export``, the backbone its
-``common.ApplyFn`` names).
+"""The generic training loop every pre-training method runs through: `train(method, config,
+workdir)` validates, initialises or resumes, steps, checkpoints and exports the encoder.
 """
 
 from __future__ import annotations
@@ -75,7 +44,15 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def validate_config(config: ml_collections.ConfigDict, num_devices: int | None = None) -> None:
-  """Fail before any work on a missing key or a value that cannot work."""
+  """Fail before any work on a missing key or a value that cannot work.
+
+  Args:
+    config: the resolved config.
+    num_devices: devices the batch is split over (default ``jax.device_count()``).
+
+  Returns:
+    None; raises ``ConfigError`` naming the key.
+  """
   for k in REQUIRED_KEYS:
     if k not in config:
       raise ConfigError(f"config is missing required key {k!r}")
@@ -98,7 +75,14 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
 
 
 def latest_checkpoint_step(directory: str) -> int | None:
-  """The newest complete checkpoint step under ``directory`` (None: none), creating nothing."""
+  """The newest complete checkpoint step under ``directory``, creating nothing.
+
+  Args:
+    directory: a checkpoint directory (may not exist).
+
+  Returns:
+    The step, or None when there is none.
+  """
   if not os.path.isdir(directory):
     return None
   probe = Checkpointer(directory)
@@ -110,7 +94,15 @@ def latest_checkpoint_step(directory: str) -> int | None:
 
 def drop_metrics_after(workdir: str, step: int) -> int:
   """Remove the ``metrics.jsonl`` rows past ``step`` (logged by a run that died before its next
-  checkpoint: the resumed run logs those steps again). Returns how many were removed."""
+  checkpoint: the resumed run logs those steps again).
+
+  Args:
+    workdir: the run directory.
+    step: the step resumed from.
+
+  Returns:
+    How many rows were removed.
+  """
   path = os.path.join(workdir, "metrics.jsonl")
   if not os.path.exists(path):
     return 0
@@ -142,7 +134,7 @@ def encoder_variables(method, state) -> tuple[str, dict, dict]:
   """The encoder to export: ``method.encoder_variables(state)`` where the method defines one.
 
   Args:
-    method: a method module (see the module docstring).
+    method: a method module (the contract is in `train`).
     state: its final train state.
 
   Returns:
@@ -174,8 +166,15 @@ _STEP_CACHE: dict = {}
 def make_train_step(method, config, mesh):
   """``jit(method.train_step)`` with the state replicated and the batch sharded on ``data``.
 
-  Also returns whether every metric of the step is finite, computed on device so that the host
-  only syncs at logging and checkpoint steps.
+  Args:
+    method: a method module.
+    config: the resolved config (the loop-only keys are dropped before it enters the step).
+    mesh: the device mesh.
+
+  Returns:
+    ``step(state, batch) -> (state, metrics, finite)``; ``finite`` says whether every metric is
+    finite, computed on device so that the host only syncs at logging and checkpoint steps. One
+    compiled step is shared per (method, config, devices).
   """
 
   def step(state, batch):
@@ -225,7 +224,14 @@ def init_state(method, config, batch, mesh):
 
 def export_preprocess(config) -> dict | None:
   """The evaluation transform matching the training resolution: the protocol's resize 256 /
-  crop 224 scaled to the crop the encoder was trained on (``config.aug.out_size``)."""
+  crop 224 scaled to the crop the encoder was trained on (``config.aug.out_size``).
+
+  Args:
+    config: the resolved config.
+
+  Returns:
+    The `Preprocess` fields to export, or None without ``config.aug.out_size``.
+  """
   if "aug" not in config or "out_size" not in config.aug:
     return None
   size = int(config.aug.out_size)
@@ -239,7 +245,14 @@ def export_preprocess(config) -> dict | None:
 
 
 def describe_setting(config) -> str:
-  """The choices that decide which config keys a run reads (for error messages)."""
+  """The choices that decide which config keys a run reads (for error messages).
+
+  Args:
+    config: the config.
+
+  Returns:
+    E.g. ``"this run (method 'mocov3', data.source='records', model.arch='resnet50')"``.
+  """
   parts = [f"method {config.get('method', '')!r}"]
   for sec, key in (("data", "source"), ("model", "arch"), ("optim", "name")):
     if sec in config and key in config[sec]:
@@ -260,8 +273,41 @@ def train(
 ) -> dict[str, float]:
   """Run (or resume) ``method`` for ``config.num_steps`` steps in ``workdir``.
 
+  1. Validates the config (`validate_config`) and the first batch (``method.validate``) before any
+     work; refuses to resume a workdir whose ``config.json`` differs from the config unless every
+     difference is allowed (``config_guard.check_resume``: a new ``num_steps``, log or checkpoint
+     cadence, recorded in ``workdir/config_changes.jsonl``); refuses command-line ``overrides``
+     that the run does not read (the config is seen through a ``config_guard.ReadRecorder`` while
+     the data, the first batch's checks, ``init`` and a trace of ``train_step`` read it) and input
+     paths that do not exist; then writes the resolved config to ``workdir/config.json``.
+  2. Builds the mesh (all devices, ``data`` axis), restores the latest checkpoint of ``workdir``
+     or initialises with ``method.init``, and places the state replicated.
+  3. Steps ``jax.jit(method.train_step)`` over batches sharded on ``data`` (multi-host: each
+     process feeds its own slice), logging metrics to JSON lines and TensorBoard.
+  4. Checkpoints atomically every ``config.checkpoint_every`` steps and at the end (keeping the
+     last ``config.keep_checkpoints``), only after checking that every loss since the last check
+     was finite; a NaN/Inf stops the run with `NonFiniteLossError` naming the step and metric, and
+     the last good checkpoint stays.
+  5. Exports the encoder alone to ``workdir/encoder`` (`vipro_jax.train.export`).
+
+  Resuming from step S first drops the ``metrics.jsonl`` rows past S, and is exact: the step's
+  randomness is ``fold_in(state.rng, step)`` and the data iterator is rebuilt at ``start_step``,
+  so N steps, stop, resume and N more give the same parameters as 2N steps straight.
+
+  Method contract (what a new method module implements):
+
+  * ``init(rng, config, batch)`` -> the train state;
+  * ``train_step(state, batch, config)`` -> ``(state, metrics)``; must not read the loop's
+    ``LOOP_ONLY_KEYS``;
+  * ``make_data(config, *, start_step, process_index, process_count)`` -> batch iterator
+    (``common.data_maker(kind)`` builds the usual one);
+  * ``validate(config, batch)``: raises on a config or batch the method cannot use;
+  * optional ``resolve_config(config)`` (``common.epochs_resolver(unit)``: epochs -> steps) and
+    ``encoder_variables(state)`` (default: ``common.backbone_export``, the backbone its
+    ``common.ApplyFn`` names).
+
   Args:
-    method: a method module (module docstring).
+    method: a method module implementing the contract above.
     config: the resolved config.
     workdir: run directory (checkpoints, metrics, config, encoder); resumed when it has a
       checkpoint.

@@ -27,6 +27,12 @@ class MetricWriter:
         self._tb = None
 
   def write(self, step: int, scalars: dict) -> None:
+    """Appends one row to ``metrics.jsonl`` (non-finite values as strings) and to TensorBoard.
+
+    Args:
+      step: the step.
+      scalars: ``{name: scalar}``.
+    """
     row = {"step": int(step), "time": round(time.time(), 3)}
     for k, v in scalars.items():
       v = float(v)
@@ -42,6 +48,14 @@ class MetricWriter:
 
 
 def read_metrics(workdir: str) -> list[dict]:
+  """The logged metric rows of a run.
+
+  Args:
+    workdir: the run directory.
+
+  Returns:
+    The rows of ``workdir/metrics.jsonl`` ([] when absent).
+  """
   path = os.path.join(workdir, "metrics.jsonl")
   if not os.path.exists(path):
     return []

@@ -1,9 +1,5 @@
-"""The train state every method shares: a pytree, so it is checkpointed and sharded as a whole.
-
-``TrainState(step, params, batch_stats, opt_state, rng, extra)``; ``apply_fn`` and ``tx`` are
-static (not leaves). ``extra`` holds method-specific arrays (MoCo-v3's momentum encoder, ...).
-``rng`` is a raw ``uint32[2]`` key; a step's randomness is ``jax.random.fold_in(rng, step)``, which
-makes a resumed run draw the same numbers as an uninterrupted one.
+"""The train state every method shares (`TrainState`): a pytree, so it is checkpointed and sharded
+as a whole.
 """
 
 from __future__ import annotations
@@ -18,6 +14,11 @@ import optax
 
 @flax.struct.dataclass
 class TrainState:
+  """``TrainState(step, params, batch_stats, opt_state, rng, extra)``; ``apply_fn`` and ``tx`` are
+  static (not leaves). ``extra`` holds method-specific arrays (MoCo-v3's momentum encoder, ...).
+  ``rng`` is a raw ``uint32[2]`` key; a step's randomness is ``fold_in(rng, step)``, so a resumed
+  run draws the same numbers as an uninterrupted one."""
+
   step: jax.Array
   params: Any
   batch_stats: Any
@@ -29,6 +30,19 @@ class TrainState:
 
   @classmethod
   def create(cls, *, apply_fn, params, tx, rng, batch_stats=None, extra=None) -> "TrainState":
+    """A state at step 0 with ``tx.init(params)``.
+
+    Args:
+      apply_fn: the model's apply (static).
+      params: parameters.
+      tx: the optax transformation (static).
+      rng: base PRNG key (each step uses ``fold_in(rng, step)``).
+      batch_stats: BatchNorm statistics (default {}).
+      extra: method-specific state, e.g. momentum parameters (default {}).
+
+    Returns:
+      The `TrainState`.
+    """
     return cls(
       step=jnp.zeros((), jnp.int32),
       params=params,
@@ -41,9 +55,19 @@ class TrainState:
     )
 
   def step_rng(self) -> jax.Array:
+    """This step's key: ``fold_in(rng, step)`` (so resuming is exact)."""
     return jax.random.fold_in(self.rng, self.step)
 
   def apply_gradients(self, grads, **changes) -> "TrainState":
+    """One optimiser update.
+
+    Args:
+      grads: gradients shaped like ``params``.
+      **changes: other fields to replace (e.g. ``batch_stats``).
+
+    Returns:
+      The state with step + 1.
+    """
     updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
     params = optax.apply_updates(self.params, updates)
     return self.replace(step=self.step + 1, params=params, opt_state=opt_state, **changes)
