@@ -34,6 +34,7 @@ def _run_sh(tmp_path, *flags, timeout=900):
     return p, json.load(f)
 
 
+@pytest.mark.slow  # the benchmark script end to end: ~2 CPU minutes of compiles
 @pytest.mark.timeout(960)  # the subprocess's own limit (900 s) must fire first, with its output
 def test_smoke_without_mjx(tmp_path):
   # float32 train row: shares its compile with the f32 check (one MoCo-v3 compile on this CPU)

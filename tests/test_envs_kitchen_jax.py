@@ -69,7 +69,13 @@ def mx():
   return mjx.put_model(KJ.KitchenJaxTask("knob1_on").mj_model())
 
 
-@pytest.fixture(scope="module", params=K.TASKS)
+# Each task's core compiles its own functions (its constants are closed over), ~25 s per task on 2
+# CPU cores: the default suite checks the grasp task and the knob task, `-m slow` all five.
+DEFAULT_TASKS = ("sdoor_open", "light_on")
+TASK_PARAMS = [t if t in DEFAULT_TASKS else pytest.param(t, marks=pytest.mark.slow) for t in K.TASKS]
+
+
+@pytest.fixture(scope="module", params=TASK_PARAMS)
 def episode(request, mx):
   jt, m, d, template, rec = _episode(request.param, SEED)
   return jt, m, d, template, rec, mx.replace(body_pos=jnp.asarray(m.body_pos, mx.body_pos.dtype))
