@@ -46,7 +46,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 
 test: install lint
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile -p no:cacheprovider --durations=15
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile -p no:cacheprovider --durations=30
 
 test-slow: install
 	$(PY) -m pytest -q -m slow -p no:cacheprovider --durations=15
