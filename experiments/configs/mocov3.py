@@ -34,7 +34,9 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.model.update(arch="resnet18", width=8)
     c.mocov3.update(proj_hidden=64, dim=32, pred_hidden=64, temperature=0.2, momentum=0.9)
     c.data.update(source="synthetic", image_size=40)
-    c.aug.update(out_size=32)
+    # Crops over the whole 40-px image at scale (0.2, 1) left the 60-step loss ratio at 0.88-0.92
+    # (the check needs < 0.9); (0.35, 1) gives 0.85.
+    c.aug.update(out_size=32, crop_scale=(0.35, 1.0))
     c.optim.update(base_lr=320.0, warmup_steps=5)  # lr 20 at batch 16
   elif variant == "quickstart":
     # The quick-start's stage 1: EgoNet records built from the offline corpus, a small ResNet-18
