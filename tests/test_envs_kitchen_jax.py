@@ -72,7 +72,9 @@ def mx():
 # Each task's core compiles its own functions (its constants are closed over), ~25 s per task on 2
 # CPU cores: the default suite checks the grasp task and the knob task, `-m slow` all five.
 DEFAULT_TASKS = ("sdoor_open", "light_on")
-TASK_PARAMS = [t if t in DEFAULT_TASKS else pytest.param(t, marks=pytest.mark.slow) for t in K.TASKS]
+TASK_PARAMS = [
+  t if t in DEFAULT_TASKS else pytest.param(t, marks=pytest.mark.slow) for t in K.TASKS
+]
 
 
 @pytest.fixture(scope="module", params=TASK_PARAMS)
