@@ -133,7 +133,7 @@ _REFERENCE = textwrap.dedent("""
       yield {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
   method = types.SimpleNamespace(**{k: getattr(base, k) for k in
-                                    ("init", "train_step", "encoder_variables", "validate")})
+                                    ("init", "train_step", "validate")})
   method.make_data, method.__name__ = make_data, "two_host_reference"
   loop.train(method, config, workdir, progress=False)
 """)
