@@ -15,8 +15,9 @@ your cluster does (SLURM, a TPU pod, or ``JAX_COORDINATOR_ADDRESS``/``--num_proc
 from __future__ import annotations
 
 import json
+import sys
 
-from absl import app, flags, logging
+from absl import app, flags
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -67,12 +68,12 @@ def main(argv):
   if "method" not in config:
     raise ValueError("the config must name its method (config.method)")
   method = load_method(config.method)
-  logging.info(
-    "method %s, %d devices over %d processes",
-    config.method,
-    jax.device_count(),
-    jax.process_count(),
-  )
+  if jax.process_index() == 0:  # a result line, whatever the log level
+    print(
+      f"method {config.method}, {jax.device_count()} devices over {jax.process_count()} processes",
+      file=sys.stderr,
+      flush=True,
+    )
   overrides = config_flags.get_override_values(flags.FLAGS["config"])
   final = loop.train(
     method,
