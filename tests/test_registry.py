@@ -69,10 +69,10 @@ def test_methods_table_is_every_method_module_and_every_config_names_one():
     assert METHODS.get(name).__name__ == f"vipro_jax.methods.{name}"
     cfg = registry.load(f"experiments.configs.{name}").get_config("tiny")
     assert cfg.method == name
-  from experiments import pretrain
-
-  with pytest.raises(ValueError, match="is not a method; valid: .*'mocov3'"):
-    pretrain.load_method("byol")
+  # (not experiments.pretrain in-process: its absl flags clash with other entry points' in one
+  # pytest worker)
+  with pytest.raises(ValueError, match="unknown method 'byol'; valid: .*mocov3"):
+    METHODS.get("byol")
 
 
 def test_every_suite_has_an_expert_and_its_lists_come_from_the_numpy_core():
