@@ -18,6 +18,8 @@ import textwrap
 import numpy as np
 import pytest
 
+from tests.checkpoint_reading import raw_checkpoint
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -139,21 +141,6 @@ _REFERENCE = textwrap.dedent("""
 """)
 
 
-def _raw_checkpoint(directory, step):
-  """Every array of a checkpoint, on this process's first device (whatever topology wrote it)."""
-  import jax
-  import orbax.checkpoint as ocp
-
-  path = os.path.join(directory, str(step), "default")
-  ckptr = ocp.StandardCheckpointer()
-  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  target = jax.tree_util.tree_map(
-    lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=dev),
-    ckptr.metadata(path).item_metadata,
-  )
-  return ckptr.restore(path, target)
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(4000)
 def test_pretrain_two_processes_equal_one_process_two_devices(tmp_path):
@@ -192,9 +179,9 @@ def test_pretrain_two_processes_equal_one_process_two_devices(tmp_path):
   ]
   outs = _run_all(cmds, _env(1), timeout=3000)
   assert "2 devices over 2 processes" in outs[0][2]
-  a = jax.tree_util.tree_flatten_with_path(_raw_checkpoint(os.path.join(ref, "checkpoints"), STEPS))
+  a = jax.tree_util.tree_flatten_with_path(raw_checkpoint(os.path.join(ref, "checkpoints"), STEPS))
   b = jax.tree_util.tree_flatten_with_path(
-    _raw_checkpoint(os.path.join(multi, "checkpoints"), STEPS)
+    raw_checkpoint(os.path.join(multi, "checkpoints"), STEPS)
   )
   assert [p for p, _ in a[0]] == [p for p, _ in b[0]] and len(a[0]) > 10
   for (path, x), (_, y) in zip(a[0], b[0]):

@@ -21,6 +21,7 @@ import time
 import numpy as np
 import pytest
 
+from tests.checkpoint_reading import raw_checkpoint
 from vipro_jax.train.checkpoint import FAULT_ENV, Checkpointer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -95,21 +96,6 @@ def _pretrain(workdir, cache, **env):
   return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3000)
 
 
-def _raw_checkpoint(directory, step):
-  """Every array of a checkpoint, on this process's first device (whatever topology wrote it)."""
-  import jax
-  import orbax.checkpoint as ocp
-
-  path = os.path.join(directory, str(step), "default")
-  ckptr = ocp.StandardCheckpointer()
-  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  target = jax.tree_util.tree_map(
-    lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=dev),
-    ckptr.metadata(path).item_metadata,
-  )
-  return ckptr.restore(path, target)
-
-
 def _leaves(tree):
   import jax
 
@@ -133,7 +119,7 @@ def test_pretrain_killed_mid_checkpoint_resumes_bit_exact(tmp_path):
   r = _pretrain(killed, cache)
   assert r.returncode == 0, r.stderr[-3000:]
   assert "resumed from step 3" in r.stderr
-  a, b = _raw_checkpoint(os.path.join(straight, "checkpoints"), 8), _raw_checkpoint(ck, 8)
+  a, b = raw_checkpoint(os.path.join(straight, "checkpoints"), 8), raw_checkpoint(ck, 8)
   la, lb = _leaves(a), _leaves(b)
   assert [p for p, _ in la] == [p for p, _ in lb] and len(la) > 10
   for (path, x), (_, y) in zip(la, lb):
