@@ -114,3 +114,22 @@ def test_a_real_entry_point_prints_no_log_lines_by_default(tmp_path):
   assert "### Table IV" in p.stdout and not _LOG_LINE.search(p.stderr), p.stderr[-2000:]
   p = _run([*cmd, "--verbosity=2"])  # matplotlib's lines are DEBUG: absl's level 2
   assert p.returncode == 0 and _LOG_LINE.search(p.stderr), p.stderr[-2000:]
+
+
+def test_a_bc_sweep_imports_neither_brax_nor_mjx():
+  # brax imports mujoco.mjx, whose import prints "Failed to import warp" on machines without
+  # NVIDIA's warp: a BC sweep needs neither, so its output stays clean.
+  code = textwrap.dedent(
+    """
+    import sys
+    from experiments.configs import eval_bc
+    from vipro_jax.evaluation import sweep
+    from vipro_jax.envs import native
+    sweep.config_reads(eval_bc.get_config("tiny"), [("s", "scratch:resnet18:width=8,image_size=32")])
+    print(sorted(m for m in ("brax", "mujoco.mjx") if m in sys.modules))
+    """
+  )
+  p = _run([sys.executable, "-c", code])
+  assert p.returncode == 0, p.stderr[-2000:]
+  assert p.stdout.strip().splitlines()[-1] == "[]", p.stdout
+  assert "warp" not in p.stdout + p.stderr

@@ -228,7 +228,6 @@ def config_reads(config, encoders: Sequence[tuple[str, str]], explicit_encoders:
     A set of dotted keys; the keys of ``config`` outside it do not affect this sweep.
   """
   from vipro_jax.policies import bc as bc_lib
-  from vipro_jax.policies import ppo as ppo_lib
 
   flat = config_guard.flatten(config)
   specs = [spec for _, spec in encoders]
@@ -251,6 +250,9 @@ def config_reads(config, encoders: Sequence[tuple[str, str]], explicit_encoders:
     if pixels:
       reads |= {"feature_cache_dir", "embed_batch_size"}
   else:
+    # Only a PPO sweep imports the PPO module (and brax with it).
+    from vipro_jax.policies import ppo as ppo_lib
+
     if pixels:
       reads.add("demo_dir")  # the camera is checked against the demos' manifest
     fields = {f.name for f in dataclasses.fields(ppo_lib.PPOHyper)} | {"episodes_per_iteration"}
