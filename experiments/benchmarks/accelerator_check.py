@@ -52,6 +52,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from vipro_jax import verbosity
+
 # Tolerances of the checks (rel. errors; MJX: max |qpos| difference in metres / radians).
 TOL = {
   "train_loss": 1e-3,
@@ -544,6 +546,7 @@ def parse_args(argv=None):
   )
   p.add_argument("--budget_s", type=float, default=450.0, help="wall-clock budget of all rows")
   p.add_argument("--json", default="", help="also write the rows as JSON here")
+  p.add_argument("--verbosity", type=int, default=0, help="library log lines: 0 quiet, 1, 2")
   a = p.parse_args(argv)
   d = dict(
     train_batch=(8, 256),
@@ -563,6 +566,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> list:
   args = parse_args(argv)
+  verbosity.quiet(args.verbosity)  # before jax initialises a backend
   t_start = time.perf_counter()
   import jax
 

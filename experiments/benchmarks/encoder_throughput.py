@@ -24,6 +24,8 @@ import time
 
 import numpy as np
 
+from vipro_jax import verbosity
+
 
 def _time(fn, reps):
   out = []
@@ -103,7 +105,9 @@ def main():
   ap.add_argument(
     "--variants", default="", help="extra JAX variants: name=opt:value,opt:value;name2=..."
   )
+  ap.add_argument("--verbosity", type=int, default=0, help="library log lines: 0 quiet, 1, 2")
   args = ap.parse_args()
+  verbosity.quiet(args.verbosity)  # before jax initialises a backend
 
   import jax
   import jax.numpy as jnp
