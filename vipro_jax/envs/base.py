@@ -51,46 +51,113 @@ class TaskCore(abc.ABC):
 
     `for_mjx=True` applies the geometry adaptation MJX needs (e.g. cylinders -> convex prisms). A
     suite that uses one model for both backends returns the adapted model in both cases.
+
+    Args:
+      for_mjx: build the MJX-adapted model.
+
+    Returns:
+      A new, uncompiled `mujoco.MjSpec` (the caller compiles it).
     """
 
   def bind(self, model: Any, data: Any) -> None:
-    """Attaches the core to a compiled (model, data) pair before first use (default: no-op)."""
+    """Attaches the core to a compiled (model, data) pair before first use (default: no-op).
+
+    Args:
+      model: the compiled `mujoco.MjModel` built from `build_spec`.
+      data: its `mujoco.MjData`.
+    """
     del model, data
 
   @abc.abstractmethod
   def reset(self, model: Any, data: Any, seed: int) -> None:
-    """Deterministic randomised start from `seed`; leaves `data` forward-computed."""
+    """Deterministic randomised start from `seed`; leaves `data` forward-computed.
+
+    Args:
+      model: the env's `mujoco.MjModel` (written to when `per_episode_model_fields` is not empty).
+      data: its `mujoco.MjData`, written in place.
+      seed: integer seed; equal seeds give equal starts.
+    """
 
   @abc.abstractmethod
   def set_action(self, model: Any, data: Any, action: np.ndarray) -> None:
-    """Clips `action` f[A] as the suite defines and writes it into data.ctrl / data.mocap_*."""
+    """Clips `action` f[A] as the suite defines and writes it into data.ctrl / data.mocap_*.
+
+    Args:
+      model: the env's `mujoco.MjModel`.
+      data: its `mujoco.MjData`, written in place.
+      action: f[A] policy action, possibly out of range.
+    """
 
   def post_step(self, model: Any, data: Any) -> None:
-    """Bookkeeping after the physics of one environment step (default: nothing)."""
+    """Bookkeeping after the physics of one environment step (default: nothing).
+
+    Args:
+      model: the env's `mujoco.MjModel`.
+      data: its `mujoco.MjData` after the step's physics.
+    """
     del model, data
 
   @abc.abstractmethod
   def observe(self, model: Any, data: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Returns (proprio f32[P], state f32[S])."""
+    """The observation of the current state (no pixels).
+
+    Args:
+      model: the env's `mujoco.MjModel`.
+      data: its forward-computed `mujoco.MjData`.
+
+    Returns:
+      ``(proprio f32[P], state f32[S])``.
+    """
 
   @abc.abstractmethod
   def reward(self, model: Any, data: Any) -> float:
-    """Dense reward of the current step."""
+    """Dense reward of the current step.
+
+    Args:
+      model: the env's `mujoco.MjModel`.
+      data: its `mujoco.MjData` after the step.
+
+    Returns:
+      The reward as a python float.
+    """
 
   @abc.abstractmethod
   def solved(self, model: Any, data: Any) -> bool:
-    """This step's success flag (MetaWorld: env's success; kitchen: all joints near goal)."""
+    """This step's success flag (MetaWorld: env's success; kitchen: all joints near goal).
+
+    Args:
+      model: the env's `mujoco.MjModel`.
+      data: its `mujoco.MjData` after the step.
+
+    Returns:
+      True when the task is solved in the current state.
+    """
 
   @abc.abstractmethod
   def episode_success(self, solved_history: np.ndarray) -> bool:
-    """Episode success from the per-step flags bool[T] of the episode so far."""
+    """Episode success from the per-step flags of the episode so far.
+
+    Args:
+      solved_history: bool[T], `solved` at each of the T steps taken so far.
+
+    Returns:
+      The episode's success under the suite's rule.
+    """
 
   def get_task_state(self) -> Any:
-    """Snapshot of the per-episode Python-side task state (default: None, no such state)."""
+    """Snapshot of the per-episode Python-side task state (default: None, no such state).
+
+    Returns:
+      An opaque value for `set_task_state`, or None when the core keeps no such state.
+    """
     return None
 
   def set_task_state(self, task_state: Any) -> None:
-    """Restores a snapshot taken by `get_task_state` (default: nothing to restore)."""
+    """Restores a snapshot taken by `get_task_state` (default: nothing to restore).
+
+    Args:
+      task_state: a value `get_task_state` returned.
+    """
     del task_state
 
 
@@ -154,7 +221,18 @@ class EnvSpec:
 
   @classmethod
   def of_core(cls, core: TaskCore, num_envs: int, state_dim: int, **kw) -> EnvSpec:
-    """The spec of `num_envs` copies of `core` (`kw`: cameras, image_size, render, backend)."""
+    """The spec of `num_envs` copies of `core`.
+
+    Args:
+      core: the task core (gives suite, task, horizon, action and proprio sizes).
+      num_envs: N.
+      state_dim: S, the size of ``obs["state"]``.
+      **kw: ``cameras``, ``image_size`` and ``render`` (required; a missing one raises KeyError)
+        and ``backend``.
+
+    Returns:
+      The `EnvSpec`.
+    """
     return cls(
       suite=core.suite,
       task=core.task,
@@ -207,50 +285,79 @@ class BatchedEnv(abc.ABC):
 
   @property
   def suite(self) -> str:
+    """Returns: the suite name, e.g. ``"metaworld"`` or ``"kitchen"``."""
     return self.spec.suite
 
   @property
   def task(self) -> str:
+    """Returns: the task name within the suite."""
     return self.spec.task
 
   @property
   def num_envs(self) -> int:
+    """Returns: N, the number of environments stepped together."""
     return self.spec.num_envs
 
   @property
   def horizon(self) -> int:
+    """Returns: the episode length in environment steps."""
     return self.spec.horizon
 
   @property
   def action_dim(self) -> int:
+    """Returns: A, the action size."""
     return self.spec.action_dim
 
   @property
   def proprio_dim(self) -> int:
+    """Returns: P, the size of ``obs["proprio"]``."""
     return self.spec.proprio_dim
 
   @property
   def state_dim(self) -> int:
+    """Returns: S, the size of ``obs["state"]``."""
     return self.spec.state_dim
 
   @property
   def cameras(self) -> tuple[str, ...]:
+    """Returns: the camera names, the keys of ``obs["pixels"]``."""
     return self.spec.cameras
 
   @property
   def image_size(self) -> int:
+    """Returns: the rendered images' side in pixels (square images)."""
     return self.spec.image_size
 
   @abc.abstractmethod
   def reset(self, seeds: Sequence[int]) -> dict[str, Any]:
-    """Resets every env from its seed; returns obs."""
+    """Resets every env from its seed.
+
+    Args:
+      seeds: one integer seed per env (N); the backends also accept None (seed + episode * N +
+        [0, N)). A wrong count raises ValueError.
+
+    Returns:
+      The first observation, as in the class docstring.
+    """
 
   @abc.abstractmethod
   def step(self, actions: np.ndarray) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
-    """Steps every env once; returns (obs, reward f32[N], done bool[N], info)."""
+    """Steps every env once.
+
+    Args:
+      actions: f32[N, A]; a wrong shape or NaN/inf raises ValueError, stepping before `reset` or
+        past the horizon raises RuntimeError.
+
+    Returns:
+      ``(obs, reward f32[N], done bool[N], info)`` as in the class docstring.
+    """
 
   def render(self) -> dict[str, np.ndarray]:
-    """Pixels of the current state {camera: uint8[N, H, W, 3]} (even when render=False)."""
+    """Pixels of the current state (even when render=False).
+
+    Returns:
+      ``{camera: uint8[N, H, W, 3]}``.
+    """
     raise NotImplementedError
 
   # --- checks shared by the backends (they keep `_seed`, `_episode`, `_t` and `_where`) ----------

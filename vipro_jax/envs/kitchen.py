@@ -275,6 +275,10 @@ class KitchenTask(TaskCore):
 
   # ---------------------------------------------------------------- model
   def build_spec(self, for_mjx: bool = False) -> mujoco.MjSpec:
+    """See TaskCore.build_spec; one model for both backends (adapted when ``adapt_geometry``).
+
+    Raises ValueError for ``for_mjx=True`` without ``adapt_geometry``.
+    """
     if for_mjx and not self.adapt_geometry:
       raise ValueError(
         "kitchen: for_mjx=True needs the adapted geometry (KitchenTask(task, "
@@ -291,7 +295,15 @@ class KitchenTask(TaskCore):
     return spec
 
   def bind(self, model: mujoco.MjModel, data: Any = None) -> None:
-    """Caches ids and the derived arrays (goal, tolerance) of a compiled model."""
+    """Caches ids and the derived arrays (goal, tolerance) of a compiled model.
+
+    A no-op when `model` is the model already bound.
+
+    Args:
+      model: a model compiled from `build_spec`; missing joints, robot joints not at qpos[:9] or
+        no desk body under the world raise ValueError.
+      data: unused.
+    """
     del data
     if self._bound_model is model:
       return
@@ -333,6 +345,7 @@ class KitchenTask(TaskCore):
 
   # ---------------------------------------------------------------- episode
   def reset(self, model, data, seed: int) -> None:
+    """See TaskCore.reset; arm start + U(+-0.1 rad) noise, desk (and kettle) shifted in the model."""
     self.bind(model)
     rng = np.random.default_rng(seed)
     mujoco.mj_resetDataKeyframe(model, data, 0)
@@ -353,6 +366,10 @@ class KitchenTask(TaskCore):
     mujoco.mj_forward(model, data)
 
   def set_action(self, model, data, action) -> None:
+    """See TaskCore.set_action; joint velocities f[9] -> clipped position ctrl.
+
+    Raises ValueError when `action` is not of shape (9,) or has NaN/inf.
+    """
     self.bind(model)
     a = np.asarray(action, dtype=np.float64)
     if a.shape != (ACTION_DIM,):
@@ -362,27 +379,46 @@ class KitchenTask(TaskCore):
     data.ctrl[:] = velocity_action_to_ctrl(data.qpos[:9], a, self.ctrl_low, self.ctrl_high, self.dt)
 
   def post_step(self, model, data) -> None:
+    """See TaskCore.post_step (nothing to do in the kitchen)."""
     del model, data
 
   # ---------------------------------------------------------------- readouts
   def desk_offset(self, model, data) -> np.ndarray:
-    """The desk's offset from its default position this episode, f64[3] (the last 3 of state)."""
+    """The desk's offset from its default position this episode (the last 3 of state).
+
+    Args:
+      model: the env's model (its ``body_pos`` holds this episode's desk position).
+      data: unused.
+
+    Returns:
+      f64[3], metres.
+    """
     self.bind(model)
     del data
     return np.asarray(model.body_pos[self.desk_body]) - self.desk_pos0
 
   def observe(self, model, data) -> tuple[np.ndarray, np.ndarray]:
+    """See TaskCore.observe; proprio = qpos[:9], state = [qpos, qvel, desk offset f[3]]."""
     self.bind(model)
     proprio = np.asarray(data.qpos[:PROPRIO_DIM], dtype=np.float32).copy()
     state = np.concatenate([data.qpos, data.qvel, self.desk_offset(model, data)]).astype(np.float32)
     return proprio, state
 
   def tracked_qpos(self, model, data) -> np.ndarray:
-    """The values of the tracked joints (`TRACKED_JOINTS` order)."""
+    """The values of the tracked joints.
+
+    Args:
+      model: the env's model.
+      data: its data.
+
+    Returns:
+      f64[len(TRACKED_JOINTS)], in `TRACKED_JOINTS` order.
+    """
     self.bind(model)
     return np.asarray(data.qpos)[self.tracked_qpos_adr]
 
   def reward(self, model, data) -> float:
+    """See TaskCore.reward; -|q - goal| / range of the task joint - 0.5 x gripper-handle distance."""
     self.bind(model)
     q = float(data.qpos[self.tracked_qpos_adr[self.task_index]])
     joint_term = abs(q - self.goal[self.task_index]) / self.tracked_range[self.task_index]
@@ -390,13 +426,17 @@ class KitchenTask(TaskCore):
     return float(-joint_term - REACH_WEIGHT * reach)
 
   def solved(self, model, data) -> bool:
+    """See TaskCore.solved; every tracked joint within 0.15 x its range of the goal."""
     return bool(solved_from_qpos(self.tracked_qpos(model, data), self.goal, self.tolerance))
 
   def episode_success(self, solved_history) -> bool:
+    """See TaskCore.episode_success; solved on more than `MIN_SOLVED_STEPS` steps."""
     return episode_success_rule(solved_history)
 
   def get_task_state(self) -> Any:
+    """See TaskCore.get_task_state; the kitchen keeps no Python-side state (returns None)."""
     return None
 
   def set_task_state(self, task_state: Any) -> None:
+    """See TaskCore.set_task_state (nothing to restore)."""
     del task_state

@@ -198,14 +198,17 @@ class MetaWorldTask(TaskCore):
 
   # --- model -----------------------------------------------------------------------------------
   def build_spec(self, for_mjx: bool | None = None) -> mujoco.MjSpec:
+    """See TaskCore.build_spec; `for_mjx=None` uses the core's own ``for_mjx``."""
     return build_spec(self.task, self.for_mjx if for_mjx is None else for_mjx)
 
   @property
   def model(self) -> mujoco.MjModel:
+    """Returns: the `mujoco.MjModel` the metaworld env currently reads (the bound one)."""
     return self.env.model
 
   @property
   def data(self) -> mujoco.MjData:
+    """Returns: the `mujoco.MjData` the metaworld env currently reads and writes."""
     return self.env.data
 
   def bind(self, model, data) -> None:
@@ -214,6 +217,10 @@ class MetaWorldTask(TaskCore):
     Also applies, in place on `model`, the one post-compile change metaworld's env makes to its
     model (`reset_mocap_welds`: the mocap weld's relpose); backends bind before copying the model
     to a device.
+
+    Args:
+      model: a compiled model of this task (same nq and nbody, else ValueError).
+      data: its `mujoco.MjData`.
     """
     if model.nq != self.env.model.nq or model.nbody != self.env.model.nbody:
       raise ValueError(f"metaworld {self.task}: bound model differs from the task's model")
@@ -227,6 +234,7 @@ class MetaWorldTask(TaskCore):
 
   # --- episode ---------------------------------------------------------------------------------
   def reset(self, model, data, seed: int) -> None:
+    """See TaskCore.reset; ``env.seed(seed); env.reset()`` on the metaworld env (binds if needed)."""
     self._check_bound(model, data)
     obs = reference_reset(self.env, seed)
     self._obs = obs
@@ -235,13 +243,21 @@ class MetaWorldTask(TaskCore):
     self._action = np.zeros(4)
 
   def clip_action(self, action: np.ndarray) -> np.ndarray:
-    """The action as f64[4] clipped to the action space ([-1, 1]); ValueError on another shape."""
+    """The action clipped to the action space ([-1, 1]).
+
+    Args:
+      action: array-like of 4 values (any shape that flattens to 4).
+
+    Returns:
+      f64[4]; raises ValueError when `action` does not have 4 values.
+    """
     a = np.asarray(action, dtype=np.float64).reshape(-1)
     if a.shape != (4,):
       raise ValueError(f"metaworld {self.task}: action must have shape (4,), got {a.shape}")
     return np.clip(a, self.action_low, self.action_high)
 
   def set_action(self, model, data, action: np.ndarray) -> None:
+    """See TaskCore.set_action; raises ValueError once the episode reached the horizon."""
     self._check_bound(model, data)
     env = self.env
     if env.curr_path_length >= env.max_path_length:
@@ -252,6 +268,7 @@ class MetaWorldTask(TaskCore):
     data.ctrl[:] = (a[-1], -a[-1])
 
   def post_step(self, model, data) -> None:
+    """See TaskCore.post_step; computes obs, reward and info as `SawyerXYZEnv.step` does."""
     env = self.env
     mujoco.mj_rnePostConstraint(model, data)
     env.curr_path_length += 1
@@ -265,26 +282,31 @@ class MetaWorldTask(TaskCore):
     self._reward, self._info = env.evaluate_state(obs, self._action)
 
   def observe(self, model, data) -> tuple[np.ndarray, np.ndarray]:
+    """See TaskCore.observe; proprio f32[4] = obs[:4], state f32[39] = the obs of `post_step`."""
     del model, data
     s = np.asarray(self._obs, dtype=np.float32)
     return s[:PROPRIO_DIM].copy(), s
 
   def reward(self, model, data) -> float:
+    """See TaskCore.reward; metaworld's v3 reward computed in `post_step` (0 after reset)."""
     return float(self._reward)
 
   def solved(self, model, data) -> bool:
+    """See TaskCore.solved; metaworld's ``info["success"]`` from `post_step`."""
     return bool(self._info.get("success", False))
 
   @property
   def info(self) -> dict[str, Any]:
+    """Returns: metaworld's ``evaluate_state`` info dict of the last step (the live dict)."""
     return self._info
 
   @property
   def raw_obs(self) -> np.ndarray:
-    """The metaworld observation f64[39] of the current step (what its policies consume)."""
+    """Returns: the metaworld observation f64[39] of the current step (what its policies use)."""
     return self._obs
 
   def episode_success(self, solved_history: np.ndarray) -> bool:
+    """See TaskCore.episode_success; the flag at the last step (False when empty)."""
     h = np.asarray(solved_history, dtype=bool).reshape(-1)
     return bool(h[-1]) if h.size else False
 
@@ -306,6 +328,12 @@ class MetaWorldTask(TaskCore):
   )
 
   def get_task_state(self) -> dict[str, Any]:
+    """See TaskCore.get_task_state; copies of the env's scalar/array attributes plus the core's.
+
+    Returns:
+      A dict of deep copies: the metaworld env's array and scalar attributes (not model, data,
+      spaces or RNGs) and ``"__core__"``: (obs, reward, info, last action).
+    """
     st = {
       k: copy.deepcopy(v)
       for k, v in self.env.__dict__.items()
@@ -320,6 +348,11 @@ class MetaWorldTask(TaskCore):
     return st
 
   def set_task_state(self, task_state: dict[str, Any]) -> None:
+    """See TaskCore.set_task_state.
+
+    Args:
+      task_state: a dict `get_task_state` returned.
+    """
     st = dict(task_state)
     self._obs, self._reward, self._info, self._action = st.pop("__core__")
     for k, v in st.items():
