@@ -72,22 +72,34 @@ class BraxTaskEnv(brax_base.Env):
   # --- brax.envs.base.Env ----------------------------------------------------------------------
   @property
   def observation_size(self):
+    """Returns: ``{"state": (S,), "proprio": (P,)}``, the shapes of ``state.obs``."""
     return {"state": (int(self.task.state_dim),), "proprio": (int(self.task.proprio_dim),)}
 
   @property
   def action_size(self) -> int:
+    """Returns: A, the size of one env's action."""
     return int(self.task.action_dim)
 
   @property
   def backend(self) -> str:
+    """Returns: ``"mjx"``."""
     return "mjx"
 
   @property
   def dt(self) -> float:
+    """Returns: the control period in seconds (model timestep x frame_skip)."""
     return float(self.jax_env.mj_model.opt.timestep) * self.jax_env.frame_skip
 
   def reset_to(self, index, rng: jax.Array) -> brax_base.State:
-    """The env at bank row `index`; `rng` is kept for the next auto-reset draw."""
+    """The env at bank row `index`; `rng` is kept for the next auto-reset draw.
+
+    Args:
+      index: int32[] row of the start bank (traceable).
+      rng: the PRNG key stored in ``state.info["rng"]``.
+
+    Returns:
+      The `brax.envs.base.State` with reward, done and metrics zero.
+    """
     es = self.jax_env.reset(bank_row(self.bank, index))
     zero = jnp.zeros((), jnp.float32)
     return brax_base.State(
@@ -100,6 +112,15 @@ class BraxTaskEnv(brax_base.Env):
     )
 
   def reset(self, rng: jax.Array) -> brax_base.State:
+    """The env at a bank row drawn uniformly with `rng`.
+
+    Args:
+      rng: one raw PRNG key uint32[2] (vmap for a batch); another shape or dtype raises
+        ValueError.
+
+    Returns:
+      The `brax.envs.base.State` (see the class docstring); ``info["rng"]`` is a key split off.
+    """
     rng = jnp.asarray(rng)
     if rng.shape != (2,) or rng.dtype != jnp.uint32:
       raise ValueError(
@@ -111,6 +132,15 @@ class BraxTaskEnv(brax_base.Env):
     return self.reset_to(index, rng)
 
   def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+    """One env step (no auto-reset; see `BankAutoResetWrapper`).
+
+    Args:
+      state: the current `brax.envs.base.State`.
+      action: f32[A] for one env; another shape raises ValueError (batch with vmap).
+
+    Returns:
+      The next state, metrics as in the class docstring.
+    """
     env = self.jax_env
     if jnp.shape(action) != (self.action_size,):
       raise ValueError(
@@ -149,6 +179,16 @@ class BankAutoResetWrapper(brax_base.Wrapper):
     return jax.vmap(base.reset)(rng)
 
   def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+    """Steps, then restarts every env that is done from a fresh bank start.
+
+    Args:
+      state: the (batched) `brax.envs.base.State`.
+      action: f32[..., A].
+
+    Returns:
+      The next state: ``done`` and reward and metrics of this step, but physics, obs and the
+      `ENV_INFO_KEYS` of a fresh start where done.
+    """
     if "steps" in state.info:
       steps = jnp.where(state.done > 0, jnp.zeros_like(state.info["steps"]), state.info["steps"])
       state.info.update(steps=steps)

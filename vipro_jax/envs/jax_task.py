@@ -56,35 +56,108 @@ class JaxTask(Protocol):
   model_fields: tuple[str, ...]  # mjx.Model fields set per episode (from the bank); () if none
 
   def mj_model(self) -> Any:
-    """Host: the MJX-adapted `mujoco.MjModel` (the same one the native backend can use)."""
+    """Host: the MJX-adapted `mujoco.MjModel` (the same one the native backend can use).
+
+    Returns:
+      The compiled `mujoco.MjModel`, cameras included.
+    """
 
   def start_bank(self, seeds) -> dict[str, np.ndarray]:
     """Host: the numpy core's seeded reset for every seed, stacked on a leading axis.
 
     Holds every `BANK_DATA_FIELDS` entry, every `model_fields` entry and whatever `init_state`
     reads (e.g. "goal").
+
+    Args:
+      seeds: K integer seeds.
+
+    Returns:
+      ``{field: array[K, ...]}``; row i is the start the native backend's ``reset(seeds[i])``
+      produces.
     """
 
   def init_state(self, m: Any, d: Any, start: dict[str, jax.Array]) -> TaskState:
-    """TaskState of a fresh episode; `start` is one bank row, `d` already holds its physics."""
+    """TaskState of a fresh episode.
+
+    Args:
+      m: the `mjx.Model` with the episode's `model_fields` applied.
+      d: the `mjx.Data` already holding the start's physics.
+      start: one bank row ``{field: array[...]}`` of `start_bank`.
+
+    Returns:
+      The `TaskState` with ``t = solved_count = 0``.
+    """
 
   def apply_action(self, m: Any, d: Any, ts: TaskState, action: jax.Array) -> tuple[Any, TaskState]:
-    """Clips `action` as the suite does and writes it into d.ctrl / d.mocap_*."""
+    """Clips `action` as the suite does and writes it into d.ctrl / d.mocap_*.
+
+    Args:
+      m: the episode's `mjx.Model`.
+      d: the current `mjx.Data`.
+      ts: the current `TaskState`.
+      action: f32[A], possibly out of range.
+
+    Returns:
+      ``(d, ts)`` with the control written and ``ts.last_action`` the clipped action.
+    """
 
   def after_physics(self, m: Any, d: Any, ts: TaskState) -> tuple[Any, TaskState]:
-    """Bookkeeping after the frame_skip physics steps (step count, target sites, ...)."""
+    """Bookkeeping after the frame_skip physics steps (target sites, cached observations, ...).
+
+    Args:
+      m: the episode's `mjx.Model`.
+      d: the `mjx.Data` after the physics.
+      ts: the `TaskState`; ``ts.t`` still counts the steps before this one.
+
+    Returns:
+      ``(d, ts)`` updated.
+    """
 
   def observe(self, m: Any, d: Any, ts: TaskState) -> dict[str, jax.Array]:
-    """At least {"proprio": f32[P], "state": f32[S]}."""
+    """The observation of the current state (no pixels).
+
+    Args:
+      m: the episode's `mjx.Model`.
+      d: the current `mjx.Data`.
+      ts: the current `TaskState`.
+
+    Returns:
+      At least ``{"proprio": f32[P], "state": f32[S]}``.
+    """
 
   def reward(self, m: Any, d: Any, ts: TaskState) -> jax.Array:
-    """f32[] dense reward of this step."""
+    """Dense reward of this step.
+
+    Args:
+      m: the episode's `mjx.Model`.
+      d: the `mjx.Data` after the step.
+      ts: the `TaskState` after `after_physics`.
+
+    Returns:
+      f32[].
+    """
 
   def solved(self, m: Any, d: Any, ts: TaskState) -> jax.Array:
-    """bool[] this step's flag."""
+    """This step's solved flag.
+
+    Args:
+      m: the episode's `mjx.Model`.
+      d: the `mjx.Data` after the step.
+      ts: the `TaskState` after `after_physics`.
+
+    Returns:
+      bool[].
+    """
 
   def success(self, ts: TaskState) -> jax.Array:
-    """bool[] the suite's episode rule applied to the episode so far."""
+    """The suite's episode rule applied to the episode so far.
+
+    Args:
+      ts: the `TaskState` with this step's ``t`` and ``solved_count``.
+
+    Returns:
+      bool[].
+    """
 
 
 def jax_task_available(suite: str) -> bool:

@@ -62,7 +62,11 @@ class KitchenJaxTask:
 
   # ---------------------------------------------------------------- host
   def mj_model(self) -> mujoco.MjModel:
-    """The MJX-adapted kitchen model (the same model the native backend uses)."""
+    """The MJX-adapted kitchen model (the same model the native backend uses).
+
+    Returns:
+      The task's `mujoco.MjModel` itself (not a copy; its ``body_pos`` holds the XML desk pose).
+    """
     return self._model
 
   def start_bank(self, seeds: Sequence[int]) -> dict[str, np.ndarray]:
@@ -97,7 +101,7 @@ class KitchenJaxTask:
 
   # ---------------------------------------------------------------- pure jnp
   def init_state(self, m: Any, d: Any, start: dict[str, jax.Array]) -> TaskState:
-    """Task state at an episode start (`d` already holds `start`'s physics fields)."""
+    """See JaxTask.init_state; zero counters and action, the task's joint goals f32[9]."""
     del m, d, start
     return TaskState(
       t=jnp.zeros((), jnp.int32),
@@ -140,14 +144,18 @@ class KitchenJaxTask:
     return d.replace(ctrl=ctrl.astype(d.ctrl.dtype)), ts.replace(last_action=a.astype(jnp.float32))
 
   def after_physics(self, m: Any, d: Any, ts: TaskState):
-    """Counts the step taken; returns (d, ts). The caller adds this step's `solved` flag to
-    `ts.solved_count` (the `jax_task` step order)."""
+    """See JaxTask.after_physics; counts the step taken (``ts.t + 1``), `d` unchanged.
+
+    The caller adds this step's `solved` flag to `ts.solved_count` (the `jax_task` step order).
+    """
     del m
     return d, ts.replace(t=ts.t + 1)
 
   def observe(self, m: Any, d: Any, ts: TaskState) -> dict[str, jax.Array]:
-    """{"proprio": qpos[:9] f32[9], "state": [qpos, qvel, desk offset] f32[62]}; the desk offset
-    is read from this env's `m.body_pos`."""
+    """See JaxTask.observe; {"proprio": qpos[:9] f32[9], "state": [qpos, qvel, desk offset] f32[62]}.
+
+    The desk offset is read from this env's `m.body_pos`.
+    """
     del ts
     desk = m.body_pos[self.desk_body].astype(jnp.float32) - self.desk_pos0
     state = jnp.concatenate(
@@ -156,7 +164,7 @@ class KitchenJaxTask:
     return {"proprio": d.qpos[: self.proprio_dim].astype(jnp.float32), "state": state}
 
   def reward(self, m: Any, d: Any, ts: TaskState) -> jax.Array:
-    """-|q_task - g_task| / range_task - REACH_WEIGHT * ||p_grip - p_handle||, f32[]."""
+    """See JaxTask.reward; -|q_task - g_task| / range_task - REACH_WEIGHT * ||p_grip - p_handle||."""
     del m
     q = d.qpos[self.task_qpos_adr].astype(jnp.float32)
     g = ts.goal[self.tracked_index]
@@ -165,16 +173,16 @@ class KitchenJaxTask:
     return -joint_term - jnp.float32(K.REACH_WEIGHT) * jnp.linalg.norm(diff)
 
   def solved(self, m: Any, d: Any, ts: TaskState) -> jax.Array:
-    """Every tracked joint within 0.15 x its range of its goal (`kitchen.solved_from_qpos`)."""
+    """See JaxTask.solved; every tracked joint within 0.15 x its range of its goal."""
     del m
     q = d.qpos[self.tracked_qpos_adr].astype(jnp.float32)
     return K.solved_from_qpos(q, ts.goal, jnp.asarray(self.tolerance), xp=jnp)
 
   def success(self, ts: TaskState) -> jax.Array:
-    """Episode success so far: solved on more than `kitchen.MIN_SOLVED_STEPS` steps."""
+    """See JaxTask.success; solved on more than `kitchen.MIN_SOLVED_STEPS` steps so far."""
     return ts.solved_count > K.MIN_SOLVED_STEPS
 
   @property
   def tracked_index(self) -> int:
-    """Index of the task joint in `kitchen.TRACKED_JOINTS` (and in `TaskState.goal`)."""
+    """Returns: the index of the task joint in `kitchen.TRACKED_JOINTS` (and `TaskState.goal`)."""
     return int(self.core.task_index)

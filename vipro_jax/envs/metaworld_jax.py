@@ -267,7 +267,11 @@ class MetaWorldJaxTask:
 
   # --- host ------------------------------------------------------------------------------------
   def mj_model(self) -> mujoco.MjModel:
-    """A fresh copy of the MJX-adapted model (base object/goal poses, metaworld's mocap welds)."""
+    """A fresh copy of the MJX-adapted model (base object/goal poses, metaworld's mocap welds).
+
+    Returns:
+      A `mujoco.MjModel` (shallow `copy.copy` of the task's model).
+    """
     return copy.copy(self._model)
 
   def start_bank(self, seeds: Sequence[int]) -> dict[str, np.ndarray]:
@@ -296,7 +300,15 @@ class MetaWorldJaxTask:
     return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
 
   def snapshot(self, core: mw.MetaWorldTask) -> dict[str, np.ndarray]:
-    """The live state of a numpy core as one bank row (also used on mid-episode states)."""
+    """The live state of a numpy core as one bank row (also used on mid-episode states).
+
+    Args:
+      core: a `MetaWorldTask` of this task, bound to its own model and data.
+
+    Returns:
+      ``{field: array}``, the keys of a `start_bank` row plus "curr" f32[18] (this frame),
+      "last_action" f32[4], "t" int32 and "success" bool.
+    """
     env, d, m = core.env, core.data, core.model
     row = {f: np.array(getattr(d, f), np.float32) for f in ("qpos", "qvel", "act", "ctrl")}
     row.update(
@@ -323,7 +335,7 @@ class MetaWorldJaxTask:
 
   # --- pure jnp --------------------------------------------------------------------------------
   def init_state(self, m, d, start: dict[str, jax.Array]) -> TaskState:
-    """TaskState of a fresh episode from one start-bank row (`JaxTask.init_state`)."""
+    """See JaxTask.init_state; `start` may also be a `snapshot` row (mid-episode t, action)."""
     del m, d
     obs = jnp.asarray(start["obs"], _F32)
     extra = {k: jnp.asarray(start[k], _F32) for k in _EXTRA_KEYS}
@@ -339,7 +351,14 @@ class MetaWorldJaxTask:
     )
 
   def check_action(self, action: jax.Array) -> jax.Array:
-    """One env's action as f32[4]; ValueError on another shape."""
+    """One env's action, shape-checked.
+
+    Args:
+      action: array-like of shape (4,).
+
+    Returns:
+      f32[4]; raises ValueError on another shape.
+    """
     action = jnp.asarray(action, _F32)
     if action.shape != (self.action_dim,):
       raise ValueError(
@@ -348,6 +367,7 @@ class MetaWorldJaxTask:
     return action
 
   def apply_action(self, m, d, ts: TaskState, action: jax.Array):
+    """See JaxTask.apply_action; clip to [-1, 1], mocap xyz delta x `action_scale`, gripper."""
     del m
     a = jnp.clip(self.check_action(action), -1.0, 1.0)
     # SawyerXYZEnv.set_xyz_action: mocap delta, the first mocap body clipped to the mocap box.
@@ -359,13 +379,24 @@ class MetaWorldJaxTask:
     return d, ts.replace(last_action=a)
 
   def after_physics(self, m, d, ts: TaskState):
+    """See JaxTask.after_physics; `mjx.kinematics` then `bookkeeping`."""
     from mujoco import mjx  # pylint: disable=import-outside-toplevel
 
     # The reference runs mj_forward after the physics; observations read positions only.
     return self.bookkeeping(m, mjx.kinematics(m, d), ts)
 
   def bookkeeping(self, m, d, ts: TaskState) -> tuple[Any, TaskState]:
-    """after_physics without the kinematics (d must already hold positions of its qpos)."""
+    """after_physics without the kinematics (d must already hold positions of its qpos).
+
+    Args:
+      m: the episode's `mjx.Model`.
+      d: the `mjx.Data` after the physics, positions computed.
+      ts: the `TaskState` before this step.
+
+    Returns:
+      ``(d, ts)``: ts with the new frame, ``t + 1`` and this step's success flag in
+      ``extra["success"]``.
+    """
     extra = dict(ts.extra)
     extra["prev"] = extra["curr"]
     extra["curr"] = self.current_frame(d)
@@ -382,7 +413,14 @@ class MetaWorldJaxTask:
     return d, ts.replace(extra=extra)
 
   def current_frame(self, d) -> jax.Array:
-    """SawyerXYZEnv._get_curr_obs_combined_no_goal: hand xyz, gripper opening, objects f32[18]."""
+    """SawyerXYZEnv._get_curr_obs_combined_no_goal: hand xyz, gripper opening, objects.
+
+    Args:
+      d: an `mjx.Data` with positions computed.
+
+    Returns:
+      f32[18]: hand xyz, gripper opening in [0, 1], the objects' (pos, quat), zero padded.
+    """
     ids = self._ids
     hand = d.xpos[ids["hand"]]
     apart = jnp.linalg.norm(d.xpos[ids["rightclaw"]] - d.xpos[ids["leftclaw"]])
@@ -408,18 +446,22 @@ class MetaWorldJaxTask:
     return jnp.concatenate([d.xpos[h], d.xquat[h], d.xpos[n], d.xquat[n]])
 
   def observe(self, m, d, ts: TaskState) -> dict[str, jax.Array]:
+    """See JaxTask.observe; state f32[39] = clip([curr, prev, goal]), proprio = state[:4]."""
     del m, d
     obs = jnp.concatenate([ts.extra["curr"], ts.extra["prev"], ts.goal])
     obs = jnp.clip(obs, self.obs_low, self.obs_high).astype(_F32)
     return {"proprio": obs[: self.proprio_dim], "state": obs}
 
   def reward(self, m, d, ts: TaskState) -> jax.Array:
+    """See JaxTask.reward; metaworld 3.0.0's v3 reward of the task."""
     return self._reward_and_success(m, d, ts)[0]
 
   def solved(self, m, d, ts: TaskState) -> jax.Array:
+    """See JaxTask.solved; metaworld's ``info["success"]``."""
     return self._reward_and_success(m, d, ts)[1]
 
   def success(self, ts: TaskState) -> jax.Array:
+    """See JaxTask.success; this step's flag (``ts.extra["success"]``)."""
     # MetaWorld's episode rule is the flag at the last step: the rule so far = this step's flag.
     return ts.extra["success"]
 
