@@ -17,7 +17,13 @@ class Expert(Protocol):
   """``expert.reset(obs)`` at the start of every episode, then ``actions = expert(obs)`` every
   step; a deterministic function of the observation and its own per-episode memory."""
 
-  def reset(self, obs: dict[str, Any]) -> None: ...
+  def reset(self, obs: dict[str, Any]) -> None:
+    """Starts an episode.
+
+    Args:
+      obs: the batched observation `BatchedEnv.reset` returned.
+    """
+    ...
 
   def __call__(self, obs: dict[str, Any]) -> np.ndarray: ...
 
@@ -35,6 +41,7 @@ class MetaWorldExpert:
     self.policy = ENV_POLICY_MAP[f"{task}-v3"]()
 
   def reset(self, obs: dict[str, Any]) -> None:
+    """See Expert.reset (nothing to reset: metaworld's policies are memoryless)."""
     del obs  # metaworld's policies are memoryless
 
   def __call__(self, obs: dict[str, Any]) -> np.ndarray:
@@ -66,6 +73,7 @@ class KitchenBatchExpert:
     self.experts = [make_kitchen_expert(task) for _ in range(env.num_envs)]
 
   def reset(self, obs: dict[str, Any]) -> None:
+    """See Expert.reset; resets each env's controller from the env's true state (`obs` unused)."""
     del obs
     seeds = getattr(self.env, "last_seeds", [0] * self.env.num_envs)
     for ex, m, d, s in zip(self.experts, self.env.models, self.env.datas, seeds):

@@ -105,11 +105,26 @@ class JaxEnv:
 
   # --- pieces ----------------------------------------------------------------------------------
   def model(self, fields: dict) -> Any:
-    """The mjx.Model with one episode's model fields."""
+    """The mjx.Model with one episode's model fields.
+
+    Args:
+      fields: ``{model field: array}`` (an `EnvState.fields`); empty gives the base model.
+
+    Returns:
+      The `mjx.Model`.
+    """
     return self.mjx_model.replace(**fields) if fields else self.mjx_model
 
   def physics(self, m, d):
-    """frame_skip calls of mjx.step (dtypes of the carry kept: mjx.step may widen ints)."""
+    """frame_skip calls of mjx.step (dtypes of the carry kept: mjx.step may widen ints).
+
+    Args:
+      m: the episode's `mjx.Model`.
+      d: the `mjx.Data` after the action was written.
+
+    Returns:
+      The `mjx.Data` after the physics of one env step.
+    """
     from mujoco import mjx  # pylint: disable=import-outside-toplevel
 
     def body(_, x):
@@ -118,7 +133,14 @@ class JaxEnv:
     return jax.lax.fori_loop(0, self.frame_skip, body, d)
 
   def check_action(self, action) -> jax.Array:
-    """One env's action as an array; ValueError unless its shape is (action_dim,)."""
+    """One env's action, shape-checked.
+
+    Args:
+      action: array-like of shape (action_dim,).
+
+    Returns:
+      f32[A]; raises ValueError on another shape.
+    """
     action = jnp.asarray(action)
     if action.shape != (self.task.action_dim,):
       raise ValueError(
@@ -129,7 +151,15 @@ class JaxEnv:
 
   # --- API -------------------------------------------------------------------------------------
   def reset(self, start: dict[str, Any]) -> EnvState:
-    """The env at bank row `start` (no physics is run: the row is the numpy core's reset)."""
+    """The env at bank row `start` (no physics is run: the row is the numpy core's reset).
+
+    Args:
+      start: one start-bank row ``{field: array}``; a missing `BANK_DATA_FIELDS` or model field
+        raises ValueError.
+
+    Returns:
+      The `EnvState` with t = 0, reward 0 and done False.
+    """
     missing = [k for k in BANK_DATA_FIELDS + self.model_fields if k not in start]
     if missing:
       raise ValueError(f"{self._where}: start bank row lacks {missing}")
@@ -158,7 +188,15 @@ class JaxEnv:
     )
 
   def step(self, state: EnvState, action) -> EnvState:
-    """One env step (the JaxTask order); pure."""
+    """One env step (the JaxTask order); pure.
+
+    Args:
+      state: the current `EnvState` of one env (vmap for a batch).
+      action: f32[A]; another shape raises ValueError.
+
+    Returns:
+      The next `EnvState` (done at the horizon; no auto-reset).
+    """
     action = self.check_action(action)
     task = self.task
     m = self.model(state.fields)

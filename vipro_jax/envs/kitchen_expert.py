@@ -187,7 +187,25 @@ def solve_ik(
 
   Levenberg-Marquardt on [position error; rot_weight x orientation error] from each start in
   `q_starts` (kinematics only, on `scratch`, a spare MjData of the same model; joint limits by
-  clipping); returns (q f64[7], position error m, orientation error rad) of the best start.
+  clipping). The best start minimises position error + 0.05 x rot_weight x orientation error +
+  0.01 x joint travel from ``q_starts[0]``.
+
+  Args:
+    model: the kitchen `mujoco.MjModel`.
+    data: its `mujoco.MjData` (qpos and mocap are copied into `scratch`; not written).
+    scratch: a spare `mujoco.MjData` of `model`, overwritten.
+    site: id of the end-effector site; the grasp point is `TCP_OFFSET` m along its z axis.
+    site_body: id of the body carrying `site` (for the Jacobian).
+    pos: f[3] target grasp point, metres (world frame).
+    rot: f[3, 3] target orientation of the site frame.
+    rot_weight: weight of the orientation error against the position error.
+    q_starts: sequence of f[7] start configurations; the first is the current arm pose.
+    q_nom: f[7] nominal configuration the damping pulls toward.
+    iters: Levenberg-Marquardt iterations per start at most.
+    orient: ``"full"`` (match `rot`) or ``"y"`` (align only the finger-opening axes).
+
+  Returns:
+    ``(q f64[7], position error m, orientation error rad)`` of the best start.
   """
   lo, hi = model.jnt_range[:7, 0] + 1e-3, model.jnt_range[:7, 1] - 1e-3
   w = np.array([1.0, 1.0, 1.0] + [rot_weight] * 3)
@@ -287,6 +305,13 @@ class KitchenExpert:
 
   # ------------------------------------------------------------------ episode
   def reset(self, model, data, seed: int = 0) -> None:
+    """Starts an episode: plans the stage (tasks with variants) and enters phase 0.
+
+    Args:
+      model: the kitchen `mujoco.MjModel`, after `KitchenTask.reset`.
+      data: its `mujoco.MjData` at the episode start (read, not written).
+      seed: unused (the controller is deterministic).
+    """
     del seed  # deterministic controller
     self._bind(model)
     if self.variants:
@@ -522,6 +547,11 @@ def evaluate(task: str, episodes: int, seed0: int = 0, progress: bool = True):
 
 
 def main(argv: Sequence[str]) -> None:
+  """Prints the expert's success rate per kitchen task over ``--episodes`` seeded starts.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

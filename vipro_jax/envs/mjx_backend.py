@@ -122,7 +122,11 @@ class MjxBatchedEnv(BatchedEnv):
     return tuple(self._state.fields[f] for f in self.model_fields)
 
   def physics_state(self) -> dict[str, np.ndarray]:
-    """Host copy of the batched physics state {field: [N, ...]} (after the last reset/step)."""
+    """Host copy of the batched physics state (after the last reset/step).
+
+    Returns:
+      ``{field: array[N, ...]}`` for the `STATE_FIELDS`; RuntimeError before the first reset.
+    """
     if self._state is None:
       raise RuntimeError(f"{self._where}: call reset(seeds) first")
     d = self._state.data
@@ -133,6 +137,7 @@ class MjxBatchedEnv(BatchedEnv):
 
   # --- API -------------------------------------------------------------------------------------
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+    """See BatchedEnv.reset; the starts are the numpy core's resets (`JaxTask.start_bank`)."""
     seeds = self._episode_seeds(seeds)
     bank = self.task_core.start_bank(seeds)
     self._state = self._reset_fn(self._jax.device_put(bank, self.device))
@@ -141,6 +146,7 @@ class MjxBatchedEnv(BatchedEnv):
     return self._obs()
 
   def step(self, actions) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
+    """See BatchedEnv.step; one jitted step of every env on the device."""
     a = self._checked_actions(actions, self._state is not None)
     self._state = self._step_fn(
       self._state, self._jax.device_put(a.astype(np.float32), self.device)
@@ -162,6 +168,7 @@ class MjxBatchedEnv(BatchedEnv):
     return obs
 
   def render(self) -> dict[str, np.ndarray]:
+    """See BatchedEnv.render; ``{}`` without cameras, RuntimeError before the first reset."""
     if not self.cameras:
       return {}
     if self._state is None:

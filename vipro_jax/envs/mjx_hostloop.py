@@ -188,6 +188,7 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
 
   # --- API -------------------------------------------------------------------------------------
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+    """See BatchedEnv.reset; the numpy core resets each env on the host, then the device copy."""
     seeds = self._episode_seeds(seeds)
     m, d = self.host_model, self.host_data
     per_env = []
@@ -204,6 +205,7 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
     return self._obs(per_env)
 
   def step(self, actions) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
+    """See BatchedEnv.step; task logic on the host per env, physics batched on the device."""
     a = self._checked_actions(actions, self._ready)
     jax = self._jax
     m, d = self.host_model, self.host_data
@@ -227,10 +229,15 @@ class HostLoopMjxBatchedEnv(BatchedEnv):
     return obs, np.array([r[2] for r in res], np.float32), done, info
 
   def physics_state(self) -> dict[str, np.ndarray]:
-    """Host copy of the batched physics state {field: [N, ...]} (after the last reset/step)."""
+    """Host copy of the batched physics state (after the last reset/step).
+
+    Returns:
+      ``{field: array[N, ...]}``, copies of the host mirror of the synced fields and "time".
+    """
     return {k: v.copy() for k, v in self._host.items()}
 
   def render(self) -> dict[str, np.ndarray]:
+    """See BatchedEnv.render; ``{}`` when the env has no cameras."""
     if not self.cameras:
       return {}
     if self._renderer is None:

@@ -120,6 +120,7 @@ class NativeBatchedEnv(BatchedEnv):
     return self._renderer
 
   def render(self) -> dict[str, np.ndarray]:
+    """See BatchedEnv.render; ``{}`` when the env has no cameras."""
     if not self.cameras:
       return {}
     return self._renderer_or_make().render(self.datas)
@@ -135,6 +136,7 @@ class NativeBatchedEnv(BatchedEnv):
 
   # --- API -------------------------------------------------------------------------------------
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+    """See BatchedEnv.reset; None seeds = seed + episode * N + [0, N)."""
     seeds = self._episode_seeds(seeds)
 
     def one(i):
@@ -150,6 +152,7 @@ class NativeBatchedEnv(BatchedEnv):
     return self._obs(per_env)
 
   def step(self, actions) -> tuple[dict[str, Any], np.ndarray, np.ndarray, dict]:
+    """See BatchedEnv.step."""
     a = self._checked_actions(actions, self._ready)
 
     def one(i):
@@ -291,12 +294,14 @@ class ProcessBatchedEnv(BatchedEnv):
     return obs
 
   def reset(self, seeds: Sequence[int] | None = None) -> dict[str, Any]:
+    """See BatchedEnv.reset; each worker process resets its slice of the envs."""
     seeds = self._episode_seeds(seeds)
     b = self._bounds
     parts = self._all("reset", [seeds[b[k] : b[k + 1]] for k in range(len(self._sizes))])
     return self._cat_obs(parts)
 
   def step(self, actions):
+    """See BatchedEnv.step; the workers' results concatenated in env order."""
     a = check_actions(actions, self.num_envs, self.action_dim, self._where)
     b = self._bounds
     parts = self._all("step", [a[b[k] : b[k + 1]] for k in range(len(self._sizes))])
@@ -307,6 +312,7 @@ class ProcessBatchedEnv(BatchedEnv):
     return obs, rew, done, info
 
   def render(self):
+    """See BatchedEnv.render."""
     parts = self._all("render", [None] * len(self._conns))
     return {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
 

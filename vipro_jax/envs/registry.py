@@ -44,13 +44,23 @@ def make(
   the valid ones.
 
   Args:
+    suite: a suite name (`list_suites`), e.g. "metaworld" or "kitchen".
+    task: one of the suite's tasks.
     cameras: camera names (default: all of the suite's cameras); ignored pixels when render=False.
-    image_size: square render size in pixels (uint8 RGB).
+    image_size: square render size in pixels (uint8 RGB), at least 8.
+    num_envs: N >= 1.
     backend: "native" (MuJoCo C, threads over both cores) or "mjx" (jax.vmap of mjx.step).
     seed: base seed; `reset()` without seeds uses seed + episode counter * num_envs + i.
+    render: put ``obs["pixels"]`` in every observation.
     num_threads: native worker threads / processes (0 = one per CPU core, capped at num_envs).
     workers: native parallelism, "threads" (one process; only mj_step leaves the GIL) or
       "processes" (one subprocess per core: task logic and rendering run in parallel too).
+    core_kwargs: keyword arguments of the suite's task-core factory (the pure-JAX core accepts
+      none but ``for_mjx=True``).
+    **backend_kwargs: passed to the backend's class.
+
+  Returns:
+    The `BatchedEnv`; ValueError on an unknown suite, task, camera, backend or workers value.
   """
   info = suite_info(suite)
   check_task(suite, task)

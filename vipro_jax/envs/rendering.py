@@ -104,6 +104,14 @@ class BatchRenderer:
     self._renderer = make_renderer(model, self.image_size)
 
   def render(self, datas: Sequence[mujoco.MjData]) -> dict[str, np.ndarray]:
+    """Renders every camera of every env.
+
+    Args:
+      datas: N forward-computed `mujoco.MjData` of the renderer's model.
+
+    Returns:
+      ``{camera: uint8[N, S, S, 3]}``; RuntimeError after `close`.
+    """
     if self._renderer is None:
       raise RuntimeError("BatchRenderer is closed")
     n, s = len(datas), self.image_size

@@ -26,21 +26,35 @@ class SuiteInfo:
   jax_factory: str  # jax_factory(task, **kw) -> JaxTask
 
   def load_module(self) -> ModuleType:
-    """The numpy task core module (imported on first use)."""
+    """The numpy task core module (imported on first use).
+
+    Returns:
+      The module; ImportError naming the suite when it cannot be imported.
+    """
     try:
       return registry.load(self.module)
     except ImportError as e:
       raise ImportError(f"suite {self.name!r}: {e}") from e
 
   def load_factory(self) -> Callable[..., Any]:
-    """The numpy task core's factory, ``factory(task, **kw) -> TaskCore``."""
+    """The numpy task core's factory.
+
+    Returns:
+      ``factory(task, **kw) -> TaskCore``; ImportError naming the suite when it cannot be
+      imported.
+    """
     try:
       return registry.load(f"{self.module}:{self.factory}")
     except ImportError as e:
       raise ImportError(f"suite {self.name!r}: {e}") from e
 
   def load_jax_factory(self) -> Callable[..., Any]:
-    """The pure-JAX task core's class, ``jax_factory(task, **kw) -> JaxTask``."""
+    """The pure-JAX task core's class.
+
+    Returns:
+      ``jax_factory(task, **kw) -> JaxTask``; ImportError naming the suite when its module is
+      missing or fails to import.
+    """
     try:
       return registry.load(f"{self.jax_module}:{self.jax_factory}")
     except ModuleNotFoundError as e:
@@ -55,18 +69,22 @@ class SuiteInfo:
 
   @property
   def tasks(self) -> tuple[str, ...]:
+    """Returns: the suite's task names (the core module's ``TASKS``)."""
     return tuple(self.load_module().TASKS)
 
   @property
   def cameras(self) -> tuple[str, ...]:
+    """Returns: the suite's camera names (the core module's ``CAMERAS``)."""
     return tuple(self.load_module().CAMERAS)
 
   @property
   def horizon(self) -> int:
+    """Returns: the episode length in env steps (the core module's ``HORIZON``)."""
     return int(self.load_module().HORIZON)
 
   @property
   def proprio_dim(self) -> int:
+    """Returns: P, the proprio size (the core module's ``PROPRIO_DIM``)."""
     return int(self.load_module().PROPRIO_DIM)
 
 
