@@ -48,11 +48,19 @@ class Checkpointer:
     )
 
   def latest_step(self) -> int | None:
-    """The newest complete step, or None."""
+    """The newest complete step.
+
+    Returns:
+      The step number, or None when no complete checkpoint exists.
+    """
     return self._mngr.latest_step()
 
   def all_steps(self) -> list[int]:
-    """Every complete step kept."""
+    """Every complete step kept.
+
+    Returns:
+      The step numbers (orbax's `CheckpointManager.all_steps`).
+    """
     return list(self._mngr.all_steps())
 
   def save(self, step: int, state: Any) -> None:

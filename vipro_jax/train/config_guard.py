@@ -235,7 +235,11 @@ class ReadRecorder:
     object.__setattr__(self, "reads", set() if reads is None else reads)
 
   def unwrap(self):
-    """The wrapped ConfigDict (reads through it are not recorded)."""
+    """The wrapped ConfigDict (reads through it are not recorded).
+
+    Returns:
+      The `ml_collections.ConfigDict` itself, not a copy.
+    """
     return self._cfg
 
   def _wrap(self, key, value):
@@ -258,7 +262,15 @@ class ReadRecorder:
     return self._wrap(key, self._cfg[key])
 
   def get(self, key, default=None):
-    """``ConfigDict.get``; the key is recorded as read even when absent."""
+    """``ConfigDict.get``; the key is recorded as read even when absent.
+
+    Args:
+      key: a key of this (sub)config.
+      default: returned when `key` is absent.
+
+    Returns:
+      The value (a recorder for a nested ConfigDict) or `default`.
+    """
     if key in self._cfg:
       return self[key]
     self.reads.add(self._prefix + str(key))
@@ -268,7 +280,11 @@ class ReadRecorder:
     return key in self._cfg
 
   def keys(self):
-    """The keys (not recorded as reads)."""
+    """The keys (not recorded as reads).
+
+    Returns:
+      The wrapped ConfigDict's keys view.
+    """
     return self._cfg.keys()
 
   def __iter__(self):
@@ -278,24 +294,50 @@ class ReadRecorder:
     return len(self._cfg)
 
   def items(self):
-    """``(key, value)`` pairs, each recorded as read."""
+    """``(key, value)`` pairs, each recorded as read.
+
+    Returns:
+      A list of pairs; nested ConfigDicts come back as recorders.
+    """
     return [(k, self[k]) for k in self._cfg.keys()]
 
   def values(self):
-    """The values, each recorded as read."""
+    """The values, each recorded as read.
+
+    Returns:
+      A list; nested ConfigDicts come back as recorders.
+    """
     return [self[k] for k in self._cfg.keys()]
 
   def to_dict(self):
-    """A plain dict of the whole config; every key is recorded as read."""
+    """A plain dict of the whole config; every key is recorded as read.
+
+    Returns:
+      ``ConfigDict.to_dict()`` of the wrapped config (nested dicts).
+    """
     self.reads.update(self._prefix + k for k in flatten(self._cfg))
     return self._cfg.to_dict()
 
   def to_json_best_effort(self, **kw):
-    """``ConfigDict.to_json_best_effort`` (not recorded: used for cache keys)."""
+    """``ConfigDict.to_json_best_effort`` (not recorded: used for cache keys).
+
+    Args:
+      **kw: passed to ``ConfigDict.to_json_best_effort``.
+
+    Returns:
+      The JSON string.
+    """
     return self._cfg.to_json_best_effort(**kw)
 
   def to_json(self, **kw):
-    """``ConfigDict.to_json`` (not recorded)."""
+    """``ConfigDict.to_json`` (not recorded).
+
+    Args:
+      **kw: passed to ``ConfigDict.to_json``.
+
+    Returns:
+      The JSON string.
+    """
     return self._cfg.to_json(**kw)
 
   def __setattr__(self, name, value):

@@ -55,7 +55,11 @@ class TrainState:
     )
 
   def step_rng(self) -> jax.Array:
-    """This step's key: ``fold_in(rng, step)`` (so resuming is exact)."""
+    """This step's key: ``fold_in(rng, step)`` (so resuming is exact).
+
+    Returns:
+      A PRNG key uint32[2], a function of the state's ``rng`` and ``step`` only.
+    """
     return jax.random.fold_in(self.rng, self.step)
 
   def apply_gradients(self, grads, **changes) -> "TrainState":
