@@ -114,6 +114,7 @@ class CLIPModifiedResNet(nn.Module):
 
   @property
   def num_features(self) -> int:
+    """Returns: D of the features f32[B, D] (output_dim with attention pooling, else 32 x width)."""
     return self.output_dim if self.pool == "attn" else self.width * 32
 
   @nn.compact

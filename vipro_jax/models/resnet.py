@@ -297,6 +297,7 @@ class ResNet(nn.Module):
 
   @property
   def num_features(self) -> int:
+    """Returns: D of the pooled features f32[B, D] (8 x width, x 4 with bottleneck blocks)."""
     expansion = 4 if BOTTLENECK[self.depth] else 1
     return self.width * 8 * expansion
 

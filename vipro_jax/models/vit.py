@@ -194,14 +194,17 @@ class VisionTransformer(nn.Module):
 
   @property
   def grid_size(self) -> int:
+    """Returns: patches per image side (img_size // patch_size)."""
     return self.img_size // self.patch_size
 
   @property
   def num_patches(self) -> int:
+    """Returns: the number of patch tokens, grid_size ** 2."""
     return self.grid_size**2
 
   @property
   def num_features(self) -> int:
+    """Returns: D, the feature width (embed_dim)."""
     return self.embed_dim
 
   def _pos_init(self, key, shape, dtype=jnp.float32):
