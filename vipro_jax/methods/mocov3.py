@@ -27,6 +27,11 @@ class MoCoV3Net(nn.Module):
   dtype: object = jnp.float32
 
   def setup(self):
+    """Flax setup: builds the projector and predictor heads.
+
+    Returns:
+      None.
+    """
     self.projector = MLPHead(
       self.proj_hidden, self.dim, num_layers=2, last_bn=True, dtype=self.dtype
     )
@@ -35,7 +40,15 @@ class MoCoV3Net(nn.Module):
     )
 
   def project(self, x, train: bool = True):
-    """backbone + projector (what the momentum encoder computes): [B, S, S, 3] -> [B, dim]."""
+    """backbone + projector (what the momentum encoder computes).
+
+    Args:
+      x: f32[B, S, S, 3] augmented images (NHWC).
+      train: BatchNorm in training mode (batch statistics, ``batch_stats`` mutable).
+
+    Returns:
+      f32[B, dim] projections.
+    """
     return self.projector(self.backbone(x, train=train), train=train)
 
   def __call__(self, x, train: bool = True):

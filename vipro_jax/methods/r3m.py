@@ -19,17 +19,46 @@ NUM_FRAMES = 5
 
 
 class R3MNet(nn.Module):
+  """Backbone + R3M's language score head (`ScoreMLP`).
+
+  ``__call__(x f32[B, S, S, 3], lang f32[L] or [B, L]) -> f32[B]`` scores ``G(e, e, lang)`` (used
+  to initialise both parts at once).
+  """
+
   backbone: nn.Module
   score_hidden: tuple = (1024, 1024, 1024, 1024)
 
   def setup(self):
+    """Flax setup: builds the score head.
+
+    Returns:
+      None.
+    """
     self.score = ScoreMLP(tuple(self.score_hidden))
 
   def embed(self, x, train: bool = True):
-    """The backbone's embedding of frames [B, S, S, 3] -> [B, D]."""
+    """The backbone's embedding of frames.
+
+    Args:
+      x: f32[B, S, S, 3] frames (NHWC).
+      train: BatchNorm in training mode.
+
+    Returns:
+      f32[B, D] embeddings.
+    """
     return self.backbone(x, train=train)
 
   def reward(self, e0, et, lang):
+    """R3M's language-alignment score ``G([e_0; e_t; l])``.
+
+    Args:
+      e0: f32[B, D] embeddings of the clips' first frames.
+      et: f32[B, D] embeddings of later frames.
+      lang: f32[B, L] language embeddings.
+
+    Returns:
+      f32[B] scores (logits, not probabilities).
+    """
     return self.score(e0, et, lang)
 
   def __call__(self, x, lang, train: bool = True):

@@ -16,10 +16,17 @@ from vipro_jax.train.state import TrainState
 
 
 class Classifier(nn.Module):
+  """Backbone + linear head: ``__call__(x f32[B, S, S, 3], train) -> logits f32[B, num_classes]``."""
+
   backbone: nn.Module
   num_classes: int
 
   def setup(self):
+    """Flax setup: builds the linear head.
+
+    Returns:
+      None.
+    """
     self.head = LinearHead(self.num_classes)
 
   def __call__(self, x, train: bool = True):

@@ -29,6 +29,11 @@ class ViProNet(nn.Module):
   order_hidden: int = 256
 
   def setup(self):
+    """Flax setup: builds h1 (pseudo-label classifier) and h2 (frame order, `order_head`).
+
+    Returns:
+      None; raises ValueError when `order_head` is not one of `ORDER_HEADS`.
+    """
     self.h1 = LinearHead(self.num_classes, name="h1")
     if self.order_head == "set":
       self.h2 = SetOrderHead(self.num_frames, self.order_hidden, name="h2")
