@@ -49,7 +49,14 @@ class HarmlessFilter(logging.Filter):
   """Drops the records :func:`is_harmless` names (attached to the root logger's handlers)."""
 
   def filter(self, record: logging.LogRecord) -> bool:
-    """False (drop) for a known-harmless record (`is_harmless`)."""
+    """Whether to keep `record`.
+
+    Args:
+      record: a standard-library log record.
+
+    Returns:
+      False (drop) for a known-harmless record (`is_harmless`), else True.
+    """
     return not is_harmless(record)
 
 

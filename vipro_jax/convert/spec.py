@@ -82,7 +82,11 @@ class Preprocess:
     return cls(image_size=image_size, resize_size=int(round(image_size * 256 / 224)), **kw)
 
   def to_dict(self) -> dict:
-    """The fields as a plain dict (what exports store)."""
+    """The fields as a plain dict (what exports store).
+
+    Returns:
+      ``dataclasses.asdict(self)``: ``{field name: value}``.
+    """
     return dataclasses.asdict(self)
 
   def normalize(self, images):

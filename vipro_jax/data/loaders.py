@@ -39,7 +39,11 @@ class DatasetIndex:
       )
 
   def record_ids(self) -> np.ndarray:
-    """str[R] in dataset order (from the shard sidecars)."""
+    """Every record's id, in dataset order (from the shard sidecars).
+
+    Returns:
+      str[R]; ValueError when the sidecars do not list exactly `num_records` ids.
+    """
     ids: list[str] = []
     for s in self.manifest["shards"]:
       if s["num_records"] == 0:
@@ -53,7 +57,11 @@ class DatasetIndex:
     return np.asarray(ids, dtype=str)
 
   def video_index(self) -> np.ndarray:
-    """int32[R]: index of each record's video uid (EgoNet), in dataset order."""
+    """Index of each record's video uid (EgoNet), in dataset order.
+
+    Returns:
+      int32[R], indices into the sorted set of the manifest's video uids.
+    """
     vids = [v for s in self.manifest["shards"] if s["num_records"] for v in s["videos"]]
     uid_to_i = {u: i for i, u in enumerate(sorted(set(vids)))}
     ids = self.record_ids()

@@ -261,7 +261,11 @@ class ShardWriter:
     self.num_records = 0
 
   def write(self, record: dict[str, Any]) -> None:
-    """Appends one record (see `serialize`)."""
+    """Appends one record.
+
+    Args:
+      record: a record dict with the fields `serialize` describes.
+    """
     self._writer.write(serialize(record))
     self.num_records += 1
 

@@ -328,17 +328,21 @@ class ActorCritic(nn.Module):
 
 @flax.struct.dataclass
 class PPOState:
+  """PPO's training state: policy/value ``params``, optax ``opt_state`` and brax running
+  statistics of the policy inputs (``obs_stats``)."""
+
   params: Any
   opt_state: Any
   obs_stats: running_statistics.RunningStatisticsState
 
   @property
   def obs_mean(self) -> jax.Array:
+    """Returns: f[D], the running mean of the policy inputs."""
     return self.obs_stats.mean
 
   @property
   def obs_var(self) -> jax.Array:
-    """Running variance of the inputs (population variance of everything seen so far)."""
+    """Returns: f[D], the running population variance of everything seen so far."""
     return jnp.square(self.obs_stats.std) - OBS_STD_EPS
 
 
