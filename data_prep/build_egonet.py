@@ -52,6 +52,20 @@ def make_plan(
   narration_file: str | None = None,
   video_dir: str | None = None,
 ) -> dict[str, Any]:
+  """Plans the build (clips per video, videos per shard) and records it in the output dir.
+
+  Args:
+    ego4d_dir: the Ego4D download root (narration file and videos are found under it).
+    output_dir: the dataset directory; created when absent.
+    cfg: the build config.
+    narration_file: overrides the narration JSON found under `ego4d_dir`.
+    video_dir: overrides the video directory found under `ego4d_dir`.
+
+  Returns:
+    The plan dict (config, inputs, counts, planning skips, ``shards`` [{file, videos}]) plus
+    ``"_plans"`` {video uid: planned clips}; ValueError when nothing is usable or `output_dir`
+    holds a build with another config or other inputs.
+  """
   narration_file, video_dir = lib.find_inputs(ego4d_dir, narration_file, video_dir)
   narrations = lib.load_narration_file(narration_file)
   plans, skips, counts = lib.plan_all(narrations, cfg.passes, cfg.cross_pass_window_sec)
@@ -103,6 +117,16 @@ def run_local(
   pending: list[dict],
   progress: bool = True,
 ) -> None:
+  """Cuts, decodes and writes the pending shards with a local process pool.
+
+  Args:
+    plan: what `make_plan` returned.
+    output_dir: the dataset directory.
+    cfg: the build config.
+    workers: processes (1 or less: in this process).
+    pending: the plan's shard entries still to write.
+    progress: show a tqdm bar.
+  """
   from tqdm import tqdm
 
   tasks, owner = [], []
@@ -141,6 +165,15 @@ def run_local(
 def run_beam(
   plan: dict, output_dir: str, cfg: lib.BuildConfig, pending: list[dict], beam_options: str
 ) -> None:
+  """Cuts, decodes and writes the pending shards with an Apache Beam pipeline.
+
+  Args:
+    plan: what `make_plan` returned.
+    output_dir: the dataset directory (reachable by every Beam worker).
+    cfg: the build config.
+    pending: the plan's shard entries still to write.
+    beam_options: Beam pipeline flags, space separated ("" = ``--runner=DirectRunner``).
+  """
   import apache_beam as beam
   from apache_beam.options.pipeline_options import PipelineOptions
 
@@ -172,6 +205,17 @@ def run_beam(
 
 
 def assemble_manifest(output_dir: str, plan: dict, cfg: lib.BuildConfig) -> dict[str, Any]:
+  """The dataset manifest from the plan and every shard's sidecar.
+
+  Args:
+    output_dir: the dataset directory, every shard written.
+    plan: what `make_plan` returned.
+    cfg: the build config.
+
+  Returns:
+    The manifest dict: format, config, inputs, counts, skip reasons, fps notes, shards (with
+    record counts and sha256), per-video status, skips, record keys and creation time.
+  """
   shards, videos, skips = [], {}, list(plan["planning_skips"])
   for s in plan["shards"]:
     info = lib.read_sidecar(output_dir, s["file"])
@@ -241,7 +285,26 @@ def build(
   embed_fn: Callable | None = None,
   log: Callable = print,
 ) -> dict[str, Any] | None:
-  """Build (or resume) EgoNet; returns the manifest, or None when stopped early by ``max_shards``."""
+  """Build (or resume) EgoNet: shards already written are kept, the manifest is written last.
+
+  Args:
+    ego4d_dir: the Ego4D download root.
+    output_dir: the dataset directory.
+    cfg: the build config.
+    workers: local worker processes (0 = one per CPU).
+    runner: "local" or "beam" (else ValueError).
+    beam_options: Beam pipeline flags for ``runner="beam"``.
+    max_shards: write at most this many pending shards, then stop (resume by re-running).
+    narration_file: overrides the narration JSON found under `ego4d_dir`.
+    video_dir: overrides the video directory found under `ego4d_dir`.
+    progress: show a progress bar (local runner).
+    embed_narrations: also build the narration text-embedding cache.
+    embed_fn: ``texts -> f32[N, D]`` for that cache (None: `text.minilm_embed_fn`).
+    log: called with each progress line.
+
+  Returns:
+    The manifest, or None when stopped early by `max_shards`.
+  """
   plan = make_plan(ego4d_dir, output_dir, cfg, narration_file, video_dir)
   done = [s for s in plan["shards"] if lib.shard_done(output_dir, s["file"])]
   pending = [s for s in plan["shards"] if not lib.shard_done(output_dir, s["file"])]
@@ -296,6 +359,11 @@ def build(
 
 
 def main(argv):
+  """Builds EgoNet from the flags.
+
+  Args:
+    argv: absl's leftover arguments (must be none: SystemExit otherwise).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

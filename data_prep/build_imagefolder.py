@@ -28,6 +28,16 @@ PLAN_FILE = "build_plan.json"
 
 
 def scan(input_dir: str) -> tuple[list[str], list[tuple[str, int]]]:
+  """Lists an image folder ``DIR/<class>/<image>``.
+
+  Args:
+    input_dir: the folder; FileNotFoundError when it is not a directory, ValueError when it has
+      no class sub-folders or no images with an `IMAGE_EXTS` extension.
+
+  Returns:
+    ``(classes, files)``: the sorted class names (label = index) and ``[(class/file, label)]``
+    sorted by class then file name.
+  """
   if not os.path.isdir(input_dir):
     raise FileNotFoundError(f"--input_dir={input_dir!r} is not a directory")
   classes = sorted(d for d in os.listdir(input_dir) if os.path.isdir(os.path.join(input_dir, d)))
@@ -46,6 +56,17 @@ def scan(input_dir: str) -> tuple[list[str], list[tuple[str, int]]]:
 
 
 def process_image(args) -> tuple[dict | None, dict | None]:
+  """Decodes, resizes and re-encodes one image (a pool task).
+
+  Args:
+    args: ``(input_dir, rel, label, label_name, short_side, quality)``: the image at
+      ``input_dir/rel``, its label and class name, the target short side in pixels and the JPEG
+      quality.
+
+  Returns:
+    ``(record, None)`` with the record fields `records.serialize` describes, or ``(None, skip)``
+    with ``skip = {record_id, reason="image_unreadable", detail}``.
+  """
   input_dir, rel, label, label_name, short_side, quality = args
   import numpy as np
 
@@ -81,6 +102,25 @@ def build(
   progress: bool = True,
   log=print,
 ) -> dict[str, Any] | None:
+  """Builds (or resumes) an image-folder dataset: shards already written are kept.
+
+  Args:
+    input_dir: the image folder ``DIR/<class>/<image>`` (see `scan`).
+    output_dir: the dataset directory; created when absent. ValueError when it holds a build of
+      another config or input.
+    short_side: images are resized so their short side is this many pixels.
+    jpeg_quality: JPEG quality of the re-encoded images.
+    shard_size: images per shard.
+    workers: worker processes (0 = one per CPU).
+    prefix: shard file name prefix.
+    split: the split name in the shard names and TFDS metadata.
+    max_shards: write at most this many pending shards, then stop (resume by re-running).
+    progress: show a tqdm bar.
+    log: called with each progress line.
+
+  Returns:
+    The manifest, or None when stopped early by `max_shards`.
+  """
   from tqdm import tqdm
 
   classes, files = scan(input_dir)
@@ -219,6 +259,11 @@ def build(
 
 
 def main(argv):
+  """Builds an image-folder dataset from the flags.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

@@ -95,14 +95,20 @@ class BuildConfig:
 
   @property
   def passes(self) -> tuple[str, ...]:
-    """The narration.json keys read, in order."""
+    """Returns: the narration.json keys read, in order (``narration_pass_1`` and/or ``_2``)."""
     return PASSES if self.narration_pass == "both" else (f"narration_pass_{self.narration_pass}",)
 
   @property
   def frames_per_clip(self) -> int:
+    """Returns: F, frames per clip: ceil(clip_seconds x source_fps / temporal_stride)."""
     return int(math.ceil(round(self.clip_seconds * self.source_fps, 6) / self.temporal_stride))
 
   def to_json(self) -> dict[str, Any]:
+    """The config as a JSON-able dict (what the plan and manifest store).
+
+    Returns:
+      The dataclass fields plus ``"frames_per_clip"``.
+    """
     d = dataclasses.asdict(self)
     d["frames_per_clip"] = self.frames_per_clip
     return d
@@ -121,7 +127,17 @@ class ClipPlan:
 def find_inputs(
   ego4d_dir: str, narration_file: str | None = None, video_dir: str | None = None
 ) -> tuple[str, str]:
-  """Locate ``narration.json`` and the video folder; raise with what was tried when absent."""
+  """Locate ``narration.json`` and the video folder.
+
+  Args:
+    ego4d_dir: the Ego4D download root.
+    narration_file: the narration JSON (None: the first of `NARRATION_CANDIDATES` under
+      `ego4d_dir`).
+    video_dir: the folder of ``<video_uid>.mp4`` (None: the first of `VIDEO_DIR_CANDIDATES`).
+
+  Returns:
+    ``(narration_file, video_dir)``; FileNotFoundError naming what was tried when one is absent.
+  """
   if not os.path.isdir(ego4d_dir):
     raise FileNotFoundError(f"--ego4d_dir={ego4d_dir!r} is not a directory")
   if narration_file is None:
@@ -149,7 +165,14 @@ def find_inputs(
 
 
 def load_narration_file(path: str) -> dict[str, Any]:
-  """Parse narration.json; a file that is not a JSON object of videos stops the build."""
+  """Parse narration.json.
+
+  Args:
+    path: the narration JSON file.
+
+  Returns:
+    ``{video_uid: entry}`` as stored; ValueError when the file is not JSON or not an object.
+  """
   try:
     with open(path) as f:
       data = json.load(f)
@@ -164,6 +187,16 @@ def load_narration_file(path: str) -> dict[str, Any]:
 
 
 def clip_id_for(video_uid: str, timestamp_sec: float, text: str) -> str:
+  """A clip's id, unique per (video, millisecond, narration text).
+
+  Args:
+    video_uid: the Ego4D video uid.
+    timestamp_sec: the narration time, seconds.
+    text: the narration text.
+
+  Returns:
+    ``f"{video_uid}_{ms:010d}_{sha1(text)[:8]}"``.
+  """
   ms = int(round(timestamp_sec * 1000))
   return f"{video_uid}_{ms:010d}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
 
@@ -171,8 +204,18 @@ def clip_id_for(video_uid: str, timestamp_sec: float, text: str) -> str:
 def plan_video(
   video_uid: str, entry: Any, passes: tuple[str, ...] = PASSES, window_sec: float = 0.0
 ) -> tuple[list[ClipPlan], list[dict[str, Any]], dict[str, int]]:
-  """Narrations of one video (the chosen passes, deduplicated) -> (clip plans sorted by time,
-  skips, counts {raw, raw_<pass> for every pass present, cross_pass_dropped})."""
+  """Plans the clips of one video: the chosen passes' narrations, deduplicated.
+
+  Args:
+    video_uid: the video's uid.
+    entry: its narration.json entry; malformed entries and narrations become skips.
+    passes: the narration.json keys read, in order.
+    window_sec: > 0: drop a later pass's narration within this many seconds of a kept one.
+
+  Returns:
+    ``(clip plans sorted by time, skips, counts)``; counts: raw, raw_<pass> for every pass
+    present, cross_pass_dropped.
+  """
   skips: list[dict[str, Any]] = []
   if not isinstance(entry, dict):
     return (
@@ -253,9 +296,19 @@ def plan_video(
 def plan_all(
   narrations: dict[str, Any], passes: tuple[str, ...] = PASSES, window_sec: float = 0.0
 ) -> tuple[dict[str, list[ClipPlan]], list[dict[str, Any]], dict[str, int]]:
-  """Plan every video. counts: narrations_raw (in the chosen passes), narrations_unique (planned
-  clips), narrations_cross_pass_dropped, and per pass of the file (chosen or not)
-  narrations_in_<pass> with videos_with_<pass>."""
+  """Plan every video (`plan_video`).
+
+  Args:
+    narrations: the parsed narration.json.
+    passes: the narration.json keys read, in order.
+    window_sec: the cross-pass window, seconds (see `plan_video`).
+
+  Returns:
+    ``(plans {video uid: clip plans} of videos with a clip, skips, counts)``; counts:
+    videos_in_narration_file, narrations_raw (in the chosen passes), narrations_unique (planned
+    clips), narrations_cross_pass_dropped, and per pass of the file (chosen or not)
+    narrations_in_<pass> with videos_with_<pass>.
+  """
   plans, skips = {}, []
   counts = {
     "videos_in_narration_file": len(narrations),
@@ -282,7 +335,15 @@ def plan_all(
 
 
 def assign_shards(plans: dict[str, list[ClipPlan]], shard_size: int) -> list[list[str]]:
-  """Videos (sorted by uid) packed greedily into shards of ~shard_size planned clips."""
+  """Videos (sorted by uid) packed greedily into shards of ~shard_size planned clips.
+
+  Args:
+    plans: ``{video uid: clip plans}``.
+    shard_size: a shard is closed once it holds at least this many clips.
+
+  Returns:
+    The video uids of each shard, in shard order.
+  """
   shards: list[list[str]] = []
   current: list[str] = []
   n = 0
@@ -301,7 +362,16 @@ def assign_shards(plans: dict[str, list[ClipPlan]], shard_size: int) -> list[lis
 
 
 def clip_frame_times(ts: float, duration: float, cfg: BuildConfig) -> tuple[float, list[float]]:
-  """Clip start and the F frame times (seconds) of the clip around ``ts`` clamped in [0, duration]."""
+  """Clip start and frame times of the clip centred on `ts`, shifted to lie in [0, duration].
+
+  Args:
+    ts: the narration time, seconds.
+    duration: the video's length, seconds.
+    cfg: the build config (clip_seconds, temporal_stride, source_fps, frames_per_clip).
+
+  Returns:
+    ``(start, [F frame times])`` in seconds.
+  """
   start = ts - cfg.clip_seconds / 2.0
   start = min(max(start, 0.0), max(duration - cfg.clip_seconds, 0.0))
   step = cfg.temporal_stride / cfg.source_fps
@@ -317,9 +387,18 @@ def process_video(
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
   """Cut, decode, resize and JPEG-encode every planned clip of one video.
 
-  Returns ``(records, outcome)``; ``outcome`` = ``{video_uid, status: ok|partial|skipped, fps,
-  fps_source, num_frames, duration_sec, clips_planned, clips_written, skips: [...]}``. Never raises on
-  bad video input: the problem is reported in ``outcome``.
+  Never raises on bad video input: the problem is reported in ``outcome``.
+
+  Args:
+    video_uid: the video's uid.
+    plans: its clip plans (`plan_video`).
+    video_path: the ``.mp4``.
+    cfg: the build config.
+
+  Returns:
+    ``(records, outcome)``: EgoNet records (the fields `records.serialize` describes) and
+    ``{video_uid, status: ok|partial|skipped, fps, fps_source, num_frames, duration_sec,
+    clips_planned, clips_written, skips: [...]}`` (plus ``seeks`` once the video opens).
   """
   import cv2
 
@@ -462,6 +541,15 @@ def process_video(
 
 
 def video_path_for(video_dir: str, video_uid: str) -> str:
+  """The video file of a uid.
+
+  Args:
+    video_dir: the video folder.
+    video_uid: the uid.
+
+  Returns:
+    ``video_dir/<video_uid>.mp4``.
+  """
   return os.path.join(video_dir, f"{video_uid}.mp4")
 
 
@@ -469,17 +557,42 @@ def video_path_for(video_dir: str, video_uid: str) -> str:
 
 
 def shard_sidecar(path: str) -> str:
+  """The sidecar JSON of a shard.
+
+  Args:
+    path: the shard file.
+
+  Returns:
+    ``path + ".json"``.
+  """
   return path + ".json"
 
 
 def shard_done(out_dir: str, name: str) -> bool:
-  """A shard is done when its file and its sidecar (written after the rename) both exist."""
+  """A shard is done when its file and its sidecar (written after the rename) both exist.
+
+  Args:
+    out_dir: the dataset directory.
+    name: the shard file name.
+
+  Returns:
+    Whether both exist.
+  """
   p = os.path.join(out_dir, name)
   return os.path.isfile(p) and os.path.isfile(shard_sidecar(p))
 
 
 def write_shard(out_dir: str, name: str, results: list[tuple[list[dict], dict]]) -> dict[str, Any]:
-  """Write the records of the shard's videos (in the given, uid-sorted order) + sidecar json."""
+  """Write the records of the shard's videos (in the given, uid-sorted order) + sidecar json.
+
+  Args:
+    out_dir: the dataset directory.
+    name: the shard file name.
+    results: `process_video`'s ``(records, outcome)`` of each of the shard's videos.
+
+  Returns:
+    The sidecar dict: file, num_records, num_frames, sha256, record_ids, videos (the outcomes).
+  """
   path = os.path.join(out_dir, name)
   clip_ids = []
   with rec.ShardWriter(path) as w:
@@ -500,5 +613,14 @@ def write_shard(out_dir: str, name: str, results: list[tuple[list[dict], dict]])
 
 
 def read_sidecar(out_dir: str, name: str) -> dict[str, Any]:
+  """A written shard's sidecar.
+
+  Args:
+    out_dir: the dataset directory.
+    name: the shard file name.
+
+  Returns:
+    The dict `write_shard` stored.
+  """
   with open(shard_sidecar(os.path.join(out_dir, name))) as f:
     return json.load(f)
