@@ -78,10 +78,27 @@ class NoisyActionEnv:
     return getattr(self._env, name)
 
   def reset(self, seeds):
+    """Resets the wrapped env and re-seeds each env's noise from its reset seed.
+
+    Args:
+      seeds: one integer seed per env.
+
+    Returns:
+      The wrapped env's first observation.
+    """
     self._rngs = [np.random.default_rng([int(s), _NOISE_TAG]) for s in seeds]
     return self._env.reset(seeds)
 
   def step(self, actions):
+    """Steps the wrapped env with noisy actions.
+
+    Args:
+      actions: f32[N, A], the expert's actions.
+
+    Returns:
+      The wrapped env's ``(obs, reward, done, info)`` for clip(a + noise, -1, 1); RuntimeError
+      before `reset`.
+    """
     if self._rngs is None:
       raise RuntimeError("NoisyActionEnv: call reset(seeds) before step")
     a = np.array(actions, np.float32, copy=True)
@@ -106,7 +123,28 @@ def make_task_demos(
   progress: bool = True,
   action_noise: float = 0.0,
 ) -> dict:
-  """Makes (or resumes) the demos of one task; returns the final manifest."""
+  """Makes (or resumes) the demos of one task: expert rollouts, successful episodes kept.
+
+  Args:
+    suite: "metaworld" or "kitchen".
+    task: one of the suite's tasks.
+    output_dir: the demo root; the task's directory is `demo_io.task_dir` under it.
+    num_demos: successful episodes wanted (>= 1, else ValueError).
+    seed: base seed of the episode seeds (`demo_io.episode_seed`).
+    cameras: cameras recorded (None or empty: all of the suite's).
+    image_size: square image side in pixels.
+    pixels: record images (False: proprio, state and actions only).
+    num_envs: envs stepped together.
+    max_attempts: give up after this many episodes (0: 4 x num_demos + 8).
+    backend: the env backend ("native" or "mjx").
+    workers: native parallelism, "threads" or "processes".
+    progress: show a tqdm bar.
+    action_noise: sigma of the Gaussian noise added to the arm's action dims (0: none).
+
+  Returns:
+    The task's manifest dict; ``"complete"`` is False when `max_attempts` ran out first. A resume
+    with other settings raises ValueError (`demo_io.check_resume`).
+  """
   from vipro_jax import envs  # pylint: disable=import-outside-toplevel
   from vipro_jax.envs import experts  # pylint: disable=import-outside-toplevel
 
@@ -212,6 +250,11 @@ def make_task_demos(
 
 
 def main(argv):
+  """Makes the demos of the flags' tasks.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

@@ -86,6 +86,14 @@ DEFAULT_TASKS = (
 
 
 def policy_for(task: str):
+  """metaworld's scripted v3 policy of a task.
+
+  Args:
+    task: a MetaWorld v3 task name, e.g. "door-open".
+
+  Returns:
+    A new policy object (``get_action(obs)``); ValueError when metaworld has none for `task`.
+  """
   import metaworld.policies as P
 
   name = "Sawyer" + "".join(w.capitalize() for w in task.split("-")) + "V3Policy"
@@ -116,7 +124,23 @@ def render_video(
   linger_steps: int = 16,
   max_episode_steps: int = 400,
 ) -> dict[str, Any]:
-  """Render one video of ``task`` and return its narrations and stats (writes ``path`` atomically)."""
+  """Render one video of ``task`` (episodes of its scripted policy, a moving free camera).
+
+  Args:
+    task: a MetaWorld v3 task that is not an evaluation task (else ValueError).
+    seed: seeds the env's object/goal draws and the camera path.
+    path: the ``.mp4`` to write (atomically).
+    seconds: video length.
+    size: square frame side in pixels.
+    fps: video frame rate.
+    steps_per_frame: env steps per video frame.
+    linger_steps: env steps kept after an episode's success before the next reset.
+    max_episode_steps: env steps before an unsuccessful episode is reset.
+
+  Returns:
+    ``{task, seed, frames, fps, size, episodes, successes, narrations}``; narrations are
+    Ego4D-style dicts (timestamp_sec, timestamp_frame, narration_text, annotation_uid).
+  """
   import warnings
 
   import cv2
@@ -260,6 +284,25 @@ def make_corpus(
   progress: bool = True,
   log=print,
 ) -> dict[str, Any]:
+  """Writes a small Ego4D-shaped corpus of simulated videos (``v1/full_scale``, ``annotations``).
+
+  Videos already rendered (video and meta file present) are kept.
+
+  Args:
+    output_dir: the corpus root (use it as `build_egonet`'s ``--ego4d_dir``).
+    num_videos: videos to render (>= 1, else ValueError).
+    tasks: MetaWorld tasks, used round-robin; evaluation tasks raise ValueError.
+    seconds: length of each video.
+    size: square frame side in pixels.
+    seed: video i uses seed + i.
+    workers: worker processes (0 = one per CPU, at most num_videos).
+    steps_per_frame: env steps per video frame.
+    progress: show a tqdm bar.
+    log: called with the summary line.
+
+  Returns:
+    ``{"videos": {uid: render_video's dict}, "narration_file": path, "num_narrations": n}``.
+  """
   from tqdm import tqdm
 
   bad = [t for t in tasks if t in EVAL_TASKS]
@@ -319,6 +362,11 @@ def make_corpus(
 
 
 def main(argv):
+  """Writes the simulated-video corpus from the flags.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

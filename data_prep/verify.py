@@ -21,7 +21,21 @@ from vipro_jax.data import records as rec
 
 
 def verify(data_dir: str, decode_frames: bool = True, progress: bool = True) -> list[str]:
-  """Returns the list of problems found (empty when the dataset is whole)."""
+  """Checks a built dataset against its manifest.
+
+  Shard presence and sha256, sidecars, record counts and ids (unique, matching the sidecars),
+  sorted frame times, manifest counts, TFDS metadata and the narration-embedding cache's row
+  count.
+
+  Args:
+    data_dir: the dataset directory.
+    decode_frames: also decode every JPEG and check its short side against the config.
+    progress: show a tqdm bar.
+
+  Returns:
+    The problems found, one line each (empty when the dataset is whole); a missing or unparsable
+    manifest is reported as the only problem.
+  """
   from tqdm import tqdm
 
   problems: list[str] = []
@@ -119,6 +133,11 @@ def verify(data_dir: str, decode_frames: bool = True, progress: bool = True) -> 
 
 
 def main(argv):
+  """Verifies ``--dir``; exits with status 1 after listing the problems on stderr.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()
