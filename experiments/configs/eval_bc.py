@@ -37,6 +37,15 @@ def _suites(mw_tasks, mw_cams, k_tasks, k_cams):
 
 
 def base(method: str = "bc") -> ml_collections.ConfigDict:
+  """The paper's evaluation settings shared by the BC and PPO configs.
+
+  Args:
+    method: the policy learner, "bc" or "ppo" (stored as ``config.method``).
+
+  Returns:
+    The ConfigDict of the "paper" variant (every task and camera, seeds, demo counts, BC and
+    evaluation settings).
+  """
   c = ml_collections.ConfigDict()
   c.method = method
   c.variant = "paper"
@@ -85,6 +94,14 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
 
 
 def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
+  """The BC evaluation config of one variant.
+
+  Args:
+    variant: one of "paper", "tiny", "quickstart", "state", "state_tiny", "official" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = base("bc")
   c.variant = variant
   if variant == "paper":

@@ -29,6 +29,14 @@ from experiments.configs import eval_bc
 
 
 def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
+  """The PPO evaluation config of one variant.
+
+  Args:
+    variant: one of "paper", "tiny", "state", "state_tiny" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = eval_bc.base("ppo")
   c.variant = variant
   c.demos = (0,)

@@ -17,6 +17,14 @@ from vipro_jax.methods.common import base_config
 
 
 def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  """The MAE pre-training config of one variant.
+
+  Args:
+    variant: "tiny" or "paper" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = base_config()
   c.method = "mae"
   c.mae = ml_collections.ConfigDict(

@@ -18,6 +18,14 @@ from vipro_jax.methods.common import base_config
 
 
 def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  """The MoCo-v3 pre-training config of one variant.
+
+  Args:
+    variant: "tiny", "quickstart" or "paper" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = base_config()
   c.method = "mocov3"
   c.mocov3 = ml_collections.ConfigDict(

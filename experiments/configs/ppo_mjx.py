@@ -16,6 +16,14 @@ import ml_collections
 
 
 def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
+  """The brax PPO (MJX envs) config of one variant.
+
+  Args:
+    variant: "paper" or "tiny" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   if variant not in ("paper", "tiny"):
     raise ValueError(f"unknown ppo_mjx variant {variant!r}; valid: ['paper', 'tiny']")
   c = ml_collections.ConfigDict()

@@ -18,6 +18,14 @@ from vipro_jax.methods.common import base_config
 
 
 def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  """The R3M pre-training config of one variant.
+
+  Args:
+    variant: "tiny" or "paper" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = base_config()
   c.method = "r3m"
   c.r3m = ml_collections.ConfigDict(

@@ -16,6 +16,14 @@ from vipro_jax.methods.common import base_config
 
 
 def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  """The supervised pre-training config of one variant.
+
+  Args:
+    variant: "tiny" or "paper" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = base_config()
   c.method = "supervised"
   c.supervised = ml_collections.ConfigDict(dict(num_classes=1000, label_smoothing=0.0))

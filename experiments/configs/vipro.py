@@ -24,6 +24,14 @@ from vipro_jax.methods.common import base_config
 
 
 def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
+  """The Vi-PRoM stage-2 config of one variant.
+
+  Args:
+    variant: "tiny", "quickstart" or "paper" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = base_config()
   c.method = "vipro"
   c.vipro = ml_collections.ConfigDict(
