@@ -75,7 +75,16 @@ def _alarm(signum, frame):  # pylint: disable=unused-argument
 
 
 def time_median(fn: Callable[[], Any], reps: int, warmup: int = 1) -> tuple[float, float]:
-  """(median seconds per call after ``warmup`` calls, seconds of the first call)."""
+  """Times a jax function (each call ended by ``block_until_ready``).
+
+  Args:
+    fn: the call to time, no arguments.
+    reps: timed calls.
+    warmup: untimed calls first (the first one is timed on its own: compile included).
+
+  Returns:
+    ``(median seconds per call after warm-up, seconds of the first call)``.
+  """
   import jax
 
   t = time.perf_counter()
@@ -92,6 +101,15 @@ def time_median(fn: Callable[[], Any], reps: int, warmup: int = 1) -> tuple[floa
 
 
 def rel_err(a, b) -> float:
+  """Relative error ||a - b|| / ||b|| in float64 (Frobenius norm over all elements).
+
+  Args:
+    a: the array checked.
+    b: the reference, same shape.
+
+  Returns:
+    The relative error (the denominator floored at 1e-30).
+  """
   a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
   return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
@@ -125,7 +143,16 @@ def _tree_diff_norm(a, b) -> float:
 # ------------------------------------------------------------------------------------ (a) train
 def train_config(smoke: bool, batch: int, dtype: str):
   """MoCo-v3 config: the paper recipe's model (ResNet-50, 224 px) or the tiny one; constant lr
-  (no warm-up) so that the first step moves the parameters."""
+  (no warm-up) so that the first step moves the parameters.
+
+  Args:
+    smoke: use the "tiny" variant instead of "paper".
+    batch: the batch size.
+    dtype: the model's compute dtype, "float32" or "bfloat16".
+
+  Returns:
+    The ConfigDict (synthetic data).
+  """
   from experiments.configs import mocov3 as mocov3_config
 
   c = mocov3_config.get_config("tiny" if smoke else "paper")
@@ -149,7 +176,14 @@ _INITS: dict = {}
 
 def train_step_fn(c):
   """One jitted ``mocov3.train_step`` per config (state donated), shared by the throughput row and
-  the check when their configs agree (one compile in ``--smoke --train_dtype=float32``)."""
+  the check when their configs agree (one compile in ``--smoke --train_dtype=float32``).
+
+  Args:
+    c: the MoCo-v3 config (`train_config`).
+
+  Returns:
+    ``step(state, batch) -> (state, metrics)``, cached by the config's JSON.
+  """
   import jax
 
   from vipro_jax.methods import mocov3
@@ -177,6 +211,13 @@ def _init_state(c, device):
 
 
 def bench_train(args, acc, rows: list) -> None:
+  """Row (a): MoCo-v3 train-step throughput on the accelerator (batch built on the device).
+
+  Args:
+    args: the parsed flags (`parse_args`).
+    acc: the accelerator `jax.Device`.
+    rows: the result rows; one row dict is appended.
+  """
   import jax
   import jax.numpy as jnp
 
@@ -220,6 +261,15 @@ def _short(dtype: str) -> str:
 
 
 def check_train(args, acc, cpu, rows: list) -> None:
+  """Check (d): one f32 train step on the accelerator vs the CPU, same state and batch.
+
+  Args:
+    args: the parsed flags (`parse_args`).
+    acc: the accelerator `jax.Device`.
+    cpu: a CPU `jax.Device`.
+    rows: the result rows; one row dict is appended (ok when loss, update norm and update agree
+      within `TOL`).
+  """
   import jax
 
   c = train_config(args.smoke, args.check_batch, "float32")
@@ -273,6 +323,14 @@ def check_train(args, acc, cpu, rows: list) -> None:
 
 # ------------------------------------------------------------------------------------ (b) features
 def bench_features(args, acc, cpu, rows: list) -> None:
+  """Row (b): frozen-feature throughput (f32 and bf16) and agreement with CPU f32 features.
+
+  Args:
+    args: the parsed flags (`parse_args`).
+    acc: the accelerator `jax.Device`.
+    cpu: a CPU `jax.Device`.
+    rows: the result rows; one row dict per dtype is appended (a failing dtype as a FAIL row).
+  """
   import jax
   import jax.numpy as jnp
 
@@ -331,7 +389,17 @@ def bench_features(args, acc, cpu, rows: list) -> None:
 
 # ------------------------------------------------------------------------------------ (c) mjx
 def native_env_steps_per_s(suite: str, task: str, steps: int, seed: int = 0) -> float:
-  """Native backend, ONE env on one thread, task logic included (random actions), env steps/s."""
+  """Native backend, ONE env on one thread, task logic included (random actions).
+
+  Args:
+    suite: the suite.
+    task: the task (MJX-adapted model).
+    steps: env steps timed, in 3 timings (capped by the horizon).
+    seed: reset seed and action seed.
+
+  Returns:
+    The median env steps per second of the 3 timings.
+  """
   from vipro_jax import envs
 
   env = envs.make(
@@ -356,6 +424,13 @@ def native_env_steps_per_s(suite: str, task: str, steps: int, seed: int = 0) -> 
 
 
 def bench_mjx(args, acc, rows: list) -> None:
+  """Row (c) and check (d): pure-JAX env steps/s vs one native core, and qpos vs native MuJoCo.
+
+  Args:
+    args: the parsed flags (`parse_args`).
+    acc: the accelerator `jax.Device`.
+    rows: the result rows; the throughput row and the qpos check row are appended.
+  """
   import jax
   import jax.numpy as jnp
 
@@ -432,7 +507,13 @@ def bench_mjx(args, acc, rows: list) -> None:
 
 # ------------------------------------------------------------------------------------ (e) ppo
 def bench_ppo(args, acc, rows: list) -> None:
-  """brax PPO (configs/ppo_mjx.py, paper or --smoke: tiny) on drawer-open under a time limit."""
+  """Row (e): brax PPO (configs/ppo_mjx.py, paper or --smoke: tiny) under a time limit.
+
+  Args:
+    args: the parsed flags (`parse_args`); ``--mjx_task`` is the task (default drawer-open).
+    acc: the accelerator `jax.Device` (named in the row).
+    rows: the result rows; one row dict is appended (ok when ``--ppo_goal`` was reached in time).
+  """
   import tempfile
 
   from experiments.configs import ppo_mjx
@@ -488,6 +569,14 @@ def _fmt(v) -> str:
 
 
 def format_table(rows: list) -> str:
+  """The rows as an aligned text table.
+
+  Args:
+    rows: row dicts (row, config, device, value, unit, ok, detail; optional skipped).
+
+  Returns:
+    The table, a header and separator line then one line per row (check: PASS/FAIL/-/SKIP).
+  """
   head = ("row", "config", "device", "value", "unit", "check", "detail")
   body = [
     (
@@ -508,6 +597,14 @@ def format_table(rows: list) -> str:
 
 
 def parse_args(argv=None):
+  """Parses the command line; sizes left unset get their smoke or full defaults.
+
+  Args:
+    argv: the arguments (None: ``sys.argv[1:]``).
+
+  Returns:
+    The `argparse.Namespace`.
+  """
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--smoke", action="store_true", help="tiny sizes (CPU test of the same code path)")
   p.add_argument("--skip_mjx", action="store_true")
@@ -565,6 +662,14 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> list:
+  """Runs the planned rows under the budget, prints the table (and writes ``--json``).
+
+  Args:
+    argv: the command-line arguments (None: ``sys.argv[1:]``).
+
+  Returns:
+    The row dicts (the caller exits 1 when a check failed).
+  """
   args = parse_args(argv)
   verbosity.quiet(args.verbosity)  # before jax initialises a backend
   t_start = time.perf_counter()

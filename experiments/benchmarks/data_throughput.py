@@ -27,6 +27,11 @@ import time
 
 
 def main(argv):
+  """Builds fake Ego4D videos, times builder vs raw decoding and the loader, prints one JSON line.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

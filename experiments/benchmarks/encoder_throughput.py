@@ -37,7 +37,14 @@ def _time(fn, reps):
 
 
 def fold_batchnorm(variables):
-  """Fold eval-mode BN into the preceding conv: w' = w * g/sqrt(v+eps), b' = beta - mean*g/sqrt(v+eps)."""
+  """Fold eval-mode BN into the preceding conv: w' = w * g/sqrt(v+eps), b' = beta - mean*g/sqrt(v+eps).
+
+  Args:
+    variables: a `vipro_jax.models.resnet.ResNet`'s ``{"params", "batch_stats"}`` (eps 1e-5).
+
+  Returns:
+    ``{conv path: (kernel f[kh, kw, in, out], bias f[out])}`` for every conv (the fc excluded).
+  """
   import jax
   from flax import traverse_util
 
@@ -55,7 +62,14 @@ def fold_batchnorm(variables):
 
 
 def folded_forward(depth):
-  """A pure-jax ResNet forward on folded weights (conv + bias + relu, no BN)."""
+  """A pure-jax ResNet forward on folded weights (conv + bias + relu, no BN).
+
+  Args:
+    depth: the ResNet depth (a key of `STAGE_SIZES`).
+
+  Returns:
+    ``fwd(folded, x f32[B, H, W, 3]) -> f32[B, D]`` (global-average-pooled features).
+  """
   import jax
   import jax.numpy as jnp
 
@@ -94,6 +108,11 @@ def folded_forward(depth):
 
 
 def main():
+  """Times JAX and PyTorch ResNet forward (and train) steps and prints the comparison.
+
+  Returns:
+    None; the flags come from ``sys.argv``.
+  """
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--forward_batch", type=int, default=64)
   ap.add_argument("--train_batch", type=int, default=16)

@@ -57,6 +57,14 @@ def _rand_actions(rng, n, a):
 
 
 def bench_native(suite, task, results):
+  """Native timings: raw physics, env steps/s per (num_envs, threads, workers, render), and
+  steps/s and render fps per camera (sizes from the flags).
+
+  Args:
+    suite: the suite.
+    task: the task.
+    results: dict filled in place, ``{measurement name: per second}``.
+  """
   import mujoco  # pylint: disable=import-outside-toplevel
 
   from vipro_jax import envs  # pylint: disable=import-outside-toplevel
@@ -120,7 +128,16 @@ def bench_native(suite, task, results):
 
 
 def bench_mjx(suite, task, results, batches, steps):
-  """Pure-JAX env (physics + task logic) steps/s: one jitted scan of `steps` vmapped env steps."""
+  """Pure-JAX env (physics + task logic) steps/s: one jitted scan of `steps` vmapped env steps.
+
+  Args:
+    suite: the suite.
+    task: the task.
+    results: dict filled in place: per batch compile seconds and env steps/s, the JAX backend
+      and devices (and the `MjxBatchedEnv` API's steps/s with ``--mjx_api``).
+    batches: the batch sizes timed.
+    steps: env steps per scan.
+  """
   import jax  # pylint: disable=import-outside-toplevel
 
   from vipro_jax.envs import (  # pylint: disable=import-outside-toplevel
@@ -171,6 +188,11 @@ def bench_mjx(suite, task, results, batches, steps):
 
 
 def main(argv):
+  """Runs the selected timings, prints one line per result and writes ``--out`` (JSON) if set.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

@@ -40,6 +40,14 @@ _OUT = flags.DEFINE_string("out", None, "Append the JSON lines to this file.")
 
 
 def emit(d):
+  """Prints `d` as one JSON line (and appends it to ``--out`` when set).
+
+  Args:
+    d: a JSON-able dict.
+
+  Returns:
+    None.
+  """
   line = json.dumps(d, sort_keys=True)
   print(line, flush=True)
   if _OUT.value:
@@ -48,6 +56,16 @@ def emit(d):
 
 
 def bench_bc(steps: int, k: int):
+  """(a): `bc.train_bc` wall time on random features (1 cell and `k` cells in one vmap), with
+  optional plain-autodiff Flax and PyTorch baselines (flags).
+
+  Args:
+    steps: BC steps per run.
+    k: cells trained together in the vmapped run.
+
+  Returns:
+    The emitted dict (seconds per run and speed-ups, keyed by measurement).
+  """
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -142,6 +160,12 @@ def bench_bc(steps: int, k: int):
 
 
 def bench_rollout():
+  """(b): evaluation-loop parts per second (physics, render, encode, policy) and the pipelined
+  loop, for the flags' suite, task, encoder, image size and env count.
+
+  Returns:
+    The emitted dict (frames per second of each part, the slowest part, the loop's fps).
+  """
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -243,7 +267,17 @@ def bench_rollout():
 
 
 def estimate_cell(bc_out: dict | None, roll: dict | None):
-  """(c): one paper BC cell = demo features + 20k steps + 20 x 50 episodes x horizon frames."""
+  """(c): one paper BC cell = demo features + 20k steps + 20 x 50 episodes x horizon frames.
+
+  Emits one estimate per suite (the time estimate only for the suite `roll` measured).
+
+  Args:
+    bc_out: `bench_bc`'s dict, or None.
+    roll: `bench_rollout`'s dict, or None.
+
+  Returns:
+    None.
+  """
   from vipro_jax import envs
 
   train_s = (bc_out or {}).get("jax_fused_1cell_s")
@@ -270,6 +304,11 @@ def estimate_cell(bc_out: dict | None, roll: dict | None):
 
 
 def main(argv):
+  """Runs the ``--part`` selected: bc, rollout, cell (bc + rollout + estimate) or all.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

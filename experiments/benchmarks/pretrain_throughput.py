@@ -59,12 +59,30 @@ def _config(method: str):
 
 
 def images_per_batch(method: str, batch: dict) -> int:
+  """Images in one batch of a method (every frame of every clip for the video methods).
+
+  Args:
+    method: the method name.
+    batch: one batch of its data (``"frames"`` [B, N, ...] for vipro/r3m, else ``"image"``).
+
+  Returns:
+    The image count.
+  """
   if method in ("vipro", "r3m"):
     return int(np.prod(batch["frames"].shape[:2]))
   return int(batch["image"].shape[0])
 
 
 def time_method(method: str) -> dict:
+  """Times the method's jitted train step (sizes and dtype from the flags) on one batch.
+
+  Args:
+    method: a `vipro_jax.methods.METHODS` name.
+
+  Returns:
+    The row: method, arch, image_size, batch_images, dtype, step_s (mean over ``--steps``),
+    images_per_s, compile_s, loss, device, num_devices.
+  """
   from vipro_jax.methods import METHODS
   from vipro_jax.train import loop, sharding
 
@@ -103,6 +121,11 @@ def time_method(method: str) -> dict:
 
 
 def main(argv):
+  """Prints one JSON row per ``--methods`` entry (and writes them to ``--json`` when set).
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()
