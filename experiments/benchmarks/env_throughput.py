@@ -64,6 +64,9 @@ def bench_native(suite, task, results):
     suite: the suite.
     task: the task.
     results: dict filled in place, ``{measurement name: per second}``.
+
+  Returns:
+    None (the numbers are in `results`).
   """
   import mujoco  # pylint: disable=import-outside-toplevel
 
@@ -137,6 +140,9 @@ def bench_mjx(suite, task, results, batches, steps):
       and devices (and the `MjxBatchedEnv` API's steps/s with ``--mjx_api``).
     batches: the batch sizes timed.
     steps: env steps per scan.
+
+  Returns:
+    None (the numbers are in `results`).
   """
   import jax  # pylint: disable=import-outside-toplevel
 
