@@ -10,6 +10,11 @@ from __future__ import annotations
 
 
 def main(argv):
+  """Embeds every frame of the flags' record set with the frozen encoder.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

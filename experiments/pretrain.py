@@ -42,7 +42,14 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def load_method(name: str):
-  """The method module of ``config.method`` (``vipro_jax.methods.METHODS``)."""
+  """The method module of ``config.method`` (``vipro_jax.methods.METHODS``).
+
+  Args:
+    name: the method name.
+
+  Returns:
+    The module; ValueError listing the valid names when `name` is not one.
+  """
   from vipro_jax.methods import METHODS
 
   try:
@@ -52,6 +59,11 @@ def load_method(name: str):
 
 
 def main(argv):
+  """Pre-trains the ``--config`` method (``config.method``) with checkpoints in ``--workdir``.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

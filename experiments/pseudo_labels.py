@@ -34,6 +34,11 @@ def define_flags() -> None:
 
 
 def main(argv):
+  """Pseudo-labels the ``--data`` records with ``--teacher`` (classifier or k-means).
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

@@ -51,6 +51,13 @@ def _stage_dir(root, name):
 
 
 def stages() -> list[Stage]:
+  """The quick-start's stages, in run order.
+
+  Returns:
+    corpus, egonet, mocov3, labels, vipro, demos, eval and tables, each a `Stage` whose
+    ``commands(workdir)`` gives the entry-point command lines it runs.
+  """
+
   def corpus(w):
     return [
       [
@@ -222,13 +229,23 @@ def _children_cpu() -> float:
 
 
 def run_stage(stage: Stage, root: str, index: int, total: int, verbosity: int = 0) -> float:
-  """Runs one stage's commands (or reuses it when marked done); returns its wall seconds.
+  """Runs one stage's commands (or reuses it when marked done).
 
   Each command is an entry point that quiets its libraries itself; ``verbosity`` >= 1 is passed
   on to them as ``--verbosity`` and their INFO lines are shown.
 
   The ``.done`` marker keeps the wall and CPU seconds, the CPU time being what a shared machine's
   load does not inflate much (what the stage costs on a quiet machine of the same kind).
+
+  Args:
+    stage: the `Stage`.
+    root: the quick-start workdir (stage outputs, ``logs/<stage>.log``, ``.<stage>.done``).
+    index: the stage's 1-based position, for the progress lines.
+    total: the number of stages run.
+    verbosity: library log level passed to the commands (0: quiet).
+
+  Returns:
+    The wall seconds (0.0 when reused); a failing command raises SystemExit with its exit code.
   """
   sdir = _stage_dir(root, stage.name)
   marker = os.path.join(root, f".{stage.name}.done")
@@ -272,7 +289,15 @@ def run_stage(stage: Stage, root: str, index: int, total: int, verbosity: int = 
 
 
 def stage_summary(root: str, names) -> str:
-  """One line per stage marked done: wall and CPU time (from the ``.done`` markers)."""
+  """One line per stage marked done: wall and CPU time (from the ``.done`` markers).
+
+  Args:
+    root: the quick-start workdir.
+    names: the stage names, in order.
+
+  Returns:
+    The lines joined by newlines ("" when none is done).
+  """
   rows = []
   for n in names:
     try:
@@ -294,7 +319,11 @@ def _eval_config():
 
 
 def scale_note() -> str:
-  """What the quick-start's Table IV is (read from the evaluation config it runs)."""
+  """What the quick-start's Table IV is (read from the evaluation config it runs).
+
+  Returns:
+    A one-paragraph note on the toy scale, for under the table.
+  """
   c = _eval_config()
   evals = c.bc.num_steps // c.bc.eval_every
   return (
@@ -308,6 +337,11 @@ def scale_note() -> str:
 
 
 def main(argv):
+  """Runs (or resumes) every quick-start stage in ``--workdir`` and prints the summary.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   level = verbosity.quiet()

@@ -21,6 +21,11 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
+  """Trains and evaluates brax PPO on MJX (``--config``, ``--workdir``); prints a JSON summary.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   from vipro_jax import verbosity
 
   verbosity.quiet()

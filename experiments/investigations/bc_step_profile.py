@@ -38,6 +38,11 @@ def _time(fn, *args) -> float:
 
 
 def main(argv):
+  """Prints where one BC training step's time goes.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   del argv
   import jax
   import jax.numpy as jnp

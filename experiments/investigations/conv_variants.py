@@ -137,6 +137,11 @@ def _conv_fns():
 
 
 def main():
+  """Times each ResNet-50 convolution in every formulation and prints the table (flags from ``sys.argv``).
+
+  Returns:
+    None.
+  """
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--batch", type=int, default=16)
   ap.add_argument("--reps", type=int, default=5)

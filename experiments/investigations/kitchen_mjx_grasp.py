@@ -66,6 +66,14 @@ VARIANTS = {
 
 
 def build_model(variant: str = "base"):
+  """The MJX-adapted kitchen model of `TASK` with one `VARIANTS` change applied.
+
+  Args:
+    variant: a `VARIANTS` key (KeyError otherwise).
+
+  Returns:
+    ``(core, model)``: the `KitchenTask` and the compiled `mujoco.MjModel`.
+  """
   core = K.KitchenTask(TASK)
   spec = core.build_spec(for_mjx=True)
   VARIANTS[variant](spec)
@@ -74,8 +82,20 @@ def build_model(variant: str = "base"):
 
 
 def record_native(model, core, seed: int, t_from: int, t_to: int):
-  """Native expert episode; returns {(t, s): (state, ctrl)} for env steps t_from..t_to (state
-  before substep s of env step t, ctrl in force during it) and the slide joint per env step."""
+  """Native expert episode, states kept around the grasp.
+
+  Args:
+    model: the kitchen model (`build_model`).
+    core: its `KitchenTask`, bound to `model`.
+    seed: the reset seed.
+    t_from: first env step whose substep states are kept.
+    t_to: last env step whose substep states are kept.
+
+  Returns:
+    ``(states, slide)``: ``{(t, s): (state, ctrl)}`` for env steps t_from..t_to (the
+    `STATE_SPEC` state before substep s of env step t, the ctrl in force during it) and the task
+    joint's value f64[HORIZON] after each env step.
+  """
   data = mujoco.MjData(model)
   core.reset(model, data, seed)
   expert = make_kitchen_expert(TASK)
@@ -95,13 +115,33 @@ def record_native(model, core, seed: int, t_from: int, t_to: int):
 
 
 def restore(model, st):
+  """A fresh `mujoco.MjData` holding a state of `record_native`.
+
+  Args:
+    model: the model the state came from.
+    st: f64[state size] `STATE_SPEC` state.
+
+  Returns:
+    The data (not forward-computed).
+  """
   data = mujoco.MjData(model)
   mujoco.mj_setState(model, data, st, STATE_SPEC)
   return data
 
 
 def native_contacts(model, data, fingers, handle):
-  """Finger-handle contacts after mj_forward: list of dicts (geoms, dist, pos, normal, force)."""
+  """Finger-handle contacts of `data` (call after mj_forward).
+
+  Args:
+    model: the kitchen model.
+    data: its data, forward-computed.
+    fingers: geom ids of the fingers.
+    handle: geom ids of the handle.
+
+  Returns:
+    One dict per contact: geom, dist, pos, normal, dim, force f64[6] (contact frame) and
+    efc_adr.
+  """
   out = []
   for i in range(data.ncon):
     c = data.contact[i]
@@ -142,7 +182,17 @@ def _jax_setup(x64: bool):
 def make_probe(jax, mjx):
   """jit(scan) of one mjx.step per input row. Row k's step starts from the native state k when
   use_native[k] (single-step comparison from the same state) else from the previous MJX result
-  (open-loop replay), always with the native ctrl k; returns per row the MJX step's outputs."""
+  (open-loop replay), always with the native ctrl k.
+
+  Args:
+    jax: the configured jax module (`_jax_setup`).
+    mjx: the ``mujoco.mjx`` module.
+
+  Returns:
+    The jitted ``probe(m, d0, qpos, qvel, act, warm, ctrl, use_native)`` returning per row the
+    MJX step's qpos, qvel, qacc, qfrc_constraint, contact dist/pos/normal, efc_force, efc_D and
+    solver iterations (each with a leading row axis).
+  """
   import jax.numpy as jnp
 
   def probe(m, d0, qpos, qvel, act, warm, ctrl, use_native):
@@ -192,7 +242,14 @@ def mjx_contact_layout(model):
   """Geom pair of every slot of MJX's contact arrays after `mjx.collision`, rebuilt on the host in
   the collision driver's order (groups by function key, repeated by the function's contact count,
   then gathered by condim). put_data's `contact.geom` cannot be used for this: it holds the native
-  contact list, padded, until the first MJX collision pass overwrites it."""
+  contact list, padded, until the first MJX collision pass overwrites it.
+
+  Args:
+    model: the host `mujoco.MjModel`.
+
+  Returns:
+    ``(layout, dims)``: the geom pair of each contact slot and int[slots] their condims.
+  """
   from mujoco.mjx._src import collision_driver as cd
 
   by_dim = {}
@@ -220,6 +277,11 @@ def _mjx_finger_contacts(model, fingers, handle):
 
 
 def main(argv):
+  """Prints the MJX-vs-native comparison around the first finger-handle contact.
+
+  Args:
+    argv: absl's leftover arguments (unused).
+  """
   del argv
   jax = _jax_setup(FLAGS.x64)
   from mujoco import mjx

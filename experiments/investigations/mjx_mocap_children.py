@@ -30,7 +30,14 @@ XML = """
 
 
 def child_positions(shift=(0.3, -0.1, 0.0)):
-  """Returns (names, native xpos, MJX xpos) after moving the mocap body by `shift`."""
+  """Body positions after moving the mocap body, native MuJoCo vs MJX kinematics.
+
+  Args:
+    shift: the mocap body's new position f[3], metres.
+
+  Returns:
+    ``(body names, native xpos f64[nbody, 3], MJX xpos f[nbody, 3])``.
+  """
   from mujoco import mjx
 
   model = mujoco.MjModel.from_xml_string(XML)
@@ -43,6 +50,11 @@ def child_positions(shift=(0.3, -0.1, 0.0)):
 
 
 def main():
+  """Prints each body's native and MJX position after the mocap move.
+
+  Returns:
+    None.
+  """
   names, native, mjx_xpos = child_positions()
   for name, a, b in zip(names, native, mjx_xpos):
     print(f"{name:8s} native {np.round(a, 3)}  mjx {np.round(b, 3)}")

@@ -77,6 +77,11 @@ def _hlo_kinds(hlo_text):
 
 
 def main():
+  """Profiles a jitted ResNet forward / train step and prints the per-op times (flags from ``sys.argv``).
+
+  Returns:
+    None.
+  """
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--mode", choices=["train", "fwd"], default="train")
   ap.add_argument("--batch", type=int, default=16)
