@@ -337,7 +337,7 @@ def scale_note() -> str:
 
 
 def main(argv):
-  """Runs (or resumes) every quick-start stage in ``--workdir`` and prints the summary.
+  """Runs (or reuses) the ``--stages`` in ``--workdir``; prints Table IV and the stage times.
 
   Args:
     argv: absl's leftover arguments (unused).

@@ -80,7 +80,7 @@ def time_median(fn: Callable[[], Any], reps: int, warmup: int = 1) -> tuple[floa
   Args:
     fn: the call to time, no arguments.
     reps: timed calls.
-    warmup: untimed calls first (the first one is timed on its own: compile included).
+    warmup: calls before the timed ones; the first is timed on its own (compile included).
 
   Returns:
     ``(median seconds per call after warm-up, seconds of the first call)``.

@@ -85,7 +85,7 @@ class JaxTask(Protocol):
       start: one bank row ``{field: array[...]}`` of `start_bank`.
 
     Returns:
-      The `TaskState` with ``t = solved_count = 0``.
+      The `TaskState` of the start (the env then sets ``t`` and ``solved_count`` to 0).
     """
 
   def apply_action(self, m: Any, d: Any, ts: TaskState, action: jax.Array) -> tuple[Any, TaskState]:

@@ -345,7 +345,7 @@ class KitchenTask(TaskCore):
 
   # ---------------------------------------------------------------- episode
   def reset(self, model, data, seed: int) -> None:
-    """See TaskCore.reset; arm start + U(+-0.1 rad) noise, desk (and kettle) shifted in the model."""
+    """See TaskCore.reset; arm start + U(+-0.1 rad) noise; desk shifted in the model, kettle too."""
     self.bind(model)
     rng = np.random.default_rng(seed)
     mujoco.mj_resetDataKeyframe(model, data, 0)

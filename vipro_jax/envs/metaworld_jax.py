@@ -270,7 +270,7 @@ class MetaWorldJaxTask:
     """A fresh copy of the MJX-adapted model (base object/goal poses, metaworld's mocap welds).
 
     Returns:
-      A `mujoco.MjModel` (shallow `copy.copy` of the task's model).
+      A `mujoco.MjModel`, ``copy.copy`` of the task's adapted model.
     """
     return copy.copy(self._model)
 

@@ -283,7 +283,7 @@ class ReadRecorder:
     """The keys (not recorded as reads).
 
     Returns:
-      The wrapped ConfigDict's keys view.
+      The wrapped ConfigDict's keys.
     """
     return self._cfg.keys()
 
