@@ -282,7 +282,7 @@ class MetaWorldTask(TaskCore):
     self._reward, self._info = env.evaluate_state(obs, self._action)
 
   def observe(self, model, data) -> tuple[np.ndarray, np.ndarray]:
-    """See TaskCore.observe; proprio f32[4] = obs[:4], state f32[39] = the obs of `post_step`."""
+    """See TaskCore.observe; state f32[39] = the last reset/step obs, proprio = state[:4]."""
     del model, data
     s = np.asarray(self._obs, dtype=np.float32)
     return s[:PROPRIO_DIM].copy(), s
