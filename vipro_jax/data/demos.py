@@ -181,8 +181,13 @@ def load_demos(
   cameras: Sequence[str] = (),
   num_demos: int | None = None,
   load_pixels: bool = True,
+  pad: bool = False,
 ) -> dict[str, Any]:
   """Loads the first `num_demos` demos of (suite, task) from `root`, stacked over episodes.
+
+  Episodes of unequal length (imported real demonstrations) are an error unless ``pad=True``:
+  then every per-step array is zero-padded (False for ``success``) at the end to the longest
+  episode, T = max(lengths), and ``lengths`` gives each episode's true length.
 
   Args:
     root: the demos root.
@@ -190,12 +195,14 @@ def load_demos(
     cameras: cameras whose pixels to load.
     num_demos: K (default every demo).
     load_pixels: load pixels at all.
+    pad: pad unequal episodes to the longest instead of raising.
 
   Returns:
     {"pixels": {camera: uint8[K, T, H, W, 3]} (only the requested cameras), "proprio":
   f32[K, T, P], "state": f32[K, T, S], "actions": f32[K, T, A], "rewards": f32[K, T], "success":
-  bool[K, T], "seeds": int64[K], "lengths": int32[K], "manifest": dict}. Raises FileNotFoundError
-  when there are no demos, ValueError when fewer than `num_demos` exist or a camera is missing.
+  bool[K, T], "seeds": int64[K] (-1 for imported episodes), "lengths": int32[K], "manifest": dict}.
+  Raises FileNotFoundError when there are no demos, ValueError when fewer than `num_demos` exist,
+  a camera is missing, or (without `pad`) episode lengths differ.
   """
   tdir = task_dir(root, suite, task)
   man = read_manifest(tdir)
@@ -240,10 +247,25 @@ def load_demos(
         pix[c].append(z[name])
   lengths = np.array([len(a) for a in out["actions"]], np.int32)
   if np.any(lengths != lengths[0]):
-    raise ValueError(f"{suite}/{task}: episodes have different lengths {sorted(set(lengths))}")
+    if not pad:
+      raise ValueError(
+        f"{suite}/{task}: episodes have different lengths {sorted(set(lengths.tolist()))} "
+        "(load_demos(..., pad=True) pads them to the longest and returns their lengths)"
+      )
+    out = {key: _pad_to(v, int(lengths.max())) for key, v in out.items()}
+    pix = {c: _pad_to(v, int(lengths.max())) for c, v in pix.items()}
   res: dict[str, Any] = {key: np.stack(v) for key, v in out.items()}
   res["pixels"] = {c: np.stack(v) for c, v in pix.items()}
-  res["seeds"] = np.array([e["seed"] for e in eps[:k]], np.int64)
+  res["seeds"] = np.array([e.get("seed", -1) for e in eps[:k]], np.int64)
   res["lengths"] = lengths
   res["manifest"] = man
   return res
+
+
+def _pad_to(arrays: list[np.ndarray], t: int) -> list[np.ndarray]:
+  """Each [T_i, ...] array zero-padded at the end of axis 0 to length `t`."""
+  out = []
+  for a in arrays:
+    p = np.zeros((t - len(a),) + a.shape[1:], a.dtype)
+    out.append(np.concatenate([a, p]))
+  return out
