@@ -92,7 +92,7 @@ def import_dataset(
   hw = {tuple(s) for s in shapes.values()}
   image_size = next(iter(hw))[0] if len(hw) == 1 and all(h == w for h, w in hw) else None
   source = {
-    "builder_dir": os.path.abspath(builder_dir),
+    "builder_dir": os.path.abspath(os.path.expanduser(builder_dir)),
     "name": builder.info.name,
     "version": str(builder.info.version),
     "split": split,

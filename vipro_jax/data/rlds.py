@@ -234,6 +234,7 @@ def load_builder(builder_dir: str):
   """
   import tensorflow_datasets as tfds
 
+  builder_dir = os.path.expanduser(builder_dir)
   if not os.path.isfile(os.path.join(builder_dir, "dataset_info.json")):
     raise FileNotFoundError(
       f"{builder_dir}: no dataset_info.json; pass the TFDS dataset directory "
