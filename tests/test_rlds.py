@@ -142,6 +142,8 @@ def test_wrong_keys_list_real_keys(exported, tmp_path):
   assert not os.path.exists(os.path.join(str(tmp_path), "rlds"))  # nothing written
   with pytest.raises(ValueError, match="not an RGB uint8 Image"):
     next(rlds.iter_episodes(exported, image_keys="proprio"))
+  with pytest.raises(ValueError, match="numeric"):
+    next(rlds.iter_episodes(exported, proprio_key="language_instruction"))
 
 
 def test_resume_after_interruption(exported, tmp_path, monkeypatch):

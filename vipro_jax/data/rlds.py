@@ -202,9 +202,12 @@ def resolve_keys(
     out = [_resolve(k, steps, episode, what, where, True) for k in ks]
     for p in out:
       f = steps[p]
-      if not isinstance(f, tfds.features.Tensor) or len(f.shape) > 1:
+      numeric = np.issubdtype(np.dtype(getattr(f, "np_dtype", object)), np.number) or (
+        np.dtype(getattr(f, "np_dtype", object)) == np.bool_
+      )
+      if not isinstance(f, tfds.features.Tensor) or len(f.shape) > 1 or not numeric:
         raise ValueError(
-          f"{where}: {what} key {p!r} is {_describe(f)}; wanted a scalar or vector Tensor"
+          f"{where}: {what} key {p!r} is {_describe(f)}; wanted a numeric scalar or vector Tensor"
         )
     return out
 
