@@ -2,7 +2,7 @@ r"""Imports an RLDS dataset into the project's demonstration format (vipro_jax/d
 
   python -m data_prep.import_rlds --builder_dir=DIR [--split=train] [--image_keys=a,b] \
       [--proprio_key=K[,K2]] [--action_key=K[,K2]] [--language_key=K] [--state_key=K] \
-      --output_dir=DEMOS [--suite=rlds] [--task=<dataset name>] [--max_episodes=0]
+      --output_dir=DEMOS [--suite=rlds] [--task=<dataset name>] [--max_episodes=0] [--nocompress]
 
 Episode i of the split becomes DEMOS/<suite>/<task>/episode_<i>.npz with ``pixels_<camera>``
 (camera = last part of each image key), ``proprio``, ``actions``, ``state`` (``--state_key``,
@@ -43,6 +43,9 @@ def define_flags() -> None:
   flags.DEFINE_string("suite", "rlds", "suite name of the imported demos")
   flags.DEFINE_string("task", None, "task name of the imported demos (default: the dataset's name)")
   flags.DEFINE_integer("max_episodes", 0, "import only the first N episodes (0: all)")
+  flags.DEFINE_bool(
+    "compress", True, "np.savez_compressed episodes (--nocompress: faster, larger files)"
+  )
 
 
 def import_dataset(
@@ -58,6 +61,7 @@ def import_dataset(
   task: str | None = None,
   max_episodes: int = 0,
   progress: bool = True,
+  compress: bool = True,
 ) -> dict:
   """Imports (or resumes importing) one split; returns the final manifest.
 
@@ -70,6 +74,7 @@ def import_dataset(
     suite, task: where the demos go (task default: the dataset's name).
     max_episodes: import only the first N episodes (0: all).
     progress: show a tqdm bar.
+    compress: write episodes with ``np.savez_compressed`` (zlib dominates the import's time).
 
   Returns:
     The manifest dict.
@@ -150,7 +155,7 @@ def import_dataset(
       out["discounts"] = ep["discounts"]
     if ep["language"] is not None:
       out["language"] = np.array(ep["language"])
-    demo_io.write_episode(os.path.join(tdir, demo_io.episode_file(k)), out)
+    demo_io.write_episode(os.path.join(tdir, demo_io.episode_file(k)), out, compress=compress)
     man["episodes"].append(
       {
         "file": demo_io.episode_file(k),
@@ -188,6 +193,7 @@ def main(argv):
     suite=FLAGS.suite,
     task=FLAGS.task,
     max_episodes=FLAGS.max_episodes,
+    compress=FLAGS.compress,
   )
   lengths = [e["length"] for e in man["episodes"]]
   print(
