@@ -34,7 +34,9 @@ def define_flags() -> None:
   a process define flags of the same names)."""
   flags.DEFINE_string("builder_dir", None, "TFDS dataset directory (holds dataset_info.json)")
   flags.DEFINE_string("split", "train", "split to import")
-  flags.DEFINE_list("image_keys", None, "camera image keys (default: every RGB observation Image)")
+  flags.DEFINE_list(
+    "image_keys", None, "camera image keys (default: every RGB observation Image; '': none)"
+  )
   flags.DEFINE_list("proprio_key", None, "proprio key(s), concatenated (default: proprio or state)")
   flags.DEFINE_list("action_key", None, "action key(s), concatenated (default: action)")
   flags.DEFINE_string("language_key", None, "language key (default: language_instruction if any)")

@@ -296,6 +296,13 @@ def test_foreign_layout(tmp_path):
   d = demo_io.load_demos(str(tmp_path / "d"), "rlds", "foreign", cameras=["rgb"], pad=True)
   np.testing.assert_array_equal(d["success"][1], [False, False, False, True])
   np.testing.assert_array_equal(d["state"][0, :2], d["proprio"][0, :2])  # no state: proprio
+  # State-only: an empty image key list imports no pixels.
+  keys["image_keys"] = []
+  assert next(rlds.iter_episodes(ds, **keys))["images"] == {}
+  man = import_rlds.import_dataset(ds, str(tmp_path / "s"), progress=False, **keys)
+  assert man["cameras"] == [] and not man["pixels"]
+  d = demo_io.load_demos(str(tmp_path / "s"), "rlds", "foreign", pad=True)
+  np.testing.assert_array_equal(d["actions"][1], np.c_[eps[1]["wv"], eps[1]["ga"]])
 
 
 @pytest.mark.skipif(importlib.util.find_spec("tensorflow") is not None, reason="TF installed")

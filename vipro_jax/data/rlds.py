@@ -27,8 +27,7 @@ def _split_keys(keys: str | Sequence[str] | None) -> list[str] | None:
     return None
   if isinstance(keys, str):
     keys = keys.split(",")
-  keys = [k.strip() for k in keys if k.strip()]
-  return keys or None
+  return [k.strip() for k in keys if k.strip()]
 
 
 def _leaves(feature, prefix: str = "") -> dict[str, Any]:
@@ -139,7 +138,7 @@ def resolve_keys(
   """Checks the requested keys against the dataset's features, filling defaults.
 
   Defaults (what `export` writes, and the common RLDS names): images: every 3-channel uint8 Image
-  under ``steps/observation``; proprio: ``observation/proprio`` else ``observation/state``; action:
+  under ``steps/observation`` (an empty list or string: no cameras, for state-only data); proprio: ``observation/proprio`` else ``observation/state``; action:
   ``action``; language: ``language_instruction`` when present, else none. Comma-separated proprio
   or action keys are concatenated along the last axis in the given order.
 
@@ -163,7 +162,7 @@ def resolve_keys(
       isinstance(f, tfds.features.Image) and f.shape[-1] == 3 and np.dtype(f.np_dtype) == np.uint8
     )
 
-  img = _split_keys(image_keys)
+  img = _split_keys(image_keys)  # [] (an explicit empty list or "") means no cameras
   if img is None:
     paths = sorted(k for k, f in steps.items() if k.startswith("observation/") and is_rgb(f))
     if not paths:
@@ -189,7 +188,7 @@ def resolve_keys(
 
   def tensors(keys, default, what):
     ks = _split_keys(keys)
-    if ks is None:
+    if not ks:
       for d in default:
         if d in steps or any(k.startswith(d + "/") for k in steps):
           ks = [d]
