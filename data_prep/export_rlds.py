@@ -1,15 +1,17 @@
 r"""Exports the project's demonstrations (vipro_jax/data/demos.py) as an RLDS dataset.
 
   python -m data_prep.export_rlds --demos=DIR --output_dir=OUT [--suite=S [--task=T]] \
-      [--name=vipro_demos] [--split=train] [--episodes_per_shard=100] [--overwrite]
+      [--name=vipro_demos] [--split=train] [--episodes_per_shard=100] [--overwrite] \
+      [--file_format=array_record|tfrecord]
 
 Every selected task's episodes (all tasks under DIR by default; they must share cameras, image
-sizes and vector sizes) become one split of ArrayRecord shards plus TFDS metadata, loadable with
-``tfds.builder_from_directory(OUT)`` and no TensorFlow. Step t holds observation {<camera>: PNG
-frame, proprio, state} before action t, action, reward, discount (1), is_first, is_last,
-is_terminal (recorded flags of imported demos, else False: simulated demos end by time limit),
-language_instruction (the episode's language, else the task name with spaces) and success;
-episode_metadata holds suite, task, episode_index, seed and file_path.
+sizes and vector sizes) become one split of shards plus TFDS metadata, loadable with
+``tfds.builder_from_directory(OUT)``: ArrayRecord (default) through ``as_data_source`` with no
+TensorFlow, or ``--file_format=tfrecord`` for tf.data-based RLDS loaders (``as_dataset``). Step t
+holds observation {<camera>: PNG frame, proprio, state} before action t, action, reward, discount
+(1), is_first, is_last, is_terminal (recorded flags of imported demos, else False: simulated demos
+end by time limit), language_instruction (the episode's language, else the task name with spaces)
+and success; episode_metadata holds suite, task, episode_index, seed and file_path.
 """
 
 from __future__ import annotations
@@ -38,6 +40,13 @@ def define_flags() -> None:
   flags.DEFINE_string("split", "train", "split name")
   flags.DEFINE_integer("episodes_per_shard", 100, "episodes per ArrayRecord shard")
   flags.DEFINE_bool("overwrite", False, "replace an existing dataset in --output_dir")
+  flags.DEFINE_enum(
+    "file_format",
+    "array_record",
+    ["array_record", "tfrecord"],
+    "array_record: read with no TensorFlow (as_data_source); tfrecord: for tf.data-based RLDS "
+    "loaders (as_dataset), reading it here needs the rlds-tf extra",
+  )
 
 
 def find_tasks(root: str, suite: str | None = None, task: str | None = None) -> list[tuple]:
@@ -127,6 +136,7 @@ def export(
   episodes_per_shard: int = 100,
   overwrite: bool = False,
   progress: bool = True,
+  file_format: str = "array_record",
 ) -> dict:
   """Writes the selected demos as one RLDS split.
 
@@ -139,6 +149,7 @@ def export(
     episodes_per_shard: shard size.
     overwrite: replace an existing dataset there (else an error).
     progress: show a tqdm bar.
+    file_format: ``"array_record"`` (TF-free reading) or ``"tfrecord"`` (tf.data loaders).
 
   Returns:
     {"tasks": [(suite, task)], "num_episodes": int, "shard_lengths": [int]}.
@@ -169,6 +180,7 @@ def export(
     episodes_per_shard=episodes_per_shard,
     description=f"vipro-jax demonstrations: {', '.join('/'.join(st) for st in tasks)}",
     progress=bar.update,
+    file_format=file_format,
   )
   bar.close()
   return {"tasks": tasks, "num_episodes": n, "shard_lengths": lengths}
@@ -187,6 +199,7 @@ def main(argv):
     split=FLAGS.split,
     episodes_per_shard=FLAGS.episodes_per_shard,
     overwrite=FLAGS.overwrite,
+    file_format=FLAGS.file_format,
   )
   print(
     f"{res['num_episodes']} episodes of {len(res['tasks'])} task(s) -> {FLAGS.output_dir} "

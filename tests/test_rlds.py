@@ -305,22 +305,62 @@ def test_foreign_layout(tmp_path):
   np.testing.assert_array_equal(d["actions"][1], np.c_[eps[1]["wv"], eps[1]["ga"]])
 
 
-@pytest.mark.skipif(importlib.util.find_spec("tensorflow") is not None, reason="TF installed")
-def test_tfrecord_without_tensorflow_names_extra(tmp_path):
+def test_crc32c():
+  assert rlds.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
+  data = np.random.default_rng(0).integers(0, 256, 3000, dtype=np.uint8).tobytes()
+  fast = rlds.crc32c(data)
+  saved = sys.modules.get("google_crc32c")
+  sys.modules["google_crc32c"] = None  # the pure-Python fallback
+  try:
+    assert rlds.crc32c(data) == fast and rlds.crc32c(b"") == 0
+  finally:
+    if saved is None:
+      del sys.modules["google_crc32c"]
+    else:
+      sys.modules["google_crc32c"] = saved
+
+
+def _read_tfrecord(path):
+  """TFRecord framing read independently, every CRC checked."""
+
+  def masked(b):
+    c = rlds.crc32c(b)
+    return ((((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF).to_bytes(4, "little")
+
+  with open(path, "rb") as f:
+    data = f.read()
+  out = []
+  i = 0
+  while i < len(data):
+    n = int.from_bytes(data[i : i + 8], "little")
+    assert data[i + 8 : i + 12] == masked(data[i : i + 8])
+    rec = data[i + 12 : i + 12 + n]
+    assert data[i + 12 + n : i + 16 + n] == masked(rec)
+    out.append(rec)
+    i += 16 + n
+  return out
+
+
+def test_tfrecord_export(demos, exported, tmp_path):
+  """--file_format=tfrecord: the same records as the ArrayRecord export in valid TFRecord framing;
+  reading it here needs TensorFlow, and the error names the extra."""
+  from array_record.python import array_record_module
+
   out = str(tmp_path / "tfr")
-  os.makedirs(out)
-  open(os.path.join(out, "x-train.tfrecord-00000-of-00001"), "wb").close()
-  tfds.folder_dataset.write_metadata(
-    data_dir=out,
-    features=rlds.features_spec({"top": (8, 8)}, 2, 2, 2),
-    filename_template=naming.ShardedFileTemplate(
-      data_dir=out, template=rlds.TEMPLATE, dataset_name="x", filetype_suffix="tfrecord"
-    ),
-    check_data=False,
-    split_infos=[tfds.core.SplitInfo(name="train", shard_lengths=[1], num_bytes=0)],
-  )
-  with pytest.raises(ImportError, match=r"vipro-jax\[rlds-tf\]"):
-    next(rlds.iter_episodes(out))
+  export_rlds.export(demos[0], out, episodes_per_shard=2, progress=False, file_format="tfrecord")
+  b = tfds.builder_from_directory(out)
+  assert b.info.file_format.value == "tfrecord" and b.info.splits["train"].num_examples == 3
+  names = lambda d, ext: sorted(f for f in os.listdir(d) if f".{ext}-" in f)
+  got = [r for f in names(out, "tfrecord") for r in _read_tfrecord(os.path.join(out, f))]
+  want = []
+  for f in names(exported, "array_record"):
+    r = array_record_module.ArrayRecordReader(os.path.join(exported, f))
+    want += list(r.read_all())
+    r.close()
+  assert len(got) == 3 and got == want
+  if importlib.util.find_spec("tensorflow") is None:
+    with pytest.raises(ImportError, match=r"vipro-jax\[rlds-tf\]"):
+      next(rlds.iter_episodes(out))
 
 
 def test_command_lines(demos, exported, tmp_path):

@@ -487,6 +487,58 @@ def serialize_episode(episode: dict[str, Any]) -> bytes:
   return ex.SerializeToString(deterministic=True)
 
 
+_CRC32C_TABLE: list[int] = []
+
+
+def crc32c(data: bytes) -> int:
+  """CRC-32C (Castagnoli) of `data`, as TFRecord framing uses it.
+
+  ``google_crc32c`` (C) when importable, else a table-driven pure-Python loop (slow: ~MB/s).
+
+  Args:
+    data: the bytes.
+
+  Returns:
+    The unsigned 32-bit checksum.
+  """
+  try:
+    import google_crc32c  # pylint: disable=import-outside-toplevel
+
+    return int(google_crc32c.value(bytes(data)))
+  except ImportError:
+    pass
+  if not _CRC32C_TABLE:
+    for i in range(256):
+      c = i
+      for _ in range(8):
+        c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
+      _CRC32C_TABLE.append(c)
+  crc = 0xFFFFFFFF
+  for byte in data:
+    crc = _CRC32C_TABLE[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+  return crc ^ 0xFFFFFFFF
+
+
+def _masked_crc(data: bytes) -> bytes:
+  c = crc32c(data)
+  return ((((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF).to_bytes(4, "little")
+
+
+class TFRecordWriter:
+  """Writes TFRecord files without TensorFlow: per record u64 length, masked CRC-32C of the
+  length, the payload, masked CRC-32C of the payload (little-endian)."""
+
+  def __init__(self, path: str):
+    self._f = open(path, "wb")
+
+  def write(self, record: bytes) -> None:
+    n = len(record).to_bytes(8, "little")
+    self._f.write(n + _masked_crc(n) + record + _masked_crc(record))
+
+  def close(self) -> None:
+    self._f.close()
+
+
 def write_dataset(
   out_dir: str,
   episodes: Iterable[dict[str, Any]],
@@ -497,12 +549,14 @@ def write_dataset(
   episodes_per_shard: int = 100,
   description: str = "",
   progress=None,
+  file_format: str = FILE_FORMAT,
 ) -> list[int]:
-  """Writes serialized episodes as ArrayRecord shards + TFDS metadata (written last).
+  """Writes serialized episodes as ArrayRecord or TFRecord shards + TFDS metadata (written last).
 
   Each shard is written to a temporary name and renamed when complete; ``dataset_info.json`` and
   ``features.json`` appear only after every shard, so ``tfds.builder_from_directory`` never sees
-  a partial dataset.
+  a partial dataset. ArrayRecord is read by ``builder.as_data_source`` (no TensorFlow); TFRecord by
+  ``builder.as_dataset`` (tf.data, what TensorFlow-based RLDS loaders call).
 
   Args:
     out_dir: the dataset directory.
@@ -514,6 +568,7 @@ def write_dataset(
     episodes_per_shard: shard size.
     description: dataset_info.json description.
     progress: called with 1 after each episode (e.g. a tqdm bar's update).
+    file_format: ``"array_record"`` or ``"tfrecord"``.
 
   Returns:
     Episodes per shard.
@@ -522,17 +577,25 @@ def write_dataset(
   from array_record.python import array_record_module
   from tensorflow_datasets.core import naming
 
+  if file_format not in (FILE_FORMAT, "tfrecord"):
+    raise ValueError(f"file_format must be 'array_record' or 'tfrecord', got {file_format!r}")
   if num_episodes < 1:
     raise ValueError("write_dataset: no episodes to write")
   os.makedirs(out_dir, exist_ok=True)
   n_shards = -(-num_episodes // max(1, int(episodes_per_shard)))
   per = -(-num_episodes // n_shards)
+  paths = [
+    os.path.join(out_dir, f"{name}-{split}.{file_format}-{s:05d}-of-{n_shards:05d}")
+    for s in range(n_shards)
+  ]
   lengths: list[int] = []
   it = iter(episodes)
-  for s in range(n_shards):
-    path = os.path.join(out_dir, f"{name}-{split}.{FILE_FORMAT}-{s:05d}-of-{n_shards:05d}")
+  for path in paths:
     tmp = path + ".tmp"
-    w = array_record_module.ArrayRecordWriter(tmp, "group_size:1")
+    if file_format == FILE_FORMAT:
+      w = array_record_module.ArrayRecordWriter(tmp, "group_size:1")
+    else:
+      w = TFRecordWriter(tmp)
     count = 0
     try:
       for _ in range(min(per, num_episodes - sum(lengths))):
@@ -548,20 +611,18 @@ def write_dataset(
     os.replace(tmp, path)
     lengths.append(count)
   template = naming.ShardedFileTemplate(
-    data_dir=out_dir, template=TEMPLATE, dataset_name=name, filetype_suffix=FILE_FORMAT
-  )
-  num_bytes = sum(
-    os.path.getsize(
-      os.path.join(out_dir, f"{name}-{split}.{FILE_FORMAT}-{s:05d}-of-{n_shards:05d}")
-    )
-    for s in range(n_shards)
+    data_dir=out_dir, template=TEMPLATE, dataset_name=name, filetype_suffix=file_format
   )
   tfds.folder_dataset.write_metadata(
     data_dir=out_dir,
     features=features,
     filename_template=template,
     check_data=False,
-    split_infos=[tfds.core.SplitInfo(name=split, shard_lengths=lengths, num_bytes=num_bytes)],
+    split_infos=[
+      tfds.core.SplitInfo(
+        name=split, shard_lengths=lengths, num_bytes=sum(os.path.getsize(p) for p in paths)
+      )
+    ],
     description=description,
   )
   return lengths
