@@ -97,7 +97,9 @@ def write_episode(path: str, episode: dict[str, np.ndarray], compress: bool = Tr
     path: the ``episode_<k>.npz`` file.
     episode: ``pixels_<camera>`` uint8[T, H, W, 3] (observation before action t; absent without
       pixels), ``proprio`` f32[T, P], ``state`` f32[T, S], ``actions`` f32[T, A], ``rewards``
-      f32[T], ``success`` bool[T] (the per-step flag after action t).
+      f32[T], ``success`` bool[T] (the per-step flag after action t); episodes imported from RLDS
+      also hold ``is_first`` / ``is_last`` / ``is_terminal`` bool[T], ``discounts`` f32[T] and
+      ``language`` (a 0-d str array) when the source has them.
     compress: use ``np.savez_compressed``.
 
   Returns:
