@@ -36,6 +36,24 @@ def _suites(mw_tasks, mw_cams, k_tasks, k_cams):
   return s
 
 
+def bc_section() -> ml_collections.ConfigDict:
+  """The protocol's BC hyper-parameters (also what offline evaluation trains)."""
+  return ml_collections.ConfigDict(
+    dict(
+      hidden=(256, 256),
+      learning_rate=1e-3,
+      batch_size=32,
+      num_steps=20_000,
+      eval_every=1_000,
+      last_layer_scale=1e-2,
+      bn_momentum=0.1,
+      bn_eps=1e-5,
+      scan_unroll=1,
+      pad_to_demos=25,
+    )
+  )
+
+
 def base(method: str = "bc") -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.method = method
@@ -64,20 +82,7 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
   c.feature_cache_dir = ""  # default WORKDIR/features
   c.embed_batch_size = 32
   c.vmap_seeds = True  # the seeds of a setting train in one vmap and share an env batch
-  c.bc = ml_collections.ConfigDict(
-    dict(
-      hidden=(256, 256),
-      learning_rate=1e-3,
-      batch_size=32,
-      num_steps=20_000,
-      eval_every=1_000,
-      last_layer_scale=1e-2,
-      bn_momentum=0.1,
-      bn_eps=1e-5,
-      scan_unroll=1,
-      pad_to_demos=25,
-    )
-  )
+  c.bc = bc_section()
   c.eval = ml_collections.ConfigDict(
     dict(num_episodes=50, num_envs=50, pipeline=True, max_steps=0, workers="threads")
   )

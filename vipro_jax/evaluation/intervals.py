@@ -1,8 +1,9 @@
-"""95 % intervals for success rates: Wilson score intervals over evaluation episodes.
+"""95 % intervals: Wilson score intervals for success rates over evaluation episodes, and
+Student-t intervals for a mean over seeds.
 
-Pure functions of counts (no scipy). ``wilson_interval(k, n)`` for one binomial proportion;
-``pooled_wilson(parts)`` for a weighted mean of cell proportions (a table entry), via the
-effective number of episodes of that mean.
+``wilson_interval(k, n)`` for one binomial proportion; ``pooled_wilson(parts)`` for a weighted
+mean of cell proportions (a table entry), via the effective number of episodes of that mean;
+``t_interval(values)`` for the mean of per-seed values (offline action error).
 """
 
 from __future__ import annotations
@@ -64,3 +65,29 @@ def pooled_wilson(
   n_eff = 1.0 / sum((w / total) ** 2 / n for w, _, n in parts)
   lo, hi = wilson_interval(min(max(mean, 0.0), 1.0) * n_eff, n_eff, z)
   return mean, lo, hi, n_eff
+
+
+def t_interval(values, level: float = 0.95) -> tuple[float, float, float] | None:
+  """Student-t interval of the mean of independent values (e.g. one per training seed).
+
+  ``mean -+ t_{(1 + level) / 2, n - 1} * s / sqrt(n)`` with ``s`` the sample standard deviation.
+
+  Args:
+    values: the per-seed values (finite).
+    level: the coverage.
+
+  Returns:
+    ``(mean, low, high)``; None for fewer than two values (no spread to estimate).
+  """
+  from scipy import stats
+
+  v = [float(x) for x in values]
+  if not all(math.isfinite(x) for x in v):
+    raise ValueError(f"t_interval: non-finite values {v}")
+  if len(v) < 2:
+    return None
+  n = len(v)
+  mean = sum(v) / n
+  sd = math.sqrt(sum((x - mean) ** 2 for x in v) / (n - 1))
+  half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * sd / math.sqrt(n)
+  return mean, mean - half, mean + half

@@ -28,7 +28,7 @@ class Cell:
   path-safe string; the cell's ``best_success`` is the max over its evaluation points of the
   success rate (0-1)."""
 
-  method: str  # "bc" | "ppo"
+  method: str  # "bc" | "ppo" | "offline"
   encoder: str  # label (the table row), e.g. "vipro", "IN-sup", "scratch", "state"
   suite: str
   task: str
@@ -196,14 +196,17 @@ def read_result(path: str) -> dict | None:
     path: a result JSON.
 
   Returns:
-    The result dict (with ``"cell"`` and ``"best_success"``) or None.
+    The result dict (with ``"cell"`` and ``"best_success"``, or ``"heldout"`` for an offline
+    cell) or None.
   """
   try:
     with open(path) as f:
       r = json.load(f)
   except (OSError, ValueError):
     return None
-  return r if isinstance(r, dict) and "best_success" in r and "cell" in r else None
+  if not isinstance(r, dict) or "cell" not in r:
+    return None
+  return r if "best_success" in r or "heldout" in r else None
 
 
 def is_done(workdir: str, cell: Cell) -> bool:

@@ -26,6 +26,8 @@ NOT_CELL_SETTINGS = (
   "only_suites",
   "only_tasks",
   "suites",
+  "datasets",
+  "cameras",
   "seeds",
   "demos",
   "feature_cache_dir",
@@ -158,7 +160,8 @@ def resolve_suites(config) -> dict[str, dict]:
 
 
 class DefaultGroupRunner:
-  """BC groups (one vmap per group) or PPO cells; envs are kept across groups of one task."""
+  """BC groups (one vmap per group), PPO cells or offline BC groups (no env); envs are kept
+  across groups of one task."""
 
   def __init__(self, progress: bool = False):
     from vipro_jax.evaluation import cells as cells_lib
@@ -169,6 +172,10 @@ class DefaultGroupRunner:
   def __call__(self, cells, bundle, config, cache):
     from vipro_jax.evaluation import cells as cells_lib
 
+    if config.method == "offline":
+      from vipro_jax.evaluation import offline
+
+      return offline.run_offline_group(cells, bundle, config, cache, progress=self.progress)
     if config.method == "bc":
       return cells_lib.run_bc_group(
         cells, bundle, config, cache, progress=self.progress, env_pool=self.pool
@@ -245,7 +252,11 @@ def config_reads(config, encoders: Sequence[tuple[str, str]], explicit_encoders:
     reads.add("allow_torchscript")
   if pixels:
     reads.add("image_size")
-  if config.method == "bc":
+  if config.method == "offline":
+    reads |= {"demo_dir", "datasets", "cameras", "heldout.num_episodes", "heldout.split_seed"}
+    reads |= {f"bc.{f.name}" for f in dataclasses.fields(bc_lib.BCHyper)} | {"bc.pad_to_demos"}
+    reads |= {"feature_cache_dir", "embed_batch_size"}
+  elif config.method == "bc":
     reads.add("demo_dir")
     reads |= {f"bc.{f.name}" for f in dataclasses.fields(bc_lib.BCHyper)} | {"bc.pad_to_demos"}
     if pixels:
@@ -343,7 +354,12 @@ def plan(config, encoders: Sequence[tuple[str, str]], shard: tuple[int, int] = (
   Returns:
     A list of groups of `Cell`.
   """
-  suites = resolve_suites(config)
+  if config.method == "offline":
+    from vipro_jax.evaluation import offline
+
+    suites = offline.resolve_datasets(config)
+  else:
+    suites = resolve_suites(config)
   cells = protocol.enumerate_cells(
     config.method,
     [lab for lab, _ in encoders],
@@ -417,6 +433,12 @@ def run_sweep(
       for c in g:
         if config.method == "bc":
           cells_lib.check_cell_inputs(c, config, needs_pixels=spec_of[c.encoder] != "state")
+        elif config.method == "offline":
+          from vipro_jax.evaluation import offline
+
+          if spec_of[c.encoder] == "state":
+            raise ValueError("offline evaluation needs a pixel encoder, not 'state'")
+          offline.check_cell_inputs(c, config)
   runner = group_runner or DefaultGroupRunner(progress=False)
   cache = FeatureCache(config.get("feature_cache_dir") or os.path.join(workdir, "features"))
   bundles: dict[str, object] = {}
@@ -466,10 +488,10 @@ def _run_groups(
     t0 = time.perf_counter()
     results = runner(g, bundles[label], config, cache)
     logging.info(
-      "%s x seeds %s: best success %s (%.1f s)",
+      "%s x seeds %s: %s (%.1f s)",
       g[0].cell_id.rsplit("/", 1)[0],
       [c.seed for c in g],
-      [round(float(r["best_success"]), 3) for r in results],
+      _summary(results),
       time.perf_counter() - t0,
     )
     for c, r in zip(g, results):
@@ -480,3 +502,9 @@ def _run_groups(
       protocol.atomic_write_json(protocol.result_path(workdir, c), r)
       ran[0] += 1
       bar.update(1)
+
+
+def _summary(results) -> str:
+  if results and "heldout" in results[0]:
+    return "held-out mse " + str([round(float(r["heldout"]["mse"]), 5) for r in results])
+  return "best success " + str([round(float(r["best_success"]), 3) for r in results])

@@ -13,7 +13,7 @@ from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-from vipro_jax.evaluation.intervals import pooled_wilson
+from vipro_jax.evaluation.intervals import pooled_wilson, t_interval
 
 SUITE_COLUMNS = (("kitchen", "Franka Kitchen"), ("metaworld", "MetaWorld"))
 
@@ -623,6 +623,210 @@ LEGEND = (
 )
 
 
+# ---------------------------------------------------------------------------- offline tables
+OFFLINE = "offline"
+
+OFFLINE_LEGEND = (
+  "Offline evaluation: held-out action MSE of the protocol's BC trained on N demonstrations "
+  "(the final policy; lower is better). Each entry: `mean MSE [95 % interval] (per-seed values, "
+  "increasing seed); R² mean`. The interval is a Student-t interval over training seeds (it "
+  "covers seed-to-seed variation of training; the held-out episodes are one fixed set, the same "
+  "for every encoder, so their sampling is not in it); `[n/a]` with one seed. R² is the mean over "
+  "action dimensions of 1 - SSE/SST on the held-out steps (SST around the held-out mean; "
+  "dimensions constant there are left out), averaged over seeds."
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflineEntry:
+  """One offline table entry: held-out MSE over seeds and the mean R^2."""
+
+  mse: float
+  ci: tuple[float, float] | None  # 95 % t-interval over seeds; None with one seed
+  per_seed: tuple[tuple[int, float], ...]  # (seed, MSE), increasing seed
+  r2: float | None  # mean over seeds of the cells' mean R^2 (None: undefined everywhere)
+  per_seed_r2: tuple[tuple[int, float | None], ...]
+  cells: int
+
+
+def summarize_offline(cells: Sequence[dict]) -> OfflineEntry | None:
+  """The entry of a set of offline cell results (one per seed, usually).
+
+  Args:
+    cells: offline result dicts of one (encoder, demo set, camera, N).
+
+  Returns:
+    An `OfflineEntry` (None for no cells): per seed, the mean over that seed's cells of the
+    held-out MSE and R^2; the entry is the mean over seeds with a t-interval over them.
+  """
+  if not cells:
+    return None
+  by_seed: dict[int, list[dict]] = {}
+  for r in cells:
+    by_seed.setdefault(int(r["cell"]["seed"]), []).append(r)
+  per_seed, per_r2 = [], []
+  for s in sorted(by_seed):
+    per_seed.append((s, float(np.mean([float(r["heldout"]["mse"]) for r in by_seed[s]]))))
+    r2s = [r["heldout"].get("r2_mean") for r in by_seed[s]]
+    r2s = [float(v) for v in r2s if v is not None]
+    per_r2.append((s, float(np.mean(r2s)) if r2s else None))
+  t = t_interval([v for _, v in per_seed])
+  defined = [v for _, v in per_r2 if v is not None]
+  return OfflineEntry(
+    mse=float(np.mean([v for _, v in per_seed])),
+    ci=None if t is None else (t[1], t[2]),
+    per_seed=tuple(per_seed),
+    r2=float(np.mean(defined)) if defined else None,
+    per_seed_r2=tuple(per_r2),
+    cells=len(cells),
+  )
+
+
+def fmt_offline(e: OfflineEntry | None) -> str:
+  """An offline entry as text: ``0.0123 [0.0101, 0.0145] (0.011 / 0.0125 / 0.0134); R² 0.62``.
+
+  Args:
+    e: an `OfflineEntry` or None.
+
+  Returns:
+    The text; ``-`` for no entry.
+  """
+  if e is None:
+    return "-"
+  ci = f"[{e.ci[0]:.4g}, {e.ci[1]:.4g}]" if e.ci is not None else "[n/a]"
+  seeds = " / ".join(f"{v:.4g}" for _, v in e.per_seed) if len(e.per_seed) > 1 else "1 seed"
+  r2 = "n/a" if e.r2 is None else f"{e.r2:.3f}"
+  return f"{e.mse:.4g} {ci} ({seeds}); R² {r2}"
+
+
+def _offline_keys(results):
+  """{(suite, task): (sorted (encoder, camera) rows, sorted N)} of the offline results."""
+  out: dict[tuple, tuple[set, set]] = {}
+  for r in results:
+    c = r["cell"]
+    rows, ns = out.setdefault((c["suite"], c["task"]), (set(), set()))
+    rows.add((c["encoder"], c["camera"]))
+    ns.add(int(c["num_demos"]))
+  return {k: (sorted(v[0]), sorted(v[1])) for k, v in sorted(out.items())}
+
+
+def _offline_select(results, suite, task, encoder, camera, n):
+  return [
+    r
+    for r in results
+    if (r["cell"]["suite"], r["cell"]["task"], r["cell"]["encoder"], r["cell"]["camera"])
+    == (suite, task, encoder, camera)
+    and int(r["cell"]["num_demos"]) == n
+  ]
+
+
+def build_offline_tables(results: list[dict]) -> list[Table]:
+  """One table per demo set: rows (encoder, camera), columns N demonstrations.
+
+  Args:
+    results: offline result dicts (``cell.method == "offline"``).
+
+  Returns:
+    The `Table` list (empty without offline results).
+  """
+  tables = []
+  for (suite, task), (rows, ns) in _offline_keys(results).items():
+    header = ["Encoder", "Camera"] + [f"N={n}" for n in ns]
+    lines = [
+      [enc, cam]
+      + [
+        fmt_offline(summarize_offline(_offline_select(results, suite, task, enc, cam, n)))
+        for n in ns
+      ]
+      for enc, cam in rows
+    ]
+    held = sorted(
+      {
+        len(r.get("heldout_episodes", []))
+        for r in results
+        if r["cell"]["suite"] == suite and r["cell"]["task"] == task
+      }
+    )
+    title = f"Offline: {suite}/{task}, held-out action MSE (held-out episodes: {'/'.join(map(str, held))})"
+    tables.append(Table(title, header, lines))
+  return tables
+
+
+def build_offline_entries(results: list[dict]) -> Table:
+  """Every offline entry in numbers, one line each (for plotting or other tools).
+
+  Args:
+    results: offline result dicts.
+
+  Returns:
+    A `Table`.
+  """
+  header = [
+    "suite",
+    "task",
+    "encoder",
+    "camera",
+    "num_demos",
+    "mse_mean",
+    "ci_low",
+    "ci_high",
+    "seeds",
+    "per_seed_mse",
+    "r2_mean",
+    "per_seed_r2",
+    "cells",
+  ]
+  rows = []
+  for (suite, task), (keys, ns) in _offline_keys(results).items():
+    for enc, cam in keys:
+      for n in ns:
+        e = summarize_offline(_offline_select(results, suite, task, enc, cam, n))
+        if e is None:
+          continue
+        rows.append(
+          [
+            suite,
+            task,
+            enc,
+            cam,
+            str(n),
+            f"{e.mse:.6g}",
+            "" if e.ci is None else f"{e.ci[0]:.6g}",
+            "" if e.ci is None else f"{e.ci[1]:.6g}",
+            " ".join(str(s) for s, _ in e.per_seed),
+            json.dumps([round(v, 6) for _, v in e.per_seed]),
+            "" if e.r2 is None else f"{e.r2:.6g}",
+            json.dumps([None if v is None else round(v, 6) for _, v in e.per_seed_r2]),
+            str(e.cells),
+          ]
+        )
+  return Table("Offline entries", header, rows)
+
+
+def write_offline_tables(results: list[dict], out_dir: str) -> tuple[list[str], dict]:
+  """Writes ``offline.csv`` (the tables' entries, long form) and ``offline_<k>.csv`` per table.
+
+  Args:
+    results: offline result dicts.
+    out_dir: output directory.
+
+  Returns:
+    (Markdown parts, ``{name: path}``).
+  """
+  parts, paths = ["## Offline evaluation\n", OFFLINE_LEGEND + "\n"], {}
+  for k, t in enumerate(build_offline_tables(results)):
+    parts.append(to_markdown(t.title, t.header, t.rows, t.notes))
+    p = os.path.join(out_dir, f"offline_{k}.csv")
+    with open(p, "w") as f:
+      f.write(to_csv(t.header, t.rows, t.notes))
+    paths[f"offline_{k}"] = p
+  ent = build_offline_entries(results)
+  paths["offline"] = os.path.join(out_dir, "offline.csv")
+  with open(paths["offline"], "w") as f:
+    f.write(to_csv(ent.header, ent.rows))
+  return parts, paths
+
+
 def write_tables(
   results: list[dict], out_dir: str, num_demos: int = 5, figure: bool = True
 ) -> dict:
@@ -644,12 +848,27 @@ def write_tables(
   Returns:
     ``{name: path}`` of ``tables.md``, one CSV per table (``table_I.csv`` ... ``table_VI.csv``,
     ``all_encoders.csv``, ``per_task.csv``), ``entries.csv`` (one line per entry) and ``fig5.png``.
-    CSV footnotes are lines starting with ``#``.
+    CSV footnotes are lines starting with ``#``. Offline results (``method == "offline"``) go to
+    their own section (`write_offline_tables`: ``offline.csv``, ``offline_<k>.csv``); with only
+    offline results the simulator tables and figure are not written.
   """
   os.makedirs(out_dir, exist_ok=True)
   results = sorted(results, key=lambda r: r["cell_id"])
-  parts = [f"# Results ({len(results)} cells)\n", LEGEND + "\n"]
+  offline = [r for r in results if r["cell"]["method"] == OFFLINE]
+  results = [r for r in results if r["cell"]["method"] != OFFLINE]
+  parts = [f"# Results ({len(results) + len(offline)} cells)\n"]
   paths = {}
+  if offline:
+    off_parts, off_paths = write_offline_tables(offline, out_dir)
+    parts += off_parts
+    paths.update(off_paths)
+  if not results:
+    md = os.path.join(out_dir, "tables.md")
+    with open(md, "w") as f:
+      f.write("\n".join(parts))
+    paths["markdown"] = md
+    return paths
+  parts.append(LEGEND + "\n")
   built = [(f"table_{n}", build_table(n, results, num_demos)) for n in TABLES]
   built += [
     ("all_encoders", build_all_encoders(results, num_demos)),
