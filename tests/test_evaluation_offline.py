@@ -6,14 +6,20 @@ import os
 import subprocess
 import sys
 
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from experiments.configs import eval_offline
+from vipro_jax.convert import Preprocess
 from vipro_jax.data import demos as demo_io
 from vipro_jax.evaluation import intervals, offline, protocol, sweep, tables
 
-ENCODER = "scratch:resnet18:width=8"
+# Never built: the sweeps here load `pooled_projection` in its place (no ResNet compile), and the
+# entry-point rerun must skip every cell, so it never resolves this arch.
+ENCODER = "scratch:pooled_projection"
 CAMERA = "wrist"
 
 
@@ -47,6 +53,22 @@ def write_demo_set(root, suite="real", task="drawer", episodes=6, steps=20, size
   man["complete"] = True
   demo_io.write_manifest(os.path.join(tdir, demo_io.MANIFEST), man)
   return str(root)
+
+
+class PooledProjection(nn.Module):
+  """A frozen random projection of 4x4-pooled pixels (a stand-in encoder)."""
+
+  @nn.compact
+  def __call__(self, x, train=False):
+    b, h, w, c = x.shape
+    x = x.reshape(b, 4, h // 4, 4, w // 4, c).mean((2, 4)).reshape(b, -1)
+    return nn.Dense(16, kernel_init=nn.initializers.normal(0.5))(x)
+
+
+def pooled_projection(spec, seed=0, allow_torchscript=False):
+  model = PooledProjection()
+  variables = model.init(jax.random.key(seed), jnp.zeros((1, 32, 32, 3)))
+  return model, variables, Preprocess.for_size(32)
 
 
 def tiny_config(demo_dir):
@@ -130,7 +152,9 @@ def test_offline_sweep_learns_resumes_and_tabulates(tmp_path):
   c = tiny_config(demo_dir)
   c.bc.update(num_steps=300, eval_every=150)
   wd = str(tmp_path / "w")
-  counts = sweep.run_sweep(c, [("r18", ENCODER)], wd, progress=False)
+  counts = sweep.run_sweep(
+    c, [("r18", ENCODER)], wd, progress=False, encoder_loader=pooled_projection
+  )
   assert counts == {"total": 4, "skipped": 0, "ran": 4}
   results = protocol.load_results(os.path.join(wd, "results"))
   assert [r["cell_id"] for r in results] == [

@@ -50,7 +50,7 @@ def get_config(variant: str = "default") -> ml_collections.ConfigDict:
     c.image_size = 32
     c.embed_batch_size = 16
     c.heldout.num_episodes = 2
-    c.bc.update(num_steps=200, eval_every=100, pad_to_demos=0)
+    c.bc.update(num_steps=200, eval_every=100, pad_to_demos=4)  # one compile for both N
   else:
     raise ValueError(f"eval_offline: unknown variant {variant!r}; valid: default, paper, tiny")
   return c
