@@ -5,11 +5,14 @@ r"""Evaluate frozen encoders by policy learning (the paper's protocol, docs/prot
   python -m experiments.evaluate --config=experiments/configs/eval_bc.py:official \
       --config.official="IN-sup=/ckpt/resnet50.pth,MoCo-v3=/ckpt/r-50-1000ep.pth.tar" --workdir=runs/eval
   python -m experiments.evaluate --config=experiments/configs/eval_bc.py:state --workdir=runs/state
+  python -m experiments.evaluate --config=experiments/configs/eval_offline.py \
+      --config.demo_dir=DEMOS --config.datasets=SUITE/TASK --encoder=SPEC --workdir=runs/offline
 
-One JSON per cell (suite x task x camera x seed x demos) under WORKDIR/results/, written atomically;
-cells already there are skipped, so a killed run resumes and shards (``--shard=i/n``, or SLURM
-array variables) split the sweep without overlap. A finished cell whose recorded settings differ
-from this run's config stops the sweep, naming the cells and keys (``--recompute_changed`` reruns
+One JSON per cell (suite x task x camera x seed x demos; the offline config scores BC by
+held-out action error on recorded demos instead of rollouts, docs/offline_evaluation.md) under
+WORKDIR/results/, written atomically; cells already there are skipped, so a killed run resumes
+and shards (``--shard=i/n``, or SLURM array variables) split the sweep without overlap. A
+finished cell whose recorded settings differ from this run's config stops the sweep, naming the cells and keys (``--recompute_changed`` reruns
 them); a ``--config.KEY`` this sweep does not read (e.g. ``--config.encoder_seed`` without a
 ``scratch:`` encoder) or a ``demo_dir`` that does not exist is an error. Demo features are cached under
 WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experiments.tables

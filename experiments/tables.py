@@ -8,6 +8,8 @@ OUT/all_encoders.csv, OUT/per_task.csv, OUT/entries.csv and OUT/fig5.png (defaul
 results dir / tables). Entries read ``mean [95 % Wilson interval] (per-seed values)``; rows are
 filled by encoder label, and a row filled from an official stand-in checkpoint is marked on its
 label with a footnote under the table (see vipro_jax.evaluation.tables).
+Offline results (experiments/configs/eval_offline.py) add an "Offline evaluation" section (rows
+encoders, columns N demos: held-out MSE with a t-interval over seeds, mean R^2) and offline*.csv.
 """
 
 from __future__ import annotations
