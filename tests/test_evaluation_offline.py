@@ -248,3 +248,47 @@ def test_offline_table_rows_encoders_columns_demos_next_to_simulator_tables(tmp_
   paths = tables.write_tables(results, str(tmp_path / "t"), figure=False)
   md = open(paths["markdown"]).read()
   assert "Offline: real/drawer" in md and "Table I:" in md and "table_I" in paths
+
+
+def _padding_load_demos(root, suite, task, cameras=(), num_demos=None, load_pixels=True, pad=False):
+  """load_demos with ``pad=True`` as its contract reads: episodes zero-padded to the longest,
+  ``lengths`` the true lengths (arrays only; what offline evaluation reads)."""
+  assert pad and not load_pixels
+  tdir = demo_io.task_dir(root, suite, task)
+  man = demo_io.read_manifest(tdir)
+  eps = [np.load(os.path.join(tdir, e["file"])) for e in man["episodes"]]
+  lengths = np.array([len(z["actions"]) for z in eps], np.int32)
+  out = {"lengths": lengths, "manifest": man}
+  for key in ("proprio", "actions"):
+    arr = np.full((len(eps), lengths.max()) + eps[0][key].shape[1:], 7e3, np.float32)
+    for i, z in enumerate(eps):
+      arr[i, : lengths[i]] = z[key]
+    out[key] = arr
+  return out
+
+
+def test_variable_length_episodes_are_masked(tmp_path, monkeypatch):
+  root = tmp_path / "demos"
+  write_demo_set(root, episodes=5, steps=12)
+  tdir = demo_io.task_dir(str(root), "real", "drawer")
+  for k, n in ((1, 5), (3, 9)):  # shorten two episodes
+    path = os.path.join(tdir, demo_io.episode_file(k))
+    with np.load(path) as z:
+      ep = {key: z[key][:n] for key in z.files}
+    demo_io.write_episode(path, ep, compress=False)
+  monkeypatch.setattr(demo_io, "load_demos", _padding_load_demos)
+  c = tiny_config(root)
+  c.demos = (2,)
+  c.seeds = (100,)
+  c.bc.update(hidden=(16, 16), num_steps=100, eval_every=100, pad_to_demos=0)
+  from vipro_jax.evaluation import cells as cells_lib
+  from vipro_jax.evaluation.features import FeatureCache
+
+  bundle = cells_lib.load_encoder_bundle(ENCODER, "proj", image_size=32, loader=pooled_projection)
+  cell = protocol.Cell("offline", "proj", "real", "drawer", CAMERA, 2, 100)
+  (r,) = offline.run_offline_group([cell], bundle, c, FeatureCache(None))
+  lengths = {demo_io.episode_file(k): n for k, n in enumerate((12, 5, 12, 9, 12))}
+  assert r["num_heldout_samples"] == sum(lengths[f] for f in r["heldout_episodes"])
+  assert r["num_train_samples"] == sum(lengths[f] for f in r["train_episodes"])
+  # The padding (7e3) never reaches the error: predictions are near the [-1, 1] actions.
+  assert r["heldout"]["mse"] < 10 and np.isfinite(r["loss_curve"]).all()
