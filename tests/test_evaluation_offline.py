@@ -267,7 +267,8 @@ def _padding_load_demos(root, suite, task, cameras=(), num_demos=None, load_pixe
   return out
 
 
-def test_variable_length_episodes_are_masked(tmp_path, monkeypatch):
+@pytest.mark.parametrize("padding", ["load_demos", "garbage"])
+def test_variable_length_episodes_are_masked(tmp_path, monkeypatch, padding):
   root = tmp_path / "demos"
   write_demo_set(root, episodes=5, steps=12)
   tdir = demo_io.task_dir(str(root), "real", "drawer")
@@ -276,7 +277,8 @@ def test_variable_length_episodes_are_masked(tmp_path, monkeypatch):
     with np.load(path) as z:
       ep = {key: z[key][:n] for key in z.files}
     demo_io.write_episode(path, ep, compress=False)
-  monkeypatch.setattr(demo_io, "load_demos", _padding_load_demos)
+  if padding == "garbage":  # padded steps hold 7e3: any that reached the error would show
+    monkeypatch.setattr(demo_io, "load_demos", _padding_load_demos)
   c = tiny_config(root)
   c.demos = (2,)
   c.seeds = (100,)

@@ -6,7 +6,6 @@ episodes chosen by a seeded split that is the same for every encoder.
 from __future__ import annotations
 
 import functools
-import inspect
 import time
 
 import jax
@@ -211,8 +210,8 @@ def check_cell_inputs(cell: protocol.Cell, config) -> dict:
 def load_episode_arrays(root: str, suite: str, task: str) -> dict:
   """Proprio, actions and lengths of every episode of a demo set, padded to the longest.
 
-  Uses ``load_demos(..., pad=True)`` where the loader offers it (episodes of different lengths);
-  otherwise the loader's equal-length form, whose ``lengths`` are then all T.
+  Episodes of different lengths (real recordings) are zero-padded by ``load_demos(..., pad=True)``;
+  ``lengths`` gives the valid steps.
 
   Args:
     root: the demos root.
@@ -223,8 +222,7 @@ def load_episode_arrays(root: str, suite: str, task: str) -> dict:
   """
   from vipro_jax.data.demos import load_demos
 
-  kw = {"pad": True} if "pad" in inspect.signature(load_demos).parameters else {}
-  d = load_demos(root, suite, task, cameras=(), load_pixels=False, **kw)
+  d = load_demos(root, suite, task, cameras=(), load_pixels=False, pad=True)
   return {
     "proprio": np.asarray(d["proprio"], np.float32),
     "actions": np.asarray(d["actions"], np.float32),
