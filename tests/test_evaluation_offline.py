@@ -294,3 +294,26 @@ def test_variable_length_episodes_are_masked(tmp_path, monkeypatch, padding):
   assert r["num_train_samples"] == sum(lengths[f] for f in r["train_episodes"])
   # The padding (7e3) never reaches the error: predictions are near the [-1, 1] actions.
   assert r["heldout"]["mse"] < 10 and np.isfinite(r["loss_curve"]).all()
+
+
+def test_offline_evaluation_of_an_exported_then_imported_rlds_dataset(tmp_path):
+  """The user's path: a dataset in RLDS -> data_prep.import_rlds -> offline evaluation."""
+  from data_prep import export_rlds, import_rlds
+  from vipro_jax.evaluation import cells as cells_lib
+  from vipro_jax.evaluation.features import FeatureCache
+
+  write_demo_set(tmp_path / "sim", episodes=5, steps=12)
+  export_rlds.export(str(tmp_path / "sim"), str(tmp_path / "rlds"), progress=False)
+  man = import_rlds.import_dataset(
+    str(tmp_path / "rlds"), str(tmp_path / "demos"), suite="real", task="drawer", progress=False
+  )
+  assert man["complete"] and len(man["episodes"]) == 5
+  c = tiny_config(tmp_path / "demos")
+  c.demos, c.seeds = (2,), (100,)
+  c.bc.update(hidden=(16, 16), num_steps=100, eval_every=100, pad_to_demos=0)
+  bundle = cells_lib.load_encoder_bundle(ENCODER, "proj", image_size=32, loader=pooled_projection)
+  cell = protocol.Cell("offline", "proj", "real", "drawer", CAMERA, 2, 100)
+  offline.check_cell_inputs(cell, c)
+  (r,) = offline.run_offline_group([cell], bundle, c, FeatureCache(None))
+  assert r["num_train_samples"] == 24 and r["num_heldout_samples"] == 24
+  assert np.isfinite(r["heldout"]["mse"]) and len(r["heldout"]["r2_per_dim"]) == 3
