@@ -13,7 +13,8 @@ from this run's config stops the sweep, naming the cells and keys (``--recompute
 them); a ``--config.KEY`` this sweep does not read (e.g. ``--config.encoder_seed`` without a
 ``scratch:`` encoder) or a ``demo_dir`` that does not exist is an error. Demo features are cached under
 WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experiments.tables
---results=WORKDIR``.
+--results=WORKDIR``. ``--save_policy`` also writes each BC cell's best policy beside its JSON
+(``<cell>.policy.msgpack``; run it with ``python -m experiments.run_policy``).
 """
 
 from __future__ import annotations
@@ -43,6 +44,13 @@ _RECOMPUTE = flags.DEFINE_bool(
   "Rerun finished cells whose recorded settings differ from this run's config (the old results "
   "are kept as <cell>.json.replaced).",
 )
+_SAVE_POLICY = flags.DEFINE_bool(
+  "save_policy",
+  False,
+  "BC: also write each cell's policy at its best evaluation point beside its result JSON "
+  "(<cell>.policy.msgpack: head, encoder weights, preprocessing, cameras, action bounds; "
+  "load it with vipro_jax.deploy.Policy.load).",
+)
 _NO_PROGRESS = flags.DEFINE_bool("no_progress", False, "Disable progress bars.")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -71,6 +79,7 @@ def main(argv):
     shard=shard,
     progress=not _NO_PROGRESS.value,
     recompute_changed=_RECOMPUTE.value,
+    save_policy=_SAVE_POLICY.value,
   )
   logging.info("done: %s", counts)
   print(f"cells: {counts['total']} in shard, {counts['skipped']} already done, {counts['ran']} run")

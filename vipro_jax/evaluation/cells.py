@@ -30,6 +30,8 @@ class EncoderBundle:
   fingerprint: str
   num_features: int | None = None
   preprocess: Any = None
+  model: Any = None  # the Flax encoder and its variables (what a saved policy stores)
+  variables: Any = None
 
   @property
   def uses_pixels(self) -> bool:
@@ -96,6 +98,8 @@ def load_encoder_bundle(
     fingerprint=encoder_fingerprint(spec, variables, pre),
     num_features=getattr(model, "num_features", None),
     preprocess=pre,
+    model=model,
+    variables=variables,
   )
 
 
@@ -286,6 +290,7 @@ def run_bc_group(
   cache: FeatureCache,
   progress: bool = False,
   env_pool: EnvPool | None = None,
+  save_policy: bool = False,
 ) -> list[dict]:
   """Trains and evaluates the seeds of one (encoder, suite, task, camera, demos) setting.
 
@@ -299,11 +304,18 @@ def run_bc_group(
     cache: the feature cache.
     progress: show progress bars.
     env_pool: reuse envs across calls (the caller closes it); default: envs closed on return.
+    save_policy: keep each cell's head at its best evaluation point and return it, with the
+      encoder, under the result's ``"_policy"`` key (`policy_record`; the sweep writes it).
 
   Returns:
     One result dict per cell (``best_success`` in [0, 1], the curve, counts, timings).
   """
   cells = list(cells)
+  if save_policy and (bundle.model is None or not bundle.uses_pixels):
+    raise ValueError(
+      f"save_policy: encoder {bundle.label!r} ({bundle.spec}) has no Flax model to save "
+      "(a deployable policy reads images through an encoder loaded from a spec)"
+    )
   if len({c.group_key for c in cells}) != 1:
     raise ValueError("run_bc_group: cells must differ only in seed")
   c0 = cells[0]
@@ -331,6 +343,7 @@ def run_bc_group(
   current: dict[str, Any] = {}
   timing = {"env_s": 0.0, "wait_s": 0.0}
   counts: dict[int, np.ndarray] = {}  # evaluation index -> successes per cell
+  best: dict[int, tuple] = {}  # cell index -> (success, params, batch_stats) at its best point
 
   def actor(obs, slot_cell, key):
     f = _features_of(bundle, obs, c0.camera)
@@ -357,7 +370,13 @@ def run_bc_group(
     timing["wait_s"] += r.timing["wait_s"]
     per_cell = r.success.reshape(k, episodes)
     counts[int(e)] = per_cell.sum(1).astype(np.int64)
-    return per_cell.mean(1)
+    rate = per_cell.mean(1)
+    if save_policy:  # strictly better only: train_bc's best point is the first maximum
+      for i in range(k):
+        if i not in best or rate[i] > best[i][0]:
+          pick = lambda t, i=i: jax.tree.map(lambda v: np.asarray(v[i]), t)
+          best[i] = (float(rate[i]), pick(params), pick(stats))
+    return rate
 
   keys = jnp.stack([jax.random.key(int(c.seed)) for c in cells])
   try:
@@ -404,7 +423,101 @@ def run_bc_group(
         },
       }
     )
+    if save_policy:
+      low, high = action_bounds(env_groups[0], int(targets.shape[-1]))
+      out[-1]["_policy"] = policy_record(
+        c,
+        bundle,
+        config,
+        hyper,
+        head={"params": best[i][1], "batch_stats": best[i][2]},
+        proprio_dim=int(proprio.shape[-1]),
+        action_low=low,
+        action_high=high,
+        best_success=best[i][0],
+        best_step=int(res.best_step[i]),
+      )
   return out
+
+
+def action_bounds(env, action_dim: int) -> tuple[list[float], list[float]]:
+  """The bounds the env clips actions to (both suites: [-1, 1] per dimension).
+
+  Args:
+    env: a BatchedEnv (``action_low`` / ``action_high`` of it or of its first task core).
+    action_dim: A.
+
+  Returns:
+    ``(low, high)``, lists of A floats.
+  """
+  src = env
+  if not hasattr(env, "action_low") and getattr(env, "cores", None):
+    src = env.cores[0]
+  low = getattr(src, "action_low", -1.0)
+  high = getattr(src, "action_high", 1.0)
+  as_list = lambda v: np.broadcast_to(np.asarray(v, np.float32), (action_dim,)).tolist()
+  return as_list(low), as_list(high)
+
+
+def policy_record(
+  cell,
+  bundle: EncoderBundle,
+  config,
+  hyper: bc_lib.BCHyper,
+  *,
+  head: dict,
+  proprio_dim: int,
+  action_low,
+  action_high,
+  best_success: float,
+  best_step: int,
+) -> dict:
+  """What a saved policy holds: ``{"meta", "head", "encoder"}`` (`vipro_jax.deploy.write_policy`).
+
+  Args:
+    cell: the protocol cell.
+    bundle: its loaded encoder (``model`` and ``variables`` set).
+    config: the sweep config.
+    hyper: the BC hyper-parameters.
+    head: ``{"params", "batch_stats"}`` of the cell's head at its best evaluation point.
+    proprio_dim: P.
+    action_low, action_high: the env's action bounds.
+    best_success: the success at that point.
+    best_step: its BC step.
+
+  Returns:
+    The record.
+  """
+  from vipro_jax.deploy import policy_file
+
+  enc = jax.tree.map(np.asarray, jax.device_get(bundle.variables))
+  meta = {
+    "cell": cell.to_dict(),
+    "cell_id": cell.cell_id,
+    "best_success": float(best_success),
+    "best_step": int(best_step),
+    "cameras": [cell.camera],
+    "image_size": int(config.image_size),
+    "proprio_dim": int(proprio_dim),
+    "action_dim": len(action_low),
+    "action_low": list(action_low),
+    "action_high": list(action_high),
+    "preprocess": bundle.preprocess.to_dict(),
+    "head": {
+      "hidden": [int(h) for h in hyper.hidden],
+      "bn_eps": float(hyper.bn_eps),
+      "last_layer_scale": float(hyper.last_layer_scale),
+    },
+    "encoder": {
+      "spec": bundle.spec,
+      "label": bundle.label,
+      "fingerprint": bundle.fingerprint,
+      "num_features": bundle.num_features,
+      "model": policy_file.model_description(bundle.model),
+      "variables_sha256": policy_file.encoder_variables_digest(enc),
+    },
+  }
+  return {"meta": meta, "head": head, "encoder": enc}
 
 
 # ----------------------------------------------------------------------------------------- PPO

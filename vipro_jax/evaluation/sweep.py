@@ -160,10 +160,11 @@ def resolve_suites(config) -> dict[str, dict]:
 class DefaultGroupRunner:
   """BC groups (one vmap per group) or PPO cells; envs are kept across groups of one task."""
 
-  def __init__(self, progress: bool = False):
+  def __init__(self, progress: bool = False, save_policy: bool = False):
     from vipro_jax.evaluation import cells as cells_lib
 
     self.progress = progress
+    self.save_policy = save_policy
     self.pool = cells_lib.EnvPool()
 
   def __call__(self, cells, bundle, config, cache):
@@ -171,7 +172,13 @@ class DefaultGroupRunner:
 
     if config.method == "bc":
       return cells_lib.run_bc_group(
-        cells, bundle, config, cache, progress=self.progress, env_pool=self.pool
+        cells,
+        bundle,
+        config,
+        cache,
+        progress=self.progress,
+        env_pool=self.pool,
+        save_policy=self.save_policy,
       )
     return [cells_lib.run_ppo_cell(c, bundle, config, cache, progress=self.progress) for c in cells]
 
@@ -365,6 +372,7 @@ def run_sweep(
   progress: bool = True,
   validate: bool = True,
   recompute_changed: bool = False,
+  save_policy: bool = False,
 ) -> dict:
   """Runs this shard's unfinished cells.
 
@@ -386,6 +394,8 @@ def run_sweep(
     validate: check every BC cell's inputs first.
     recompute_changed: rerun finished cells whose settings differ (the old result is kept as
       ``<cell>.json.replaced``) instead of stopping.
+    save_policy: BC only: each cell also writes the policy of its best evaluation point beside
+      its result JSON (``<cell>.policy.msgpack``, `vipro_jax.deploy.Policy.load` reads it).
 
   Returns:
     Counts ``{"total", "skipped", "ran"}``.
@@ -395,6 +405,15 @@ def run_sweep(
   from vipro_jax.evaluation import cells as cells_lib
   from vipro_jax.evaluation.features import FeatureCache
 
+  if save_policy:
+    if config.method != "bc":
+      raise ValueError(f"--save_policy saves BC policies; this sweep's method is {config.method!r}")
+    state = [lab for lab, spec in encoders if spec == "state"]
+    if state:
+      raise ValueError(
+        f"--save_policy: encoder(s) {state} read the true state, not images: a saved policy "
+        "needs a vision encoder"
+      )
   groups = plan(config, encoders, shard)
   total = sum(len(g) for g in groups)
   settings = {label: cell_settings(config, spec) for label, spec in encoders}
@@ -417,7 +436,7 @@ def run_sweep(
       for c in g:
         if config.method == "bc":
           cells_lib.check_cell_inputs(c, config, needs_pixels=spec_of[c.encoder] != "state")
-  runner = group_runner or DefaultGroupRunner(progress=False)
+  runner = group_runner or DefaultGroupRunner(progress=False, save_policy=save_policy)
   cache = FeatureCache(config.get("feature_cache_dir") or os.path.join(workdir, "features"))
   bundles: dict[str, object] = {}
   bar = tqdm(total=remaining, desc=f"cells (shard {shard[0]}/{shard[1]})", disable=not progress)
@@ -477,6 +496,14 @@ def _run_groups(
         raise RuntimeError(f"runner returned {r['cell_id']} for {c.cell_id}")
       r["encoder_label"] = label
       r["settings"] = settings[label]
-      protocol.atomic_write_json(protocol.result_path(workdir, c), r)
+      path = protocol.result_path(workdir, c)
+      record = r.pop("_policy", None)
+      if record is not None:  # before the JSON: a result on disk implies its policy is there
+        from vipro_jax.deploy import policy_file
+
+        ppath = policy_file.policy_path(path)
+        policy_file.write_policy(ppath, record["meta"], record["head"], record["encoder"])
+        r["policy_file"] = os.path.basename(ppath)
+      protocol.atomic_write_json(path, r)
       ran[0] += 1
       bar.update(1)

@@ -1,0 +1,278 @@
+"""Saved policies: a BC cell trained through the sweep with --save_policy, reloaded by
+`vipro_jax.deploy.Policy`, reproduces the protocol's actions and success; the control loop's
+deadline accounting; ``experiments.run_policy`` end to end without importing a simulator.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.configs import eval_bc
+from tests.test_evaluation_rollout import PointEnv, towards_one
+from vipro_jax.data import demos as demo_io
+from vipro_jax.deploy import Policy, control_loop, loop, policy_file
+from vipro_jax.evaluation import cells as cells_lib
+from vipro_jax.evaluation import protocol, sweep
+from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes
+
+SIZE = 32
+SPEC = f"scratch:resnet18:width=8,image_size={SIZE}"
+CAMERA = "top_cap2"
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _demos(root, n=3, horizon=12):
+  """PointEnv expert demos at SIZE px (the 'towards one' policy), in the on-disk format."""
+  tdir = demo_io.task_dir(root, "metaworld", "drawer-open")
+  man = demo_io.new_manifest("metaworld", "drawer-open", 0, n, [CAMERA], SIZE, True, horizon)
+  for k in range(n):
+    env = PointEnv(1, horizon, image_size=SIZE)
+    o = env.reset([k])
+    rec = {x: [] for x in (f"pixels_{CAMERA}", "proprio", "state", "actions", "rewards", "success")}
+    for _ in range(horizon):
+      a = np.asarray(towards_one(o, None, None)["action"], np.float32)
+      rec[f"pixels_{CAMERA}"].append(o["pixels"][CAMERA][0])
+      rec["proprio"].append(o["proprio"][0])
+      rec["state"].append(o["state"][0])
+      rec["actions"].append(a[0])
+      o, r, _, info = env.step(a)
+      rec["rewards"].append(r[0])
+      rec["success"].append(info["success"][0])
+    demo_io.write_episode(
+      os.path.join(tdir, f"episode_{k}.npz"), {x: np.stack(v) for x, v in rec.items()}
+    )
+    man["episodes"].append({"file": f"episode_{k}.npz", "seed": k, "length": horizon})
+  demo_io.write_manifest(os.path.join(tdir, demo_io.MANIFEST), man)
+  return tdir
+
+
+def _make_env(suite, task, num_envs, **kw):
+  return PointEnv(num_envs, camera=kw["cameras"][0], image_size=kw["image_size"])
+
+
+def _config(demo_dir):
+  c = eval_bc.get_config("tiny")
+  c.suites = eval_bc._suites(["drawer-open"], [CAMERA], [], [])
+  c.seeds = (100, 125)
+  c.demos = (3,)
+  c.demo_dir = demo_dir
+  c.image_size = SIZE
+  c.embed_batch_size = 4  # = the env batch: demo features and rollouts share one compile
+  c.bc.update(hidden=[16, 16], num_steps=200, eval_every=100)
+  c.eval.update(num_episodes=4, num_envs=4, max_steps=0, pipeline=False)
+  c.env_factory_override = _make_env
+  return c
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  tmp = tmp_path_factory.mktemp("deploy")
+  tdir = _demos(str(tmp / "demos"))
+  c = _config(str(tmp / "demos"))
+  work = str(tmp / "eval")
+  counts = sweep.run_sweep(c, [("tiny", SPEC)], work, progress=False, save_policy=True)
+  assert counts["ran"] == 2
+  results = sorted(protocol.load_results(work), key=lambda r: r["cell"]["seed"])
+  path = policy_file.policy_path(protocol.result_path(work, protocol.Cell(**results[0]["cell"])))
+  return {"config": c, "results": results, "work": work, "policy": path, "task_dir": tdir}
+
+
+@pytest.fixture(scope="module")
+def policy(trained):
+  return Policy.load(trained["policy"])
+
+
+def test_saved_policy_reproduces_protocol_actions_and_success(trained, policy):
+  c, r = trained["config"], trained["results"][0]
+  assert r["policy_file"] == os.path.basename(trained["policy"])
+  meta, head, enc = policy_file.read_policy(trained["policy"])
+  assert meta["cell_id"] == r["cell_id"] and meta["best_step"] == r["best_step"]
+  assert meta["best_success"] == r["best_success"]
+  assert meta["cameras"] == [CAMERA] and meta["proprio_dim"] == 1 and meta["action_dim"] == 1
+  assert meta["action_low"] == [-1.0] and meta["action_high"] == [1.0]
+  # The protocol's path: the sweep's encoder bundle + its jitted (vmapped) BC actor.
+  bundle = cells_lib.load_encoder_bundle(SPEC, "tiny", image_size=SIZE)
+  assert bundle.fingerprint == meta["encoder"]["fingerprint"]
+  jax.tree.map(np.testing.assert_array_equal, enc, jax.device_get(bundle.variables))
+  hyper = cells_lib.bc_lib.BCHyper.from_config(c.bc)
+  actor = cells_lib._bc_policy_actions(1, hyper)
+  stack = lambda t: jax.tree.map(lambda v: jnp.asarray(v)[None], t)
+  with np.load(os.path.join(trained["task_dir"], "episode_1.npz")) as z:
+    frames, proprio = z[f"pixels_{CAMERA}"], z["proprio"]
+
+  def protocol_actions(f, p):
+    a = actor(
+      stack(head["params"]),
+      stack(head["batch_stats"]),
+      bundle.embed_fn(f),
+      jnp.asarray(p),
+      jnp.zeros(len(f), jnp.int32),
+    )
+    return np.clip(np.asarray(a), -1, 1)
+
+  # Same batch as the protocol's env batch (4): act_batch; one observation at a time: act.
+  want4 = np.concatenate(
+    [protocol_actions(frames[i : i + 4], proprio[i : i + 4]) for i in (0, 4, 8)]
+  )
+  assert np.abs(want4).max() > 0  # a trained head, not zeros
+  got4 = np.concatenate(
+    [policy.act_batch({CAMERA: frames[i : i + 4]}, proprio[i : i + 4]) for i in (0, 4, 8)]
+  )
+  np.testing.assert_allclose(got4, want4, rtol=0, atol=1e-6)
+  want1 = np.concatenate(
+    [protocol_actions(frames[i : i + 1], proprio[i : i + 1]) for i in range(12)]
+  )
+  got1 = np.stack([policy.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
+  np.testing.assert_allclose(got1, want1, rtol=0, atol=1e-6)
+  # Across batch sizes XLA's convolutions round differently (the protocol's own actions do too).
+  np.testing.assert_allclose(got1, want4, rtol=1e-5, atol=1e-6)
+  # The deployed policy replays the protocol's evaluation at its best point: same success.
+  e = r["best_step"] // c.bc.eval_every - 1
+  seeds = rollout_seeds(r["cell"]["seed"], e, c.eval.num_episodes)
+  out = run_episodes(
+    [PointEnv(4, image_size=SIZE)],
+    lambda obs, slot, key: {"action": policy.act_batch(obs["pixels"], obs["proprio"])},
+    seeds,
+  )
+  assert float(out.success.mean()) == r["best_success"]
+
+
+def test_act_rejects_bad_inputs(policy):
+  f = np.zeros((SIZE, SIZE, 3), np.uint8)
+  p = np.zeros(1, np.float32)
+  with pytest.raises(ValueError, match=r"missing \['top_cap2'\]"):
+    policy.act({"left_cap2": f}, p)
+  with pytest.raises(ValueError, match="unexpected"):
+    policy.act({CAMERA: f, "wrist": f}, p)
+  with pytest.raises(ValueError, match=r"shape \(32, 32\).*uint8\[H, W, 3\]"):
+    policy.act({CAMERA: f[..., 0]}, p)
+  with pytest.raises(ValueError, match="float32, expected"):
+    policy.act({CAMERA: f.astype(np.float32)}, p)
+  with pytest.raises(ValueError, match=r"proprio has shape \(3,\).*proprio size 1"):
+    policy.act({CAMERA: f}, np.zeros(3))
+  with pytest.raises(ValueError, match="proprio has shape"):
+    policy.act_batch({CAMERA: f[None].repeat(2, 0)}, np.zeros((3, 1)))
+  # Another frame size goes through the protocol's resize (and compiles once).
+  a = policy.act({CAMERA: np.full((48, 64, 3), 60, np.uint8)}, p)
+  assert a.shape == (1,) and np.all(np.abs(a) <= 1)
+
+
+def test_policy_file_errors(tmp_path, trained):
+  bad = tmp_path / "x.policy.msgpack"
+  bad.write_bytes(b"not msgpack")
+  with pytest.raises(ValueError, match="not a policy file"):
+    policy_file.read_policy(str(bad))
+  meta, head, enc = policy_file.read_policy(trained["policy"])
+  enc = jax.tree.map(lambda v: v + 1, enc)
+  policy_file.write_policy(str(bad), meta, head, enc)
+  with pytest.raises(ValueError, match="sha256"):
+    Policy.load(str(bad), warmup=False)
+  with pytest.raises(ValueError, match="not a vipro_jax.models class"):
+    policy_file.build_model({"class": "os:system", "fields": {}})
+
+
+class FakeClock:
+  def __init__(self):
+    self.t = 0.0
+    self.sleeps = []
+
+  def __call__(self):
+    return self.t
+
+  def sleep(self, s):
+    assert s > 0
+    self.sleeps.append(s)
+    self.t += s
+
+
+def test_control_loop_deadlines_on_a_fake_slow_policy():
+  clock = FakeClock()
+  durations = [0.05, 0.15, 0.05, 0.25, 0.05, 0.099]
+  sent = []
+
+  def act(obs):
+    clock.t += durations[obs]
+    return np.array([obs], np.float32)
+
+  rep = control_loop(
+    act,
+    range(len(durations)),
+    10.0,
+    command=lambda a, o: sent.append((float(a[0]), clock.t)),
+    clock=clock,
+    sleep=clock.sleep,
+  )
+  # 10 Hz ticks at 0, .1, .2, ...: step 1 (0.1 -> 0.25) and step 3 (0.4 -> 0.65) overrun;
+  # the loop resumes at 0.3 (tick 0.2 skipped) and at 0.7 (0.5, 0.6 skipped); step 5 (0.8 ->
+  # 0.899) meets its deadline 0.9 and the loop sleeps to 0.9 before finding no observation.
+  np.testing.assert_allclose(rep.latency_s, durations, atol=1e-9)
+  assert rep.missed.tolist() == [False, True, False, True, False, False]
+  assert rep.num_missed == 2 and rep.skipped_ticks == 3
+  np.testing.assert_allclose([t for _, t in sent], [0.05, 0.25, 0.35, 0.65, 0.75, 0.899], atol=1e-9)
+  np.testing.assert_allclose(rep.wall_s, 0.9, atol=1e-9)
+  assert rep.actions[:, 0].tolist() == [0, 1, 2, 3, 4, 5]
+  pc = rep.percentiles_ms()
+  np.testing.assert_allclose(pc["p50"], np.percentile(durations, 50) * 1e3)
+  np.testing.assert_allclose(pc["p99"], np.percentile(durations, 99) * 1e3)
+  assert rep.summary()["missed_deadlines"] == 2
+  short = control_loop(act, range(6), 10.0, clock=clock, sleep=clock.sleep, max_steps=2)
+  assert short.num_steps == 2
+  with pytest.raises(ValueError, match="hz"):
+    control_loop(act, [], 0.0)
+
+
+def test_run_policy_end_to_end_without_simulators(tmp_path, trained, policy):
+  out = tmp_path / "actions.npz"
+  script = textwrap.dedent(f"""
+    import json, sys
+    import numpy as np
+    from vipro_jax.deploy import Policy
+    p = Policy.load({trained["policy"]!r})
+    p.act({{{CAMERA!r}: np.zeros(({SIZE}, {SIZE}, 3), np.uint8)}}, np.zeros(1, np.float32))
+    sims = ("mujoco", "metaworld", "gymnasium", "gymnasium_robotics", "brax")
+    print("SIMS", json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in sims)))
+    from absl import flags
+    from experiments import run_policy
+    flags.FLAGS(["run_policy", "--policy={trained["policy"]}",
+                 "--source=demos:{trained["task_dir"]}", "--hz=200", "--output={out}"])
+    run_policy.main([])
+  """)
+  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
+  r = subprocess.run(
+    [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True
+  )
+  assert r.returncode == 0, r.stderr[-3000:]
+  line = next(x for x in r.stdout.splitlines() if x.startswith("SIMS"))
+  assert json.loads(line[5:]) == []
+  summary = json.loads(r.stdout[r.stdout.index("{") :])
+  assert summary["steps"] == 36 and summary["episodes"] == 3 and summary["hz"] == 200
+  assert summary["latency_p50_ms"] > 0 and "mse_vs_recorded" in summary
+  with np.load(out) as z:
+    assert z["actions"].shape == (36, 1) and z["step"].tolist() == list(range(12)) * 3
+    assert z["episode"].tolist() == sorted([0, 1, 2] * 12)
+    assert json.loads(str(z["summary_json"]))["steps"] == 36
+    # The same actions as the policy gives in-process on episode 1's recorded frames.
+    with np.load(os.path.join(trained["task_dir"], "episode_1.npz")) as ep:
+      want = [policy.act({CAMERA: f}, p) for f, p in zip(ep[f"pixels_{CAMERA}"], ep["proprio"])]
+    np.testing.assert_allclose(z["actions"][12:24], np.stack(want), rtol=0, atol=1e-6)
+
+
+def test_sources_and_output_forms(tmp_path, trained):
+  with pytest.raises(ValueError, match="demos:DIR or rlds:DIR"):
+    loop.parse_source("tfds:/x")
+  assert loop.parse_source("rlds:/a:b") == ("rlds", "/a:b")
+  eps = list(loop.demo_episodes(os.path.dirname(os.path.dirname(trained["task_dir"]))))
+  assert len(eps) == 3 and eps[0]["images"][CAMERA].shape == (12, SIZE, SIZE, 3)
+  with pytest.raises(ValueError, match=r"camera\(s\) \['wrist'\].*\['top_cap2'\]"):
+    next(loop.steps_of(eps, ["wrist"]))
+  steps = list(loop.steps_of(eps[:1], ["wrist"], {"wrist": CAMERA}))
+  assert len(steps) == 12 and steps[3]["images"]["wrist"].shape == (SIZE, SIZE, 3)
+  with pytest.raises(ValueError, match="no demos under"):
+    list(loop.demo_episodes(str(tmp_path)))
