@@ -23,7 +23,6 @@ from vipro_jax.evaluation import protocol, sweep
 from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes
 
 SIZE = 32
-SPEC = f"scratch:resnet18:width=8,image_size={SIZE}"
 CAMERA = "top_cap2"
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -53,6 +52,31 @@ def _demos(root, n=3, horizon=12):
   return tdir
 
 
+def _export_encoder(directory):
+  """A ResNet-18 (width 8) export with random weights (`vipro:DIR`); shapes from eval_shape, so no
+  initialisation is compiled."""
+  from vipro_jax.models import get_model
+  from vipro_jax.train.export import save_encoder
+
+  model = get_model("resnet18", width=8)
+  x = jnp.zeros((1, SIZE, SIZE, 3))
+  shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), x, train=False))
+  rng = np.random.default_rng(0)
+
+  def fill(path, s):
+    name = jax.tree_util.keystr(path)
+    if "var" in name or "scale" in name:
+      return (1 + 0.2 * rng.random(s.shape)).astype(np.float32)
+    if "kernel" in name:
+      return (rng.standard_normal(s.shape) * np.sqrt(2 / np.prod(s.shape[:-1]))).astype(np.float32)
+    return (0.1 * rng.standard_normal(s.shape)).astype(np.float32)
+
+  variables = jax.tree_util.tree_map_with_path(fill, dict(shapes))
+  pre = {"image_size": SIZE, "resize_size": round(SIZE * 256 / 224)}
+  save_encoder(directory, "resnet18", {"width": 8}, variables, {"preprocess": pre})
+  return f"vipro:{directory}"
+
+
 def _make_env(suite, task, num_envs, **kw):
   return PointEnv(num_envs, camera=kw["cameras"][0], image_size=kw["image_size"])
 
@@ -77,11 +101,19 @@ def trained(tmp_path_factory):
   tdir = _demos(str(tmp / "demos"))
   c = _config(str(tmp / "demos"))
   work = str(tmp / "eval")
-  counts = sweep.run_sweep(c, [("tiny", SPEC)], work, progress=False, save_policy=True)
+  spec = _export_encoder(str(tmp / "encoder"))
+  counts = sweep.run_sweep(c, [("tiny", spec)], work, progress=False, save_policy=True)
   assert counts["ran"] == 2
   results = sorted(protocol.load_results(work), key=lambda r: r["cell"]["seed"])
   path = policy_file.policy_path(protocol.result_path(work, protocol.Cell(**results[0]["cell"])))
-  return {"config": c, "results": results, "work": work, "policy": path, "task_dir": tdir}
+  return {
+    "config": c,
+    "results": results,
+    "work": work,
+    "policy": path,
+    "task_dir": tdir,
+    "spec": spec,
+  }
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +130,7 @@ def test_saved_policy_reproduces_protocol_actions_and_success(trained, policy):
   assert meta["cameras"] == [CAMERA] and meta["proprio_dim"] == 1 and meta["action_dim"] == 1
   assert meta["action_low"] == [-1.0] and meta["action_high"] == [1.0]
   # The protocol's path: the sweep's encoder bundle + its jitted (vmapped) BC actor.
-  bundle = cells_lib.load_encoder_bundle(SPEC, "tiny", image_size=SIZE)
+  bundle = cells_lib.load_encoder_bundle(trained["spec"], "tiny", image_size=SIZE)
   assert bundle.fingerprint == meta["encoder"]["fingerprint"]
   jax.tree.map(np.testing.assert_array_equal, enc, jax.device_get(bundle.variables))
   hyper = cells_lib.bc_lib.BCHyper.from_config(c.bc)
@@ -232,17 +264,13 @@ def test_run_policy_end_to_end_without_simulators(tmp_path, trained, policy):
   out = tmp_path / "actions.npz"
   script = textwrap.dedent(f"""
     import json, sys
-    import numpy as np
-    from vipro_jax.deploy import Policy
-    p = Policy.load({trained["policy"]!r})
-    p.act({{{CAMERA!r}: np.zeros(({SIZE}, {SIZE}, 3), np.uint8)}}, np.zeros(1, np.float32))
-    sims = ("mujoco", "metaworld", "gymnasium", "gymnasium_robotics", "brax")
-    print("SIMS", json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in sims)))
     from absl import flags
     from experiments import run_policy
     flags.FLAGS(["run_policy", "--policy={trained["policy"]}",
                  "--source=demos:{trained["task_dir"]}", "--hz=200", "--output={out}"])
-    run_policy.main([])
+    run_policy.main([])  # imports vipro_jax.deploy, loads the policy, acts on every step
+    sims = ("mujoco", "metaworld", "gymnasium", "gymnasium_robotics", "brax")
+    print("SIMS", json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in sims)))
   """)
   env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
   r = subprocess.run(
@@ -251,7 +279,7 @@ def test_run_policy_end_to_end_without_simulators(tmp_path, trained, policy):
   assert r.returncode == 0, r.stderr[-3000:]
   line = next(x for x in r.stdout.splitlines() if x.startswith("SIMS"))
   assert json.loads(line[5:]) == []
-  summary = json.loads(r.stdout[r.stdout.index("{") :])
+  summary = json.loads(r.stdout[r.stdout.index("{") : r.stdout.index("SIMS")])
   assert summary["steps"] == 36 and summary["episodes"] == 3 and summary["hz"] == 200
   assert summary["latency_p50_ms"] > 0 and "mse_vs_recorded" in summary
   with np.load(out) as z:
