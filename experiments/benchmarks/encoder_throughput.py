@@ -110,7 +110,7 @@ def main():
   import optax
   import torch
 
-  from tests.torch_resnet import TorchResNet, randomize_bn
+  from experiments.benchmarks.torch_resnet import TorchResNet, randomize_bn
   from vipro_jax.convert.torchvision import load_resnet
 
   threads = torch.get_num_threads()

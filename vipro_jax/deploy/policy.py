@@ -37,6 +37,7 @@ class Policy:
     bn_eps: float = 1e-5,
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
+    fold_batchnorm: bool = False,
   ):
     """Builds the jitted function (see `Policy.load` for the usual entry).
 
@@ -55,6 +56,8 @@ class Policy:
       warmup: compile and run once at construction.
       warmup_shapes: ``{camera: (H, W)}`` frame shapes to compile at load (default the rendered
         ``image_size`` square).
+      fold_batchnorm: ResNet encoders: fold each BatchNorm into its convolution
+        (`vipro_jax.deploy.fold`; equal up to float rounding).
     """
     import jax
     import jax.numpy as jnp
@@ -85,10 +88,15 @@ class Policy:
     )
     act_head = bc_lib.make_act_fn(head)
 
+    if fold_batchnorm:
+      from vipro_jax.deploy.fold import fold_resnet
+
+      encode, encoder_variables = fold_resnet(model, encoder_variables)
+    else:
+      encode = lambda v, x: model.apply(v, x, train=False)  # noqa: E731
+
     def forward(enc_vars, head_vars, images, proprio):
-      feats = [
-        model.apply(enc_vars, preprocess(im), train=False).astype(jnp.float32) for im in images
-      ]
+      feats = [encode(enc_vars, preprocess(im)).astype(jnp.float32) for im in images]
       x = bc_lib.policy_inputs(jnp.concatenate(feats, -1), proprio)
       a = act_head(head_vars["params"], head_vars["batch_stats"], x)
       return jnp.clip(a, low, high)
@@ -114,6 +122,7 @@ class Policy:
     *,
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
+    fold_batchnorm: bool = False,
     **model_overrides,
   ) -> "Policy":
     """Loads a policy file written by ``experiments.evaluate --save_policy``.
@@ -122,6 +131,7 @@ class Policy:
       path: the ``*.policy.msgpack`` file.
       warmup: compile at load so the first ``act`` is not a compile.
       warmup_shapes: ``{camera: (H, W)}`` of the robot's frames (default the rendered size).
+      fold_batchnorm: fold the encoder's BatchNorms into its convolutions (ResNets only).
       **model_overrides: encoder fields to replace (e.g. ``fused_batchnorm=False``).
 
     Returns:
@@ -152,6 +162,7 @@ class Policy:
       meta=meta,
       warmup=warmup,
       warmup_shapes=warmup_shapes,
+      fold_batchnorm=fold_batchnorm,
     )
 
   # ------------------------------------------------------------------------------------ acting

@@ -1,0 +1,181 @@
+"""Batch-1 image -> action latency of a deployed policy, JAX (`vipro_jax.deploy.Policy`) vs PyTorch
+eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
+
+    python -m experiments.benchmarks.deploy_latency [--depths=18,34,50] [--reps=60] [--warmup=5]
+        [--frame=256] [--proprio=4] [--actions=4] [--json=FILE]
+
+One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
+no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
+features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to [-1, 1].
+Backends: ``jax`` (Policy as loaded: the CPU-tuned ResNet options), ``jax_folded`` (BatchNorm folded
+into the convolutions at load), ``torch`` (eager, channels_last, ``torch.inference_mode``, the
+same weights, threads = ``torch.get_num_threads()``). Calls alternate between backends within each
+repetition; warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio
+torch p50 / backend p50 (> 1: faster than PyTorch). The load average is printed before and after.
+Timing lives here, never in tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+
+def _torch_step(tm, head, mean, std, crop):
+  import torch
+
+  def step(frame, proprio):
+    with torch.inference_mode():
+      x = torch.from_numpy(frame).permute(2, 0, 1)[None].float()
+      h, w = x.shape[-2:]
+      top, left = int(round((h - crop) / 2)), int(round((w - crop) / 2))
+      x = x[..., top : top + crop, left : left + crop]
+      x = ((x / 255.0 - mean) / std).contiguous(memory_format=torch.channels_last)
+      f = tm.features(x)
+      z = torch.cat([f, torch.from_numpy(proprio)[None]], 1)
+      return head(z).clamp(-1, 1)[0].numpy()
+
+  return step
+
+
+def _torch_head(head_vars, dims):
+  import torch
+  from torch import nn
+
+  p, s = head_vars["params"], head_vars["batch_stats"]
+  d = p["dense_0_kernel"].shape[0]
+  bn = nn.BatchNorm1d(d, eps=1e-5)
+  layers = [bn]
+  for i in range(len(dims)):
+    lin = nn.Linear(*p[f"dense_{i}_kernel"].shape)
+    with torch.no_grad():
+      lin.weight.copy_(torch.from_numpy(np.array(p[f"dense_{i}_kernel"]).T.copy()))
+      lin.bias.copy_(torch.from_numpy(np.array(p[f"dense_{i}_bias"])))
+    layers.append(lin)
+    if i < len(dims) - 1:
+      layers.append(nn.Tanh())
+  with torch.no_grad():
+    bn.weight.copy_(torch.from_numpy(np.array(p["bn_scale"])))
+    bn.bias.copy_(torch.from_numpy(np.array(p["bn_bias"])))
+    bn.running_mean.copy_(torch.from_numpy(np.array(s["mean"])))
+    bn.running_var.copy_(torch.from_numpy(np.array(s["var"])))
+  return nn.Sequential(*layers).eval()
+
+
+def _head_variables(d, hidden, a, seed=0):
+  import jax
+  import jax.numpy as jnp
+
+  from vipro_jax.policies import bc as bc_lib
+
+  m = bc_lib.BCPolicy(action_dim=a, hidden=tuple(hidden), last_layer_scale=1.0)
+  v = jax.device_get(m.init(jax.random.key(seed), jnp.zeros((2, d)), train=False))
+  rng = np.random.default_rng(seed)
+  v = {"params": dict(v["params"]), "batch_stats": dict(v["batch_stats"])}
+  v["batch_stats"]["mean"] = rng.standard_normal(d).astype(np.float32) * 0.1
+  v["batch_stats"]["var"] = (0.5 + rng.random(d)).astype(np.float32)
+  return v
+
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("--depths", default="18,34,50")
+  ap.add_argument("--reps", type=int, default=60)
+  ap.add_argument("--warmup", type=int, default=5)
+  ap.add_argument("--frame", type=int, default=256)
+  ap.add_argument("--proprio", type=int, default=4)
+  ap.add_argument("--actions", type=int, default=4)
+  ap.add_argument("--json", default="")
+  args = ap.parse_args()
+
+  import jax
+  import torch
+
+  from experiments.benchmarks.torch_resnet import TorchResNet, randomize_bn
+  from vipro_jax.convert.spec import Preprocess
+  from vipro_jax.convert.torchvision import load_resnet
+  from vipro_jax.deploy import Policy
+
+  threads = torch.get_num_threads()
+  load_before = os.getloadavg()
+  rng = np.random.default_rng(0)
+  frame = rng.integers(0, 256, (args.frame, args.frame, 3), dtype=np.uint8)
+  proprio = rng.standard_normal(args.proprio).astype(np.float32)
+  pre = Preprocess()
+  mean = torch.tensor(pre.mean).view(1, 3, 1, 1)
+  std = torch.tensor(pre.std).view(1, 3, 1, 1)
+  hidden = (256, 256)
+  rows = {}
+  for depth in [int(d) for d in args.depths.split(",")]:
+    tm = randomize_bn(TorchResNet(depth, num_classes=None)).eval()
+    model, variables = load_resnet(tm.state_dict(), arch=f"resnet{depth}", num_classes=None)
+    tm = tm.to(memory_format=torch.channels_last)
+    head_vars = _head_variables(tm.num_features + args.proprio, hidden, args.actions)
+    kw = dict(
+      cameras=["cam"],
+      proprio_dim=args.proprio,
+      action_low=-1.0,
+      action_high=1.0,
+      head_hidden=hidden,
+      image_size=args.frame,
+    )
+    t0 = time.perf_counter()
+    jp = Policy(model, variables, pre, head_vars, **kw)
+    compile_s = time.perf_counter() - t0
+    jf = Policy(model, variables, pre, head_vars, fold_batchnorm=True, **kw)
+    tstep = _torch_step(tm, _torch_head(head_vars, [*hidden, args.actions]), mean, std, 224)
+    fns = {
+      "jax": lambda p=jp: p.act({"cam": frame}, proprio),
+      "jax_folded": lambda p=jf: p.act({"cam": frame}, proprio),
+      "torch": lambda s=tstep: s(frame, proprio),
+    }
+    outs = {k: f() for k, f in fns.items()}
+    err = {k: float(np.abs(outs[k] - outs["torch"]).max()) for k in ("jax", "jax_folded")}
+    for _ in range(args.warmup):
+      for f in fns.values():
+        f()
+    times = {k: [] for k in fns}
+    for _ in range(args.reps):
+      for k, f in fns.items():
+        t = time.perf_counter()
+        f()
+        times[k].append(time.perf_counter() - t)
+    rows[depth] = {
+      k: {f"p{q}": float(np.percentile(v, q) * 1e3) for q in (50, 95, 99)} for k, v in times.items()
+    }
+    rows[depth]["max_abs_action_diff_vs_torch"] = err
+    rows[depth]["jax_compile_s"] = compile_s
+  load_after = os.getloadavg()
+  print(
+    f"batch-1 frame {args.frame}px -> crop 224 -> ResNet -> BC head -> clipped action; "
+    f"jax {jax.__version__} on {jax.devices()[0].platform}, torch {torch.__version__} "
+    f"threads {threads}, cpus {os.cpu_count()}; {args.reps} alternating reps after "
+    f"{args.warmup} warm-up; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
+  )
+  print(
+    f"\n{'ResNet':>6s} {'backend':11s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
+    f"{'torch p50 / p50':>16s} {'|a - a_torch|':>14s}"
+  )
+  for depth, r in rows.items():
+    base = r["torch"]["p50"]
+    for k in ("jax", "jax_folded", "torch"):
+      e = r["max_abs_action_diff_vs_torch"].get(k, 0.0)
+      print(
+        f"{depth:>6d} {k:11s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
+        f"{base / r[k]['p50']:15.2f}x {e:14.1e}"
+      )
+  if args.json:
+    from vipro_jax import atomic_io
+
+    atomic_io.write_json(
+      args.json,
+      {"args": vars(args), "load": [load_before, load_after], "rows": rows},
+      indent=1,
+    )
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,98 @@
+"""Inference-only ResNet with each eval-mode BatchNorm folded into the convolution before it:
+`fold_resnet(model, variables)` -> ``(forward(folded, x) -> f32[B, D], folded)``, equal to
+``model.apply(variables, x, train=False)`` up to float rounding.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import traverse_util
+
+BN_EPS = 1e-5
+
+
+def fold_params(variables) -> dict:
+  """``{conv path: (kernel * s, beta - mean * s)}`` with ``s = gamma / sqrt(var + eps)``.
+
+  Args:
+    variables: a torchvision-layout `vipro_jax.models.ResNet`'s ``{"params", "batch_stats"}``.
+
+  Returns:
+    The folded (kernel HWIO, bias) per convolution, as numpy float32.
+  """
+  p = traverse_util.flatten_dict(jax.device_get(variables["params"]), sep="/")
+  s = traverse_util.flatten_dict(jax.device_get(variables["batch_stats"]), sep="/")
+  out = {}
+  for k, w in p.items():
+    if not k.endswith("/kernel") or k.startswith("fc/"):
+      continue
+    prefix = k[: -len("/kernel")]
+    bn = prefix.rsplit("/", 1)
+    bn = "/".join([*bn[:-1], bn[-1].replace("conv", "bn")])
+    scale = np.asarray(p[f"{bn}/scale"], np.float64) / np.sqrt(
+      np.asarray(s[f"{bn}/var"], np.float64) + BN_EPS
+    )
+    kernel = (np.asarray(w, np.float64) * scale).astype(np.float32)
+    bias = (np.asarray(p[f"{bn}/bias"]) - np.asarray(s[f"{bn}/mean"]) * scale).astype(np.float32)
+    out[prefix] = (kernel, bias)
+  return out
+
+
+def _conv(x, wb, stride: int, pad: int, pointwise_matmul: bool):
+  w, b = wb
+  if w.shape[0] == 1 and w.shape[1] == 1 and pointwise_matmul:
+    if stride != 1:
+      x = x[:, ::stride, ::stride, :]
+    n, h, wd, c = x.shape
+    y = jnp.dot(x.reshape(n * h * wd, c), w[0, 0]).reshape(n, h, wd, -1)
+  else:
+    y = jax.lax.conv_general_dilated(
+      x, w, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+  return y + b
+
+
+def fold_resnet(model, variables):
+  """A folded-BatchNorm forward of a `vipro_jax.models.ResNet` (no classifier head).
+
+  Args:
+    model: the ResNet (``depth``; ``pointwise_as_matmul`` resolved on the current backend).
+    variables: its variables.
+
+  Returns:
+    ``(forward, folded)``: ``forward(folded, x f32[B, H, W, 3]) -> f32[B, num_features]``.
+    ValueError for a model with a classifier (``num_classes``) or a non-ResNet.
+  """
+  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES, ResNet
+
+  if not isinstance(model, ResNet) or model.num_classes is not None:
+    raise ValueError(f"fold_resnet: needs a feature ResNet, got {type(model).__name__}")
+  depth = model.depth
+  mm = model.performance_options()["pointwise_as_matmul"]
+  folded = fold_params(variables)
+
+  def forward(f, x):
+    x = jax.nn.relu(_conv(x.astype(jnp.float32), f["conv1"], 2, 3, mm))
+    x = jax.lax.reduce_window(
+      x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0))
+    )
+    for stage, n in enumerate(STAGE_SIZES[depth]):
+      for b in range(n):
+        pre = f"layer{stage + 1}_{b}"
+        stride = 2 if stage > 0 and b == 0 else 1
+        idt = x
+        if f"{pre}/downsample_conv" in f:
+          idt = _conv(x, f[f"{pre}/downsample_conv"], stride, 0, mm)
+        if BOTTLENECK[depth]:
+          y = jax.nn.relu(_conv(x, f[f"{pre}/conv1"], 1, 0, mm))
+          y = jax.nn.relu(_conv(y, f[f"{pre}/conv2"], stride, 1, mm))
+          y = _conv(y, f[f"{pre}/conv3"], 1, 0, mm)
+        else:
+          y = jax.nn.relu(_conv(x, f[f"{pre}/conv1"], stride, 1, mm))
+          y = _conv(y, f[f"{pre}/conv2"], 1, 1, mm)
+        x = jax.nn.relu(y + idt)
+    return jnp.mean(x, axis=(1, 2))
+
+  return forward, folded
