@@ -304,3 +304,27 @@ def test_sources_and_output_forms(tmp_path, trained):
   assert len(steps) == 12 and steps[3]["images"]["wrist"].shape == (SIZE, SIZE, 3)
   with pytest.raises(ValueError, match="no demos under"):
     list(loop.demo_episodes(str(tmp_path)))
+
+
+@pytest.mark.slow
+def test_folded_resnet_matches_the_flax_forward():
+  from vipro_jax.deploy.fold import fold_resnet
+  from vipro_jax.models import get_model
+
+  for depth in (18, 50):
+    model = get_model(f"resnet{depth}", width=4)
+    x = jax.random.normal(jax.random.key(1), (2, 32, 32, 3))
+    v = model.init(jax.random.key(0), x, train=False)
+    rng = np.random.default_rng(depth)
+    v = jax.tree_util.tree_map_with_path(
+      lambda p, a, rng=rng: (
+        a + 0.2 * rng.random(a.shape).astype(np.float32)
+        if "batch_stats" in jax.tree_util.keystr(p) or "scale" in jax.tree_util.keystr(p)
+        else a
+      ),
+      jax.device_get(v),
+    )
+    forward, folded = fold_resnet(model, v)
+    want = np.asarray(model.apply(v, x, train=False))
+    got = np.asarray(jax.jit(forward)(folded, x))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
