@@ -38,22 +38,23 @@ def main(argv):
   verbosity.quiet()
   from vipro_jax.deploy import Policy, loop
 
-  kind, path = loop.parse_source(_SOURCE.value)
-  camera_map = dict(p.split("=", 1) for p in filter(None, _CAMERA_MAP.value.split(",")))
-  policy = Policy.load(_POLICY.value)
-  if kind == "demos":
-    episodes = loop.demo_episodes(path)
-  else:
+  kind, _ = loop.parse_source(_SOURCE.value)
+  camera_map = loop.parse_camera_map(_CAMERA_MAP.value)
+  reader = None
+  if kind == "rlds":
     from vipro_jax.data import rlds  # imported here, in the main thread, only for rlds sources
 
-    keys = [camera_map.get(c, c) for c in policy.cameras]
-    episodes = rlds.iter_episodes(
-      path,
-      split=_SPLIT.value,
-      image_keys=keys,
-      proprio_key=_PROPRIO_KEY.value,
-      action_key=_ACTION_KEY.value,
-    )
+    reader = rlds.iter_episodes
+  policy = Policy.load(_POLICY.value)
+  episodes = loop.source_episodes(
+    _SOURCE.value,
+    policy.cameras,
+    camera_map,
+    rlds_iter_episodes=reader,
+    split=_SPLIT.value,
+    proprio_key=_PROPRIO_KEY.value,
+    action_key=_ACTION_KEY.value,
+  )
   _, summary = loop.replay(
     policy,
     episodes,

@@ -304,6 +304,30 @@ def test_sources_and_output_forms(tmp_path, trained):
   assert len(steps) == 12 and steps[3]["images"]["wrist"].shape == (SIZE, SIZE, 3)
   with pytest.raises(ValueError, match="no demos under"):
     list(loop.demo_episodes(str(tmp_path)))
+  # rlds: the reader (vipro_jax.data.rlds.iter_episodes) gets the mapped image keys.
+  calls = []
+
+  def fake_reader(path, **kw):
+    calls.append((path, kw))
+    ep = eps[0]
+    return iter([{"images": {"wrist_rgb": ep["images"][CAMERA]}, "proprio": ep["proprio"]}])
+
+  got = loop.source_episodes(
+    "rlds:/data/ds/1.0.0", [CAMERA], {CAMERA: "wrist_rgb"}, rlds_iter_episodes=fake_reader
+  )
+  steps = list(loop.steps_of(got, [CAMERA], {CAMERA: "wrist_rgb"}))
+  assert len(steps) == 12 and steps[0]["recorded_action"] is None
+  assert calls == [
+    (
+      "/data/ds/1.0.0",
+      {"split": "train", "image_keys": ["wrist_rgb"], "proprio_key": None, "action_key": None},
+    )
+  ]
+  assert loop.parse_camera_map("a=b, c=d") == {"a": "b", "c": "d"}
+  with pytest.raises(ValueError, match="POLICY_CAMERA=SOURCE_KEY"):
+    loop.parse_camera_map("wrist")
+  with pytest.raises(ValueError, match="no RLDS reader"):
+    loop.source_episodes("rlds:/x", [CAMERA])
 
 
 @pytest.mark.slow

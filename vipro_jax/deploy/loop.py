@@ -228,6 +228,60 @@ def parse_source(text: str) -> tuple[str, str]:
   return kind, path
 
 
+def parse_camera_map(text: str) -> dict[str, str]:
+  """``"cam=key,cam2=key2"`` -> ``{"cam": "key", ...}``.
+
+  Args:
+    text: the ``--camera_map`` value ("" for none).
+
+  Returns:
+    The mapping; ValueError for an item that is not CAMERA=KEY.
+  """
+  out = {}
+  for item in filter(None, (x.strip() for x in str(text or "").split(","))):
+    cam, sep, key = item.partition("=")
+    if not sep or not cam or not key:
+      raise ValueError(f"--camera_map: {item!r} is not POLICY_CAMERA=SOURCE_KEY")
+    out[cam] = key
+  return out
+
+
+def source_episodes(
+  source: str,
+  cameras: Sequence[str],
+  camera_map: Mapping[str, str] | None = None,
+  *,
+  rlds_iter_episodes: Callable | None = None,
+  split: str = "train",
+  proprio_key: str | None = None,
+  action_key: str | None = None,
+) -> Iterator[dict]:
+  """The recorded episodes a ``--source`` names.
+
+  Args:
+    source: ``demos:DIR`` or ``rlds:DIR``.
+    cameras: the policy's cameras.
+    camera_map: ``{policy camera: source image key}``.
+    rlds_iter_episodes: the RLDS reader (``vipro_jax.data.rlds.iter_episodes``; the caller
+      imports it, in the main thread); needed for ``rlds:``.
+    split, proprio_key, action_key: passed to the RLDS reader.
+
+  Returns:
+    An iterator of episodes as `steps_of` reads them.
+  """
+  kind, path = parse_source(source)
+  if kind == "demos":
+    return demo_episodes(path)
+  if rlds_iter_episodes is None:
+    raise ValueError("rlds: source given but no RLDS reader (vipro_jax.data.rlds) passed")
+  keys = [dict(camera_map or {}).get(c, c) for c in cameras]
+  return iter(
+    rlds_iter_episodes(
+      path, split=split, image_keys=keys, proprio_key=proprio_key, action_key=action_key
+    )
+  )
+
+
 def replay(
   policy,
   episodes: Iterable[Mapping],
