@@ -36,7 +36,34 @@ def _suites(mw_tasks, mw_cams, k_tasks, k_cams):
   return s
 
 
+def bc_section() -> ml_collections.ConfigDict:
+  """The protocol's BC hyper-parameters (also what offline evaluation trains)."""
+  return ml_collections.ConfigDict(
+    dict(
+      hidden=(256, 256),
+      learning_rate=1e-3,
+      batch_size=32,
+      num_steps=20_000,
+      eval_every=1_000,
+      last_layer_scale=1e-2,
+      bn_momentum=0.1,
+      bn_eps=1e-5,
+      scan_unroll=1,
+      pad_to_demos=25,
+    )
+  )
+
+
 def base(method: str = "bc") -> ml_collections.ConfigDict:
+  """The paper's evaluation settings shared by the BC and PPO configs.
+
+  Args:
+    method: the policy learner, "bc" or "ppo" (stored as ``config.method``).
+
+  Returns:
+    The ConfigDict of the "paper" variant (every task and camera, seeds, demo counts, BC and
+    evaluation settings).
+  """
   c = ml_collections.ConfigDict()
   c.method = method
   c.variant = "paper"
@@ -64,20 +91,7 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
   c.feature_cache_dir = ""  # default WORKDIR/features
   c.embed_batch_size = 32
   c.vmap_seeds = True  # the seeds of a setting train in one vmap and share an env batch
-  c.bc = ml_collections.ConfigDict(
-    dict(
-      hidden=(256, 256),
-      learning_rate=1e-3,
-      batch_size=32,
-      num_steps=20_000,
-      eval_every=1_000,
-      last_layer_scale=1e-2,
-      bn_momentum=0.1,
-      bn_eps=1e-5,
-      scan_unroll=1,
-      pad_to_demos=25,
-    )
-  )
+  c.bc = bc_section()
   c.eval = ml_collections.ConfigDict(
     dict(num_episodes=50, num_envs=50, pipeline=True, max_steps=0, workers="threads")
   )
@@ -85,6 +99,14 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
 
 
 def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
+  """The BC evaluation config of one variant.
+
+  Args:
+    variant: one of "paper", "tiny", "quickstart", "state", "state_tiny", "official" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = base("bc")
   c.variant = variant
   if variant == "paper":
