@@ -352,3 +352,21 @@ def test_folded_resnet_matches_the_flax_forward():
     want = np.asarray(model.apply(v, x, train=False))
     got = np.asarray(jax.jit(forward)(folded, x))
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_rlds_source_replays_like_the_demos(tmp_path, trained, policy):
+  pytest.importorskip("tensorflow_datasets")
+  from data_prep import export_rlds
+  from vipro_jax.data import rlds
+
+  out = str(tmp_path / "rlds")
+  export_rlds.export(os.path.dirname(os.path.dirname(trained["task_dir"])), out, progress=False)
+  eps = loop.source_episodes(f"rlds:{out}", policy.cameras, rlds_iter_episodes=rlds.iter_episodes)
+  clock = FakeClock()
+  rep_r, sum_r = loop.replay(policy, eps, 10.0, clock=clock, sleep=clock.sleep)
+  rep_d, sum_d = loop.replay(
+    policy, loop.demo_episodes(trained["task_dir"]), 10.0, clock=clock, sleep=clock.sleep
+  )
+  assert rep_r.num_steps == rep_d.num_steps == 36 and sum_r["episodes"] == 3
+  np.testing.assert_array_equal(rep_r.actions, rep_d.actions)
+  assert sum_r["mse_vs_recorded"] == sum_d["mse_vs_recorded"]

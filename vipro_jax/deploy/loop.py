@@ -195,6 +195,10 @@ def steps_of(
   camera_map = dict(camera_map or {})
   for i, ep in enumerate(episodes):
     keys = {c: camera_map.get(c, c) for c in cameras}
+    # RLDS readers name a camera by the last part of its feature path.
+    keys = {
+      c: k if k in ep["images"] or "/" not in k else k.rsplit("/", 1)[1] for c, k in keys.items()
+    }
     missing = [f"{c} (as {k!r})" if k != c else c for c, k in keys.items() if k not in ep["images"]]
     if missing:
       raise ValueError(
