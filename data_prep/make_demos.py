@@ -3,7 +3,7 @@ r"""Writes expert demonstrations (format: vipro_jax/data/demos.py).
   python -m data_prep.make_demos --suite=metaworld --tasks=drawer-open,hammer \
       --cameras=top_cap2,left_cap2,right_cap2 --num_demos=25 --seed=0 --output_dir=DIR \
       [--image_size=256] [--no_pixels] [--num_envs=4] [--max_attempts=0] [--workers=processes]
-      [--action_noise=0.0]
+      [--action_noise=0.0] [--render_mesh_cell=0.0]
 
 Per task: attempts a = 0, 1, ... start from `episode_seed(seed, suite, task, a)` and run the suite's
 scripted expert (`vipro_jax.envs.experts.make_expert`) for the whole horizon; successful episodes
@@ -56,6 +56,12 @@ flags.DEFINE_float(
   0.0,
   "DART noise: std of N(0, s^2) added to the EXECUTED arm actions while the clean "
   "expert action is recorded (0: off; see the module docstring)",
+)
+flags.DEFINE_float(
+  "render_mesh_cell",
+  0.0,
+  "> 0: render visual-only meshes simplified at this cell size in metres (faster small renders); "
+  "the evaluation config's render_mesh_cell must match",
 )
 
 # Action dims that get the noise of --action_noise (the arm; the gripper dims after them do not).
@@ -122,6 +128,7 @@ def make_task_demos(
   workers: str = "threads",
   progress: bool = True,
   action_noise: float = 0.0,
+  render_mesh_cell: float = 0.0,
 ) -> dict:
   """Makes (or resumes) the demos of one task: expert rollouts, successful episodes kept.
 
@@ -140,6 +147,8 @@ def make_task_demos(
     workers: native parallelism, "threads" or "processes".
     progress: show a tqdm bar.
     action_noise: sigma of the Gaussian noise added to the arm's action dims (0: none).
+    render_mesh_cell: > 0 renders with visual-only meshes simplified at this cell size (metres;
+      `rendering.simplify_visual_meshes`); recorded in the manifest, 0 = off.
 
   Returns:
     The task's manifest dict; ``"complete"`` is False when `max_attempts` ran out first. A resume
@@ -163,10 +172,12 @@ def make_task_demos(
     image_size=int(image_size),
     pixels=bool(pixels),
     action_noise=float(action_noise),
+    render_mesh_cell=float(render_mesh_cell),
   )
   man = demo_io.read_manifest(tdir)
   if man is not None:
     man.setdefault("action_noise", 0.0)  # manifests written before the option existed
+    man.setdefault("render_mesh_cell", 0.0)
     demo_io.check_resume(man, **settings)
     man["num_demos"] = max(int(man["num_demos"]), int(num_demos))
   have = 0 if man is None else len(man["episodes"])
@@ -184,6 +195,7 @@ def make_task_demos(
     backend=backend,
     render=pixels and bool(cams),
     workers=workers,
+    **({"mesh_cell": float(render_mesh_cell)} if render_mesh_cell else {}),
   )
   try:
     if man is None:
@@ -191,6 +203,7 @@ def make_task_demos(
         suite, task, seed, num_demos, cams, image_size, pixels, env.horizon
       )
       man["action_noise"] = float(action_noise)
+      man["render_mesh_cell"] = float(render_mesh_cell)
     expert = experts.make_expert(suite, task, env=env)
     run_env = NoisyActionEnv(env, action_noise, NOISE_DIMS[suite]) if action_noise > 0 else env
     bar = tqdm.tqdm(
@@ -282,6 +295,7 @@ def main(argv):
       backend=FLAGS.backend,
       workers=FLAGS.workers,
       action_noise=FLAGS.action_noise,
+      render_mesh_cell=FLAGS.render_mesh_cell,
     )
     n = len(man["episodes"])
     summary[task] = (n, man["attempts"], man["failures"], man.get("seconds"))

@@ -131,6 +131,7 @@ def stages() -> list[Stage]:
     # The tasks, cameras and render size are the evaluation config's: the demos must match them.
     c = _eval_config()
     common = ["--num_demos=5", "--num_envs=5", "--seed=0", f"--image_size={c.image_size}"]
+    common.append(f"--render_mesh_cell={c.render_mesh_cell}")
     workers = {"metaworld": ["--workers=processes"], "kitchen": []}
     return [
       [PY, "-m", "data_prep.make_demos", f"--suite={suite}"]

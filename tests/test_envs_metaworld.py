@@ -1,5 +1,7 @@
 """MetaWorld task core + native batched backend against metaworld's own (unmodified) env."""
 
+import copy
+
 import mujoco
 import numpy as np
 import pytest
@@ -241,3 +243,45 @@ def test_process_workers_equal_threads():
   for a, b in zip(out["threads"], out["processes"]):
     np.testing.assert_array_equal(a["state"], b["state"])
     np.testing.assert_array_equal(a["pixels"]["right_cap2"], b["pixels"]["right_cap2"])
+
+
+def test_simplified_visual_meshes_render_alike_and_leave_physics_alone():
+  env = E.make("metaworld", "drawer-open", num_envs=1, render=False, seed=3)
+  env.reset()
+  model = env.model
+  simple = copy.copy(model)
+  faces = simple.mesh_face.copy()
+  before, after = rendering.simplify_visual_meshes(simple, 0.008)
+  assert 0 < after < 0.6 * before
+  assert rendering.simplify_visual_meshes(simple, 0.008) == (after, after)  # idempotent
+  colliding = {
+    int(model.geom_dataid[g])
+    for g in range(model.ngeom)
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+    and (model.geom_contype[g] or model.geom_conaffinity[g])
+  }
+  assert colliding, "drawer-open has colliding meshes: the test would not check they are kept"
+  for mid in colliding:  # meshes that collide keep every face
+    a, n = model.mesh_faceadr[mid], model.mesh_facenum[mid]
+    assert simple.mesh_facenum[mid] == n
+    np.testing.assert_array_equal(simple.mesh_face[a : a + n], faces[a : a + n])
+  # Physics: the same actions give the same trajectory bit for bit.
+  d0, d1 = mujoco.MjData(model), mujoco.MjData(simple)
+  d0.qpos[:] = d1.qpos[:] = env.datas[0].qpos
+  rng = np.random.default_rng(0)
+  for _ in range(30):
+    d0.ctrl[:] = d1.ctrl[:] = rng.uniform(-1, 1, model.nu)
+    mujoco.mj_step(model, d0)
+    mujoco.mj_step(simple, d1)
+  np.testing.assert_array_equal(d0.qpos, d1.qpos)
+  # Rendering: at 64 px the picture barely changes (mean over pixels and channels < 1 level).
+  images = []
+  for m, d in ((model, d0), (simple, d1)):
+    r = rendering.BatchRenderer(m, 64, ("top_cap2", "left_cap2"))
+    images.append(r.render([d]))
+    r.close()
+  for cam in ("top_cap2", "left_cap2"):
+    diff = np.abs(images[0][cam].astype(int) - images[1][cam].astype(int))
+    assert 0 < diff.mean() < 1.0, (cam, diff.mean())
+  with pytest.raises(ValueError, match="cell must be > 0"):
+    rendering.simplify_visual_meshes(simple, 0.0)

@@ -175,6 +175,10 @@ def test_bad_inputs_name_the_problem(tmp_path):
   _write_manifest(c.demo_dir, "metaworld", "drawer-open", 25, cameras=("left_cap2",), image_size=64)
   with pytest.raises(ValueError, match="64 px"):
     check_cell_inputs(cell, c, True)
+  c.image_size, c.render_mesh_cell = 64, 0.008  # demos rendered with the meshes as they are
+  with pytest.raises(ValueError, match="render_mesh_cell=0.0, the config renders with 0.008"):
+    check_cell_inputs(cell, c, True)
+  c.image_size, c.render_mesh_cell = 256, 0.0
   with pytest.raises(ValueError, match="does not resolve.*nope.pth"):
     sweep.resolve_encoders(c, "mocov3:/nope.pth")
   with pytest.raises(ValueError, match="unknown kind"):

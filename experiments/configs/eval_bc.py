@@ -83,6 +83,10 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
   c.seeds = (100, 125, 150)
   c.demos = (5, 10, 25)
   c.image_size = 256
+  # > 0: visual-only meshes drawn with vertices merged in cubes of this side (metres): faster
+  # software renders at small sizes (vipro_jax.envs.rendering.simplify_visual_meshes); the demos
+  # must be made with the same value. 0 = the models' meshes as they are (the paper's setting).
+  c.render_mesh_cell = 0.0
   c.encoders = ""  # "LABEL=SPEC,..." (besides --encoder)
   c.official = ""  # "ROW=PATH,..." (Table VI)
   c.use_state = False
@@ -129,6 +133,7 @@ def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
     c.seeds = (100,)
     c.demos = (5,)
     c.image_size = 64
+    c.render_mesh_cell = 0.008  # halves a 64 px kitchen frame's render time (1 px ~ 1 cm)
     c.embed_batch_size = 100
     c.bc.update(num_steps=1000, eval_every=1000, pad_to_demos=0)
     c.eval.update(num_episodes=50, num_envs=50, max_steps=120, workers="processes")

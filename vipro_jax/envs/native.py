@@ -40,7 +40,8 @@ class NativeBatchedEnv(BatchedEnv):
   copy. Each env has its own ``MjData`` bound to its own core. ``step`` splits the envs into
   contiguous chunks over a thread pool (MuJoCo releases the GIL inside ``mj_step``); results do
   not depend on the thread count. Rendering runs afterwards in the calling thread with one
-  `BatchRenderer` over all envs and cameras.
+  `BatchRenderer` over all envs and cameras; ``mesh_cell`` (metres, 0 = off) simplifies the
+  visual-only meshes it draws (`rendering.simplify_visual_meshes`).
   """
 
   def __init__(
@@ -53,8 +54,10 @@ class NativeBatchedEnv(BatchedEnv):
     seed: int = 0,
     num_threads: int = 0,
     extra_flip: bool | None = None,
+    mesh_cell: float = 0.0,
   ):
     self.cores = [core_factory() for _ in range(num_envs)]
+    self._mesh_cell = float(mesh_cell)
     core0 = self.cores[0]
     # A core made for MJX (MetaWorld `for_mjx=True`) keeps its adapted geometry here too, so the
     # two backends can be compared on the same model.
@@ -115,7 +118,7 @@ class NativeBatchedEnv(BatchedEnv):
   def _renderer_or_make(self) -> rendering.BatchRenderer:
     if self._renderer is None:
       self._renderer = rendering.BatchRenderer(
-        self.model, self.image_size, self.cameras, extra_flip=self._flip
+        self.model, self.image_size, self.cameras, extra_flip=self._flip, mesh_cell=self._mesh_cell
       )
     return self._renderer
 

@@ -37,6 +37,60 @@ def fast_render_settings(model: mujoco.MjModel, image_size: int) -> None:
   model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(image_size))
 
 
+def simplify_visual_meshes(model: mujoco.MjModel, cell: float) -> tuple[int, int]:
+  """Vertex-clusters, in place, the meshes that only non-colliding geoms use (faster renders).
+
+  Vertices falling in one cube of side `cell` (metres, in the mesh's frame) merge into the first of
+  them; faces that collapse or repeat are dropped. Only the face lists shrink (vertices, normals
+  and texture coordinates are kept and re-indexed), so the model keeps its sizes and physics: a
+  mesh used by any colliding geom is left alone, and masses and inertias were fixed at compile
+  time. Applying it twice with the same cell changes nothing more. Software OpenGL (no GPU) spends
+  most of a small render on triangles: at 64 px an 8 mm cell halves a Franka Kitchen frame's time.
+
+  Args:
+    model: the `mujoco.MjModel` (changed in place; create renderers after this call).
+    cell: the cluster size in metres (> 0).
+
+  Returns:
+    (faces before, faces after) over the simplified meshes.
+  """
+  if not cell > 0:
+    raise ValueError(f"simplify_visual_meshes: cell must be > 0 metres, got {cell}")
+  colliding: dict[int, bool] = {}
+  for g in range(model.ngeom):
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+      mid = int(model.geom_dataid[g])
+      col = bool(model.geom_contype[g] or model.geom_conaffinity[g])
+      colliding[mid] = colliding.get(mid, False) or col
+  before = after = 0
+  for mid, col in sorted(colliding.items()):
+    if col:
+      continue
+    va, nv = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
+    fa, nf = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
+    faces = model.mesh_face[fa : fa + nf].astype(np.int64)
+    key = np.floor(model.mesh_vert[va : va + nv] / cell).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    rep = first[inverse.ravel()]
+    new = rep[faces]
+    keep = (new[:, 0] != new[:, 1]) & (new[:, 1] != new[:, 2]) & (new[:, 0] != new[:, 2])
+    new = new[keep]
+    _, uniq = np.unique(np.sort(new, axis=1), axis=0, return_index=True)
+    new = new[np.sort(uniq)]
+    k = len(new)
+    # Each kept vertex takes the normal (and texture coordinate) one of its face corners had.
+    corner_of = np.zeros(nv, np.int64)
+    corner_of[faces.ravel()] = model.mesh_facenormal[fa : fa + nf].ravel()
+    model.mesh_facenormal[fa : fa + k] = corner_of[new]
+    if model.mesh_texcoordadr[mid] >= 0:
+      corner_of[faces.ravel()] = model.mesh_facetexcoord[fa : fa + nf].ravel()
+      model.mesh_facetexcoord[fa : fa + k] = corner_of[new]
+    model.mesh_face[fa : fa + k] = new
+    model.mesh_facenum[mid] = k
+    before, after = before + nf, after + k
+  return before, after
+
+
 def _osmesa_renderer(model, size):
   """Last resort: OSMesa context when the configured backend failed (needs libosmesa6)."""
   from mujoco.osmesa import GLContext  # pylint: disable=import-outside-toplevel
@@ -84,13 +138,19 @@ class BatchRenderer:
   Fast settings (`make_renderer`): shadows and reflections off, no offscreen multisampling,
   offscreen buffer grown to the image size. `mujoco.Renderer.render` already flips OpenGL's
   bottom-first buffer vertically, which is R3M's (mujoco-py + ``img[::-1]``) upright image;
-  ``extra_flip=True`` flips once more. MUJOCO_GL must name the GL backend before mujoco is first
-  imported (`vipro_jax.envs` defaults it to "egl"); `GLUnavailableError` says how to fix a
-  missing one.
+  ``extra_flip=True`` flips once more. ``mesh_cell > 0`` simplifies the model's visual-only meshes
+  first (`simplify_visual_meshes`; off by default). MUJOCO_GL must name the GL backend before
+  mujoco is first imported (`vipro_jax.envs` defaults it to "egl"); `GLUnavailableError` says how
+  to fix a missing one.
   """
 
   def __init__(
-    self, model: mujoco.MjModel, image_size: int, cameras: Sequence[str], extra_flip: bool = False
+    self,
+    model: mujoco.MjModel,
+    image_size: int,
+    cameras: Sequence[str],
+    extra_flip: bool = False,
+    mesh_cell: float = 0.0,
   ):
     self.model = model
     self.image_size = int(image_size)
@@ -101,6 +161,8 @@ class BatchRenderer:
     if bad:
       raise ValueError(f"camera(s) {bad} not in the model; model cameras: {valid}")
     self._cam_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras]
+    if mesh_cell:
+      simplify_visual_meshes(model, float(mesh_cell))
     self._renderer = make_renderer(model, self.image_size)
 
   def render(self, datas: Sequence[mujoco.MjData]) -> dict[str, np.ndarray]:

@@ -153,6 +153,13 @@ def check_cell_inputs(cell: protocol.Cell, config, needs_pixels: bool) -> dict:
         f"cell {cell.cell_id}: demos in {tdir} are {man.get('image_size')} px, "
         f"the config renders {config.image_size} px"
       )
+    cell_size = float(config.get("render_mesh_cell", 0.0))
+    if float(man.get("render_mesh_cell", 0.0)) != cell_size:
+      raise ValueError(
+        f"cell {cell.cell_id}: demos in {tdir} were rendered with render_mesh_cell="
+        f"{man.get('render_mesh_cell', 0.0)}, the config renders with {cell_size} (make the demos "
+        "with the same --render_mesh_cell)"
+      )
   return man
 
 
@@ -203,6 +210,8 @@ def make_env_groups(cell, config, num_slots: int, render: bool):
   )
   if config.eval.get("workers"):
     kw["workers"] = config.eval.workers
+  if config.get("render_mesh_cell", 0.0):
+    kw["mesh_cell"] = float(config.render_mesh_cell)
   if config.eval.pipeline and num_slots >= 2:
     half = num_slots // 2
     return [

@@ -222,6 +222,9 @@ def cell_settings(config, spec: str) -> dict:
     if not any(k == x or k.startswith(x + ".") for x in NOT_CELL_SETTINGS)
   }
   out["encoder_spec"] = spec
+  # Off, the render option is left out, so results written before it existed compare equal.
+  if not out.get("render_mesh_cell"):
+    out.pop("render_mesh_cell", None)
   return out
 
 
@@ -257,7 +260,7 @@ def config_reads(config, encoders: Sequence[tuple[str, str]], explicit_encoders:
   if files:
     reads.add("allow_torchscript")
   if pixels:
-    reads.add("image_size")
+    reads |= {"image_size", "render_mesh_cell"}
   if config.method == "offline":
     reads |= {"demo_dir", "datasets", "cameras", "heldout.num_episodes", "heldout.split_seed"}
     reads |= {f"bc.{f.name}" for f in dataclasses.fields(bc_lib.BCHyper)} | {"bc.pad_to_demos"}
