@@ -118,6 +118,7 @@ def test_training_wrappers_restart_from_new_bank_starts(no_physics):
 
 
 @pytest.mark.timeout(1800)  # ~100 s of CPU (brax's compiles), far longer on a loaded host
+@pytest.mark.slow  # about 60-70 s on 2 cores; `make test-slow`
 def test_ppo_mjx_entry_point_writes_its_files_and_its_own_table_column(
   no_physics, tmp_path, monkeypatch
 ):

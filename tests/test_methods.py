@@ -47,6 +47,7 @@ def mocov3_run(tmp_path_factory, mesh):
   return wd, config, final
 
 
+@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_mocov3_tiny_trains_and_beats_chance(mocov3_run):
   wd, config, final = mocov3_run
   _assert_falls(wd)
@@ -60,6 +61,7 @@ def test_mocov3_tiny_trains_and_beats_chance(mocov3_run):
   assert feats.shape == (2, model.num_features)
 
 
+@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_mocov3_momentum_is_ema_of_base(mocov3_run, mesh):
   _, config, _ = mocov3_run
   batch = next(mocov3.make_data(config))
@@ -123,6 +125,7 @@ def stage1_export(tmp_path_factory):
   return d
 
 
+@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_vipro_stage2_from_real_mocov3_run(mocov3_run, mesh, tmp_path):
   _check_vipro_from(os.path.join(mocov3_run[0], "encoder"), mesh, tmp_path)
 
@@ -206,6 +209,7 @@ def test_supervised_tiny_trains(mesh, tmp_path):
     supervised.validate(config, dict(batch, image=batch["image"][0]))
 
 
+@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_mae_tiny_trains(mesh, tmp_path):
   config = mae_cfg.get_config("tiny")
   loop.train(mae, config, str(tmp_path), mesh=mesh, progress=False)
@@ -219,6 +223,7 @@ def test_mae_tiny_trains(mesh, tmp_path):
     mae.validate(wrong, next(mae.make_data(config)))
 
 
+@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_r3m_tiny_trains(mesh, tmp_path):
   config = r3m_cfg.get_config("tiny")
   loop.train(r3m, config, str(tmp_path), mesh=mesh, progress=False)

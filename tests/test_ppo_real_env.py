@@ -17,6 +17,7 @@ from vipro_jax.evaluation import cells as cells_lib  # noqa: E402
 from vipro_jax.evaluation import protocol  # noqa: E402
 
 
+@pytest.mark.slow  # about 60-70 s on 2 cores; `make test-slow`
 def test_ppo_state_cell_real_metaworld_learns():
   c = eval_ppo.get_config("state_tiny")
   cell = protocol.Cell("ppo", "state", "metaworld", "drawer-open", "top_cap2", 0, 100)

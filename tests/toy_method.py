@@ -59,7 +59,7 @@ def validate(config, batch):
 
 def init(rng, config, batch):
   model = _MODEL
-  variables = model.init(rng, jnp.zeros((1, config.image_size, config.image_size, 3)))
+  variables = jax.jit(model.init)(rng, jnp.zeros((1, config.image_size, config.image_size, 3)))
   tx = _TX.setdefault(config.lr, optax.sgd(config.lr, momentum=0.9))
   return TrainState.create(
     apply_fn=model.apply,

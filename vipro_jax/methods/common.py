@@ -72,6 +72,25 @@ def make_backbone(config):
   return get_model(config.model.arch, dtype=compute_dtype(config), **kw), kw
 
 
+def init_variables(net, rng: jax.Array, *args, **kwargs) -> dict:
+  """``net.init(rng, *args, **kwargs)`` compiled as one XLA program.
+
+  Run eagerly, a ResNet's init dispatches hundreds of small ops, each compiled on its own (about
+  45 s of a tiny MoCo-v3 run's start on 2 CPU cores); one jit compiles once. Keyword arguments
+  are static (``train=True``); positional ones are traced arrays.
+
+  Args:
+    net: the Flax module.
+    rng: the init PRNG key.
+    *args: the example inputs (arrays).
+    **kwargs: static keyword arguments of ``net.__call__``.
+
+  Returns:
+    The variables dict.
+  """
+  return jax.jit(lambda r, *a: net.init(r, *a, **kwargs))(rng, *args)
+
+
 def weight_decay_mask(params) -> Any:
   """True on tensors with ndim > 1 (conv/linear kernels): no decay and no LARS trust ratio on
   biases and BatchNorm/LayerNorm parameters (MoCo-v3 `exclude_bias_and_bn`, MAE's param groups).

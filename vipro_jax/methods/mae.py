@@ -78,7 +78,9 @@ def init(rng, config, batch) -> TrainState:
   k_init, k_mask, k_state = jax.random.split(rng, 3)
   s = config.aug.out_size
   keep, _, restore = random_masking(k_mask, 2, enc.num_patches, config.mae.mask_ratio)
-  variables = net.init(k_init, jnp.zeros((2, s, s, 3), jnp.float32), keep, restore)
+  variables = common.init_variables(
+    net, k_init, jnp.zeros((2, s, s, 3), jnp.float32), keep, restore
+  )
   params = variables["params"]
   tx = common.make_optimizer(config, params)
   _, kw = common.make_backbone(config)

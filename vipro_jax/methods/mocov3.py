@@ -111,7 +111,7 @@ def init(rng, config, batch) -> TrainState:
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   x = jnp.zeros((2, config.aug.out_size, config.aug.out_size, 3), jnp.float32)
-  variables = net.init(k_init, x, train=True)
+  variables = common.init_variables(net, k_init, x, train=True)
   params, batch_stats = variables["params"], variables["batch_stats"]
   tx = common.make_optimizer(config, params)
   momentum_keys = ("backbone", "projector")

@@ -139,7 +139,8 @@ def init(rng, config, batch) -> TrainState:
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
-  variables = net.init(
+  variables = common.init_variables(
+    net,
     k_init,
     jnp.zeros((2, s, s, 3), jnp.float32),
     jnp.zeros((2, config.r3m.lang_dim), jnp.float32),

@@ -81,7 +81,7 @@ def init(rng, config, batch) -> TrainState:
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s = config.aug.out_size
-  variables = net.init(k_init, jnp.zeros((2, s, s, 3), jnp.float32), train=True)
+  variables = common.init_variables(net, k_init, jnp.zeros((2, s, s, 3), jnp.float32), train=True)
   params, bs = variables["params"], variables["batch_stats"]
   tx = common.make_optimizer(config, params)
   _, kw = common.make_backbone(config)

@@ -195,7 +195,9 @@ def init(rng, config, batch) -> TrainState:
   net = make_model(config)["net"]
   k_init, k_state = jax.random.split(rng)
   s, n = config.aug.out_size, int(config.vipro.num_frames)
-  variables = net.init(k_init, jnp.zeros((2 * n, s, s, 3), jnp.float32), train=True)
+  variables = common.init_variables(
+    net, k_init, jnp.zeros((2 * n, s, s, 3), jnp.float32), train=True
+  )
   params, batch_stats = dict(variables["params"]), dict(variables["batch_stats"])
   if config.vipro.init_from:
     loaded, _ = load_stage1(config)

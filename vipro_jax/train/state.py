@@ -47,7 +47,7 @@ class TrainState:
       step=jnp.zeros((), jnp.int32),
       params=params,
       batch_stats=batch_stats or {},
-      opt_state=tx.init(params),
+      opt_state=jax.jit(tx.init)(params),  # one compile, not one per leaf
       rng=jnp.asarray(rng, jnp.uint32),
       extra=extra or {},
       apply_fn=apply_fn,
