@@ -36,77 +36,6 @@ def _time(fn, reps):
   return out
 
 
-def fold_batchnorm(variables):
-  """Fold eval-mode BN into the preceding conv: w' = w * g/sqrt(v+eps), b' = beta - mean*g/sqrt(v+eps).
-
-  Args:
-    variables: a `vipro_jax.models.resnet.ResNet`'s ``{"params", "batch_stats"}`` (eps 1e-5).
-
-  Returns:
-    ``{conv path: (kernel f[kh, kw, in, out], bias f[out])}`` for every conv (the fc excluded).
-  """
-  import jax
-  from flax import traverse_util
-
-  p = traverse_util.flatten_dict(jax.device_get(variables["params"]), sep="/")
-  s = traverse_util.flatten_dict(jax.device_get(variables["batch_stats"]), sep="/")
-  folded = {}
-  for k, w in p.items():
-    if not k.endswith("/kernel") or k.startswith("fc/"):
-      continue
-    prefix = k[: -len("/kernel")]
-    bn = prefix.replace("conv", "bn")
-    scale = p[f"{bn}/scale"] / np.sqrt(s[f"{bn}/var"] + 1e-5)
-    folded[prefix] = (w * scale, p[f"{bn}/bias"] - s[f"{bn}/mean"] * scale)
-  return folded
-
-
-def folded_forward(depth):
-  """A pure-jax ResNet forward on folded weights (conv + bias + relu, no BN).
-
-  Args:
-    depth: the ResNet depth (a key of `STAGE_SIZES`).
-
-  Returns:
-    ``fwd(folded, x f32[B, H, W, 3]) -> f32[B, D]`` (global-average-pooled features).
-  """
-  import jax
-  import jax.numpy as jnp
-
-  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES
-
-  def conv(x, wb, stride, pad):
-    w, b = wb
-    y = jax.lax.conv_general_dilated(
-      x, w, (stride, stride), pad, dimension_numbers=("NHWC", "HWIO", "NHWC")
-    )
-    return y + b
-
-  def fwd(folded, x):
-    x = jax.nn.relu(conv(x, folded["conv1"], 2, ((3, 3), (3, 3))))
-    x = jax.lax.reduce_window(
-      x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0))
-    )
-    for stage, n in enumerate(STAGE_SIZES[depth]):
-      for b in range(n):
-        pre = f"layer{stage + 1}_{b}"
-        stride = 2 if stage > 0 and b == 0 else 1
-        idt = x
-        if f"{pre}/downsample_conv" in folded:
-          idt = conv(x, folded[f"{pre}/downsample_conv"], stride, "VALID")
-        if BOTTLENECK[depth]:
-          y = jax.nn.relu(conv(x, folded[f"{pre}/conv1"], 1, "VALID"))
-          y = jax.nn.relu(conv(y, folded[f"{pre}/conv2"], stride, ((1, 1), (1, 1))))
-          y = conv(y, folded[f"{pre}/conv3"], 1, "VALID")
-        else:
-          y = jax.nn.relu(conv(x, folded[f"{pre}/conv1"], stride, ((1, 1), (1, 1))))
-          y = conv(y, folded[f"{pre}/conv2"], 1, ((1, 1), (1, 1)))
-        x = jax.nn.relu(y + idt)
-    return jnp.mean(x, axis=(1, 2))
-
-  return fwd
-
-
 def main():
   """Times JAX and PyTorch ResNet forward (and train) steps and prints the comparison.
 
@@ -135,6 +64,7 @@ def main():
 
   from experiments.benchmarks.torch_resnet import TorchResNet, randomize_bn
   from vipro_jax.convert.torchvision import load_resnet
+  from vipro_jax.deploy import fold
 
   threads = torch.get_num_threads()
   load_before = os.getloadavg()
@@ -156,8 +86,9 @@ def main():
 
   # --- forward
   jfwd = jax.jit(lambda v, x: fmodel.apply(v, x, train=False))
-  folded = fold_batchnorm(fvars)
-  jfold = jax.jit(folded_forward(args.depth))
+  # The deployment's folded forward (vipro_jax.deploy.fold): one implementation for both.
+  fold_fwd, folded = fold.fold_resnet(fmodel, fvars)
+  jfold = jax.jit(fold_fwd)
   xj = jnp.asarray(xf)
   err = float("nan")
   if not args.skip_forward:
