@@ -109,6 +109,52 @@ def _embed_fn(model, variables, pre):
 
 
 # --------------------------------------------------------------------------------- input checks
+def read_demo_manifest(cell: protocol.Cell, config, hint: str = "") -> tuple[str, dict]:
+  """The manifest of the cell's demo set, or a ValueError naming the cell and the path.
+
+  Args:
+    cell: the cell (suite, task).
+    config: the sweep config (``demo_dir``).
+    hint: appended to the error (how to make the demos).
+
+  Returns:
+    ``(task directory, manifest)``.
+  """
+  from vipro_jax.data import demos as demo_io
+
+  tdir = demo_io.task_dir(config.demo_dir, cell.suite, cell.task)
+  man = demo_io.read_manifest(tdir)
+  if man is None:
+    raise ValueError(
+      f"cell {cell.cell_id}: no demos for {cell.suite}/{cell.task} in "
+      f"{config.demo_dir!r} ({tdir}/manifest.json missing{hint})"
+    )
+  return tdir, man
+
+
+def check_demo_camera(cell: protocol.Cell, man: dict, tdir: str) -> None:
+  """ValueError unless the demo set stores pixels of the cell's camera.
+
+  Args:
+    cell: the cell (camera).
+    man: the demo manifest.
+    tdir: its directory (for the message).
+
+  Returns:
+    None.
+  """
+  if not man.get("pixels", True):
+    raise ValueError(
+      f"cell {cell.cell_id}: demos in {tdir} have no pixels (--no_pixels); "
+      f"camera {cell.camera!r} unavailable"
+    )
+  if cell.camera not in man.get("cameras", []):
+    raise ValueError(
+      f"cell {cell.cell_id}: camera {cell.camera!r} not in the demos of {tdir} "
+      f"(they have {man.get('cameras')})"
+    )
+
+
 def check_cell_inputs(cell: protocol.Cell, config, needs_pixels: bool) -> dict:
   """Validates the demo set of ``cell``: it exists, has enough demos, carries the camera and was
   rendered at the configured size (each failure a ValueError naming what and where).
@@ -121,16 +167,7 @@ def check_cell_inputs(cell: protocol.Cell, config, needs_pixels: bool) -> dict:
   Returns:
     The demo manifest.
   """
-  from vipro_jax.data import demos as demo_io
-
-  tdir = demo_io.task_dir(config.demo_dir, cell.suite, cell.task)
-  man = demo_io.read_manifest(tdir)
-  if man is None:
-    raise ValueError(
-      f"cell {cell.cell_id}: no demos for {cell.suite}/{cell.task} in "
-      f"{config.demo_dir!r} ({tdir}/manifest.json missing; make them with "
-      "`python -m data_prep.make_demos`)"
-    )
+  tdir, man = read_demo_manifest(cell, config, "; make them with `python -m data_prep.make_demos`")
   have = len(man.get("episodes", []))
   if have < cell.num_demos:
     raise ValueError(
@@ -138,16 +175,7 @@ def check_cell_inputs(cell: protocol.Cell, config, needs_pixels: bool) -> dict:
       f"{cell.task}, {tdir} has only {have}"
     )
   if needs_pixels:
-    if not man.get("pixels", True):
-      raise ValueError(
-        f"cell {cell.cell_id}: demos in {tdir} have no pixels (--no_pixels); "
-        f"camera {cell.camera!r} unavailable"
-      )
-    if cell.camera not in man.get("cameras", []):
-      raise ValueError(
-        f"cell {cell.cell_id}: camera {cell.camera!r} not in the demos of {tdir} "
-        f"(they have {man.get('cameras')})"
-      )
+    check_demo_camera(cell, man, tdir)
     if int(man.get("image_size", config.image_size)) != int(config.image_size):
       raise ValueError(
         f"cell {cell.cell_id}: demos in {tdir} are {man.get('image_size')} px, "

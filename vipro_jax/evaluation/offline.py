@@ -172,15 +172,9 @@ def check_cell_inputs(cell: protocol.Cell, config) -> dict:
   Returns:
     The demo manifest.
   """
-  from vipro_jax.data import demos as demo_io
+  from vipro_jax.evaluation import cells
 
-  tdir = demo_io.task_dir(config.demo_dir, cell.suite, cell.task)
-  man = demo_io.read_manifest(tdir)
-  if man is None:
-    raise ValueError(
-      f"cell {cell.cell_id}: no demos for {cell.suite}/{cell.task} in {config.demo_dir!r} "
-      f"({tdir}/manifest.json missing)"
-    )
+  tdir, man = cells.read_demo_manifest(cell, config)
   have = len(man.get("episodes", []))
   held = int(config.heldout.num_episodes)
   if have < cell.num_demos + held:
@@ -189,15 +183,7 @@ def check_cell_inputs(cell: protocol.Cell, config) -> dict:
       f"{cell.suite}/{cell.task}, {tdir} has only {have} (lower config.demos or "
       "config.heldout.num_episodes)"
     )
-  if not man.get("pixels", True):
-    raise ValueError(
-      f"cell {cell.cell_id}: demos in {tdir} store no pixels; camera {cell.camera!r} unavailable"
-    )
-  if cell.camera not in man.get("cameras", []):
-    raise ValueError(
-      f"cell {cell.cell_id}: camera {cell.camera!r} not in the demos of {tdir} "
-      f"(they have {man.get('cameras')})"
-    )
+  cells.check_demo_camera(cell, man, tdir)
   size = man.get("image_size")
   if size is not None and int(size) != int(config.image_size):
     raise ValueError(
