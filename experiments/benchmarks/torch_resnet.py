@@ -29,6 +29,7 @@ class BasicBlock(nn.Module):
       )
 
   def forward(self, x):
+    """Args: x: f32[B, C, H, W]. Returns: the block's output, f32[B, C', H', W']."""
     idt = x if self.downsample is None else self.downsample(x)
     y = self.relu(self.bn1(self.conv1(x)))
     return self.relu(self.bn2(self.conv2(y)) + idt)
@@ -53,6 +54,7 @@ class Bottleneck(nn.Module):
       )
 
   def forward(self, x):
+    """Args: x: f32[B, C, H, W]. Returns: the block's output, f32[B, C', H', W']."""
     idt = x if self.downsample is None else self.downsample(x)
     y = self.relu(self.bn1(self.conv1(x)))
     y = self.relu(self.bn2(self.conv2(y)))
@@ -79,18 +81,28 @@ class TorchResNet(nn.Module):
     self.fc = nn.Linear(inp, num_classes) if num_classes else None
 
   def features(self, x):
+    """Args: x: f32[B, 3, H, W]. Returns: the pooled features f32[B, D]."""
     x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
     for i in range(1, 5):
       x = getattr(self, f"layer{i}")(x)
     return torch.flatten(self.avgpool(x), 1)
 
   def forward(self, x):
+    """Args: x: f32[B, 3, H, W]. Returns: logits f32[B, classes], or the features without fc."""
     f = self.features(x)
     return f if self.fc is None else self.fc(f)
 
 
 def randomize_bn(model: nn.Module, seed: int = 0) -> nn.Module:
-  """Give every BatchNorm non-trivial statistics and affine terms, so the test sees them."""
+  """Give every BatchNorm non-trivial statistics and affine terms, so the test sees them.
+
+  Args:
+    model: the torch module (changed in place).
+    seed: the generator seed.
+
+  Returns:
+    The same module.
+  """
   g = torch.Generator().manual_seed(seed)
   for m in model.modules():
     if isinstance(m, nn.BatchNorm2d):

@@ -37,7 +37,11 @@ def _suites(mw_tasks, mw_cams, k_tasks, k_cams):
 
 
 def bc_section() -> ml_collections.ConfigDict:
-  """The protocol's BC hyper-parameters (also what offline evaluation trains)."""
+  """The protocol's BC hyper-parameters (also what offline evaluation trains).
+
+  Returns:
+    The ``bc`` ConfigDict.
+  """
   return ml_collections.ConfigDict(
     dict(
       hidden=(256, 256),

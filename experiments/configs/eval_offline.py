@@ -24,6 +24,14 @@ from experiments.configs import eval_bc
 
 
 def get_config(variant: str = "default") -> ml_collections.ConfigDict:
+  """The offline-evaluation config of one variant.
+
+  Args:
+    variant: "default" (= "paper") or "tiny" (see the module docstring).
+
+  Returns:
+    The ConfigDict; ValueError on an unknown variant.
+  """
   c = ml_collections.ConfigDict()
   c.method = "offline"
   c.variant = variant

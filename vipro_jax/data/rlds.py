@@ -436,7 +436,14 @@ def features_spec(
 
 
 def encode_png(image: np.ndarray) -> bytes:
-  """Lossless PNG of an RGB uint8 [H, W, 3] frame (what TFDS's Image feature decodes)."""
+  """Lossless PNG of an RGB uint8 [H, W, 3] frame (what TFDS's Image feature decodes).
+
+  Args:
+    image: uint8[H, W, 3] RGB.
+
+  Returns:
+    The PNG bytes; ValueError when OpenCV cannot encode it.
+  """
   ok, buf = cv2.imencode(".png", np.ascontiguousarray(np.asarray(image, np.uint8)[..., ::-1]))
   if not ok:
     raise ValueError(f"PNG encoding failed for an image of shape {image.shape}")
@@ -532,6 +539,11 @@ class TFRecordWriter:
     self._f = open(path, "wb")
 
   def write(self, record: bytes) -> None:
+    """Appends one record (length, its masked CRC-32C, the bytes, their masked CRC-32C).
+
+    Args:
+      record: the serialized record.
+    """
     n = len(record).to_bytes(8, "little")
     self._f.write(n + _masked_crc(n) + record + _masked_crc(record))
 

@@ -33,10 +33,12 @@ class LoopReport:
 
   @property
   def num_steps(self) -> int:
+    """Returns: the number of control steps run."""
     return int(len(self.latency_s))
 
   @property
   def num_missed(self) -> int:
+    """Returns: how many steps missed their deadline."""
     return int(np.sum(self.missed))
 
   def percentiles_ms(self, qs: Sequence[float] = (50, 95, 99)) -> dict[str, float]:

@@ -35,6 +35,7 @@ class EncoderBundle:
 
   @property
   def uses_pixels(self) -> bool:
+    """Returns: whether the encoder reads images (False for the true state)."""
     return self.embed_fn is not None
 
 
@@ -288,6 +289,7 @@ class EnvPool:
     return self._envs
 
   def close(self):
+    """Closes the pooled envs (their worker processes and renderers)."""
     for env in self._envs or []:
       env.close()
     self._envs, self._key = None, None

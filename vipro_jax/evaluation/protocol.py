@@ -38,6 +38,7 @@ class Cell:
 
   @property
   def cell_id(self) -> str:
+    """Returns: ``method/encoder/suite/task/camera/demosN/seedS``, the result's relative path."""
     return "/".join(
       [
         _safe(self.method),
@@ -52,10 +53,11 @@ class Cell:
 
   @property
   def group_key(self) -> tuple:
+    """Returns: the fields shared by the cells that train together (all but the seed)."""
     return (self.method, self.encoder, self.suite, self.task, self.camera, self.num_demos)
 
   def to_dict(self) -> dict:
-    """The fields as a plain dict (stored in each result as ``"cell"``)."""
+    """Returns: the fields as a plain dict (stored in each result as ``"cell"``)."""
     return dataclasses.asdict(self)
 
 

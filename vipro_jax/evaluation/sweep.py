@@ -190,6 +190,7 @@ class DefaultGroupRunner:
     return [cells_lib.run_ppo_cell(c, bundle, config, cache, progress=self.progress) for c in cells]
 
   def close(self):
+    """Closes the env pool."""
     self.pool.close()
 
 

@@ -134,6 +134,7 @@ class Entry:
 
   @property
   def num_seeds(self) -> int:
+    """Returns: how many seeds the entry averages."""
     return len(self.per_seed)
 
 
