@@ -10,6 +10,7 @@ import pytest
 from data_prep import build_egonet, egonet_lib, make_sim_videos
 
 
+@pytest.mark.slow  # about 30 s on 2 cores (make demo builds one too)
 def test_sim_corpus_builds_into_egonet(tmp_path):
   out = str(tmp_path / "sim")
   res = make_sim_videos.make_corpus(

@@ -77,7 +77,14 @@ def _native_episode(jt, seed, noise, rng):
   return jax.tree.map(lambda *xs: np.stack(xs), *rows)
 
 
-@pytest.mark.parametrize("task", M.TASKS)
+# About 17 s of compile per task on 2 CPU cores: the default suite checks two tasks (a drawer and
+# the gripper-caging pick of bin-picking), `-m slow` all five.
+DEFAULT_TASKS = ("drawer-open", "bin-picking")
+
+
+@pytest.mark.parametrize(
+  "task", [t if t in DEFAULT_TASKS else pytest.param(t, marks=pytest.mark.slow) for t in M.TASKS]
+)
 def test_jax_core_matches_numpy_core_along_expert_episodes(task):
   """Action mapping, observation (both frames), reward and success on 2 x 500 native states."""
   from mujoco import mjx

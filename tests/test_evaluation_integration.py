@@ -31,6 +31,7 @@ def _pooled_projection(dim=16):
   return embed
 
 
+@pytest.mark.slow  # a real MetaWorld BC cell: about 35 s on 2 cores (make demo runs one too)
 def test_bc_cell_real_metaworld_env(tmp_path):
   from data_prep.make_demos import make_task_demos
 

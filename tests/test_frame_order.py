@@ -68,6 +68,7 @@ def test_set_head_is_permutation_equivariant():
     head.apply(params, x[:, :2])
 
 
+@pytest.mark.slow  # about 25 s of training on 2 cores
 def test_set_head_learns_the_order_the_single_frame_head_cannot():
   acc_set = _fit(SetOrderHead(N, 64), per_frame=False)
   acc_frame = _fit(LinearHead(N), per_frame=True)

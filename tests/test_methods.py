@@ -130,6 +130,7 @@ def test_vipro_stage2_from_real_mocov3_run(mocov3_run, mesh, tmp_path):
   _check_vipro_from(os.path.join(mocov3_run[0], "encoder"), mesh, tmp_path)
 
 
+@pytest.mark.slow  # a 40-step stage-2 run: about 70 s on 2 cores
 def test_vipro_stage2_from_stage1_and_loss_falls(stage1_export, mesh, tmp_path):
   _check_vipro_from(stage1_export, mesh, tmp_path)
 
@@ -195,6 +196,7 @@ def test_vipro_bad_checkpoint_and_bad_frames(stage1_export, mesh, tmp_path):
     vipro.validate(off, batch)
 
 
+@pytest.mark.slow  # a real tiny run: about 30 s on 2 cores
 def test_supervised_tiny_trains(mesh, tmp_path):
   config = sup_cfg.get_config("tiny")
   final = loop.train(supervised, config, str(tmp_path), mesh=mesh, progress=False)

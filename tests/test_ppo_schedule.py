@@ -66,7 +66,13 @@ def test_unknown_schedule_rejected():
     ppo.PPOHyper.from_config({"schedule": "linear"})
 
 
-@pytest.mark.parametrize("schedule", ["adaptive_large_kl", "adaptive_small_kl", "fixed", "cos"])
+# About 20 s each on 2 CPU cores: the default suite runs the adaptive rule (the one with branches)
+# in its large-KL case; `-m slow` all four.
+@pytest.mark.parametrize(
+  "schedule",
+  ["adaptive_large_kl"]
+  + [pytest.param(s, marks=pytest.mark.slow) for s in ("adaptive_small_kl", "fixed", "cos")],
+)
 def test_train_ppo_moves_the_lr_in_its_state(schedule):
   collect, evaluate = toy_reach.reach_1d()
   lr0 = 1e-3
