@@ -10,7 +10,8 @@ from vipro_jax.models.preprocess import normalize, resize_center_crop
 
 
 @pytest.mark.parametrize(
-  "arch,features", [("resnet18", 64), ("resnet34", 64), ("resnet50", 256), ("resnet101", 256)]
+  "arch,features",
+  [("resnet10", 64), ("resnet18", 64), ("resnet34", 64), ("resnet50", 256), ("resnet101", 256)],
 )
 def test_feature_sizes_at_small_width(arch, features):
   model = get_model(arch, width=8)
@@ -18,6 +19,11 @@ def test_feature_sizes_at_small_width(arch, features):
   out = jax.eval_shape(lambda v: model.apply(v, jnp.zeros((2, 32, 32, 3))), shapes)
   assert out.shape == (2, features) == (2, model.num_features)
   assert get_model(arch).num_features == features * 8
+  blocks = {
+    k.split("_")[0] + "_" + k.split("_")[1] for k in shapes["params"] if k.startswith("layer")
+  }
+  want = {"resnet10": 4, "resnet18": 8, "resnet34": 16, "resnet50": 16, "resnet101": 33}[arch]
+  assert len(blocks) == want
 
 
 def test_zero_init_last_bn_makes_blocks_identity_at_init():

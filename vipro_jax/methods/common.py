@@ -53,6 +53,8 @@ def backbone_kwargs(config) -> dict:
     kw["img_size"] = int(config.aug.out_size)
     if config.model.get("patch_size", None):
       kw["patch_size"] = int(config.model.patch_size)
+    if config.model.get("depth", None):  # fewer blocks than the arch's (tiny configs)
+      kw["depth"] = int(config.model.depth)
     for k in ("global_pool", "pos_embed_init", "freeze_pos_embed"):
       if k in config.model:
         kw[k] = config.model[k]

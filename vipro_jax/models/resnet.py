@@ -13,12 +13,15 @@ import jax.numpy as jnp
 from jax import lax
 
 STAGE_SIZES = {
+  # ResNet-10 (one basic block per stage) is not a paper model: the tiny test and quick-start
+  # configs use it because compiling is most of their time on a CPU and it halves the graph.
+  10: (1, 1, 1, 1),
   18: (2, 2, 2, 2),
   34: (3, 4, 6, 3),
   50: (3, 4, 6, 3),
   101: (3, 4, 23, 3),
 }
-BOTTLENECK = {18: False, 34: False, 50: True, 101: True}
+BOTTLENECK = {10: False, 18: False, 34: False, 50: True, 101: True}
 
 
 class PointwiseConv(nn.Module):
@@ -376,7 +379,7 @@ def resnet(arch: str, **kwargs) -> ResNet:
   """``resnet("resnet50", num_classes=1000)`` -> ResNet(depth=50, ...).
 
   Args:
-    arch: ``resnet18`` / ``resnet34`` / ``resnet50`` / ``resnet101``.
+    arch: ``resnet10`` / ``resnet18`` / ``resnet34`` / ``resnet50`` / ``resnet101``.
     **kwargs: further `ResNet` fields.
 
   Returns:

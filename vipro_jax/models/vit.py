@@ -265,7 +265,7 @@ def vit(arch: str, **kwargs) -> VisionTransformer:
 
   Args:
     arch: a key of `VIT_VARIANTS` (sets width, depth, heads and the default patch size).
-    **kwargs: further `VisionTransformer` fields.
+    **kwargs: further `VisionTransformer` fields; ``depth`` and ``patch_size`` override the arch's.
 
   Returns:
     The (uninitialised) `VisionTransformer`.
@@ -275,7 +275,8 @@ def vit(arch: str, **kwargs) -> VisionTransformer:
   embed_dim, depth, num_heads = VIT_VARIANTS[arch]
   patch = int(arch.rsplit("patch", 1)[1])
   kwargs.setdefault("patch_size", patch)
-  return VisionTransformer(embed_dim=embed_dim, depth=depth, num_heads=num_heads, **kwargs)
+  kwargs.setdefault("depth", depth)
+  return VisionTransformer(embed_dim=embed_dim, num_heads=num_heads, **kwargs)
 
 
 VIT_ARCHS = tuple(VIT_VARIANTS)
