@@ -2,14 +2,18 @@
 
 - 8 forced CPU devices, so sharded-vs-unsharded tests can build an 8-way mesh; single-device code
   still runs on device 0.
-- XLA's CPU backend at optimisation level 0: compiling, not running, is most of a test's time on
-  tiny models, and level 0 compiles several times faster (BUILD_NOTES.md, the suite budget).
+- XLA's CPU backend at optimisation level 0 and without its MLIR fusion emitters: compiling, not
+  running, is most of a test's time on tiny models; both compile faster (BUILD_NOTES.md, the suite
+  budget). Real runs and benchmarks keep XLA's defaults.
 - Headless rendering over EGL unless the caller chose another backend.
 """
 
 import os
 
-TEST_XLA_FLAGS = "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0"
+TEST_XLA_FLAGS = (
+  "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0"
+  " --xla_cpu_use_fusion_emitters=false"
+)
 os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])

@@ -47,7 +47,6 @@ def mocov3_run(tmp_path_factory, mesh):
   return wd, config, final
 
 
-@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_mocov3_tiny_trains_and_beats_chance(mocov3_run):
   wd, config, final = mocov3_run
   _assert_falls(wd)
@@ -56,12 +55,11 @@ def test_mocov3_tiny_trains_and_beats_chance(mocov3_run):
   assert np.mean(_losses(wd)[-2:]) < chance
   assert final["moco_momentum"] > 0.999  # half-cosine reaches ~1 at the end
   model, variables, meta = load_exported_encoder(os.path.join(wd, "encoder"))
-  assert meta["arch"] == "resnet18" and meta["model_kwargs"]["width"] == 8
+  assert meta["arch"] == "resnet10" and meta["model_kwargs"]["width"] == 8
   feats = model.apply(variables, jnp.zeros((2, 32, 32, 3)), train=False)
   assert feats.shape == (2, model.num_features)
 
 
-@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_mocov3_momentum_is_ema_of_base(mocov3_run, mesh):
   _, config, _ = mocov3_run
   batch = next(mocov3.make_data(config))
@@ -110,27 +108,26 @@ def test_momentum_schedule_and_lars_masks():
 @pytest.fixture(scope="module")
 def stage1_export(tmp_path_factory):
   """A stage-1 export in the trainer's format (random ResNet-18 w8 with non-trivial BN stats);
-  the slow test below uses a real tiny MoCo-v3 run instead."""
+  test_vipro_stage2_from_real_mocov3_run uses a real tiny MoCo-v3 run instead."""
   from vipro_jax.models import get_model
   from vipro_jax.train.export import save_encoder
 
-  model = get_model("resnet18", width=8)
+  model = get_model("resnet10", width=8)
   v = jax.jit(model.init)(jax.random.PRNGKey(7), jnp.zeros((1, 32, 32, 3)))
   v = {
     "params": v["params"],
     "batch_stats": jax.tree_util.tree_map(lambda a: a + 0.25, v["batch_stats"]),
   }
   d = str(tmp_path_factory.mktemp("stage1") / "encoder")
-  save_encoder(d, "resnet18", {"width": 8, "zero_init_last_bn": False}, v, {"method": "mocov3"})
+  save_encoder(d, "resnet10", {"width": 8, "zero_init_last_bn": False}, v, {"method": "mocov3"})
   return d
 
 
-@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_vipro_stage2_from_real_mocov3_run(mocov3_run, mesh, tmp_path):
   _check_vipro_from(os.path.join(mocov3_run[0], "encoder"), mesh, tmp_path)
 
 
-@pytest.mark.slow  # a 40-step stage-2 run: about 70 s on 2 cores
+@pytest.mark.slow  # the same checks as from the real run above, from a random export
 def test_vipro_stage2_from_stage1_and_loss_falls(stage1_export, mesh, tmp_path):
   _check_vipro_from(stage1_export, mesh, tmp_path)
 
@@ -170,10 +167,10 @@ def test_vipro_bad_checkpoint_and_bad_frames(stage1_export, mesh, tmp_path):
   wrong = vipro_cfg.get_config("tiny")
   wrong.vipro.init_from = stage1
   wrong.model.arch = "resnet34"
-  with pytest.raises(ValueError, match="holds a 'resnet18' encoder"):
+  with pytest.raises(ValueError, match="holds a 'resnet10' encoder"):
     loop.train(vipro, wrong, str(tmp_path / "w1"), mesh=mesh, progress=False)
   assert not os.path.exists(tmp_path / "w1" / "checkpoints" / "1")
-  wrong.model.arch, wrong.model.width = "resnet18", 16
+  wrong.model.arch, wrong.model.width = "resnet10", 16
   with pytest.raises(ValueError, match="width=8"):
     vipro.init(jax.random.PRNGKey(0), wrong, batch)
   missing = vipro_cfg.get_config("tiny")
@@ -196,7 +193,6 @@ def test_vipro_bad_checkpoint_and_bad_frames(stage1_export, mesh, tmp_path):
     vipro.validate(off, batch)
 
 
-@pytest.mark.slow  # a real tiny run: about 30 s on 2 cores
 def test_supervised_tiny_trains(mesh, tmp_path):
   config = sup_cfg.get_config("tiny")
   final = loop.train(supervised, config, str(tmp_path), mesh=mesh, progress=False)
@@ -211,13 +207,18 @@ def test_supervised_tiny_trains(mesh, tmp_path):
     supervised.validate(config, dict(batch, image=batch["image"][0]))
 
 
-@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_mae_tiny_trains(mesh, tmp_path):
   config = mae_cfg.get_config("tiny")
   loop.train(mae, config, str(tmp_path), mesh=mesh, progress=False)
   _assert_falls(str(tmp_path))
   model, variables, meta = load_exported_encoder(os.path.join(tmp_path, "encoder"))
   assert meta["arch"] == "vit_tiny_patch16" and meta["model_kwargs"]["patch_size"] == 8
+  assert meta["model_kwargs"]["depth"] == 3  # 3 of ViT-Tiny's 12 blocks
+  assert sorted(k for k in variables["params"] if k.startswith("blocks_")) == [
+    "blocks_0",
+    "blocks_1",
+    "blocks_2",
+  ]
   assert model.apply(variables, jnp.zeros((1, 32, 32, 3))).shape == (1, 192)
   wrong = mae_cfg.get_config("tiny")
   wrong.model.arch = "resnet18"
@@ -225,7 +226,6 @@ def test_mae_tiny_trains(mesh, tmp_path):
     mae.validate(wrong, next(mae.make_data(config)))
 
 
-@pytest.mark.slow  # a real tiny run each: about 60-170 s on 2 cores (decision log 42)
 def test_r3m_tiny_trains(mesh, tmp_path):
   config = r3m_cfg.get_config("tiny")
   loop.train(r3m, config, str(tmp_path), mesh=mesh, progress=False)

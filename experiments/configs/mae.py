@@ -1,7 +1,7 @@
 """MAE pre-training. `--config=experiments/configs/mae.py:VARIANT`.
 
 Variants:
-- `tiny`: ViT-Tiny layout shrunk by overrides (patch 8 on 32-px crops = 16 patches, decoder 32 wide,
+- `tiny`: ViT-Tiny layout shrunk by overrides (patch 8 on 32-px crops = 16 patches, 3 of its 12 blocks, decoder 32 wide,
   1 block), synthetic images, batch 16.
 - `paper` (ViT-B/16 default; `--config.model.arch=vit_small_patch16|vit_large_patch16`):
   docs/pretraining.md, MAE recipe: mask 0.75, decoder 512 x 8 x 16 heads, norm_pix, AdamW (0.9, 0.95), wd 0.05,
@@ -43,7 +43,7 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.num_steps = 40
     c.log_every = 5
     c.checkpoint_every = 40
-    c.model.update(arch="vit_tiny_patch16", patch_size=8)
+    c.model.update(arch="vit_tiny_patch16", patch_size=8, depth=3)  # 3 of its 12 blocks
     c.mae.update(decoder_dim=32, decoder_depth=1, decoder_heads=2)
     c.data.update(source="synthetic", image_size=40)
     c.aug.update(out_size=32)

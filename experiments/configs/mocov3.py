@@ -1,9 +1,9 @@
 """MoCo-v3 pre-training (Vi-PRoM stage 1). `--config=experiments/configs/mocov3.py:VARIANT`.
 
 Variants:
-- `tiny`: ResNet-18 at width 8, 32-px crops of 40-px synthetic images, batch 16, 60 steps (about
+- `tiny`: ResNet-10 at width 8, 32-px crops of 40-px synthetic images, batch 16, 60 steps (about
   a minute on 2 CPU cores, most of it compiling); the loss falls below chance (4T log B).
-- `quickstart`: `tiny`'s recipe on EgoNet records, ResNet-18 width 16 at 48 px, 150 steps.
+- `quickstart`: `tiny`'s recipe at T = 0.2 on EgoNet records, ResNet-10 width 16 at 48 px, 150 steps.
 - `paper`: MoCo-v3's R50 100-epoch recipe (docs/pretraining.md) on EgoNet records: batch 4096, LARS
   base lr 0.6 x batch/256, wd 1e-6, 10 warm-up epochs then cosine, T = 1.0, m 0.99 -> 1, crops 224
   scale (0.2, 1) drawn over the whole stored frame, zero-init last BN, bf16 compute. 100 epochs
@@ -34,17 +34,19 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
   c.optim.update(name="lars", base_lr=0.6, weight_decay=1e-6, momentum=0.9, trust_coefficient=0.001)
   if variant == "tiny":
     # Tiny: visible learning within 60 steps needs a faster recipe than 100 epochs' worth:
-    # T = 0.2, m0 = 0.9, LARS lr 20 (LARS moves each tensor by ~lr x 0.001 of its norm per step).
+    # T = 0.1, m0 = 0.9, LARS lr 20 (LARS moves each tensor by ~lr x 0.001 of its norm per step).
+    # At T = 0.2 the 60-step loss ratio sat near the check's 0.9 and moved across it with XLA's
+    # CPU options (0.84-0.92); at T = 0.1 it is about 0.71.
     c.batch_size = 16
     c.num_steps = 60
     c.log_every = 5
     c.checkpoint_every = 60
-    c.model.update(arch="resnet18", width=8)
-    c.mocov3.update(proj_hidden=64, dim=32, pred_hidden=64, temperature=0.2, momentum=0.9)
+    c.model.update(arch="resnet10", width=8)
+    c.mocov3.update(proj_hidden=64, dim=32, pred_hidden=64, temperature=0.1, momentum=0.9)
     c.data.update(source="synthetic", image_size=40)
     # Crops over the whole 40-px image at scale (0.2, 1) left the 60-step loss ratio at 0.88-0.92
-    # (the check needs < 0.9); (0.35, 1) gives 0.85.
-    c.aug.update(out_size=32, crop_scale=(0.35, 1.0))
+    # (the check needs < 0.9); with ResNet-10, (0.35, 1) gives 0.91 and (0.6, 1) 0.84.
+    c.aug.update(out_size=32, crop_scale=(0.6, 1.0))
     c.optim.update(base_lr=320.0, warmup_steps=5)  # lr 20 at batch 16
   elif variant == "quickstart":
     # The quick-start's stage 1: EgoNet records built from the offline corpus, a small ResNet-18
@@ -54,7 +56,7 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.num_steps = 150
     c.log_every = 10
     c.checkpoint_every = 50
-    c.model.update(arch="resnet18", width=16)
+    c.model.update(arch="resnet10", width=16)
     c.mocov3.update(proj_hidden=128, dim=64, pred_hidden=128, temperature=0.2, momentum=0.9)
     # whole 64-px frames (the corpus is square); the crop box covers the whole frame on device
     c.data.update(source="records", data_dir="", image_size=64, num_workers=0, frame_shape=(64, 64))

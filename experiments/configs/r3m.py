@@ -1,7 +1,7 @@
 """R3M pre-training. `--config=experiments/configs/r3m.py:VARIANT`.
 
 Variants:
-- `tiny`: ResNet-18 width 8, 5-frame synthetic clips (40 px -> 32-px crops), 16-d "narrations"
+- `tiny`: ResNet-10 width 8, 5-frame synthetic clips (40 px -> 32-px crops), 16-d "narrations"
   (one random vector per synthetic class), batch 8, score MLP 4 x 32.
 - `paper`: R3M's trainer and README command: ResNet-50, Adam 1e-4 constant, batch 16 clips x 5
   frames, l1 = l2 = 1e-5, tcn and language weights 1, 3 other-video negatives per term, score MLP
@@ -49,7 +49,7 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.num_steps = 40
     c.log_every = 5
     c.checkpoint_every = 40
-    c.model.update(arch="resnet18", width=8)
+    c.model.update(arch="resnet10", width=8)
     c.r3m.update(lang_dim=16, score_hidden=(32, 32, 32, 32))
     c.data.update(source="synthetic", image_size=40, lang_dim=16)
     c.aug.update(out_size=32)

@@ -2,7 +2,7 @@
 `--config=experiments/configs/supervised.py:VARIANT`.
 
 Variants:
-- `tiny`: ResNet-18 width 8, 6-class synthetic shapes, 32-px crops, batch 16.
+- `tiny`: ResNet-10 width 8, 6-class synthetic shapes, 32-px crops, batch 16.
 - `paper`: torchvision's ResNet-50 recipe on an ImageNet image folder (data_prep): SGD momentum
   0.9, lr 0.1 x batch/256, wd 1e-4, 90 epochs cosine with 5 warm-up epochs, batch 1024,
   RandomResizedCrop 224 (0.08, 1) over the whole image + flip. Images reach the device at short
@@ -34,7 +34,7 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.num_steps = 40
     c.log_every = 5
     c.checkpoint_every = 40
-    c.model.update(arch="resnet18", width=8)
+    c.model.update(arch="resnet10", width=8)
     c.supervised.update(num_classes=6)
     c.data.update(source="synthetic", image_size=40, num_classes=6)
     c.aug.update(out_size=32, crop_scale=(0.35, 1.0))

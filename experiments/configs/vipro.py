@@ -2,10 +2,10 @@
 `--config=experiments/configs/vipro.py:VARIANT --config.vipro.init_from=STAGE1_WORKDIR/encoder`.
 
 Variants:
-- `tiny`: ResNet-18 width 8, 32-px crops of 40-px synthetic clips of N = 3 frames, batch 8 clips,
+- `tiny`: ResNet-10 width 8, 32-px crops of 40-px synthetic clips of N = 3 frames, batch 8 clips,
   6 pseudo-classes (the synthetic shapes); `init_from` "" unless given (the tests pass a tiny
   MoCo-v3 export).
-- `quickstart`: ResNet-18 width 16, 48 px, offline EgoNet clips + k-means pseudo-labels (16) per
+- `quickstart`: ResNet-10 width 16, 48 px, offline EgoNet clips + k-means pseudo-labels (16) per
   frame.
 - `paper`: EgoNet clips (N = 3 stored frames per 1-s clip), ResNet-50 from the stage-1 export,
   1000 ImageNet pseudo-classes from the ResNet-101 teacher (`experiments.pseudo_labels`), one per
@@ -55,11 +55,13 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.num_steps = 40
     c.log_every = 5
     c.checkpoint_every = 40
-    c.model.update(arch="resnet18", width=8)
+    c.model.update(arch="resnet10", width=8)
     c.vipro.update(num_classes=6, order_hidden=32)
     c.data.update(source="synthetic", image_size=40, num_classes=6)
     c.aug.update(out_size=32)
-    c.optim.update(base_lr=0.05 * 32, warmup_steps=2)  # lr 0.05 x 8 / 256 x 32 = 0.05
+    # lr 0.05 x 8 / 256 x 8 = 0.0125: a tiny MoCo-v3 export (LARS lr 20) gives large features,
+    # so the pseudo-label loss starts high (~9-14) and diverges at lr 0.05; at 0.0125 it falls.
+    c.optim.update(base_lr=0.05 * 8, warmup_steps=2)
   elif variant == "quickstart":
     # The quick-start's stage 2: clips of the offline EgoNet, k-means pseudo-labels, the stage-1
     # export of mocov3.py:quickstart; the paths are set by experiments.quickstart.
@@ -67,7 +69,7 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.num_steps = 100
     c.log_every = 10
     c.checkpoint_every = 50
-    c.model.update(arch="resnet18", width=16)
+    c.model.update(arch="resnet10", width=16)
     c.vipro.update(num_classes=16, per_frame_labels=True, order_hidden=64)
     c.data.update(
       source="records",
