@@ -35,7 +35,7 @@ _MIN_FREE_GB = flags.DEFINE_float(
 )
 
 PY = sys.executable
-SCRATCH_SPEC = "scratch:resnet18:width=16,image_size=48"
+SCRATCH_SPEC = "scratch:resnet10:width=16,image_size=48"
 _ABSL_INFO = re.compile(r"^\s*I\d{4} \d\d:\d\d:\d\d")
 
 
@@ -325,10 +325,15 @@ def scale_note() -> str:
   Returns:
     A one-paragraph note on the toy scale, for under the table.
   """
+  from experiments.configs import mocov3 as mocov3_config
+
   c = _eval_config()
+  m = mocov3_config.get_config("quickstart")
+  arch = m.model.arch.replace("resnet", "ResNet-")
   evals = c.bc.num_steps // c.bc.eval_every
   return (
-    f"(toy scale: ResNet-18 width 16 at 48 px, {c.image_size} px renders, {c.demos[0]} demos, "
+    f"(toy scale: {arch} width {m.model.width} at {m.aug.out_size} px, {c.image_size} px renders, "
+    f"{c.demos[0]} demos, "
     f"{len(c.seeds)} seed, BC {c.bc.num_steps} steps, {evals} evaluation point(s) of "
     f"{c.eval.num_episodes} episodes, MetaWorld capped at {c.eval.max_steps} steps; entries: "
     "mean [95 % Wilson interval over episodes] (per-seed values); '(paper)' columns are the "
