@@ -19,7 +19,10 @@ $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is needed, found " + sys.version' 
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[all]"
+	@# torch through pip: it takes the CPU wheel a machine keeps on disk, where uv would download
+	@# a CUDA build; then uv resolves and installs the rest in seconds (pip alone: minutes).
+	$(PY) -m pip install -q "torch==2.13.0" "uv==0.9.30"
+	$(VENV)/bin/uv pip install --python $(PY) -q -e ".[all]" || $(PY) -m pip install -q -e ".[all]"
 	@touch $(STAMP)
 
 install: $(STAMP) sysdeps
