@@ -20,9 +20,10 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	@# torch through pip: it takes the CPU wheel a machine keeps on disk, where uv would download
-	@# a CUDA build; then uv resolves and installs the rest in seconds (pip alone: minutes).
+	@# a CUDA build; then uv resolves and installs the rest in seconds (pip alone: minutes), compiled
+	@# to bytecode as pip does (without it every fresh interpreter compiles jax and flax again).
 	$(PY) -m pip install -q "torch==2.13.0" "uv==0.9.30"
-	$(VENV)/bin/uv pip install --python $(PY) -q -e ".[all]" || $(PY) -m pip install -q -e ".[all]"
+	$(VENV)/bin/uv pip install --python $(PY) --compile-bytecode -q -e ".[all]" || $(PY) -m pip install -q -e ".[all]"
 	@touch $(STAMP)
 
 install: $(STAMP) sysdeps
