@@ -17,7 +17,7 @@ import pytest
 from experiments.configs import eval_bc
 from tests.test_evaluation_rollout import PointEnv, towards_one
 from vipro_jax.data import demos as demo_io
-from vipro_jax.deploy import Policy, control_loop, loop, policy_file
+from vipro_jax.deploy import YNNPACK_OPTIONS, Policy, control_loop, loop, policy_file
 from vipro_jax.evaluation import cells as cells_lib
 from vipro_jax.evaluation import protocol, sweep
 from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes
@@ -331,6 +331,20 @@ def test_sources_and_output_forms(tmp_path, trained):
 
 
 @pytest.mark.slow
+def test_ynnpack_kernels_act_like_xla_kernels(trained, policy):
+  # On a CPU the loaded policy compiles its convolutions as YNNPACK kernels; XLA's own give the
+  # same actions up to float rounding.
+  assert policy.compiler_options == YNNPACK_OPTIONS
+  plain = Policy.load(trained["policy"], cpu_ynnpack=False)
+  assert plain.compiler_options == {}
+  with np.load(os.path.join(trained["task_dir"], "episode_1.npz")) as z:
+    frames, proprio = z[f"pixels_{CAMERA}"][:6], z["proprio"][:6]
+  got = np.stack([policy.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
+  want = np.stack([plain.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
+  assert np.abs(want).max() > 0
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
 def test_folded_resnet_matches_the_flax_forward():
   from vipro_jax.deploy.fold import fold_resnet
   from vipro_jax.models import get_model

@@ -7,8 +7,9 @@ eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
 One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
 no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
 features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to [-1, 1].
-Backends: ``jax`` (Policy as loaded: the CPU-tuned ResNet options), ``jax_folded`` (BatchNorm folded
-into the convolutions at load), ``torch`` (eager, channels_last, ``torch.inference_mode``, the
+Backends: ``jax`` (Policy as loaded: the CPU-tuned ResNet options, YNNPACK convolution kernels),
+``jax_folded`` (BatchNorm folded into the convolutions at load), ``jax_folded_xla`` (the same with
+XLA's own CPU kernels, ``cpu_ynnpack=False``), ``torch`` (eager, channels_last, ``torch.inference_mode``, the
 same weights, threads = ``torch.get_num_threads()``). Calls alternate between backends within each
 repetition; warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio
 torch p50 / backend p50 (> 1: faster than PyTorch). The load average is printed before and after.
@@ -126,14 +127,16 @@ def main():
     jp = Policy(model, variables, pre, head_vars, **kw)
     compile_s = time.perf_counter() - t0
     jf = Policy(model, variables, pre, head_vars, fold_batchnorm=True, **kw)
+    jx = Policy(model, variables, pre, head_vars, fold_batchnorm=True, cpu_ynnpack=False, **kw)
     tstep = _torch_step(tm, _torch_head(head_vars, [*hidden, args.actions]), mean, std, 224)
     fns = {
       "jax": lambda p=jp: p.act({"cam": frame}, proprio),
       "jax_folded": lambda p=jf: p.act({"cam": frame}, proprio),
+      "jax_folded_xla": lambda p=jx: p.act({"cam": frame}, proprio),
       "torch": lambda s=tstep: s(frame, proprio),
     }
     outs = {k: f() for k, f in fns.items()}
-    err = {k: float(np.abs(outs[k] - outs["torch"]).max()) for k in ("jax", "jax_folded")}
+    err = {k: float(np.abs(outs[k] - outs["torch"]).max()) for k in fns if k != "torch"}
     for _ in range(args.warmup):
       for f in fns.values():
         f()
@@ -156,15 +159,15 @@ def main():
     f"{args.warmup} warm-up; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
   )
   print(
-    f"\n{'ResNet':>6s} {'backend':11s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
+    f"\n{'ResNet':>6s} {'backend':14s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
     f"{'torch p50 / p50':>16s} {'|a - a_torch|':>14s}"
   )
   for depth, r in rows.items():
     base = r["torch"]["p50"]
-    for k in ("jax", "jax_folded", "torch"):
+    for k in ("jax", "jax_folded", "jax_folded_xla", "torch"):
       e = r["max_abs_action_diff_vs_torch"].get(k, 0.0)
       print(
-        f"{depth:>6d} {k:11s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
+        f"{depth:>6d} {k:14s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
         f"{base / r[k]['p50']:15.2f}x {e:14.1e}"
       )
   if args.json:

@@ -4,7 +4,15 @@ deadlines). Nothing here imports a simulator.
 """
 
 from vipro_jax.deploy.loop import LoopReport, control_loop, replay
-from vipro_jax.deploy.policy import Policy
+from vipro_jax.deploy.policy import YNNPACK_OPTIONS, Policy
 from vipro_jax.deploy.policy_file import read_policy, write_policy
 
-__all__ = ["LoopReport", "Policy", "control_loop", "read_policy", "replay", "write_policy"]
+__all__ = [
+  "YNNPACK_OPTIONS",
+  "LoopReport",
+  "Policy",
+  "control_loop",
+  "read_policy",
+  "replay",
+  "write_policy",
+]

@@ -11,6 +11,15 @@ import numpy as np
 
 from vipro_jax.deploy import policy_file
 
+# XLA CPU compiler options for a batch-1 forward: convolutions and matrix products each as a
+# YNNPACK (XNNPACK) kernel; ResNet-18 at 224 px ran about 1.8x faster than with XLA's own kernels
+# on a 2-core CPU (docs/deploy.md). Elementwise and reduction fusions stay XLA's (slower as YNNPACK).
+YNNPACK_OPTIONS = {
+  "xla_cpu_experimental_ynn_fusion_type": (
+    "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+  )
+}
+
 
 class Policy:
   """A frozen encoder + BC head + clipping, as one jitted function of raw frames.
@@ -38,6 +47,7 @@ class Policy:
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
     fold_batchnorm: bool = False,
+    cpu_ynnpack: bool = True,
   ):
     """Builds the jitted function (see `Policy.load` for the usual entry).
 
@@ -58,6 +68,8 @@ class Policy:
         ``image_size`` square).
       fold_batchnorm: ResNet encoders: fold each BatchNorm into its convolution
         (`vipro_jax.deploy.fold`; equal up to float rounding).
+      cpu_ynnpack: on a CPU backend, compile convolutions and matrix products as XNNPACK's
+        YNNPACK kernels (`YNNPACK_OPTIONS`) instead of XLA's own; ignored on other backends.
     """
     import jax
     import jax.numpy as jnp
@@ -101,7 +113,9 @@ class Policy:
       a = act_head(head_vars["params"], head_vars["batch_stats"], x)
       return jnp.clip(a, low, high)
 
-    self._forward = jax.jit(forward)
+    on_cpu = jax.default_backend() == "cpu"
+    self.compiler_options = dict(YNNPACK_OPTIONS) if (cpu_ynnpack and on_cpu) else {}
+    self._forward = jax.jit(forward, compiler_options=self.compiler_options or None)
     self._enc = jax.device_put(encoder_variables)
     self._head = jax.device_put(
       {"params": head_variables["params"], "batch_stats": head_variables["batch_stats"]}
@@ -123,6 +137,7 @@ class Policy:
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
     fold_batchnorm: bool = False,
+    cpu_ynnpack: bool = True,
     **model_overrides,
   ) -> "Policy":
     """Loads a policy file written by ``experiments.evaluate --save_policy``.
@@ -132,6 +147,7 @@ class Policy:
       warmup: compile at load so the first ``act`` is not a compile.
       warmup_shapes: ``{camera: (H, W)}`` of the robot's frames (default the rendered size).
       fold_batchnorm: fold the encoder's BatchNorms into its convolutions (ResNets only).
+      cpu_ynnpack: on a CPU, YNNPACK convolution and matmul kernels (see `Policy`).
       **model_overrides: encoder fields to replace (e.g. ``fused_batchnorm=False``).
 
     Returns:
@@ -163,6 +179,7 @@ class Policy:
       warmup=warmup,
       warmup_shapes=warmup_shapes,
       fold_batchnorm=fold_batchnorm,
+      cpu_ynnpack=cpu_ynnpack,
     )
 
   # ------------------------------------------------------------------------------------ acting
