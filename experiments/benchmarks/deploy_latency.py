@@ -9,7 +9,8 @@ no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval Batch
 features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to [-1, 1].
 Backends: ``jax`` (Policy as loaded: the CPU-tuned ResNet options, YNNPACK convolution kernels),
 ``jax_folded`` (BatchNorm folded into the convolutions at load), ``jax_folded_xla`` (the same with
-XLA's own CPU kernels, ``cpu_ynnpack=False``), ``torch`` (eager, channels_last, ``torch.inference_mode``, the
+XLA's own CPU kernels, ``cpu_ynnpack=False``), ``torch`` (eager, channels_last,
+``torch.inference_mode``, the
 same weights, threads = ``torch.get_num_threads()``). Calls alternate between backends within each
 repetition; warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio
 torch p50 / backend p50 (> 1: faster than PyTorch). The load average is printed before and after.

@@ -1,8 +1,8 @@
 """MAE pre-training. `--config=experiments/configs/mae.py:VARIANT`.
 
 Variants:
-- `tiny`: ViT-Tiny layout shrunk by overrides (patch 8 on 32-px crops = 16 patches, 3 of its 12 blocks, decoder 32 wide,
-  1 block), synthetic images, batch 16.
+- `tiny`: ViT-Tiny layout shrunk by overrides (patch 8 on 32-px crops = 16 patches, 3 of its 12
+  blocks, decoder 32 wide, 1 block), synthetic images, batch 16.
 - `paper` (ViT-B/16 default; `--config.model.arch=vit_small_patch16|vit_large_patch16`):
   docs/pretraining.md, MAE recipe: mask 0.75, decoder 512 x 8 x 16 heads, norm_pix, AdamW (0.9, 0.95), wd 0.05,
   blr 1.5e-4 x batch/256, batch 4096, 40 warm-up epochs then cosine, crops 224 scale (0.2, 1)

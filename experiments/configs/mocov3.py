@@ -3,7 +3,8 @@
 Variants:
 - `tiny`: ResNet-10 at width 8, 32-px crops of 40-px synthetic images, batch 16, 60 steps (about
   a minute on 2 CPU cores, most of it compiling); the loss falls below chance (4T log B).
-- `quickstart`: `tiny`'s recipe at T = 0.2 on EgoNet records, ResNet-10 width 16 at 48 px, 150 steps.
+- `quickstart`: `tiny`'s recipe at T = 0.2 on EgoNet records, ResNet-10 width 16 at 48 px, 150
+  steps.
 - `paper`: MoCo-v3's R50 100-epoch recipe (docs/pretraining.md) on EgoNet records: batch 4096, LARS
   base lr 0.6 x batch/256, wd 1e-6, 10 warm-up epochs then cosine, T = 1.0, m 0.99 -> 1, crops 224
   scale (0.2, 1) drawn over the whole stored frame, zero-init last BN, bf16 compute. 100 epochs
@@ -49,9 +50,9 @@ def get_config(variant: str = "tiny") -> ml_collections.ConfigDict:
     c.aug.update(out_size=32, crop_scale=(0.6, 1.0))
     c.optim.update(base_lr=320.0, warmup_steps=5)  # lr 20 at batch 16
   elif variant == "quickstart":
-    # The quick-start's stage 1: EgoNet records built from the offline corpus, a small ResNet-18
+    # The quick-start's stage 1: EgoNet records built from the offline corpus, a small ResNet-10
     # at 48 px, a few hundred steps (minutes on 2 CPU cores); `--config.data.data_dir` is set by
-    # experiments.quickstart. Same fast tiny recipe as `tiny` (see above).
+    # experiments.quickstart. `tiny`'s fast recipe (see above), at T = 0.2.
     c.batch_size = 32
     c.num_steps = 150
     c.log_every = 10

@@ -13,7 +13,8 @@ from vipro_jax.deploy import policy_file
 
 # XLA CPU compiler options for a batch-1 forward: convolutions and matrix products each as a
 # YNNPACK (XNNPACK) kernel; ResNet-18 at 224 px ran about 1.8x faster than with XLA's own kernels
-# on a 2-core CPU (docs/deploy.md). Elementwise and reduction fusions stay XLA's (slower as YNNPACK).
+# on a 2-core CPU (docs/deploy.md). Elementwise and reduction fusions stay XLA's (slower as
+# YNNPACK kernels).
 YNNPACK_OPTIONS = {
   "xla_cpu_experimental_ynn_fusion_type": (
     "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
