@@ -330,7 +330,6 @@ def test_sources_and_output_forms(tmp_path, trained):
     loop.source_episodes("rlds:/x", [CAMERA])
 
 
-@pytest.mark.slow
 def test_ynnpack_kernels_act_like_xla_kernels(trained, policy):
   # On a CPU the loaded policy compiles its convolutions as YNNPACK kernels; XLA's own give the
   # same actions up to float rounding.
@@ -345,6 +344,7 @@ def test_ynnpack_kernels_act_like_xla_kernels(trained, policy):
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_folded_resnet_matches_the_flax_forward():
   from vipro_jax.deploy.fold import fold_resnet
   from vipro_jax.models import get_model
