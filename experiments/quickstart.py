@@ -35,7 +35,6 @@ _MIN_FREE_GB = flags.DEFINE_float(
 )
 
 PY = sys.executable
-SCRATCH_SPEC = "scratch:resnet10:width=16,image_size=48"
 _ABSL_INFO = re.compile(r"^\s*I\d{4} \d\d:\d\d:\d\d")
 
 
@@ -151,7 +150,7 @@ def stages() -> list[Stage]:
         "-m",
         "experiments.evaluate",
         "--config=experiments/configs/eval_bc.py:quickstart",
-        f"--encoder={SCRATCH_SPEC}",
+        f"--encoder={scratch_spec()}",
         "--label=scratch",
         f"--config.encoders=mocov3=vipro:{w}/mocov3/encoder,vipro=vipro:{w}/vipro/encoder",
         f"--config.only_suites={suite}",
@@ -319,16 +318,30 @@ def _eval_config():
   return eval_bc.get_config("quickstart")
 
 
+def _stage1_config():
+  from experiments.configs import mocov3
+
+  return mocov3.get_config("quickstart")
+
+
+def scratch_spec() -> str:
+  """The Scratch row's encoder: stage 1's architecture, width and crop size, untrained.
+
+  Returns:
+    The ``scratch:ARCH:...`` spec of ``experiments.evaluate --encoder``.
+  """
+  m = _stage1_config()
+  return f"scratch:{m.model.arch}:width={m.model.width},image_size={m.aug.out_size}"
+
+
 def scale_note() -> str:
   """What the quick-start's Table IV is (read from the evaluation config it runs).
 
   Returns:
     A one-paragraph note on the toy scale, for under the table.
   """
-  from experiments.configs import mocov3 as mocov3_config
-
   c = _eval_config()
-  m = mocov3_config.get_config("quickstart")
+  m = _stage1_config()
   arch = m.model.arch.replace("resnet", "ResNet-")
   evals = c.bc.num_steps // c.bc.eval_every
   return (

@@ -88,7 +88,7 @@ def test_eval_stage_uses_50_episodes_one_process_per_suite(tmp_path):
     extra = [x.split("=", 1)[1] for x in cmd if x.startswith("--config.encoders=")][0]
     labels = ["scratch"] + [lab for lab, _ in sweep._pairs(extra, "encoders")]
     assert labels == ["scratch", "mocov3", "vipro"]
-    assert f"--encoder={qs.SCRATCH_SPEC}" in cmd
+    assert "--encoder=scratch:resnet10:width=16,image_size=48" in cmd
   note = qs.scale_note()
   assert f"{c.eval.num_episodes} episodes" in note and "Wilson" in note
 

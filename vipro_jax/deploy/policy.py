@@ -12,7 +12,7 @@ import numpy as np
 from vipro_jax.deploy import policy_file
 
 # XLA CPU compiler options for a batch-1 forward: convolutions and matrix products each as a
-# YNNPACK (XNNPACK) kernel; ResNet-18 at 224 px ran about 1.8x faster than with XLA's own kernels
+# YNNPACK (XNNPACK) kernel; ResNet-18 at 224 px ran about 1.6x faster than with XLA's own kernels
 # on a 2-core CPU (docs/deploy.md). Elementwise and reduction fusions stay XLA's (slower as
 # YNNPACK kernels).
 YNNPACK_OPTIONS = {
