@@ -17,7 +17,7 @@ import pytest
 from experiments.configs import eval_bc
 from tests.test_evaluation_rollout import PointEnv, towards_one
 from vipro_jax.data import demos as demo_io
-from vipro_jax.deploy import YNNPACK_OPTIONS, Policy, control_loop, loop, policy_file
+from vipro_jax.deploy import CPU_KERNELS, Policy, control_loop, loop, policy_file
 from vipro_jax.evaluation import cells as cells_lib
 from vipro_jax.evaluation import protocol, sweep
 from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes
@@ -154,17 +154,21 @@ def test_saved_policy_reproduces_protocol_actions_and_success(trained, policy):
     [protocol_actions(frames[i : i + 4], proprio[i : i + 4]) for i in (0, 4, 8)]
   )
   assert np.abs(want4).max() > 0  # a trained head, not zeros
-  got4 = np.concatenate(
-    [policy.act_batch({CAMERA: frames[i : i + 4]}, proprio[i : i + 4]) for i in (0, 4, 8)]
-  )
-  np.testing.assert_allclose(got4, want4, rtol=0, atol=1e-6)
   want1 = np.concatenate(
     [protocol_actions(frames[i : i + 1], proprio[i : i + 1]) for i in range(12)]
   )
-  got1 = np.stack([policy.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
-  np.testing.assert_allclose(got1, want1, rtol=0, atol=1e-6)
-  # Across batch sizes XLA's convolutions round differently (the protocol's own actions do too).
-  np.testing.assert_allclose(got1, want4, rtol=1e-5, atol=1e-6)
+  # With the protocol's own computation (BatchNorm unfolded, jaxlib's default kernels) the actions
+  # agree to 1e-6; as loaded (folded, XLA's own kernels) to float rounding of the reordered sums.
+  exact = Policy.load(trained["policy"], fold_batchnorm=False, cpu_kernels="default")
+  for p, tol in ((exact, dict(rtol=0, atol=1e-6)), (policy, dict(rtol=2e-5, atol=1e-6))):
+    got4 = np.concatenate(
+      [p.act_batch({CAMERA: frames[i : i + 4]}, proprio[i : i + 4]) for i in (0, 4, 8)]
+    )
+    np.testing.assert_allclose(got4, want4, **tol)
+    got1 = np.stack([p.act({CAMERA: f}, q) for f, q in zip(frames, proprio)])
+    np.testing.assert_allclose(got1, want1, **tol)
+    # Across batch sizes XLA's convolutions round differently (the protocol's own actions too).
+    np.testing.assert_allclose(got1, want4, rtol=1e-5, atol=1e-6)
   # The deployed policy replays the protocol's evaluation at its best point: same success.
   e = r["best_step"] // c.bc.eval_every - 1
   seeds = rollout_seeds(r["cell"]["seed"], e, c.eval.num_episodes)
@@ -330,18 +334,29 @@ def test_sources_and_output_forms(tmp_path, trained):
     loop.source_episodes("rlds:/x", [CAMERA])
 
 
-def test_ynnpack_kernels_act_like_xla_kernels(trained, policy):
-  # On a CPU the loaded policy compiles its convolutions as YNNPACK kernels; XLA's own give the
-  # same actions up to float rounding.
-  assert policy.compiler_options == YNNPACK_OPTIONS
-  plain = Policy.load(trained["policy"], cpu_ynnpack=False)
-  assert plain.compiler_options == {}
+def _compiled_text(p, frame, proprio):
+  return p._forward.lower(p._enc, p._head, (frame[None],), proprio[None]).compile().as_text()
+
+
+def test_cpu_kernel_choices_act_alike(trained, policy):
+  # As loaded on a CPU: BatchNorm folded, XLA's own kernels (no YNNPACK fusion in the compiled
+  # forward); folding off, YNNPACK kernels and jaxlib's defaults give the same actions up to float
+  # rounding.
+  assert policy.folded and policy.compiler_options == CPU_KERNELS["xla"]
   with np.load(os.path.join(trained["task_dir"], "episode_1.npz")) as z:
     frames, proprio = z[f"pixels_{CAMERA}"][:6], z["proprio"][:6]
+  assert "__ynn_fusion" not in _compiled_text(policy, frames[0], proprio[0])
   got = np.stack([policy.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
-  want = np.stack([plain.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
-  assert np.abs(want).max() > 0
-  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+  assert np.abs(got).max() > 0
+  for kw in (dict(fold_batchnorm=False), dict(cpu_kernels="ynnpack"), dict(cpu_kernels="default")):
+    other = Policy.load(trained["policy"], **kw)
+    assert other.folded == kw.get("fold_batchnorm", True)
+    if kw.get("cpu_kernels") == "ynnpack":
+      assert "__ynn_fusion" in _compiled_text(other, frames[0], proprio[0])
+    want = np.stack([other.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6, err_msg=str(kw))
+  with pytest.raises(ValueError, match=r"cpu_kernels='mkl', expected one of \['xla'"):
+    Policy.load(trained["policy"], warmup=False, cpu_kernels="mkl")
 
 
 @pytest.mark.slow

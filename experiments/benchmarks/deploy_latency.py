@@ -2,18 +2,18 @@
 eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
 
     python -m experiments.benchmarks.deploy_latency [--depths=18,34,50] [--reps=60] [--warmup=5]
-        [--frame=256] [--proprio=4] [--actions=4] [--json=FILE]
+        [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_unfolded,...] [--json=FILE]
 
 One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
 no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
 features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to [-1, 1].
-Backends: ``jax`` (Policy as loaded: the CPU-tuned ResNet options, YNNPACK convolution kernels),
-``jax_folded`` (BatchNorm folded into the convolutions at load), ``jax_folded_xla`` (the same with
-XLA's own CPU kernels, ``cpu_ynnpack=False``), ``torch`` (eager, channels_last,
-``torch.inference_mode``, the
-same weights, threads = ``torch.get_num_threads()``). Calls alternate between backends within each
-repetition; warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio
-torch p50 / backend p50 (> 1: faster than PyTorch). The load average is printed before and after.
+Backends: ``jax`` (Policy as loaded: BatchNorm folded into the convolutions, XLA's own CPU
+kernels), ``jax_unfolded`` (``fold_batchnorm=False``), ``jax_ynnpack`` (folded, YNNPACK convolution
+and matmul kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (folded, jaxlib's default kernels),
+``torch`` (eager, channels_last, ``torch.inference_mode``, the same weights, threads =
+``torch.get_num_threads()``; always run). Calls alternate between backends within each repetition;
+warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio torch p50 / backend
+p50 (> 1: faster than PyTorch). The load average is printed before and after.
 Timing lives here, never in tests.
 """
 
@@ -82,6 +82,16 @@ def _head_variables(d, hidden, a, seed=0):
   return v
 
 
+# backend -> (fold_batchnorm, cpu_kernels) of the `Policy`; "torch" is PyTorch eager.
+BACKENDS = {
+  "jax": (None, "xla"),
+  "jax_unfolded": (False, "xla"),
+  "jax_ynnpack": (None, "ynnpack"),
+  "jax_default": (None, "default"),
+  "torch": None,
+}
+
+
 def main():
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--depths", default="18,34,50")
@@ -90,8 +100,17 @@ def main():
   ap.add_argument("--frame", type=int, default=256)
   ap.add_argument("--proprio", type=int, default=4)
   ap.add_argument("--actions", type=int, default=4)
+  ap.add_argument(
+    "--backends", default=",".join(BACKENDS), help="a comma list of " + ", ".join(BACKENDS)
+  )
   ap.add_argument("--json", default="")
   args = ap.parse_args()
+  backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+  unknown = sorted(set(backends) - set(BACKENDS))
+  if unknown:
+    ap.error(f"--backends: unknown {unknown}; choose from {list(BACKENDS)}")
+  if "torch" not in backends:
+    backends.append("torch")  # the ratios are to PyTorch
 
   import jax
   import torch
@@ -124,18 +143,17 @@ def main():
       head_hidden=hidden,
       image_size=args.frame,
     )
-    t0 = time.perf_counter()
-    jp = Policy(model, variables, pre, head_vars, **kw)
-    compile_s = time.perf_counter() - t0
-    jf = Policy(model, variables, pre, head_vars, fold_batchnorm=True, **kw)
-    jx = Policy(model, variables, pre, head_vars, fold_batchnorm=True, cpu_ynnpack=False, **kw)
-    tstep = _torch_step(tm, _torch_head(head_vars, [*hidden, args.actions]), mean, std, 224)
-    fns = {
-      "jax": lambda p=jp: p.act({"cam": frame}, proprio),
-      "jax_folded": lambda p=jf: p.act({"cam": frame}, proprio),
-      "jax_folded_xla": lambda p=jx: p.act({"cam": frame}, proprio),
-      "torch": lambda s=tstep: s(frame, proprio),
-    }
+    fns, compile_s = {}, {}
+    for name in backends:
+      if name == "torch":
+        step = _torch_step(tm, _torch_head(head_vars, [*hidden, args.actions]), mean, std, 224)
+        fns[name] = lambda s=step: s(frame, proprio)
+        continue
+      fold, kernels = BACKENDS[name]
+      t0 = time.perf_counter()
+      p = Policy(model, variables, pre, head_vars, fold_batchnorm=fold, cpu_kernels=kernels, **kw)
+      compile_s[name] = time.perf_counter() - t0
+      fns[name] = lambda p=p: p.act({"cam": frame}, proprio)
     outs = {k: f() for k, f in fns.items()}
     err = {k: float(np.abs(outs[k] - outs["torch"]).max()) for k in fns if k != "torch"}
     for _ in range(args.warmup):
@@ -151,7 +169,7 @@ def main():
       k: {f"p{q}": float(np.percentile(v, q) * 1e3) for q in (50, 95, 99)} for k, v in times.items()
     }
     rows[depth]["max_abs_action_diff_vs_torch"] = err
-    rows[depth]["jax_compile_s"] = compile_s
+    rows[depth]["compile_s"] = compile_s
   load_after = os.getloadavg()
   print(
     f"batch-1 frame {args.frame}px -> crop 224 -> ResNet -> BC head -> clipped action; "
@@ -160,15 +178,15 @@ def main():
     f"{args.warmup} warm-up; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
   )
   print(
-    f"\n{'ResNet':>6s} {'backend':14s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
+    f"\n{'ResNet':>6s} {'backend':18s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
     f"{'torch p50 / p50':>16s} {'|a - a_torch|':>14s}"
   )
   for depth, r in rows.items():
     base = r["torch"]["p50"]
-    for k in ("jax", "jax_folded", "jax_folded_xla", "torch"):
+    for k in backends:
       e = r["max_abs_action_diff_vs_torch"].get(k, 0.0)
       print(
-        f"{depth:>6d} {k:14s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
+        f"{depth:>6d} {k:18s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
         f"{base / r[k]['p50']:15.2f}x {e:14.1e}"
       )
   if args.json:

@@ -4,11 +4,11 @@ deadlines). Nothing here imports a simulator.
 """
 
 from vipro_jax.deploy.loop import LoopReport, control_loop, replay
-from vipro_jax.deploy.policy import YNNPACK_OPTIONS, Policy
+from vipro_jax.deploy.policy import CPU_KERNELS, Policy
 from vipro_jax.deploy.policy_file import read_policy, write_policy
 
 __all__ = [
-  "YNNPACK_OPTIONS",
+  "CPU_KERNELS",
   "LoopReport",
   "Policy",
   "control_loop",

@@ -54,23 +54,34 @@ def _conv(x, wb, stride: int, pad: int, pointwise_matmul: bool):
   return y + b
 
 
-def fold_resnet(model, variables):
+def can_fold(model) -> bool:
+  """Whether `fold_resnet` takes ``model``: a `vipro_jax.models.ResNet` without a classifier."""
+  from vipro_jax.models.resnet import ResNet
+
+  return isinstance(model, ResNet) and model.num_classes is None
+
+
+def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None):
   """A folded-BatchNorm forward of a `vipro_jax.models.ResNet` (no classifier head).
 
   Args:
-    model: the ResNet (``depth``; ``pointwise_as_matmul`` resolved on the current backend).
+    model: the ResNet (``depth``).
     variables: its variables.
+    pointwise_as_matmul: 1x1 convolutions as 2-D matrix products; None: the model's option as
+      resolved on the current backend.
 
   Returns:
     ``(forward, folded)``: ``forward(folded, x f32[B, H, W, 3]) -> f32[B, num_features]``.
     ValueError for a model with a classifier (``num_classes``) or a non-ResNet.
   """
-  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES, ResNet
+  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES
 
-  if not isinstance(model, ResNet) or model.num_classes is not None:
+  if not can_fold(model):
     raise ValueError(f"fold_resnet: needs a feature ResNet, got {type(model).__name__}")
   depth = model.depth
-  mm = model.performance_options()["pointwise_as_matmul"]
+  mm = pointwise_as_matmul
+  if mm is None:
+    mm = model.performance_options()["pointwise_as_matmul"]
   folded = fold_params(variables)
 
   def forward(f, x):

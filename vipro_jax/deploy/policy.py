@@ -11,14 +11,19 @@ import numpy as np
 
 from vipro_jax.deploy import policy_file
 
-# XLA CPU compiler options for a batch-1 forward: convolutions and matrix products each as a
-# YNNPACK (XNNPACK) kernel; ResNet-18 at 224 px ran about 1.6x faster than with XLA's own kernels
-# on a 2-core CPU (docs/deploy.md). Elementwise and reduction fusions stay XLA's (slower as
-# YNNPACK kernels).
-YNNPACK_OPTIONS = {
-  "xla_cpu_experimental_ynn_fusion_type": (
-    "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
-  )
+# XLA CPU compiler options for the batch-1 forward, by kernel choice. jaxlib 0.10 compiles
+# convolutions as YNNPACK (XNNPACK) kernels by default; at batch 1 those ran single-threaded on
+# the 64-channel layers, and XLA's own (Eigen) kernels were 1.2-2x faster per layer and 1.3-1.4x
+# faster for a whole ResNet-18 on a 2-core CPU (docs/deploy.md). An empty fusion-type list turns
+# YNNPACK off for that one function; nothing else in the process changes.
+CPU_KERNELS = {
+  "xla": {"xla_cpu_experimental_ynn_fusion_type": ""},
+  "ynnpack": {
+    "xla_cpu_experimental_ynn_fusion_type": (
+      "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+    )
+  },
+  "default": {},
 }
 
 
@@ -47,8 +52,8 @@ class Policy:
     bn_eps: float = 1e-5,
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
-    fold_batchnorm: bool = False,
-    cpu_ynnpack: bool = True,
+    fold_batchnorm: bool | None = None,
+    cpu_kernels: str = "xla",
   ):
     """Builds the jitted function (see `Policy.load` for the usual entry).
 
@@ -67,16 +72,21 @@ class Policy:
       warmup: compile and run once at construction.
       warmup_shapes: ``{camera: (H, W)}`` frame shapes to compile at load (default the rendered
         ``image_size`` square).
-      fold_batchnorm: ResNet encoders: fold each BatchNorm into its convolution
-        (`vipro_jax.deploy.fold`; equal up to float rounding).
-      cpu_ynnpack: on a CPU backend, compile convolutions and matrix products as XNNPACK's
-        YNNPACK kernels (`YNNPACK_OPTIONS`) instead of XLA's own; ignored on other backends.
+      fold_batchnorm: fold each eval-mode BatchNorm into its convolution
+        (`vipro_jax.deploy.fold`; equal up to float rounding; ResNets only). None (default): fold
+        when the encoder is a feature ResNet (10-20 % faster at batch 1 on a CPU).
+      cpu_kernels: on a CPU backend, which kernels run the convolutions and matrix products
+        (`CPU_KERNELS`): ``"xla"`` XLA's own (the fastest at batch 1 here), ``"ynnpack"`` YNNPACK
+        for both, ``"default"`` jaxlib's defaults; ignored on other backends.
     """
     import jax
     import jax.numpy as jnp
 
+    from vipro_jax.deploy.fold import can_fold, fold_resnet
     from vipro_jax.policies import bc as bc_lib
 
+    if cpu_kernels not in CPU_KERNELS:
+      raise ValueError(f"Policy: cpu_kernels={cpu_kernels!r}, expected one of {list(CPU_KERNELS)}")
     self.cameras = tuple(cameras)
     if not self.cameras:
       raise ValueError("Policy: no cameras (a state-input policy cannot be deployed on images)")
@@ -101,10 +111,15 @@ class Policy:
     )
     act_head = bc_lib.make_act_fn(head)
 
+    if fold_batchnorm is None:
+      fold_batchnorm = can_fold(model)
+    self.folded = bool(fold_batchnorm)
+    on_cpu = jax.default_backend() == "cpu"
     if fold_batchnorm:
-      from vipro_jax.deploy.fold import fold_resnet
-
-      encode, encoder_variables = fold_resnet(model, encoder_variables)
+      # With XLA's own CPU kernels 1x1 convolutions ran faster as convolutions than as matrix
+      # products (the models' CPU option, tuned for training under YNNPACK).
+      pointwise = False if (on_cpu and cpu_kernels == "xla") else None
+      encode, encoder_variables = fold_resnet(model, encoder_variables, pointwise)
     else:
       encode = lambda v, x: model.apply(v, x, train=False)  # noqa: E731
 
@@ -114,8 +129,7 @@ class Policy:
       a = act_head(head_vars["params"], head_vars["batch_stats"], x)
       return jnp.clip(a, low, high)
 
-    on_cpu = jax.default_backend() == "cpu"
-    self.compiler_options = dict(YNNPACK_OPTIONS) if (cpu_ynnpack and on_cpu) else {}
+    self.compiler_options = dict(CPU_KERNELS[cpu_kernels]) if on_cpu else {}
     self._forward = jax.jit(forward, compiler_options=self.compiler_options or None)
     self._enc = jax.device_put(encoder_variables)
     self._head = jax.device_put(
@@ -137,8 +151,8 @@ class Policy:
     *,
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
-    fold_batchnorm: bool = False,
-    cpu_ynnpack: bool = True,
+    fold_batchnorm: bool | None = None,
+    cpu_kernels: str = "xla",
     **model_overrides,
   ) -> "Policy":
     """Loads a policy file written by ``experiments.evaluate --save_policy``.
@@ -147,8 +161,9 @@ class Policy:
       path: the ``*.policy.msgpack`` file.
       warmup: compile at load so the first ``act`` is not a compile.
       warmup_shapes: ``{camera: (H, W)}`` of the robot's frames (default the rendered size).
-      fold_batchnorm: fold the encoder's BatchNorms into its convolutions (ResNets only).
-      cpu_ynnpack: on a CPU, YNNPACK convolution and matmul kernels (see `Policy`).
+      fold_batchnorm: fold the encoder's BatchNorms into its convolutions (ResNets only; None:
+        whenever the encoder is a feature ResNet).
+      cpu_kernels: on a CPU, ``"xla"``, ``"ynnpack"`` or ``"default"`` kernels (see `Policy`).
       **model_overrides: encoder fields to replace (e.g. ``fused_batchnorm=False``).
 
     Returns:
@@ -180,7 +195,7 @@ class Policy:
       warmup=warmup,
       warmup_shapes=warmup_shapes,
       fold_batchnorm=fold_batchnorm,
-      cpu_ynnpack=cpu_ynnpack,
+      cpu_kernels=cpu_kernels,
     )
 
   # ------------------------------------------------------------------------------------ acting
