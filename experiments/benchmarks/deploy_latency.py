@@ -13,7 +13,8 @@ and matmul kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (folded, jaxlib'
 ``torch`` (eager, channels_last, ``torch.inference_mode``, the same weights, threads =
 ``torch.get_num_threads()``; always run). Calls alternate between backends within each repetition;
 warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio torch p50 / backend
-p50 (> 1: faster than PyTorch). The load average is printed before and after.
+p50 (> 1: faster than PyTorch); "cores busy" is the process's CPU time over the calls' wall time
+(2.0: both cores of a 2-core machine). The load average is printed before and after.
 Timing lives here, never in tests.
 """
 
@@ -160,13 +161,19 @@ def main():
       for f in fns.values():
         f()
     times = {k: [] for k in fns}
+    cpu = {k: 0.0 for k in fns}
     for _ in range(args.reps):
       for k, f in fns.items():
-        t = time.perf_counter()
+        c, t = time.process_time(), time.perf_counter()
         f()
         times[k].append(time.perf_counter() - t)
+        cpu[k] += time.process_time() - c
     rows[depth] = {
-      k: {f"p{q}": float(np.percentile(v, q) * 1e3) for q in (50, 95, 99)} for k, v in times.items()
+      k: {
+        **{f"p{q}": float(np.percentile(v, q) * 1e3) for q in (50, 95, 99)},
+        "cores_busy": cpu[k] / sum(v),
+      }
+      for k, v in times.items()
     }
     rows[depth]["max_abs_action_diff_vs_torch"] = err
     rows[depth]["compile_s"] = compile_s
@@ -179,7 +186,7 @@ def main():
   )
   print(
     f"\n{'ResNet':>6s} {'backend':18s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
-    f"{'torch p50 / p50':>16s} {'|a - a_torch|':>14s}"
+    f"{'torch p50 / p50':>16s} {'cores busy':>10s} {'|a - a_torch|':>14s}"
   )
   for depth, r in rows.items():
     base = r["torch"]["p50"]
@@ -187,7 +194,7 @@ def main():
       e = r["max_abs_action_diff_vs_torch"].get(k, 0.0)
       print(
         f"{depth:>6d} {k:18s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
-        f"{base / r[k]['p50']:15.2f}x {e:14.1e}"
+        f"{base / r[k]['p50']:15.2f}x {r[k]['cores_busy']:10.2f} {e:14.1e}"
       )
   if args.json:
     from vipro_jax import atomic_io
