@@ -2,14 +2,14 @@
 eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
 
     python -m experiments.benchmarks.deploy_latency [--depths=18,34,50] [--reps=60] [--warmup=5]
-        [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_unfolded,...] [--json=FILE]
+        [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_folded,...] [--json=FILE]
 
 One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
 no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
 features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to [-1, 1].
-Backends: ``jax`` (Policy as loaded: BatchNorm folded into the convolutions, XLA's own CPU
-kernels), ``jax_unfolded`` (``fold_batchnorm=False``), ``jax_ynnpack`` (folded, YNNPACK convolution
-and matmul kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (folded, jaxlib's default kernels),
+Backends: ``jax`` (Policy as loaded: XLA's own CPU kernels), ``jax_folded`` (BatchNorm folded into
+the convolutions at load, ``fold_batchnorm=True``), ``jax_ynnpack`` (YNNPACK convolution and matmul
+kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (jaxlib's default kernels),
 ``torch`` (eager, channels_last, ``torch.inference_mode``, the same weights, threads =
 ``torch.get_num_threads()``; always run). Calls alternate between backends within each repetition;
 warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio torch p50 / backend
@@ -85,10 +85,10 @@ def _head_variables(d, hidden, a, seed=0):
 
 # backend -> (fold_batchnorm, cpu_kernels) of the `Policy`; "torch" is PyTorch eager.
 BACKENDS = {
-  "jax": (None, "xla"),
-  "jax_unfolded": (False, "xla"),
-  "jax_ynnpack": (None, "ynnpack"),
-  "jax_default": (None, "default"),
+  "jax": (False, "xla"),
+  "jax_folded": (True, "xla"),
+  "jax_ynnpack": (False, "ynnpack"),
+  "jax_default": (False, "default"),
   "torch": None,
 }
 
