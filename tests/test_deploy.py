@@ -157,9 +157,9 @@ def test_saved_policy_reproduces_protocol_actions_and_success(trained, policy):
   want1 = np.concatenate(
     [protocol_actions(frames[i : i + 1], proprio[i : i + 1]) for i in range(12)]
   )
-  # With the protocol's own computation (jaxlib's default kernels) the actions agree to 1e-6; as
-  # loaded (XLA's own kernels) to float rounding of the reordered sums.
-  exact = Policy.load(trained["policy"], cpu_kernels="default")
+  # With the protocol's own computation (BatchNorm unfolded, jaxlib's default kernels) the actions
+  # agree to 1e-6; as loaded (folded, XLA's own kernels) to float rounding of the reordered sums.
+  exact = Policy.load(trained["policy"], fold_batchnorm=False, cpu_kernels="default")
   for p, tol in ((exact, dict(rtol=0, atol=1e-6)), (policy, dict(rtol=2e-5, atol=1e-6))):
     got4 = np.concatenate(
       [p.act_batch({CAMERA: frames[i : i + 4]}, proprio[i : i + 4]) for i in (0, 4, 8)]
@@ -339,17 +339,18 @@ def _compiled_text(p, frame, proprio):
 
 
 def test_cpu_kernel_choices_act_alike(trained, policy):
-  # As loaded on a CPU: XLA's own kernels (no YNNPACK fusion in the compiled forward); BatchNorm
-  # folded, YNNPACK kernels and jaxlib's defaults give the same actions up to float rounding.
-  assert not policy.folded and policy.compiler_options == CPU_KERNELS["xla"]
+  # As loaded on a CPU: BatchNorm folded, XLA's own kernels (no YNNPACK fusion in the compiled
+  # forward); folding off, YNNPACK kernels and jaxlib's defaults give the same actions up to float
+  # rounding.
+  assert policy.folded and policy.compiler_options == CPU_KERNELS["xla"]
   with np.load(os.path.join(trained["task_dir"], "episode_1.npz")) as z:
     frames, proprio = z[f"pixels_{CAMERA}"][:6], z["proprio"][:6]
   assert "__ynn_fusion" not in _compiled_text(policy, frames[0], proprio[0])
   got = np.stack([policy.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
   assert np.abs(got).max() > 0
-  for kw in (dict(fold_batchnorm=True), dict(cpu_kernels="ynnpack"), dict(cpu_kernels="default")):
+  for kw in (dict(fold_batchnorm=False), dict(cpu_kernels="ynnpack"), dict(cpu_kernels="default")):
     other = Policy.load(trained["policy"], **kw)
-    assert other.folded == kw.get("fold_batchnorm", False)
+    assert other.folded == kw.get("fold_batchnorm", True)
     if kw.get("cpu_kernels") == "ynnpack":
       assert "__ynn_fusion" in _compiled_text(other, frames[0], proprio[0])
     want = np.stack([other.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])

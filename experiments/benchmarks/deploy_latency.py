@@ -2,17 +2,21 @@
 eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
 
     python -m experiments.benchmarks.deploy_latency [--depths=18,34,50] [--reps=60] [--warmup=5]
-        [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_folded,...] [--json=FILE]
+        [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_unfolded,...] [--gap_ms=20]
+        [--json=FILE]
 
 One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
 no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
 features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to [-1, 1].
-Backends: ``jax`` (Policy as loaded: XLA's own CPU kernels), ``jax_folded`` (BatchNorm folded into
-the convolutions at load, ``fold_batchnorm=True``), ``jax_ynnpack`` (YNNPACK convolution and matmul
-kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (jaxlib's default kernels),
+Backends: ``jax`` (Policy as loaded: BatchNorm folded into the convolutions, XLA's own CPU
+kernels), ``jax_unfolded`` (``fold_batchnorm=False``), ``jax_ynnpack`` (unfolded, YNNPACK
+convolution and matmul kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (unfolded, jaxlib's
+default kernels: the protocol's own computation),
 ``torch`` (eager, channels_last, ``torch.inference_mode``, the same weights, threads =
-``torch.get_num_threads()``; always run). Calls alternate between backends within each repetition;
-warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio torch p50 / backend
+``torch.get_num_threads()``; always run). Each repetition calls every backend once, in a new
+random order (a fixed order had favoured some positions), each call after ``--gap_ms`` of idle
+time (as between a control loop's ticks; back-to-back calls ran slower, whichever backend came
+before); warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio torch p50 / backend
 p50 (> 1: faster than PyTorch); "cores busy" is the process's CPU time over the calls' wall time
 (2.0: both cores of a 2-core machine). The load average is printed before and after.
 Timing lives here, never in tests.
@@ -85,8 +89,8 @@ def _head_variables(d, hidden, a, seed=0):
 
 # backend -> (fold_batchnorm, cpu_kernels) of the `Policy`; "torch" is PyTorch eager.
 BACKENDS = {
-  "jax": (False, "xla"),
-  "jax_folded": (True, "xla"),
+  "jax": (None, "xla"),
+  "jax_unfolded": (False, "xla"),
   "jax_ynnpack": (False, "ynnpack"),
   "jax_default": (False, "default"),
   "torch": None,
@@ -104,6 +108,7 @@ def main():
   ap.add_argument(
     "--backends", default=",".join(BACKENDS), help="a comma list of " + ", ".join(BACKENDS)
   )
+  ap.add_argument("--gap_ms", type=float, default=20.0, help="idle time before each call")
   ap.add_argument("--json", default="")
   args = ap.parse_args()
   backends = [b.strip() for b in args.backends.split(",") if b.strip()]
@@ -162,8 +167,14 @@ def main():
         f()
     times = {k: [] for k in fns}
     cpu = {k: 0.0 for k in fns}
+    order = list(fns)
     for _ in range(args.reps):
-      for k, f in fns.items():
+      # A fresh order each repetition (no backend keeps a favoured position) and an idle gap
+      # before each call, as between a control loop's ticks.
+      rng.shuffle(order)
+      for k in order:
+        f = fns[k]
+        time.sleep(args.gap_ms / 1e3)
         c, t = time.process_time(), time.perf_counter()
         f()
         times[k].append(time.perf_counter() - t)
@@ -181,8 +192,8 @@ def main():
   print(
     f"batch-1 frame {args.frame}px -> crop 224 -> ResNet -> BC head -> clipped action; "
     f"jax {jax.__version__} on {jax.devices()[0].platform}, torch {torch.__version__} "
-    f"threads {threads}, cpus {os.cpu_count()}; {args.reps} alternating reps after "
-    f"{args.warmup} warm-up; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
+    f"threads {threads}, cpus {os.cpu_count()}; {args.reps} shuffled reps after "
+    f"{args.warmup} warm-up, {args.gap_ms:g} ms idle before each call; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
   )
   print(
     f"\n{'ResNet':>6s} {'backend':18s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "

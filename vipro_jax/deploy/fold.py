@@ -54,6 +54,13 @@ def _conv(x, wb, stride: int, pad: int, pointwise_matmul: bool):
   return y + b
 
 
+def can_fold(model) -> bool:
+  """Whether `fold_resnet` takes ``model``: a `vipro_jax.models.ResNet` without a classifier."""
+  from vipro_jax.models.resnet import ResNet
+
+  return isinstance(model, ResNet) and model.num_classes is None
+
+
 def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None):
   """A folded-BatchNorm forward of a `vipro_jax.models.ResNet` (no classifier head).
 
@@ -67,9 +74,9 @@ def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None):
     ``(forward, folded)``: ``forward(folded, x f32[B, H, W, 3]) -> f32[B, num_features]``.
     ValueError for a model with a classifier (``num_classes``) or a non-ResNet.
   """
-  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES, ResNet
+  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES
 
-  if not isinstance(model, ResNet) or model.num_classes is not None:
+  if not can_fold(model):
     raise ValueError(f"fold_resnet: needs a feature ResNet, got {type(model).__name__}")
   depth = model.depth
   mm = pointwise_as_matmul

@@ -52,7 +52,7 @@ class Policy:
     bn_eps: float = 1e-5,
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
-    fold_batchnorm: bool = False,
+    fold_batchnorm: bool | None = None,
     cpu_kernels: str = "xla",
   ):
     """Builds the jitted function (see `Policy.load` for the usual entry).
@@ -72,8 +72,9 @@ class Policy:
       warmup: compile and run once at construction.
       warmup_shapes: ``{camera: (H, W)}`` frame shapes to compile at load (default the rendered
         ``image_size`` square).
-      fold_batchnorm: ResNet encoders: fold each eval-mode BatchNorm into its convolution
-        (`vipro_jax.deploy.fold`; equal up to float rounding).
+      fold_batchnorm: fold each eval-mode BatchNorm into its convolution
+        (`vipro_jax.deploy.fold`; equal up to float rounding; ResNets only). None (default): fold
+        when the encoder is a feature ResNet (1-12 % faster at batch 1 on a 2-core CPU).
       cpu_kernels: on a CPU backend, which kernels run the convolutions and matrix products
         (`CPU_KERNELS`): ``"xla"`` XLA's own (the fastest at batch 1 here), ``"ynnpack"`` YNNPACK
         for both, ``"default"`` jaxlib's defaults; ignored on other backends.
@@ -81,7 +82,7 @@ class Policy:
     import jax
     import jax.numpy as jnp
 
-    from vipro_jax.deploy.fold import fold_resnet
+    from vipro_jax.deploy.fold import can_fold, fold_resnet
     from vipro_jax.policies import bc as bc_lib
 
     if cpu_kernels not in CPU_KERNELS:
@@ -110,6 +111,8 @@ class Policy:
     )
     act_head = bc_lib.make_act_fn(head)
 
+    if fold_batchnorm is None:
+      fold_batchnorm = can_fold(model)
     self.folded = bool(fold_batchnorm)
     on_cpu = jax.default_backend() == "cpu"
     if fold_batchnorm:
@@ -148,7 +151,7 @@ class Policy:
     *,
     warmup: bool = True,
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
-    fold_batchnorm: bool = False,
+    fold_batchnorm: bool | None = None,
     cpu_kernels: str = "xla",
     **model_overrides,
   ) -> "Policy":
@@ -158,7 +161,8 @@ class Policy:
       path: the ``*.policy.msgpack`` file.
       warmup: compile at load so the first ``act`` is not a compile.
       warmup_shapes: ``{camera: (H, W)}`` of the robot's frames (default the rendered size).
-      fold_batchnorm: fold the encoder's BatchNorms into its convolutions (ResNets only).
+      fold_batchnorm: fold the encoder's BatchNorms into its convolutions (ResNets only; None:
+        whenever the encoder is a feature ResNet).
       cpu_kernels: on a CPU, ``"xla"``, ``"ynnpack"`` or ``"default"`` kernels (see `Policy`).
       **model_overrides: encoder fields to replace (e.g. ``fused_batchnorm=False``).
 
