@@ -12,10 +12,10 @@ import numpy as np
 from vipro_jax.deploy import policy_file
 
 # XLA CPU compiler options for the batch-1 forward, by kernel choice. jaxlib 0.10 compiles
-# convolutions as YNNPACK (XNNPACK) kernels by default; at batch 1 those ran single-threaded on
-# the 64-channel layers, and XLA's own (Eigen) kernels were 1.2-2x faster per layer and 1.3-1.4x
-# faster for a whole ResNet-18 on a 2-core CPU (docs/deploy.md). An empty fusion-type list turns
-# YNNPACK off for that one function; nothing else in the process changes.
+# convolutions as YNNPACK (XNNPACK) kernels by default; at batch 1 those kept 1.5-1.7 of 2 cores
+# busy, XLA's own (Eigen) kernels 1.8-1.9, and the policy ran 1.1-1.4x faster with XLA's
+# (docs/deploy.md). An empty fusion-type list turns YNNPACK off for this one function; nothing
+# else in the process changes.
 CPU_KERNELS = {
   "xla": {"xla_cpu_experimental_ynn_fusion_type": ""},
   "ynnpack": {
@@ -74,7 +74,7 @@ class Policy:
         ``image_size`` square).
       fold_batchnorm: fold each eval-mode BatchNorm into its convolution
         (`vipro_jax.deploy.fold`; equal up to float rounding; ResNets only). None (default): fold
-        when the encoder is a feature ResNet (1-12 % faster at batch 1 on a 2-core CPU).
+        when the encoder is a feature ResNet (6-15 % faster at batch 1 on a 2-core CPU).
       cpu_kernels: on a CPU backend, which kernels run the convolutions and matrix products
         (`CPU_KERNELS`): ``"xla"`` XLA's own (the fastest at batch 1 here), ``"ynnpack"`` YNNPACK
         for both, ``"default"`` jaxlib's defaults; ignored on other backends.
@@ -116,8 +116,8 @@ class Policy:
     self.folded = bool(fold_batchnorm)
     on_cpu = jax.default_backend() == "cpu"
     if fold_batchnorm:
-      # With XLA's own CPU kernels 1x1 convolutions ran faster as convolutions than as matrix
-      # products (the models' CPU option, tuned for training under YNNPACK).
+      # With XLA's own CPU kernels 1x1 convolutions ran faster as convolutions than as the 2-D
+      # matrix products of the models' CPU option (which was tuned for training under YNNPACK).
       pointwise = False if (on_cpu and cpu_kernels == "xla") else None
       encode, encoder_variables = fold_resnet(model, encoder_variables, pointwise)
     else:
