@@ -3,7 +3,7 @@ eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
 
     python -m experiments.benchmarks.deploy_latency [--depths=18,34,50] [--reps=60] [--warmup=5]
         [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_unfolded,...] [--gap_ms=20]
-        [--json=FILE]
+        [--loop_hz=10] [--loop_steps=100] [--json=FILE]
 
 One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
 no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
@@ -18,13 +18,16 @@ random order (a fixed order had favoured some positions), each call after ``--ga
 time (as between a control loop's ticks; back-to-back calls ran slower, whichever backend came
 before); warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio torch p50 / backend
 p50 (> 1: faster than PyTorch); "cores busy" is the process's CPU time over the calls' wall time
-(2.0: both cores of a 2-core machine). The load average is printed before and after.
+(2.0: both cores of a 2-core machine). Then the policy as loaded (``jax``) runs
+``--loop_steps`` ticks of `vipro_jax.deploy.control_loop` at ``--loop_hz``, and its latency and
+missed deadlines are printed. The load average is printed before and after.
 Timing lives here, never in tests.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import time
 
@@ -109,6 +112,10 @@ def main():
     "--backends", default=",".join(BACKENDS), help="a comma list of " + ", ".join(BACKENDS)
   )
   ap.add_argument("--gap_ms", type=float, default=20.0, help="idle time before each call")
+  ap.add_argument("--loop_hz", type=float, default=10.0)
+  ap.add_argument(
+    "--loop_steps", type=int, default=100, help="ticks of control_loop per ResNet (0: none)"
+  )
   ap.add_argument("--json", default="")
   args = ap.parse_args()
   backends = [b.strip() for b in args.backends.split(",") if b.strip()]
@@ -124,7 +131,7 @@ def main():
   from experiments.benchmarks.torch_resnet import TorchResNet, randomize_bn
   from vipro_jax.convert.spec import Preprocess
   from vipro_jax.convert.torchvision import load_resnet
-  from vipro_jax.deploy import Policy
+  from vipro_jax.deploy import Policy, control_loop
 
   threads = torch.get_num_threads()
   load_before = os.getloadavg()
@@ -188,6 +195,12 @@ def main():
     }
     rows[depth]["max_abs_action_diff_vs_torch"] = err
     rows[depth]["compile_s"] = compile_s
+    if args.loop_steps and "jax" in fns:
+      # The policy as loaded inside `control_loop` at the robot's rate: missed deadlines.
+      rep = control_loop(
+        lambda _, f=fns["jax"]: f(), itertools.repeat(None), args.loop_hz, max_steps=args.loop_steps
+      )
+      rows[depth]["loop"] = rep.summary()
   load_after = os.getloadavg()
   print(
     f"batch-1 frame {args.frame}px -> crop 224 -> ResNet -> BC head -> clipped action; "
@@ -206,6 +219,15 @@ def main():
       print(
         f"{depth:>6d} {k:18s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
         f"{base / r[k]['p50']:15.2f}x {r[k]['cores_busy']:10.2f} {e:14.1e}"
+      )
+  for depth, r in rows.items():
+    if "loop" in r:
+      lp = r["loop"]
+      print(
+        f"ResNet-{depth} as loaded in control_loop at {lp['hz']:g} Hz, {lp['steps']} steps: "
+        f"p50 {lp['latency_p50_ms']:.1f} p99 {lp['latency_p99_ms']:.1f} max "
+        f"{lp['latency_max_ms']:.1f} ms; {lp['missed_deadlines']} deadlines missed, "
+        f"{lp['skipped_ticks']} ticks skipped"
       )
   if args.json:
     from vipro_jax import atomic_io
