@@ -11,17 +11,17 @@ features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to
 Backends: ``jax`` (Policy as loaded: BatchNorm folded into the convolutions, XLA's own CPU
 kernels), ``jax_unfolded`` (``fold_batchnorm=False``), ``jax_ynnpack`` (unfolded, YNNPACK
 convolution and matmul kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (unfolded, jaxlib's
-default kernels: the protocol's own computation),
-``torch`` (eager, channels_last, ``torch.inference_mode``, the same weights, threads =
-``torch.get_num_threads()``; always run). Each repetition calls every backend once, in a new
-random order (a fixed order had favoured some positions), each call after ``--gap_ms`` of idle
-time (as between a control loop's ticks; back-to-back calls ran slower, whichever backend came
-before); warm-up calls are excluded; p50/p95/p99 over ``--reps`` calls, and the ratio torch p50 / backend
-p50 (> 1: faster than PyTorch); "cores busy" is the process's CPU time over the calls' wall time
-(2.0: both cores of a 2-core machine). Then the policy as loaded (``jax``) runs
-``--loop_steps`` ticks of `vipro_jax.deploy.control_loop` at ``--loop_hz``, and its latency and
-missed deadlines are printed. The load average is printed before and after.
-Timing lives here, never in tests.
+default kernels: the protocol's own computation), ``torch`` (eager, channels_last,
+``torch.inference_mode``, the same weights, threads = ``torch.get_num_threads()``; always run).
+
+Each repetition calls every backend once, in a new random order (a fixed order had favoured some
+positions), each call after ``--gap_ms`` of idle time (as between a control loop's ticks;
+back-to-back calls ran slower, whichever backend came before); warm-up calls are excluded. Printed:
+p50/p95/p99 over ``--reps`` calls, the ratio torch p50 / backend p50 (> 1: faster than PyTorch),
+"cores busy" (the process's CPU time over the calls' wall time; 2.0: both cores of a 2-core
+machine), the load average before and after. Then the policy as loaded (``jax``) runs
+``--loop_steps`` ticks of `vipro_jax.deploy.control_loop` at ``--loop_hz``: its latency and missed
+deadlines. Timing lives here, never in tests.
 """
 
 from __future__ import annotations
@@ -206,7 +206,8 @@ def main():
     f"batch-1 frame {args.frame}px -> crop 224 -> ResNet -> BC head -> clipped action; "
     f"jax {jax.__version__} on {jax.devices()[0].platform}, torch {torch.__version__} "
     f"threads {threads}, cpus {os.cpu_count()}; {args.reps} shuffled reps after "
-    f"{args.warmup} warm-up, {args.gap_ms:g} ms idle before each call; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
+    f"{args.warmup} warm-up, {args.gap_ms:g} ms idle before each call; "
+    f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
   )
   print(
     f"\n{'ResNet':>6s} {'backend':18s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
