@@ -107,7 +107,7 @@ def test_momentum_schedule_and_lars_masks():
 
 @pytest.fixture(scope="module")
 def stage1_export(tmp_path_factory):
-  """A stage-1 export in the trainer's format (random ResNet-18 w8 with non-trivial BN stats);
+  """A stage-1 export in the trainer's format (random ResNet-10 w8 with non-trivial BN stats);
   test_vipro_stage2_from_real_mocov3_run uses a real tiny MoCo-v3 run instead."""
   from vipro_jax.models import get_model
   from vipro_jax.train.export import save_encoder
