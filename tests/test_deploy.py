@@ -342,21 +342,60 @@ def test_cpu_kernel_choices_act_alike(trained, policy):
   # As loaded on a CPU: BatchNorm folded, XLA's own kernels (no YNNPACK fusion in the compiled
   # forward); folding off, YNNPACK kernels and jaxlib's defaults give the same actions up to float
   # rounding.
-  assert policy.folded and policy.compiler_options == CPU_KERNELS["xla"]
+  assert policy.folded and policy.winograd and policy.compiler_options == CPU_KERNELS["xla"]
   with np.load(os.path.join(trained["task_dir"], "episode_1.npz")) as z:
     frames, proprio = z[f"pixels_{CAMERA}"][:6], z["proprio"][:6]
   assert "__ynn_fusion" not in _compiled_text(policy, frames[0], proprio[0])
   got = np.stack([policy.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
   assert np.abs(got).max() > 0
-  for kw in (dict(fold_batchnorm=False), dict(cpu_kernels="ynnpack"), dict(cpu_kernels="default")):
+  for kw in (
+    dict(fold_batchnorm=False),
+    dict(winograd=False),
+    dict(cpu_kernels="ynnpack"),
+    dict(cpu_kernels="default"),
+  ):
     other = Policy.load(trained["policy"], **kw)
     assert other.folded == kw.get("fold_batchnorm", True)
+    assert not other.winograd
     if kw.get("cpu_kernels") == "ynnpack":
       assert "__ynn_fusion" in _compiled_text(other, frames[0], proprio[0])
     want = np.stack([other.act({CAMERA: f}, p) for f, p in zip(frames, proprio)])
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6, err_msg=str(kw))
   with pytest.raises(ValueError, match=r"cpu_kernels='mkl', expected one of \['xla'"):
     Policy.load(trained["policy"], warmup=False, cpu_kernels="mkl")
+  with pytest.raises(ValueError, match="winograd=True needs the folded"):
+    Policy.load(trained["policy"], warmup=False, fold_batchnorm=False, winograd=True)
+
+
+def test_winograd_conv3x3_matches_direct_convolution():
+  from vipro_jax.deploy.winograd import AT, BT, G, winograd_conv3x3, winograd_kernel
+
+  # The 1-D identity by hand: two outputs of a 3-tap correlation of 4 samples.
+  d, g = np.array([1.0, -2.0, 3.0, 5.0]), np.array([0.5, 2.0, -1.0])
+  np.testing.assert_allclose(AT @ ((G @ g) * (BT @ d)), [d[0:3] @ g, d[1:4] @ g], atol=1e-12)
+  rng = np.random.default_rng(0)
+  conv = jax.jit(
+    lambda x, w: jax.lax.conv_general_dilated(
+      x,
+      w,
+      (1, 1),
+      ((1, 1), (1, 1)),
+      dimension_numbers=("NHWC", "HWIO", "NHWC"),
+      precision="highest",
+    )
+  )
+  # Even and odd sides (odd ones pad the last tile), a 1x1 image, batch 2, C != K.
+  for shape, k in (((2, 6, 8, 3), 5), ((1, 7, 5, 4), 2), ((1, 1, 1, 2), 3)):
+    x = rng.standard_normal(shape).astype(np.float32)
+    w = rng.standard_normal((3, 3, shape[-1], k)).astype(np.float32)
+    got = np.asarray(jax.jit(winograd_conv3x3)(x, winograd_kernel(w)))
+    np.testing.assert_allclose(
+      got, np.asarray(conv(x, w)), rtol=1e-5, atol=1e-5, err_msg=str(shape)
+    )
+  with pytest.raises(ValueError, match=r"needs a \[3, 3, C, K\] kernel, got shape \(1, 1, 2, 2\)"):
+    winograd_kernel(np.zeros((1, 1, 2, 2)))
+  with pytest.raises(ValueError, match="does not fit input channels 3"):
+    winograd_conv3x3(np.zeros((1, 4, 4, 3), np.float32), np.zeros((4, 4, 2, 2), np.float32))
 
 
 @pytest.mark.slow
@@ -377,10 +416,13 @@ def test_folded_resnet_matches_the_flax_forward():
       ),
       jax.device_get(v),
     )
-    forward, folded = fold_resnet(model, v)
     want = np.asarray(model.apply(v, x, train=False))
-    got = np.asarray(jax.jit(forward)(folded, x))
-    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    for winograd in (False, True):
+      forward, folded = fold_resnet(model, v, winograd=winograd)
+      got = np.asarray(jax.jit(forward)(folded, x))
+      # Features reach ~140 here: an absolute error of a few float32 ulps at that scale.
+      atol = 1e-6 * np.abs(want).max()
+      np.testing.assert_allclose(got, want, rtol=1e-4, atol=atol, err_msg=f"winograd={winograd}")
 
 
 def test_rlds_source_replays_like_the_demos(tmp_path, trained, policy):

@@ -2,14 +2,15 @@
 eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
 
     python -m experiments.benchmarks.deploy_latency [--depths=18,34,50] [--reps=60] [--warmup=5]
-        [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_unfolded,...] [--gap_ms=20]
-        [--loop_hz=10] [--loop_steps=100] [--json=FILE]
+        [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_direct,...] [--gap_ms=20]
+        [--loop_hz=10] [--loop_steps=100] [--references=1] [--json=FILE]
 
 One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
 no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
 features ++ proprio -> the BC head (BatchNorm1d, 256-tanh-256-tanh-A) -> clip to [-1, 1].
-Backends: ``jax`` (Policy as loaded: BatchNorm folded into the convolutions, XLA's own CPU
-kernels), ``jax_unfolded`` (``fold_batchnorm=False``), ``jax_ynnpack`` (unfolded, YNNPACK
+Backends: ``jax`` (Policy as loaded: BatchNorm folded into the convolutions, Winograd F(2x2, 3x3)
+for the stride-1 3x3s, XLA's own CPU kernels), ``jax_direct`` (folded, ``winograd=False``),
+``jax_unfolded`` (``fold_batchnorm=False``), ``jax_ynnpack`` (unfolded, YNNPACK
 convolution and matmul kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (unfolded, jaxlib's
 default kernels: the protocol's own computation), ``torch`` (eager, channels_last,
 ``torch.inference_mode``, the same weights, threads = ``torch.get_num_threads()``; always run).
@@ -17,9 +18,10 @@ default kernels: the protocol's own computation), ``torch`` (eager, channels_las
 Each repetition calls every backend once, in a new random order (a fixed order had favoured some
 positions), each call after ``--gap_ms`` of idle time (as between a control loop's ticks;
 back-to-back calls ran slower, whichever backend came before); warm-up calls are excluded. Printed:
-p50/p95/p99 over ``--reps`` calls, the ratio torch p50 / backend p50 (> 1: faster than PyTorch),
-"cores busy" (the process's CPU time over the calls' wall time; 2.0: both cores of a 2-core
-machine), the load average before and after. Then the policy as loaded (``jax``) runs
+p50/p95/p99 over ``--reps`` calls, p99/p50, the ratio torch p50 / backend p50 (> 1: faster than
+PyTorch), "cores busy" (the process's CPU time over the calls' wall time; 2.0: both cores of a
+2-core machine), the load average before and after. With ``--references=1`` two pieces of fixed
+work (`REFERENCES`) are timed in the same order: their p99/p50 is the machine's own jitter. Then the policy as loaded (``jax``) runs
 ``--loop_steps`` ticks of `vipro_jax.deploy.control_loop` at ``--loop_hz``: its latency and missed
 deadlines. Timing lives here, never in tests.
 """
@@ -90,14 +92,38 @@ def _head_variables(d, hidden, a, seed=0):
   return v
 
 
-# backend -> (fold_batchnorm, cpu_kernels) of the `Policy`; "torch" is PyTorch eager.
+# backend -> (fold_batchnorm, cpu_kernels, winograd) of the `Policy`; "torch" is PyTorch eager.
 BACKENDS = {
-  "jax": (None, "xla"),
-  "jax_unfolded": (False, "xla"),
-  "jax_ynnpack": (False, "ynnpack"),
-  "jax_default": (False, "default"),
+  "jax": (None, "xla", None),
+  "jax_direct": (None, "xla", False),
+  "jax_unfolded": (False, "xla", None),
+  "jax_ynnpack": (False, "ynnpack", None),
+  "jax_default": (False, "default", None),
   "torch": None,
 }
+# Fixed work timed in the same shuffled order: the machine's own jitter, beside the policies'.
+# "python": a pure-Python loop (one thread, no memory traffic); "gemm": one jitted 1024^3 float32
+# matrix product with the policy's XLA kernels (both cores).
+REFERENCES = ("python", "gemm")
+
+
+def _reference_fns():
+  import jax
+  import jax.numpy as jnp
+
+  from vipro_jax.deploy import CPU_KERNELS
+
+  def loop(n=200_000):
+    s = 0
+    for i in range(n):
+      s += i
+    return s
+
+  a = jnp.ones((1024, 1024), jnp.float32)
+  on_cpu = jax.default_backend() == "cpu"
+  mm = jax.jit(jnp.dot, compiler_options=CPU_KERNELS["xla"] if on_cpu else None)
+  mm(a, a).block_until_ready()
+  return {"ref_python": loop, "ref_gemm": lambda: mm(a, a).block_until_ready()}
 
 
 def main():
@@ -115,6 +141,9 @@ def main():
   ap.add_argument("--loop_hz", type=float, default=10.0)
   ap.add_argument(
     "--loop_steps", type=int, default=100, help="ticks of control_loop per ResNet (0: none)"
+  )
+  ap.add_argument(
+    "--references", type=int, default=1, help="also time the fixed reference work (1) or not (0)"
   )
   ap.add_argument("--json", default="")
   args = ap.parse_args()
@@ -162,13 +191,24 @@ def main():
         step = _torch_step(tm, _torch_head(head_vars, [*hidden, args.actions]), mean, std, 224)
         fns[name] = lambda s=step: s(frame, proprio)
         continue
-      fold, kernels = BACKENDS[name]
+      fold, kernels, wino = BACKENDS[name]
       t0 = time.perf_counter()
-      p = Policy(model, variables, pre, head_vars, fold_batchnorm=fold, cpu_kernels=kernels, **kw)
+      p = Policy(
+        model,
+        variables,
+        pre,
+        head_vars,
+        fold_batchnorm=fold,
+        cpu_kernels=kernels,
+        winograd=wino,
+        **kw,
+      )
       compile_s[name] = time.perf_counter() - t0
       fns[name] = lambda p=p: p.act({"cam": frame}, proprio)
     outs = {k: f() for k, f in fns.items()}
     err = {k: float(np.abs(outs[k] - outs["torch"]).max()) for k in fns if k != "torch"}
+    if args.references:
+      fns.update(_reference_fns())
     for _ in range(args.warmup):
       for f in fns.values():
         f()
@@ -189,6 +229,7 @@ def main():
     rows[depth] = {
       k: {
         **{f"p{q}": float(np.percentile(v, q) * 1e3) for q in (50, 95, 99)},
+        "min": float(np.min(v) * 1e3),
         "cores_busy": cpu[k] / sum(v),
       }
       for k, v in times.items()
@@ -211,15 +252,18 @@ def main():
   )
   print(
     f"\n{'ResNet':>6s} {'backend':18s} {'p50 ms':>8s} {'p95 ms':>8s} {'p99 ms':>8s} "
-    f"{'torch p50 / p50':>16s} {'cores busy':>10s} {'|a - a_torch|':>14s}"
+    f"{'p99 / p50':>9s} {'torch p50 / p50':>16s} {'cores busy':>10s} {'|a - a_torch|':>14s}"
   )
   for depth, r in rows.items():
     base = r["torch"]["p50"]
-    for k in backends:
-      e = r["max_abs_action_diff_vs_torch"].get(k, 0.0)
+    refs = [f"ref_{k}" for k in REFERENCES] if args.references else []
+    for k in backends + refs:
+      e = r["max_abs_action_diff_vs_torch"].get(k)
+      ratio = "-" if k in refs else f"{base / r[k]['p50']:.2f}x"
       print(
         f"{depth:>6d} {k:18s} {r[k]['p50']:8.1f} {r[k]['p95']:8.1f} {r[k]['p99']:8.1f} "
-        f"{base / r[k]['p50']:15.2f}x {r[k]['cores_busy']:10.2f} {e:14.1e}"
+        f"{r[k]['p99'] / r[k]['p50']:9.2f} {ratio:>16s} {r[k]['cores_busy']:10.2f} "
+        f"{'-' if e is None else f'{e:.1e}':>14s}"
       )
   for depth, r in rows.items():
     if "loop" in r:

@@ -1,6 +1,6 @@
 """Inference-only ResNet with each eval-mode BatchNorm folded into the convolution before it:
 `fold_resnet(model, variables)` -> ``(forward(folded, x) -> f32[B, D], folded)``, equal to
-``model.apply(variables, x, train=False)`` up to float rounding.
+``model.apply(variables, x, train=False)`` up to float rounding (optionally with Winograd 3x3s).
 """
 
 from __future__ import annotations
@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
+
+from vipro_jax.deploy.winograd import winograd_conv3x3, winograd_kernel
 
 BN_EPS = 1e-5
 
@@ -54,6 +56,33 @@ def _conv(x, wb, stride: int, pad: int, pointwise_matmul: bool):
   return y + b
 
 
+def _max_pool_3x3_s2(x):
+  """torchvision's stem max pool (3x3, stride 2, padding 1) as the maximum of 9 strided views:
+  the same numbers as ``lax.reduce_window``, as one fused loop (that ran faster on a CPU)."""
+  _, h, w, _ = x.shape
+  ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+  xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+  out = None
+  for i in range(3):
+    for j in range(3):
+      v = xp[:, i : i + 2 * ho - 1 : 2, j : j + 2 * wo - 1 : 2, :]
+      out = v if out is None else jnp.maximum(out, v)
+  return out
+
+
+def _stride1_3x3(depth) -> list[str]:
+  """The paths of a ResNet's stride-1 3x3 convolutions (those Winograd F(2x2, 3x3) covers)."""
+  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES
+
+  out = []
+  for stage, n in enumerate(STAGE_SIZES[depth]):
+    for b in range(n):
+      strided = stage > 0 and b == 0
+      convs = ["conv2"] if BOTTLENECK[depth] else ["conv1", "conv2"]
+      out += [f"layer{stage + 1}_{b}/{c}" for c in convs if not (strided and c == convs[0])]
+  return out
+
+
 def can_fold(model) -> bool:
   """Whether `fold_resnet` takes ``model``: a `vipro_jax.models.ResNet` without a classifier."""
   from vipro_jax.models.resnet import ResNet
@@ -61,7 +90,7 @@ def can_fold(model) -> bool:
   return isinstance(model, ResNet) and model.num_classes is None
 
 
-def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None):
+def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None, winograd: bool = False):
   """A folded-BatchNorm forward of a `vipro_jax.models.ResNet` (no classifier head).
 
   Args:
@@ -69,6 +98,9 @@ def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None):
     variables: its variables.
     pointwise_as_matmul: 1x1 convolutions as 2-D matrix products; None: the model's option as
       resolved on the current backend.
+    winograd: compute the stride-1 3x3 convolutions with Winograd F(2x2, 3x3)
+      (`vipro_jax.deploy.winograd`; their folded kernels are then stored transformed,
+      ``[4, 4, C, K]``).
 
   Returns:
     ``(forward, folded)``: ``forward(folded, x f32[B, H, W, 3]) -> f32[B, num_features]``.
@@ -83,12 +115,20 @@ def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None):
   if mm is None:
     mm = model.performance_options()["pointwise_as_matmul"]
   folded = fold_params(variables)
+  wino = set(_stride1_3x3(depth)) if winograd else set()
+  for path in wino:
+    kernel, bias = folded[path]
+    folded[path] = (winograd_kernel(kernel), bias)
+
+  def conv3x3(f, path, x, stride):
+    if path in wino:
+      u, bias = f[path]
+      return winograd_conv3x3(x, u) + bias
+    return _conv(x, f[path], stride, 1, mm)
 
   def forward(f, x):
     x = jax.nn.relu(_conv(x.astype(jnp.float32), f["conv1"], 2, 3, mm))
-    x = jax.lax.reduce_window(
-      x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0))
-    )
+    x = _max_pool_3x3_s2(x)
     for stage, n in enumerate(STAGE_SIZES[depth]):
       for b in range(n):
         pre = f"layer{stage + 1}_{b}"
@@ -98,11 +138,11 @@ def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None):
           idt = _conv(x, f[f"{pre}/downsample_conv"], stride, 0, mm)
         if BOTTLENECK[depth]:
           y = jax.nn.relu(_conv(x, f[f"{pre}/conv1"], 1, 0, mm))
-          y = jax.nn.relu(_conv(y, f[f"{pre}/conv2"], stride, 1, mm))
+          y = jax.nn.relu(conv3x3(f, f"{pre}/conv2", y, stride))
           y = _conv(y, f[f"{pre}/conv3"], 1, 0, mm)
         else:
-          y = jax.nn.relu(_conv(x, f[f"{pre}/conv1"], stride, 1, mm))
-          y = _conv(y, f[f"{pre}/conv2"], 1, 1, mm)
+          y = jax.nn.relu(conv3x3(f, f"{pre}/conv1", x, stride))
+          y = conv3x3(f, f"{pre}/conv2", y, 1)
         x = jax.nn.relu(y + idt)
     return jnp.mean(x, axis=(1, 2))
 

@@ -54,6 +54,7 @@ class Policy:
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
     fold_batchnorm: bool | None = None,
     cpu_kernels: str = "xla",
+    winograd: bool | None = None,
   ):
     """Builds the jitted function (see `Policy.load` for the usual entry).
 
@@ -78,6 +79,9 @@ class Policy:
       cpu_kernels: on a CPU backend, which kernels run the convolutions and matrix products
         (`CPU_KERNELS`): ``"xla"`` XLA's own (the fastest at batch 1 here), ``"ynnpack"`` YNNPACK
         for both, ``"default"`` jaxlib's defaults; ignored on other backends.
+      winograd: with BatchNorm folded, compute the stride-1 3x3 convolutions with Winograd
+        F(2x2, 3x3) (`vipro_jax.deploy.winograd`; equal up to float rounding). None (default): on
+        a CPU with XLA's kernels (8-23 % faster at batch 1 on a 2-core CPU, docs/deploy.md).
     """
     import jax
     import jax.numpy as jnp
@@ -115,11 +119,18 @@ class Policy:
       fold_batchnorm = can_fold(model)
     self.folded = bool(fold_batchnorm)
     on_cpu = jax.default_backend() == "cpu"
+    if winograd is None:
+      winograd = self.folded and on_cpu and cpu_kernels == "xla"
+    if winograd and not self.folded:
+      raise ValueError("Policy: winograd=True needs the folded ResNet forward (fold_batchnorm)")
+    self.winograd = bool(winograd)
     if fold_batchnorm:
       # With XLA's own CPU kernels 1x1 convolutions ran faster as convolutions than as the 2-D
       # matrix products of the models' CPU option (which was tuned for training under YNNPACK).
       pointwise = False if (on_cpu and cpu_kernels == "xla") else None
-      encode, encoder_variables = fold_resnet(model, encoder_variables, pointwise)
+      encode, encoder_variables = fold_resnet(
+        model, encoder_variables, pointwise, winograd=self.winograd
+      )
     else:
       encode = lambda v, x: model.apply(v, x, train=False)  # noqa: E731
 
@@ -153,6 +164,7 @@ class Policy:
     warmup_shapes: Mapping[str, tuple[int, int]] | None = None,
     fold_batchnorm: bool | None = None,
     cpu_kernels: str = "xla",
+    winograd: bool | None = None,
     **model_overrides,
   ) -> "Policy":
     """Loads a policy file written by ``experiments.evaluate --save_policy``.
@@ -164,6 +176,7 @@ class Policy:
       fold_batchnorm: fold the encoder's BatchNorms into its convolutions (ResNets only; None:
         whenever the encoder is a feature ResNet).
       cpu_kernels: on a CPU, ``"xla"``, ``"ynnpack"`` or ``"default"`` kernels (see `Policy`).
+      winograd: Winograd F(2x2, 3x3) for the stride-1 3x3 convolutions (see `Policy`).
       **model_overrides: encoder fields to replace (e.g. ``fused_batchnorm=False``).
 
     Returns:
@@ -196,6 +209,7 @@ class Policy:
       warmup_shapes=warmup_shapes,
       fold_batchnorm=fold_batchnorm,
       cpu_kernels=cpu_kernels,
+      winograd=winograd,
     )
 
   # ------------------------------------------------------------------------------------ acting
