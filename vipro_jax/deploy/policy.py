@@ -81,7 +81,7 @@ class Policy:
         for both, ``"default"`` jaxlib's defaults; ignored on other backends.
       winograd: with BatchNorm folded, compute the stride-1 3x3 convolutions with Winograd
         F(2x2, 3x3) (`vipro_jax.deploy.winograd`; equal up to float rounding). None (default): on
-        a CPU with XLA's kernels (8-23 % faster at batch 1 on a 2-core CPU, docs/deploy.md).
+        a CPU with XLA's kernels (1.08-1.24x faster at batch 1 on a 2-core CPU, docs/deploy.md).
     """
     import jax
     import jax.numpy as jnp
