@@ -32,10 +32,11 @@ def winograd_kernel(w) -> np.ndarray:
 
 
 def _combine(rows, m):
-  """``m @ rows`` for a small constant matrix as adds and scalings (XLA fuses them)."""
+  """``m @ rows`` for a small constant matrix as adds and scalings (XLA fuses them); a Python
+  float keeps the rows' dtype."""
   out = []
   for coef in m:
-    terms = [c * r if c not in (1, -1) else (r if c == 1 else -r) for c, r in zip(coef, rows) if c]
+    terms = [r if c == 1 else -r if c == -1 else float(c) * r for c, r in zip(coef, rows) if c != 0]
     acc = terms[0]
     for t in terms[1:]:
       acc = acc + t
