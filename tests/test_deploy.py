@@ -339,9 +339,9 @@ def _compiled_text(p, frame, proprio):
 
 
 def test_cpu_kernel_choices_act_alike(trained, policy):
-  # As loaded on a CPU: BatchNorm folded, XLA's own kernels (no YNNPACK fusion in the compiled
-  # forward); folding off, YNNPACK kernels and jaxlib's defaults give the same actions up to float
-  # rounding.
+  # As loaded on a CPU: BatchNorm folded, Winograd 3x3s, XLA's own kernels (no YNNPACK fusion in
+  # the compiled forward); folding off, direct 3x3s, YNNPACK kernels and jaxlib's defaults give the
+  # same actions up to float rounding.
   assert policy.folded and policy.winograd and policy.compiler_options == CPU_KERNELS["xla"]
   with np.load(os.path.join(trained["task_dir"], "episode_1.npz")) as z:
     frames, proprio = z[f"pixels_{CAMERA}"][:6], z["proprio"][:6]

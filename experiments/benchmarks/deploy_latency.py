@@ -21,9 +21,9 @@ back-to-back calls ran slower, whichever backend came before); warm-up calls are
 p50/p95/p99 over ``--reps`` calls, p99/p50, the ratio torch p50 / backend p50 (> 1: faster than
 PyTorch), "cores busy" (the process's CPU time over the calls' wall time; 2.0: both cores of a
 2-core machine), the load average before and after. With ``--references=1`` two pieces of fixed
-work (`REFERENCES`) are timed in the same order: their p99/p50 is the machine's own jitter. Then the policy as loaded (``jax``) runs
-``--loop_steps`` ticks of `vipro_jax.deploy.control_loop` at ``--loop_hz``: its latency and missed
-deadlines. Timing lives here, never in tests.
+work (`REFERENCES`) are timed in the same order: their p99/p50 is the machine's own jitter. Then
+the policy as loaded (``jax``) runs ``--loop_steps`` ticks of `vipro_jax.deploy.control_loop` at
+``--loop_hz``: its latency and missed deadlines. Timing lives here, never in tests.
 """
 
 from __future__ import annotations
