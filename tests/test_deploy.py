@@ -420,8 +420,8 @@ def test_folded_resnet_matches_the_flax_forward():
     for winograd in (False, True):
       forward, folded = fold_resnet(model, v, winograd=winograd)
       got = np.asarray(jax.jit(forward)(folded, x))
-      # Features reach ~140 here: an absolute error of a few float32 ulps at that scale.
-      atol = 1e-6 * np.abs(want).max()
+      # Features reach ~140 here; Winograd's rounding gets a few float32 ulps at that scale.
+      atol = 1e-6 * np.abs(want).max() if winograd else 1e-5
       np.testing.assert_allclose(got, want, rtol=1e-4, atol=atol, err_msg=f"winograd={winograd}")
 
 

@@ -47,14 +47,14 @@ def main():
   for side, c in SHAPES:
     x = jnp.asarray(rng.standard_normal((args.batch, side, side, c), np.float32))
     w = (rng.standard_normal((3, 3, c, c)) / np.sqrt(9 * c)).astype(np.float32)
-    b = jnp.asarray(rng.standard_normal(c).astype(np.float32))
+    u = jnp.asarray(winograd_kernel(w))
+    w, b = jnp.asarray(w), jnp.asarray(rng.standard_normal(c).astype(np.float32))
     fd = jax.jit(direct, compiler_options=opts)
     fw = jax.jit(winograd, compiler_options=opts)
-    want = np.asarray(fd(x, jnp.asarray(w), b))
-    got = np.asarray(fw(x, jnp.asarray(winograd_kernel(w)), b))
+    want, got = np.asarray(fd(x, w, b)), np.asarray(fw(x, u, b))
     err[(side, c)] = float(np.abs(got - want).max() / np.abs(want).max())
-    cases.append(((side, c, "direct"), fd, (x, jnp.asarray(w), b)))
-    cases.append(((side, c, "winograd"), fw, (x, jnp.asarray(winograd_kernel(w)), b)))
+    cases.append(((side, c, "direct"), fd, (x, w, b)))
+    cases.append(((side, c, "winograd"), fw, (x, u, b)))
   times = {k: [] for k, _, _ in cases}
   for _ in range(args.reps):
     for i in rng.permutation(len(cases)):

@@ -70,17 +70,25 @@ def _max_pool_3x3_s2(x):
   return out
 
 
-def _stride1_3x3(depth) -> list[str]:
-  """The paths of a ResNet's stride-1 3x3 convolutions (those Winograd F(2x2, 3x3) covers)."""
-  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES
+def _blocks(depth):
+  """``(path prefix, stride)`` of each residual block of a ResNet, in order (torchvision v1.5:
+  the first block of stages 2-4 strides)."""
+  from vipro_jax.models.resnet import STAGE_SIZES
 
-  out = []
   for stage, n in enumerate(STAGE_SIZES[depth]):
     for b in range(n):
-      strided = stage > 0 and b == 0
-      convs = ["conv2"] if BOTTLENECK[depth] else ["conv1", "conv2"]
-      out += [f"layer{stage + 1}_{b}/{c}" for c in convs if not (strided and c == convs[0])]
-  return out
+      yield f"layer{stage + 1}_{b}", 2 if stage > 0 and b == 0 else 1
+
+
+def _stride1_3x3(depth) -> list[str]:
+  """The paths of a ResNet's stride-1 3x3 convolutions (those Winograd F(2x2, 3x3) covers)."""
+  from vipro_jax.models.resnet import BOTTLENECK
+
+  # The strided 3x3 is a bottleneck's conv2 and a basic block's conv1.
+  convs = ["conv2"] if BOTTLENECK[depth] else ["conv1", "conv2"]
+  return [
+    f"{pre}/{c}" for pre, stride in _blocks(depth) for c in convs if stride == 1 or c != convs[0]
+  ]
 
 
 def can_fold(model) -> bool:
@@ -106,7 +114,7 @@ def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None, winog
     ``(forward, folded)``: ``forward(folded, x f32[B, H, W, 3]) -> f32[B, num_features]``.
     ValueError for a model with a classifier (``num_classes``) or a non-ResNet.
   """
-  from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES
+  from vipro_jax.models.resnet import BOTTLENECK
 
   if not can_fold(model):
     raise ValueError(f"fold_resnet: needs a feature ResNet, got {type(model).__name__}")
@@ -129,21 +137,18 @@ def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None, winog
   def forward(f, x):
     x = jax.nn.relu(_conv(x.astype(jnp.float32), f["conv1"], 2, 3, mm))
     x = _max_pool_3x3_s2(x)
-    for stage, n in enumerate(STAGE_SIZES[depth]):
-      for b in range(n):
-        pre = f"layer{stage + 1}_{b}"
-        stride = 2 if stage > 0 and b == 0 else 1
-        idt = x
-        if f"{pre}/downsample_conv" in f:
-          idt = _conv(x, f[f"{pre}/downsample_conv"], stride, 0, mm)
-        if BOTTLENECK[depth]:
-          y = jax.nn.relu(_conv(x, f[f"{pre}/conv1"], 1, 0, mm))
-          y = jax.nn.relu(conv3x3(f, f"{pre}/conv2", y, stride))
-          y = _conv(y, f[f"{pre}/conv3"], 1, 0, mm)
-        else:
-          y = jax.nn.relu(conv3x3(f, f"{pre}/conv1", x, stride))
-          y = conv3x3(f, f"{pre}/conv2", y, 1)
-        x = jax.nn.relu(y + idt)
+    for pre, stride in _blocks(depth):
+      idt = x
+      if f"{pre}/downsample_conv" in f:
+        idt = _conv(x, f[f"{pre}/downsample_conv"], stride, 0, mm)
+      if BOTTLENECK[depth]:
+        y = jax.nn.relu(_conv(x, f[f"{pre}/conv1"], 1, 0, mm))
+        y = jax.nn.relu(conv3x3(f, f"{pre}/conv2", y, stride))
+        y = _conv(y, f[f"{pre}/conv3"], 1, 0, mm)
+      else:
+        y = jax.nn.relu(conv3x3(f, f"{pre}/conv1", x, stride))
+        y = conv3x3(f, f"{pre}/conv2", y, 1)
+      x = jax.nn.relu(y + idt)
     return jnp.mean(x, axis=(1, 2))
 
   return forward, folded

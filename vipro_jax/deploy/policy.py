@@ -119,15 +119,16 @@ class Policy:
       fold_batchnorm = can_fold(model)
     self.folded = bool(fold_batchnorm)
     on_cpu = jax.default_backend() == "cpu"
+    xla_cpu = on_cpu and cpu_kernels == "xla"
     if winograd is None:
-      winograd = self.folded and on_cpu and cpu_kernels == "xla"
+      winograd = self.folded and xla_cpu
     if winograd and not self.folded:
       raise ValueError("Policy: winograd=True needs the folded ResNet forward (fold_batchnorm)")
     self.winograd = bool(winograd)
     if fold_batchnorm:
       # With XLA's own CPU kernels 1x1 convolutions ran faster as convolutions than as the 2-D
       # matrix products of the models' CPU option (which was tuned for training under YNNPACK).
-      pointwise = False if (on_cpu and cpu_kernels == "xla") else None
+      pointwise = False if xla_cpu else None
       encode, encoder_variables = fold_resnet(
         model, encoder_variables, pointwise, winograd=self.winograd
       )
