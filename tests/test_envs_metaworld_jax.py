@@ -154,11 +154,11 @@ def test_start_bank_equals_native_resets(task):
   # Same seeds again (rows in another order): identical rows, independent of history.
   again = jt.start_bank([11, 3])
   np.testing.assert_array_equal(again["qpos"], bank["qpos"][[2, 0]])
-  if task in ("drawer-open", "bin-picking"):
-    # No colliding cylinders: the adapted model is the stock one, so the default env agrees too.
-    nat = E.make("metaworld", task, num_envs=3, render=False)
-    np.testing.assert_array_equal(bank["obs"], nat.reset(seeds)["state"])
-    nat.close()
+  # The stock model (the native default) draws the same goals from the same seeds; objects may
+  # settle differently on the MJX scene, whose contacts and solver differ.
+  nat = E.make("metaworld", task, num_envs=3, render=False)
+  np.testing.assert_array_equal(bank["obs"][:, 36:], nat.reset(seeds)["state"][:, 36:])
+  nat.close()
 
 
 def test_bad_inputs():
