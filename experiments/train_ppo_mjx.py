@@ -1,4 +1,4 @@
-"""brax PPO on MJX (state observation): ``python -m experiments.train_ppo_mjx --config=experiments/configs/ppo_mjx.py:tiny|paper --workdir=DIR``.
+"""brax PPO on MJX (state observation): ``python -m experiments.train_ppo_mjx --config=experiments/configs/ppo_mjx.py:tiny|cpu|paper --workdir=DIR``.
 
 Flags override config values (``--config.task=hammer``, ``--config.ppo.num_envs=2048``). Writes
 DIR/config.json, DIR/progress.jsonl, DIR/checkpoints/ and DIR/results/<cell>.json, which
@@ -30,9 +30,18 @@ def main(argv):
 
   verbosity.quiet()
   del argv
+  from vipro_jax.envs import mjx_compile
+
+  config = _CONFIG.value
+  # brax jits the trainer itself: the MJX compile options go in through XLA_FLAGS, set before
+  # the first compile (this process compiles MJX programs and small MLPs only).
+  settings = mjx_compile.configure_process(
+    str(config.compile_mode), None if config.compilation_cache else ""
+  )
+  print(f"[ppo_mjx] {settings}", flush=True)
   from vipro_jax.policies import brax_ppo
 
-  result = brax_ppo.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+  result = brax_ppo.train_and_evaluate(config, _WORKDIR.value)
   summary = {k: result[k] for k in ("cell", "best_success", "final_success", "wall_s")}
   print(json.dumps(summary, sort_keys=True))
 

@@ -1,9 +1,9 @@
-"""MJX backend vs native MuJoCo on the same (MJX-adapted) model, same starts and same actions.
+"""MJX backend vs native MuJoCo on the same MJX scene, same starts and same actions; the scenes
+against the stock models (the expert's success, its actions replayed on MJX).
 
-MJX compiles slowly on CPU (drawer-open: ~6 min on this shared 2-core machine with the default
-XLA options), so every test here is marked slow; run them with
-`pytest tests/test_envs_mjx.py -m slow -q`. The tests that do not compile MJX (model adaptation,
-loading) stay in the default run.
+On the task scenes an MJX step compiles in about half a minute on this CPU, so one short parity
+run stays in the default suite; whole episodes of every task are slow
+(`pytest tests/test_envs_mjx.py -m slow -q`).
 """
 
 import mujoco
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import vipro_jax.envs as E
-from vipro_jax.envs import experts
+from vipro_jax.envs import experts, mjx_scene
 from vipro_jax.envs import metaworld as M
 
 # Tolerances from drawer-open / hammer (docs/measurements.md): MJX's convex-mesh collisions and
@@ -33,6 +33,8 @@ def test_colliding_cylinders_become_prisms(task):
     ]
 
   spec = M.build_spec(task, for_mjx=False)
+  # The cylinders that still collide in the task's MJX scene are the ones made prisms.
+  mjx_scene.apply_recipe(spec, M.MJX_RECIPES[task])
   cyl = colliding_cylinders(spec)
   assert len(cyl) > 0
   spec2 = M.build_spec(task, for_mjx=True)
@@ -143,7 +145,6 @@ def _native_vs_mjx(task, seeds, n_steps, actions_fn):
   return np.array(errs), np.array(flags_n), np.array(flags_m)
 
 
-@pytest.mark.slow
 def test_mjx_matches_native_short_drawer_open():
   """Two envs (different drawer poses -> batched model fields), 4 random steps."""
   rng = np.random.default_rng(0)
@@ -151,6 +152,20 @@ def test_mjx_matches_native_short_drawer_open():
   errs, fn, fm = _native_vs_mjx("drawer-open", [3, 4], 4, lambda t, o: acts[t])
   assert errs.max() < SHORT_ATOL, errs
   np.testing.assert_array_equal(fn, fm)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", M.TASKS)
+def test_scene_keeps_the_expert_and_mjx_tracks_it(task):
+  """20 seeds: the expert natively on the MJX scene at >= 0.9 of its stock-model rate; its actions
+  replayed on MJX keep the final success flags and track the native rewards (Pearson r >= 0.98)."""
+  from experiments.investigations import mjx_scene_parity
+
+  res = mjx_scene_parity.task_parity("metaworld", task, 20)
+  assert res["stock_success"] >= 0.9, res
+  assert res["scene_over_stock"] >= 0.9, res
+  assert res["final_flags_equal"] >= 0.9, res
+  assert res["reward_r_pooled"] >= 0.98, res
 
 
 @pytest.mark.slow

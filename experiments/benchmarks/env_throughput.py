@@ -1,9 +1,10 @@
 r"""Environment throughput: native steps/s (with / without rendering, per camera), render fps, MJX.
 
   python -m experiments.benchmarks.env_throughput --suite=metaworld --task=drawer-open \
-      [--num_envs=1,2,8] [--threads=1,2] [--image_size=256] [--steps=200] \
-      [--mjx_batches=1,64] [--mjx_steps=3] [--mjx_reps=3] [--solver_iterations=0] [--no_mjx]
-      [--no_native] [--gpu] [--out=results.json]
+      [--num_envs=1,4] [--threads=1,2] [--image_size=256] [--steps=200] \
+      [--mjx_batches=64,256] [--mjx_steps=10] [--mjx_reps=3] [--impls=jax,warp] \
+      [--compile_modes=fast_compile,xla_default] [--cache_dir=DIR] [--solver_iterations=0] \
+      [--no_mjx] [--no_native] [--gpu] [--out=results.json]
 
 Measures, each after a warm-up:
 * native env steps/s without and with rendering (first camera) for each (num_envs, threads or
@@ -11,11 +12,12 @@ Measures, each after a warm-up:
   (frame_skip substeps = one env step);
 * native env steps/s with rendering of ONE camera, for each camera, and render fps (frames/s of
   `BatchRenderer.render` alone) at --image_size;
-* MJX: env steps/s of the pure-JAX env (`jax_env.batched_rollout`: physics AND task logic, one
-  jitted `lax.scan` of --mjx_steps vmapped steps, median of --mjx_reps) at each batch in
-  --mjx_batches, compile time separately, and the ratio to the native backend's one-env,
-  one-thread env steps/s (`native_env_steps_per_s_n1_thr1_norender`, task logic included); plus
-  with --mjx_api, `MjxBatchedEnv.step` (host actions in, host obs out) at the first batch.
+* MJX, on the task's MJX scene: env steps/s of `MjxEnv.step` (physics, frame skip AND task
+  logic, one jitted `lax.scan` of --mjx_steps vmapped steps, median of --mjx_reps) for each
+  --impls x --compile_modes x --mjx_batches, compile seconds separately, and the ratio to the
+  native backend's env steps/s on one core (`native_env_steps_per_s_n1_thr1_norender`) and on
+  both cores (the best ``..._proc2_norender``: one process per core), measured in the same run.
+  `--cache_dir` turns on jax's persistent compilation cache: a second run reads its compiles.
 `--gpu` uses the defaults for a lent accelerator (MJX batches 1, 64, 1024, 4096; 20 steps).
 """
 
@@ -39,13 +41,13 @@ flags.DEFINE_list("workers", ["threads", "processes"], "native parallelism kinds
 flags.DEFINE_bool("batched_render", True, "also time batched steps with rendering (1 camera)")
 flags.DEFINE_integer("image_size", 256, "render size")
 flags.DEFINE_integer("steps", 200, "native env steps per measurement")
-flags.DEFINE_list("mjx_batches", ["1", "64"], "MJX batch sizes")
-flags.DEFINE_integer("mjx_steps", 3, "MJX env steps per scan (one measurement)")
+flags.DEFINE_list("mjx_batches", ["64", "256"], "MJX batch sizes")
+flags.DEFINE_integer("mjx_steps", 10, "MJX env steps per scan (one measurement)")
 flags.DEFINE_integer("mjx_reps", 3, "MJX measurements per batch (median)")
-flags.DEFINE_integer("solver_iterations", 0, "MJX solver + line-search iterations (0 = model's)")
-flags.DEFINE_bool(
-  "mjx_api", False, "also time MjxBatchedEnv.step (host round trip; one more compile)"
-)
+flags.DEFINE_integer("solver_iterations", 0, "MJX solver + line-search iterations (0 = scene's)")
+flags.DEFINE_list("impls", ["jax", "warp"], "MJX implementations (warp: skipped if not installed)")
+flags.DEFINE_list("compile_modes", ["fast_compile"], "mjx_compile modes timed")
+flags.DEFINE_string("cache_dir", "", "persistent compilation cache directory (default: off)")
 flags.DEFINE_bool("no_mjx", False, "skip MJX")
 flags.DEFINE_bool("no_native", False, "skip native")
 flags.DEFINE_bool("gpu", False, "accelerator defaults (MJX batches up to 4096)")
@@ -130,14 +132,40 @@ def bench_native(suite, task, results):
     env.close()
 
 
+def mjx_rollout(env, mode: str):
+  """jit(states, actions f32[T, N, A]) -> (states, rewards f32[T, N]): T steps of N envs (physics,
+  frame skip and task logic) in one `lax.scan`, compiled with `mjx_compile` mode `mode`.
+
+  Args:
+    env: an `MjxEnv`.
+    mode: a compile mode.
+
+  Returns:
+    The jitted function.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+
+  from vipro_jax.envs import mjx_compile  # pylint: disable=import-outside-toplevel
+
+  def run(states, actions):
+    def body(s, a):
+      s = jax.vmap(env.step)(s, a)
+      return s, s.reward
+
+    return jax.lax.scan(body, states, actions)
+
+  return mjx_compile.jit(run, mode=mode)
+
+
 def bench_mjx(suite, task, results, batches, steps):
-  """Pure-JAX env (physics + task logic) steps/s: one jitted scan of `steps` vmapped env steps.
+  """MJX env steps/s (physics + task logic + frame skip, one jitted scan of `steps` vmapped env
+  steps), per impl x compile mode x batch: compile seconds and the median of --mjx_reps runs.
 
   Args:
     suite: the suite.
     task: the task.
-    results: dict filled in place: per batch compile seconds and env steps/s, the JAX backend
-      and devices (and the `MjxBatchedEnv` API's steps/s with ``--mjx_api``).
+    results: dict filled in place (keys ``mjx_{impl}_{mode}_compile_s_b{B}`` and
+      ``mjx_{impl}_{mode}_env_steps_per_s_b{B}``; ``mjx_{impl}_skipped`` with the reason).
     batches: the batch sizes timed.
     steps: env steps per scan.
 
@@ -146,51 +174,45 @@ def bench_mjx(suite, task, results, batches, steps):
   """
   import jax  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import (  # pylint: disable=import-outside-toplevel
-    jax_env,
-    jax_task,
-    mjx_backend,  # pylint: disable=import-outside-toplevel
-  )
+  from vipro_jax.envs import mjx_compile, mjx_env  # pylint: disable=import-outside-toplevel
 
   results["jax_backend"] = jax.default_backend()
   results["jax_devices"] = [str(dv) for dv in jax.devices()]
-  jt = jax_task.make_jax_task(suite, task)
-  env = jax_env.JaxEnv(
-    jt,
-    solver_iterations=FLAGS.solver_iterations or None,
-    ls_iterations=FLAGS.solver_iterations or None,
-  )
-  results["mjx_solver_iterations"] = int(env.mj_model.opt.iterations)
-  bank = jt.start_bank(list(range(min(max(batches), 64))))
-  rollout = jax_env.batched_rollout(env)
-  reset = jax.jit(jax.vmap(env.reset))
+  if FLAGS.cache_dir:
+    results["compilation_cache"] = mjx_compile.enable_cache(FLAGS.cache_dir)
   rng = np.random.default_rng(0)
-  for b in batches:
-    idx = np.arange(b) % len(bank["qpos"])
-    states = reset({k: v[idx] for k, v in bank.items()})
-    acts = rng.uniform(-1, 1, (steps, b, jt.action_dim)).astype(np.float32)
-    t = time.perf_counter()
-    run = rollout.lower(states, acts).compile()
-    results[f"mjx_compile_s_b{b}"] = time.perf_counter() - t
-    jax.block_until_ready(run(states, acts))
-    ts = []
-    for _ in range(FLAGS.mjx_reps):
-      t = time.perf_counter()
-      jax.block_until_ready(run(states, acts))
-      ts.append(time.perf_counter() - t)
-    results[f"mjx_env_steps_per_s_b{b}"] = b * steps / float(np.median(ts))
-    print({k: v for k, v in results.items() if k.endswith(f"_b{b}")}, flush=True)
-  if FLAGS.mjx_api and not FLAGS.solver_iterations:
-    # The BatchedEnv API (host actions in, host obs out) at the first batch size.
-    b = batches[0]
-    envb = mjx_backend.MjxBatchedEnv(suite, task, num_envs=b, cameras=(), render=False)
-    envb.reset(list(range(b)))
-    envb.step(_rand_actions(rng, b, envb.action_dim))
-    t = time.perf_counter()
-    for _ in range(steps):
-      envb.step(_rand_actions(rng, b, envb.action_dim))
-    results[f"mjx_batchedenv_steps_per_s_b{b}"] = b * steps / (time.perf_counter() - t)
-    envb.close()
+  for impl in FLAGS.impls:
+    try:
+      mjx_env.check_impl(impl, "env_throughput")
+    except ImportError as e:
+      results[f"mjx_{impl}_skipped"] = str(e)
+      print(f"mjx impl={impl}: skipped ({e})", flush=True)
+      continue
+    overrides = {"impl": impl}
+    if FLAGS.solver_iterations:
+      overrides.update(iterations=FLAGS.solver_iterations, ls_iterations=FLAGS.solver_iterations)
+    env = mjx_env.make_brax_env(suite, task, seeds=list(range(64)), **overrides)
+    results["mjx_solver_iterations"] = int(env.mj_model.opt.iterations)
+    results["mjx_ls_iterations"] = int(env.mj_model.opt.ls_iterations)
+    for mode in FLAGS.compile_modes:
+      run_fn = mjx_rollout(env, mode)
+      for b in batches:
+        tag = f"mjx_{impl}_{mode}"
+        keys = jax.random.split(jax.random.PRNGKey(0), b)
+        states = jax.jit(jax.vmap(env.reset))(keys)
+        acts = rng.uniform(-1, 1, (steps, b, env.action_size)).astype(np.float32)
+        t = time.perf_counter()
+        run = run_fn.lower(states, acts).compile()
+        results[f"{tag}_compile_s_b{b}"] = time.perf_counter() - t
+        jax.block_until_ready(run(states, acts))
+        ts = []
+        for _ in range(FLAGS.mjx_reps):
+          t = time.perf_counter()
+          jax.block_until_ready(run(states, acts))
+          ts.append(time.perf_counter() - t)
+        results[f"{tag}_env_steps_per_s_b{b}"] = b * steps / float(np.median(ts))
+        results[f"{tag}_ms_per_step_b{b}"] = 1000 * float(np.median(ts)) / steps
+        print({k: round(v, 2) for k, v in results.items() if k.startswith(tag)}, flush=True)
 
 
 def main(argv):
@@ -216,11 +238,21 @@ def main(argv):
     batches = [1, 64, 1024, 4096] if FLAGS.gpu else [int(x) for x in FLAGS.mjx_batches]
     steps = max(FLAGS.mjx_steps, 20) if FLAGS.gpu else FLAGS.mjx_steps
     bench_mjx(FLAGS.suite, FLAGS.task, results, batches, steps)
-    ref = results.get("native_env_steps_per_s_n1_thr1_norender")
-    for b in batches:
-      k = f"mjx_env_steps_per_s_b{b}"
-      if ref and k in results:
-        results[f"mjx_vs_native_1core_b{b}"] = results[k] / ref
+    refs = {
+      "1core": results.get("native_env_steps_per_s_n1_thr1_norender"),
+      "2cores": max(
+        [
+          v
+          for k, v in results.items()
+          if k.startswith("native_env_steps_per_s_n") and k.endswith("_proc2_norender")
+        ]
+        or [0.0]
+      ),
+    }
+    for k in [k for k in results if "_env_steps_per_s_b" in k and k.startswith("mjx_")]:
+      for name, ref in refs.items():
+        if ref:
+          results[k.replace("_env_steps_per_s_", f"_vs_native_{name}_")] = results[k] / ref
   for k, v in results.items():
     print(f"{k}: {round(v, 2) if isinstance(v, float) else v}")
   if FLAGS.out:

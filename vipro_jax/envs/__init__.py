@@ -24,19 +24,19 @@ from vipro_jax.envs.registry import (  # noqa: E402
 
 
 def make_brax_env(suite: str, task: str, **kwargs):
-  """`vipro_jax.envs.brax_env.make_brax_env` (imported on first use: it needs jax and brax).
+  """`vipro_jax.envs.mjx_env.make_brax_env` (imported on first use: it needs jax and brax).
 
   Args:
     suite: a suite with a pure-JAX core.
     task: one of its tasks.
-    **kwargs: passed on (``seeds``, ...).
+    **kwargs: passed on (``seeds``, ``config``, env settings).
 
   Returns:
-    The brax env.
+    The brax env (`mjx_env.MjxEnv`).
   """
-  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs import mjx_env  # pylint: disable=import-outside-toplevel
 
-  return brax_env.make_brax_env(suite, task, **kwargs)
+  return mjx_env.make_brax_env(suite, task, **kwargs)
 
 
 __all__ = [

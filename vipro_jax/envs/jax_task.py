@@ -8,6 +8,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import flax.struct
 import jax
+import ml_collections
 import numpy as np
 
 from vipro_jax.envs import suites
@@ -56,10 +57,17 @@ class JaxTask(Protocol):
   model_fields: tuple[str, ...]  # mjx.Model fields set per episode (from the bank); () if none
 
   def mj_model(self) -> Any:
-    """Host: the MJX-adapted `mujoco.MjModel` (the same one the native backend can use).
+    """Host: the task's MJX scene as a `mujoco.MjModel` (the native backend can run it too).
 
     Returns:
       The compiled `mujoco.MjModel`, cameras included.
+    """
+
+  def default_config(self) -> ml_collections.ConfigDict:
+    """The MJX env settings of this task (`env_config`, changed where the task needs it).
+
+    Returns:
+      See `env_config`.
     """
 
   def start_bank(self, seeds) -> dict[str, np.ndarray]:
@@ -158,6 +166,32 @@ class JaxTask(Protocol):
     Returns:
       bool[].
     """
+
+
+def env_config(task: JaxTask, timestep: float) -> ml_collections.ConfigDict:
+  """The MJX env settings every task starts from (mujoco_playground's ``default_config()``).
+
+  Args:
+    task: the task core (its horizon and frame skip).
+    timestep: the scene's physics timestep (s).
+
+  Returns:
+    ``ctrl_dt`` / ``sim_dt`` (s, informative: the scene sets them), ``episode_length`` (env
+    steps; a truncation, not a terminal), ``impl`` ("jax" | "warp", for ``mjx.put_model``),
+    ``compile_mode`` ("fast_compile" | "xla_default", `vipro_jax.envs.mjx_compile`),
+    ``iterations`` / ``ls_iterations`` (0 = the scene's own solver caps).
+  """
+  return ml_collections.ConfigDict(
+    dict(
+      ctrl_dt=float(timestep) * int(task.frame_skip),
+      sim_dt=float(timestep),
+      episode_length=int(task.horizon),
+      impl="jax",
+      compile_mode="fast_compile",
+      iterations=0,
+      ls_iterations=0,
+    )
+  )
 
 
 def jax_task_available(suite: str) -> bool:

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs import kitchen as K
-from vipro_jax.envs.jax_task import BANK_DATA_FIELDS, TaskState
+from vipro_jax.envs.jax_task import BANK_DATA_FIELDS, TaskState, env_config
 
 STATE_DIM = 62  # qpos (30) + qvel (29) + desk offset (3)
 # Physics fields of a start (what `KitchenTask.reset` writes; everything else is derived).
@@ -68,6 +68,10 @@ class KitchenJaxTask:
       The task's `mujoco.MjModel` itself (not a copy; its ``body_pos`` holds the XML desk pose).
     """
     return self._model
+
+  def default_config(self):
+    """See JaxTask.default_config; the kitchen's episodes and control period."""
+    return env_config(self, self._model.opt.timestep)
 
   def start_bank(self, seeds: Sequence[int]) -> dict[str, np.ndarray]:
     """Starts of the numpy core's seeded reset, one per seed (host).

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs import metaworld as mw
-from vipro_jax.envs.jax_task import TaskState
+from vipro_jax.envs.jax_task import TaskState, env_config
 
 TASKS = mw.TASKS
 _OBS_OBJ_MAX_LEN = 14  # SawyerXYZEnv._obs_obj_max_len
@@ -267,12 +267,16 @@ class MetaWorldJaxTask:
 
   # --- host ------------------------------------------------------------------------------------
   def mj_model(self) -> mujoco.MjModel:
-    """A fresh copy of the MJX-adapted model (base object/goal poses, metaworld's mocap welds).
+    """A fresh copy of the task's MJX scene (base object/goal poses, metaworld's mocap welds).
 
     Returns:
-      A `mujoco.MjModel`, ``copy.copy`` of the task's adapted model.
+      A `mujoco.MjModel`, ``copy.copy`` of the scene (`metaworld.MJX_RECIPES`).
     """
     return copy.copy(self._model)
+
+  def default_config(self):
+    """See JaxTask.default_config; MetaWorld's 500-step episodes, 12.5 ms control period."""
+    return env_config(self, self._model.opt.timestep)
 
   def start_bank(self, seeds: Sequence[int]) -> dict[str, np.ndarray]:
     """The numpy core's seeded reset of every seed (on the adapted model), stacked.

@@ -1,5 +1,5 @@
-"""MJX backend of `vipro_jax.envs.base.BatchedEnv` over a pure-JAX task core:
-`jit(vmap(JaxEnv.step))` for N envs, with the native backend's obs / reward / done / info keys.
+"""MJX backend of `vipro_jax.envs.base.BatchedEnv` over a pure-JAX task core on its MJX scene:
+`jit(vmap(MjxEnv.step))` for N envs, with the native backend's obs / reward / done / info keys.
 """
 
 from __future__ import annotations
@@ -12,52 +12,46 @@ import numpy as np
 
 from vipro_jax.envs import rendering
 from vipro_jax.envs.base import BatchedEnv, EnvSpec, step_info
-from vipro_jax.envs.jax_env import JaxEnv
 
 # Physics fields `physics_state()` copies back to the host.
 STATE_FIELDS = ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart", "time")
 
 
 @functools.lru_cache(maxsize=None)
-def compiled_env(
-  suite: str,
-  task: str,
-  horizon: int | None = None,
-  solver_iterations: int | None = None,
-  ls_iterations: int | None = None,
-) -> tuple[JaxEnv, Any, Any]:
-  """The compiled env of a task, shared within the process.
+def compiled_env(suite: str, task: str, overrides: tuple = ()) -> tuple[Any, Any, Any]:
+  """The env of a task and its jitted batch functions, shared within the process.
 
   Args:
     suite, task: the task.
-    horizon: episode length (default the task's).
-    solver_iterations, ls_iterations: solver caps (`JaxEnv`).
+    overrides: sorted ``(field, value)`` pairs of its `mjx_env.default_config` to change.
 
   Returns:
-    ``(JaxEnv, jit(vmap(reset)), jit(vmap(step)))``.
+    ``(MjxEnv, jit(vmap(start)), jit(vmap(step)))``, compiled with the env's compile mode.
   """
   import jax  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs.jax_task import make_jax_task  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs import mjx_compile, mjx_env  # pylint: disable=import-outside-toplevel
 
-  env = JaxEnv(
-    make_jax_task(suite, task),
-    horizon=horizon,
-    solver_iterations=solver_iterations,
-    ls_iterations=ls_iterations,
+  env = mjx_env.make_brax_env(suite, task, seeds=[0], **dict(overrides))
+  mode = env.compile_mode
+  return (
+    env,
+    mjx_compile.jit(jax.vmap(env.start), mode=mode),
+    mjx_compile.jit(jax.vmap(env.step), mode=mode),
   )
-  return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
 
 
 class MjxBatchedEnv(BatchedEnv):
   """N envs of one task stepped by one jitted, vmapped pure-JAX step.
 
   ``reset(seeds)`` builds the start rows on the host (``start_bank(seeds)``, the numpy core's
-  seeded resets) and maps them onto the device with ``jit(vmap(JaxEnv.reset))``; ``step`` checks
-  the actions on the host, runs one ``jit(vmap(JaxEnv.step))`` call (physics and task logic on
-  the device) and copies obs / reward / flags back. Pixels are rendered on the host (native
-  renderer, kinematics of the device state) only when ``render=True`` or ``render()`` is called.
-  The jitted functions are cached per (suite, task, options) and process (`compiled_env`).
+  seeded resets) and maps them onto the device with ``jit(vmap(MjxEnv.start))``; ``step`` checks
+  the actions on the host, runs one ``jit(vmap(MjxEnv.step))`` call (physics and task logic on
+  the device) and copies obs / reward / flags back; ``done`` is True from the env's
+  ``episode_length`` on. Pixels are rendered on the host (native renderer, kinematics of the
+  device state) only when ``render=True`` or ``render()`` is called. The jitted functions are
+  cached per (suite, task, settings) and process (`compiled_env`); ``**env_settings`` change
+  fields of `mjx_env.default_config` (``episode_length``, ``iterations``, ``impl``, ...).
   """
 
   def __init__(
@@ -70,17 +64,15 @@ class MjxBatchedEnv(BatchedEnv):
     render: bool = True,
     seed: int = 0,
     device=None,
-    horizon: int | None = None,
-    solver_iterations: int | None = None,
-    ls_iterations: int | None = None,
+    **env_settings,
   ):
     import jax  # pylint: disable=import-outside-toplevel
 
     self._jax = jax
     env, self._reset_fn, self._step_fn = compiled_env(
-      suite, task, horizon, solver_iterations, ls_iterations
+      suite, task, tuple(sorted(env_settings.items()))
     )
-    self.jax_env = env
+    self.mjx_env = env
     self.task_core = env.task
     self.model_fields = env.model_fields
     self.device = device or jax.devices()[0]
@@ -114,12 +106,12 @@ class MjxBatchedEnv(BatchedEnv):
   @property
   def _dev(self):
     """The batched mjx.Data of the current step."""
-    return None if self._state is None else self._state.data
+    return None if self._state is None else self._state.pipeline_state
 
   @property
   def _dev_fields(self) -> tuple:
     """The batched per-episode model fields, in `model_fields` order."""
-    return tuple(self._state.fields[f] for f in self.model_fields)
+    return tuple(self._state.info["model_fields"][f] for f in self.model_fields)
 
   def physics_state(self) -> dict[str, np.ndarray]:
     """Host copy of the batched physics state (after the last reset/step).
@@ -129,7 +121,7 @@ class MjxBatchedEnv(BatchedEnv):
     """
     if self._state is None:
       raise RuntimeError(f"{self._where}: call reset(seeds) first")
-    d = self._state.data
+    d = self._state.pipeline_state
     return {
       k: np.asarray(v)
       for k, v in self._jax.device_get({f: getattr(d, f) for f in STATE_FIELDS}).items()
@@ -140,7 +132,8 @@ class MjxBatchedEnv(BatchedEnv):
     """See BatchedEnv.reset; the starts are the numpy core's resets (`JaxTask.start_bank`)."""
     seeds = self._episode_seeds(seeds)
     bank = self.task_core.start_bank(seeds)
-    self._state = self._reset_fn(self._jax.device_put(bank, self.device))
+    keys = self._jax.random.split(self._jax.random.PRNGKey(self._seed), len(seeds))
+    self._state = self._reset_fn(self._jax.device_put(bank, self.device), keys)
     self._t[:] = 0
     self.last_seeds = list(seeds)
     return self._obs()
@@ -153,12 +146,17 @@ class MjxBatchedEnv(BatchedEnv):
     )
     s = self._state
     host = self._jax.device_get(
-      {"reward": s.reward, "done": s.done, "solved": s.solved, "success": s.success, "t": s.task.t}
+      {
+        "reward": s.reward,
+        "solved": s.metrics["solved"],
+        "success": s.metrics["success"],
+        "t": s.info["task_state"].t,
+      }
     )
     self._t = np.asarray(host["t"], np.int32).copy()
-    info = step_info(host["success"], host["solved"], self._t)
+    info = step_info(host["success"] > 0, host["solved"] > 0, self._t)
     reward = np.asarray(host["reward"], np.float32)
-    return self._obs(), reward, np.asarray(host["done"], bool), info
+    return self._obs(), reward, self._t >= self.mjx_env.horizon, info
 
   def _obs(self) -> dict[str, Any]:
     got = self._jax.device_get({k: self._state.obs[k] for k in ("proprio", "state")})
@@ -181,13 +179,13 @@ class MjxBatchedEnv(BatchedEnv):
         extra_flip=bool(getattr(self.task_core, "extra_flip", False)),
       )
       self._render_datas = [mujoco.MjData(self.host_model) for _ in range(self._n)]
-    d = self._state.data
+    d = self._state.pipeline_state
     host = self._jax.device_get(
       {
         "qpos": d.qpos,
         "mocap_pos": d.mocap_pos,
         "mocap_quat": d.mocap_quat,
-        "fields": self._state.fields,
+        "fields": self._state.info["model_fields"],
       }
     )
     fields = {f: host["fields"][f] for f in self.model_fields}

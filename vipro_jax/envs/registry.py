@@ -39,9 +39,9 @@ def make(
 ):
   """Returns a `BatchedEnv` of `num_envs` copies of (suite, task) (see vipro_jax.envs.base).
 
-  ``backend="mjx"`` runs the suite's pure-JAX task core (`mjx_backend.MjxBatchedEnv`) when it is
-  importable, else the host-loop MJX env (`mjx_hostloop`). Unknown names raise ValueError listing
-  the valid ones.
+  ``backend="mjx"`` runs the suite's pure-JAX task core on its MJX scene
+  (`mjx_backend.MjxBatchedEnv`; ``**backend_kwargs`` are `mjx_env.default_config` fields there);
+  a suite without one is a ValueError. Unknown names raise ValueError listing the valid ones.
 
   Args:
     suite: a suite name (`list_suites`), e.g. "metaworld" or "kitchen".
@@ -105,30 +105,23 @@ def make(
     )
   from vipro_jax.envs import jax_task  # pylint: disable=import-outside-toplevel
 
-  if jax_task.jax_task_available(suite):
-    if kw.get("for_mjx", True) is True:
-      kw.pop("for_mjx", None)  # implied: the JAX core always runs the MJX-adapted model
-    if kw:
-      raise ValueError(
-        f"make({suite!r}, backend='mjx'): core_kwargs {sorted(kw)} do not apply to the pure-JAX "
-        "task core (it always uses the MJX-adapted model)"
-      )
-    from vipro_jax.envs import mjx_backend  # pylint: disable=import-outside-toplevel
-
-    return mjx_backend.MjxBatchedEnv(
-      suite,
-      task,
-      num_envs=int(num_envs),
-      cameras=cams,
-      image_size=int(image_size),
-      render=render,
-      seed=seed,
-      **backend_kwargs,
+  if not jax_task.jax_task_available(suite):
+    raise ValueError(
+      f"make({suite!r}, backend='mjx'): the suite has no pure-JAX task core, so it cannot run on "
+      "MJX; use backend='native'"
     )
-  from vipro_jax.envs import mjx_hostloop  # pylint: disable=import-outside-toplevel
+  if kw.get("for_mjx", True) is True:
+    kw.pop("for_mjx", None)  # implied: the JAX core always runs the task's MJX scene
+  if kw:
+    raise ValueError(
+      f"make({suite!r}, backend='mjx'): core_kwargs {sorted(kw)} do not apply to the pure-JAX "
+      "task core (it always runs the task's MJX scene)"
+    )
+  from vipro_jax.envs import mjx_backend  # pylint: disable=import-outside-toplevel
 
-  return mjx_hostloop.HostLoopMjxBatchedEnv(
-    lambda: factory(task, **kw),
+  return mjx_backend.MjxBatchedEnv(
+    suite,
+    task,
     num_envs=int(num_envs),
     cameras=cams,
     image_size=int(image_size),

@@ -64,6 +64,28 @@ def cell(config: ml_collections.ConfigDict) -> protocol.Cell:
   )
 
 
+def env_settings(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """The MJX env settings a ppo_mjx config changes (0 / "" keep the task's default).
+
+  Args:
+    config: the ppo_mjx config.
+
+  Returns:
+    Keyword overrides of `vipro_jax.envs.mjx_env.default_config`.
+  """
+  out = {}
+  if int(config.horizon):
+    out["episode_length"] = int(config.horizon)
+  if int(config.solver_iterations):
+    out["iterations"] = int(config.solver_iterations)
+  if int(config.ls_iterations):
+    out["ls_iterations"] = int(config.ls_iterations)
+  for k in ("impl", "compile_mode"):
+    if config.get(k):
+      out[k] = str(config[k])
+  return out
+
+
 def _jsonable(metrics: dict) -> dict:
   out = {}
   for k, v in metrics.items():
@@ -93,24 +115,21 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   Returns:
     The result dict written to WORKDIR/results/<cell_id>.json.
   """
-  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs import mjx_env  # pylint: disable=import-outside-toplevel
 
   os.makedirs(workdir, exist_ok=True)
   train_seeds, eval_seeds = start_seeds(config)
-  env_kw = dict(
-    horizon=int(config.horizon) or None,
-    solver_iterations=int(config.solver_iterations) or None,
-    ls_iterations=int(config.ls_iterations) or None,
-  )
-  env = brax_env.make_brax_env(config.suite, config.task, seeds=train_seeds, **env_kw)
-  eval_env = brax_env.make_brax_env(config.suite, config.task, seeds=eval_seeds, **env_kw)
+  env_kw = env_settings(config)
+  env = mjx_env.make_brax_env(config.suite, config.task, seeds=train_seeds, **env_kw)
+  eval_env = mjx_env.make_brax_env(config.suite, config.task, seeds=eval_seeds, **env_kw)
   resolved = config.to_dict()
   resolved["resolved"] = dict(
     horizon=env.horizon,
     train_seeds=[train_seeds[0], train_seeds[-1] + 1],
     eval_seeds=[eval_seeds[0], eval_seeds[-1] + 1],
-    solver_iterations=int(env.jax_env.mj_model.opt.iterations),
-    ls_iterations=int(env.jax_env.mj_model.opt.ls_iterations),
+    solver_iterations=int(env.mj_model.opt.iterations),
+    ls_iterations=int(env.mj_model.opt.ls_iterations),
+    env=env.config.to_dict(),
   )
   with open(os.path.join(workdir, "config.json"), "w") as f:
     json.dump(resolved, f, indent=1, sort_keys=True, default=list)
@@ -170,7 +189,7 @@ def _train(env, eval_env, p, seed: int, progress, checkpoint_dir: str) -> None:
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import train as ppo_train  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import brax_env  # pylint: disable=import-outside-toplevel (installs the shim)
+  from vipro_jax.envs import mjx_env  # pylint: disable=import-outside-toplevel (installs the shim)
 
   network_factory = functools.partial(
     ppo_networks.make_ppo_networks,
@@ -180,7 +199,7 @@ def _train(env, eval_env, p, seed: int, progress, checkpoint_dir: str) -> None:
   ppo_train.train(
     environment=env,
     eval_env=eval_env,
-    wrap_env_fn=brax_env.wrap_for_training,
+    wrap_env_fn=mjx_env.wrap_for_training,
     num_timesteps=int(p.num_timesteps),
     max_devices_per_host=int(p.max_devices_per_host) or None,
     num_envs=int(p.num_envs),
