@@ -1,0 +1,85 @@
+"""MJX compile settings: options scoped per program, XLA_FLAGS for brax's trainer, and the persistent
+compilation cache reused by a second process (jax's own cache-hit events, not timings)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import pytest
+
+from vipro_jax.envs import mjx_compile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# One MJX program (the batched start of drawer-open's scene) compiled through mjx_compile.jit with
+# the cache on; prints jax's cache hit / miss events.
+CHILD = r"""
+import json, sys
+import jax
+from jax import monitoring
+events = []
+monitoring.register_event_listener(lambda name, **kw: events.append(name))
+from vipro_jax.envs import mjx_compile, mjx_env
+mjx_compile.enable_cache(sys.argv[1])
+env = mjx_env.make_brax_env("metaworld", "drawer-open", seeds=[0, 1])
+keys = jax.random.split(jax.random.PRNGKey(0), 2)
+fn = mjx_compile.jit(jax.vmap(env.start))
+jax.block_until_ready(fn(env.bank, keys))
+print(json.dumps({
+  "hits": sum("cache_hits" in e for e in events),
+  "misses": sum("cache_misses" in e for e in events),
+}))
+"""
+
+
+def test_options_are_scoped_to_mjx_programs(monkeypatch):
+  assert mjx_compile.compiler_options("fast_compile", "cpu") == mjx_compile.FAST_COMPILE
+  assert mjx_compile.compiler_options("fast_compile", "gpu") is None
+  assert mjx_compile.compiler_options("xla_default", "cpu") is None
+  with pytest.raises(ValueError, match="valid"):
+    mjx_compile.compiler_options("fastest")
+  flags = mjx_compile.xla_flags("fast_compile")
+  assert "--xla_backend_optimization_level=0" in flags
+  assert "--xla_cpu_use_fusion_emitters=false" in flags
+  assert mjx_compile.xla_flags("xla_default") == ""
+  f = lambda x: x * 2.0 + 1.0
+  assert float(mjx_compile.jit(f)(1.0)) == 3.0
+  # The options reach XLA's compiler (it rejects a name it does not know), a plain jit's do not.
+  monkeypatch.setattr(mjx_compile, "FAST_COMPILE", {"xla_no_such_option_zz": 1})
+  with pytest.raises(Exception, match="xla_no_such_option_zz"):
+    mjx_compile.jit(lambda x: x - 1.0).lower(1.0).compile()
+  assert float(jax.jit(lambda x: x - 1.0)(1.0)) == 0.0
+
+
+def test_configure_process_appends_flags_once(monkeypatch, tmp_path):
+  monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+  monkeypatch.setattr(mjx_compile, "enable_cache", lambda path: str(path))
+  got = mjx_compile.configure_process("fast_compile", str(tmp_path))
+  flags = os.environ["XLA_FLAGS"]
+  assert flags.startswith("--xla_force_host_platform_device_count=2 ")
+  assert "--xla_backend_optimization_level=0" in flags and got["cache_dir"] == str(tmp_path)
+  mjx_compile.configure_process("fast_compile", str(tmp_path))
+  assert os.environ["XLA_FLAGS"] == flags  # idempotent
+  monkeypatch.setattr(mjx_compile, "accelerator_plugin_installed", lambda: True)
+  monkeypatch.setenv("XLA_FLAGS", "")
+  assert mjx_compile.configure_process("fast_compile", "")["xla_flags"] == ""
+  assert os.environ["XLA_FLAGS"] == ""
+
+
+def test_a_second_process_reads_the_compiled_mjx_program(tmp_path):
+  env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_COMPILATION_CACHE"}
+  env.update(PYTHONPATH=ROOT, XLA_FLAGS="")
+  cache = str(tmp_path / "cache")
+  runs = []
+  for _ in range(2):
+    out = subprocess.run(
+      [sys.executable, "-c", CHILD, cache], cwd=ROOT, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+  first, second = runs
+  assert first["misses"] >= 1 and first["hits"] == 0, runs
+  assert second["hits"] >= 1 and second["misses"] == 0, runs
+  assert os.listdir(cache)
