@@ -19,7 +19,7 @@ Prints ``jax.devices()``, one line per finished row, then ONE table. Rows:
     feeds it), images/s; check: ||f_acc - f_cpu|| / ||f_cpu|| against the CPU f32 features of the
     same frames, for f32 (default precision and "highest") and bf16.
 (c) ``mjx drawer-open``: env steps/s of the pure-JAX env on the task's MJX scene (physics AND
-    task logic: ``env_throughput.mjx_rollout``, one jitted ``lax.scan`` of ``--mjx_scan_steps``
+    task logic: ``mjx_env.scan_rollout``, one jitted ``lax.scan`` of ``--mjx_scan_steps``
     vmapped env steps) at batch 4096, vs the native backend's env steps/s on ONE core (one env,
     one thread, task logic included) of the same scene: ratio (goal >= 100x).
     Check (d): qpos after N env steps (same seeds, same random actions) of the first envs of
@@ -434,7 +434,6 @@ def bench_mjx(args, acc, rows: list) -> None:
   import jax
   import jax.numpy as jnp
 
-  from experiments.benchmarks.env_throughput import mjx_rollout
   from vipro_jax import envs
   from vipro_jax.envs import mjx_env
 
@@ -452,7 +451,7 @@ def bench_mjx(args, acc, rows: list) -> None:
   t_reset = time.perf_counter() - t0
   rng = np.random.default_rng(0)
   acts = jax.device_put(rng.uniform(-1, 1, (T, B, env.action_size)).astype(np.float32), acc)
-  rollout = mjx_rollout(env, env.compile_mode)
+  rollout = mjx_env.scan_rollout(env)
   t0 = time.perf_counter()
   compiled = rollout.lower(states0, acts).compile()
   t_compile = time.perf_counter() - t0

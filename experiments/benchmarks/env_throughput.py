@@ -132,31 +132,6 @@ def bench_native(suite, task, results):
     env.close()
 
 
-def mjx_rollout(env, mode: str):
-  """jit(states, actions f32[T, N, A]) -> (states, rewards f32[T, N]): T steps of N envs (physics,
-  frame skip and task logic) in one `lax.scan`, compiled with `mjx_compile` mode `mode`.
-
-  Args:
-    env: an `MjxEnv`.
-    mode: a compile mode.
-
-  Returns:
-    The jitted function.
-  """
-  import jax  # pylint: disable=import-outside-toplevel
-
-  from vipro_jax.envs import mjx_compile  # pylint: disable=import-outside-toplevel
-
-  def run(states, actions):
-    def body(s, a):
-      s = jax.vmap(env.step)(s, a)
-      return s, s.reward
-
-    return jax.lax.scan(body, states, actions)
-
-  return mjx_compile.jit(run, mode=mode)
-
-
 def bench_mjx(suite, task, results, batches, steps):
   """MJX env steps/s (physics + task logic + frame skip, one jitted scan of `steps` vmapped env
   steps), per impl x compile mode x batch: compile seconds and the median of --mjx_reps runs.
@@ -195,7 +170,7 @@ def bench_mjx(suite, task, results, batches, steps):
     results["mjx_solver_iterations"] = int(env.mj_model.opt.iterations)
     results["mjx_ls_iterations"] = int(env.mj_model.opt.ls_iterations)
     for mode in FLAGS.compile_modes:
-      run_fn = mjx_rollout(env, mode)
+      run_fn = mjx_env.scan_rollout(env, mode)
       for b in batches:
         tag = f"mjx_{impl}_{mode}"
         keys = jax.random.split(jax.random.PRNGKey(0), b)

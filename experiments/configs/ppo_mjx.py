@@ -76,7 +76,7 @@ def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
     c.num_eval_starts = 16
     c.time_limit_s = 7200.0
     c.ppo.update(
-      dict(num_timesteps=3_000_000, num_envs=128, num_eval_envs=16, num_evals=12, batch_size=128)
+      dict(num_timesteps=3_000_000, num_envs=128, num_eval_envs=16, num_evals=12, batch_size=32)
     )
   elif variant == "tiny":
     # Not the recipe at a small size: a few thousand steps must show learning, so the smoke run

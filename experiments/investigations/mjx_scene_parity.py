@@ -28,6 +28,9 @@ flags.DEFINE_list("tasks", [], "tasks (default: all of the suite's)")
 flags.DEFINE_integer("seeds", 20, "episodes per task (seeds 0..N-1)")
 flags.DEFINE_bool("no_replay", False, "skip the MJX replay")
 flags.DEFINE_string("out", "", "write the results as JSON here")
+flags.DEFINE_list(
+  "recipe", [], "try a recipe change on every task: cone=elliptic, iterations=10, ls_iterations=8"
+)
 
 
 def expert_episodes(suite: str, task: str, seeds: list[int], for_mjx: bool) -> dict:
@@ -129,6 +132,31 @@ def task_parity(suite: str, task: str, n: int, replay: bool = True) -> dict:
   return out
 
 
+def change_recipes(suite: str, changes: list[str]) -> dict:
+  """Replaces fields of every recipe of `suite` in this process (``FIELD=VALUE`` strings).
+
+  Args:
+    suite: "metaworld" or "kitchen".
+    changes: e.g. ``["cone=elliptic", "iterations=10"]``.
+
+  Returns:
+    The changes applied, ``{field: value}``.
+  """
+  import dataclasses  # pylint: disable=import-outside-toplevel
+  import importlib  # pylint: disable=import-outside-toplevel
+
+  mod = importlib.import_module(f"vipro_jax.envs.{suite}")
+  fields = {}
+  for c in changes:
+    k, _, v = c.partition("=")
+    if k not in ("cone", "iterations", "ls_iterations"):
+      raise app.UsageError(f"--recipe: {k!r} cannot be changed; valid: cone, iterations, ...")
+    fields[k] = v if k == "cone" else int(v)
+  for task, r in list(mod.MJX_RECIPES.items()):
+    mod.MJX_RECIPES[task] = dataclasses.replace(r, **fields)
+  return fields
+
+
 def main(argv):
   """Runs every task, prints one JSON line each, writes ``--out``.
 
@@ -139,6 +167,8 @@ def main(argv):
   from vipro_jax import envs, verbosity  # pylint: disable=import-outside-toplevel
 
   verbosity.quiet()
+  if FLAGS.recipe:
+    print(json.dumps({"recipe_changes": change_recipes(FLAGS.suite, FLAGS.recipe)}))
   tasks = FLAGS.tasks or list(envs.list_tasks(FLAGS.suite))
   if FLAGS.seeds < 1:
     raise app.UsageError(f"--seeds must be >= 1, got {FLAGS.seeds}")

@@ -352,6 +352,28 @@ class MjxEnv(brax_base.Env):
     )
 
 
+def scan_rollout(env: MjxEnv, mode: str | None = None):
+  """jit((states [N], actions f32[T, N, A]) -> (states [N], rewards f32[T, N])): T steps of N envs
+  (physics, frame skip and task logic; no auto-reset) in one `lax.scan`.
+
+  Args:
+    env: the `MjxEnv`.
+    mode: a `mjx_compile` mode (default: the env's ``compile_mode``).
+
+  Returns:
+    The jitted function.
+  """
+
+  def run(states, actions):
+    def body(s, a):
+      s = jax.vmap(env.step)(s, a)
+      return s, s.reward
+
+    return jax.lax.scan(body, states, actions)
+
+  return mjx_compile.jit(run, mode=mode or env.compile_mode)
+
+
 class BankAutoResetWrapper(brax_base.Wrapper):
   """Auto-reset that restarts every finished env from a NEW start drawn from the bank (brax's own
   `AutoResetWrapper` restarts every slot from one cached first state)."""
