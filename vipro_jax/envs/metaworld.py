@@ -81,6 +81,9 @@ def env_class(task: str) -> type:
   """
   from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
+  from vipro_jax.envs import mujoco_compat
+
+  mujoco_compat.patch_metaworld()
   if task not in TASKS:
     raise ValueError(f"unknown metaworld task {task!r}; valid tasks: {list(TASKS)}")
   return ALL_V3_ENVIRONMENTS[f"{task}-v3"]
