@@ -26,6 +26,11 @@ _TEXTURES = flags.DEFINE_list("textures", ["1", "0"], "use_textures settings to 
 _WARM = flags.DEFINE_integer("warm_steps", 60, "expert env steps before the rendered state")
 _REPS = flags.DEFINE_integer("reps", 3, "timed calls (median reported)")
 _PNG = flags.DEFINE_string("png_dir", "", "write native and device images here (optional)")
+_NO_MULTICCD = flags.DEFINE_bool(
+  "no_multiccd",
+  False,
+  "disable MULTICCD and NATIVECCD before put_model (mujoco-mjx 3.11 warp refuses them with margins)",
+)
 _OUT = flags.DEFINE_string("out", "mjx_render_check.json", "result JSON")
 
 TASK = "drawer-open"
@@ -94,6 +99,10 @@ def main(argv):
     "native_ms_per_frame": round(statistics.median(native_ms), 2),
     "rows": [],
   }
+  if _NO_MULTICCD.value:
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
+  result["multiccd_cleared"] = _NO_MULTICCD.value
   mx = mjx.put_model(model, impl="warp")
   d1 = mjx.put_data(model, data, impl="warp")
   import mujoco.mjx.third_party.mujoco_warp as mujoco_warp
