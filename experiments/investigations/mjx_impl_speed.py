@@ -1,9 +1,10 @@
 """How fast does MJX compile and step MetaWorld drawer-open on this CPU, per `impl` and MuJoCo?
 
-For each model (`adapted`: `metaworld.build_spec("drawer-open", for_mjx=True)`; `reduced`: the same
-with only the gripper's claw/pad geoms and the drawer's geoms colliding, iterations 5 / ls 8;
-`scene`: the per-task MJX scene module where this checkout has one), each `impl` this mujoco-mjx
-offers (`jax`; `warp` where warp-lang and mujoco-warp are installed) and each XLA option set
+For each model (`adapted`: the stock model made loadable by MJX, `mjx_geometry.adapt_for_mjx`;
+`reduced`: the same with only the gripper's claw/pad geoms and the drawer's geoms colliding,
+iterations 5 / ls 8; `scene`: the task's MJX scene, `metaworld.build_spec(task, for_mjx=True)`),
+each `impl` this mujoco-mjx offers (`jax`; `warp` where warp-lang and mujoco-warp are
+installed) and each XLA option set
 (`default`; `o0`: `xla_backend_optimization_level=0`, `xla_cpu_use_fusion_emitters=False`, passed
 per compilation), it compiles `jit(scan(vmap(mjx.step)))` at each batch size and times it (median
 of `--reps` calls of `--steps` steps). Every (model, impl, options) runs in its own process with a
@@ -25,7 +26,7 @@ import time
 
 from absl import app, flags
 
-_MODELS = flags.DEFINE_list("models", ["reduced", "adapted"], "adapted, reduced and/or scene")
+_MODELS = flags.DEFINE_list("models", ["scene", "reduced"], "scene, reduced and/or adapted")
 _IMPLS = flags.DEFINE_list("impls", ["jax", "warp"], "MJX impls; those not installed are skipped")
 _XLA = flags.DEFINE_list("xla", ["o0", "default"], "XLA option sets: o0, default")
 _BATCHES = flags.DEFINE_list("batches", ["1", "64"], "batch sizes (vmap over worlds)")
@@ -67,14 +68,13 @@ def build_model(name: str):
   import numpy as np
 
   from vipro_jax.envs import metaworld as mw
+  from vipro_jax.envs import mjx_geometry
 
   if name == "scene":
-    import importlib
-
-    scenes = importlib.import_module("vipro_jax.envs.mjx_scenes")
-    spec = scenes.build_spec(TASK)
-  else:
-    spec = mw.build_spec(TASK, for_mjx=True)
+    spec = mw.build_spec(TASK, for_mjx=True)  # the task's MJX scene (mjx_scene recipe)
+  elif name in ("adapted", "reduced"):
+    spec = mw.build_spec(TASK)
+    mjx_geometry.adapt_for_mjx(spec)  # the stock model, only made loadable by MJX
     if name == "reduced":
       for g in spec.geoms:
         if g.parent.name not in REDUCED_COLLIDERS:
@@ -82,8 +82,8 @@ def build_model(name: str):
           g.conaffinity = 0
       spec.option.iterations = 5
       spec.option.ls_iterations = 8
-    elif name != "adapted":
-      raise ValueError(f"unknown model {name!r}: adapted, reduced or scene")
+  else:
+    raise ValueError(f"unknown model {name!r}: adapted, reduced or scene")
   model = spec.compile()
   data = mujoco.MjData(model)
   task = mw.MetaWorldTask(TASK, for_mjx=True)
