@@ -112,12 +112,12 @@ def main(argv):
     for b in [int(x) for x in _BATCHES.value]:
       kw = dict(cam_res=(s, s), render_rgb=True, render_depth=False, use_textures=tex)
       if "cam_active" in accepted:
-        kw["cam_active"] = [_CAMERA.value]
-      # get_rgb indexes the rendered cameras: with cam_active, only this one.
-      idx = 0 if "cam_active" in kw else cam
+        kw["cam_active"] = [i == cam for i in range(model.ncam)]  # 3.11 wants one bool per camera
       row = {"batch": b, "use_textures": tex, "kwargs": sorted(kw)}
       try:
         rc = mjx.create_render_context(model, nworld=b, **kw)
+        # get_rgb indexes the context's cameras: all of the model's (3.11) or the active ones (4.2).
+        idx = cam if len(rc.rgb_adr.numpy()) == model.ncam else 0
         ctx = rc.pytree()
 
         def frame(d, ctx=ctx, idx=idx):
