@@ -13,6 +13,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from vipro_jax.envs import mjx_scene
 from vipro_jax.envs.base import TaskCore
 
 SUITE = "kitchen"
@@ -78,6 +79,34 @@ TASK_SPECS = {
   "micro_open": KitchenTaskSpec("microwave", -1.25, "microhandle_site"),
 }
 TASKS = tuple(TASK_SPECS)
+
+# The MJX scenes (docs/protocol.md, MJX scenes): the stock (adapted) model with only the contacts
+# each task needs, read off the stock model's contacts along the expert's episodes
+# (experiments/investigations/kitchen_mjx_contacts.py), and the solver capped. Every task keeps the
+# kettle standing on the oven (it is a free body: without that contact it falls for the whole
+# episode and its qpos / qvel, part of the state, run away). Dropped: the arm links' meshes, the
+# neighbouring knob and door the fingers brush, and every other body. The native backend keeps
+# the stock model unless ``KitchenTask(task, for_mjx=True)``.
+MJX_GROUPS = {"fingers": ("panda0_leftfinger", "panda0_rightfinger")}
+MJX_KETTLE = ("kettleroot/box", "ovenroot/box")
+MJX_CONTACTS = {
+  "knob1_on": (("fingers", "knob 1/box"), MJX_KETTLE),
+  "light_on": (("fingers", "lightswitchroot"), MJX_KETTLE),
+  "sdoor_open": (("fingers", "slidelink/capsule"), MJX_KETTLE),
+  "ldoor_open": (("fingers", "hingeleftdoor/capsule"), MJX_KETTLE),
+  "micro_open": (("fingers", "microdoorroot/capsule"), MJX_KETTLE),
+}
+MJX_SOLVER = {}  # task -> (iterations, ls_iterations, cone) where the default 5 / 8 / pyramidal fails
+MJX_RECIPES = {
+  task: mjx_scene.SceneRecipe(
+    name=f"kitchen/{task}",
+    contacts=pairs,
+    groups=MJX_GROUPS,
+    **dict(zip(("iterations", "ls_iterations", "cone"), MJX_SOLVER.get(task, (5, 8, "pyramidal")))),
+  )
+  for task, pairs in MJX_CONTACTS.items()
+}
+mjx_scene.check_recipes(MJX_RECIPES, TASKS, SUITE)
 
 # name -> (position, look-at point), world frame (m). The desk's default pose puts the knobs at
 # (-0.13, 0.64, 2.23), the hinge cabinet handles at y 0.58 z 2.6, the microwave handle at z 1.79.
@@ -231,7 +260,8 @@ class KitchenTask(TaskCore):
     (`per_episode_model_fields`); it is not a mocap body because MJX would not carry a mocap body's
     children with it.
   * Geometry: `adapt_geometry_for_mjx` by default on both backends; ``adapt_geometry=False`` keeps
-    the shipped geometry (native only).
+    the shipped geometry (native only). That adapted model is the stock model; ``for_mjx=True``
+    makes it the task's MJX scene (`MJX_RECIPES`: only the contacts the task needs, solver 5 / 8).
   * Tasks (`TASKS`, task joint -> goal): knob1_on knob_Joint_1 -> -1.57, light_on light_switch ->
     -0.7, sdoor_open slide_cabinet -> 0.44, ldoor_open left_hinge_cabinet -> -1.25, micro_open
     microwave -> -1.25. The goal of every other tracked joint (`TRACKED_JOINTS`) is its keyframe
@@ -255,6 +285,8 @@ class KitchenTask(TaskCore):
   Args:
     task: one of `TASKS`.
     adapt_geometry: apply `adapt_geometry_for_mjx` (required for MJX).
+    for_mjx: build the task's MJX scene (`MJX_RECIPES`) by default, on the native backend too
+      (``envs.make("kitchen", task, core_kwargs={"for_mjx": True})``).
   """
 
   suite = SUITE
@@ -265,20 +297,33 @@ class KitchenTask(TaskCore):
   cameras = CAMERAS + SHIPPED_CAMERAS
   per_episode_model_fields = ("body_pos",)  # the desk's row
 
-  def __init__(self, task: str, adapt_geometry: bool = True):
+  def __init__(self, task: str, adapt_geometry: bool = True, for_mjx: bool = False):
     if task not in TASK_SPECS:
       raise ValueError(f"kitchen: unknown task {task!r}; valid tasks: {list(TASKS)}")
+    if for_mjx and not adapt_geometry:
+      raise ValueError(
+        "kitchen: for_mjx=True needs the adapted geometry (KitchenTask(task, "
+        "adapt_geometry=True)); MJX 3.11 cannot collide the shipped cylinders"
+      )
     self.task = task
     self.spec = TASK_SPECS[task]
     self.adapt_geometry = adapt_geometry
+    self.for_mjx = bool(for_mjx)
     self._bound_model = None
 
   # ---------------------------------------------------------------- model
-  def build_spec(self, for_mjx: bool = False) -> mujoco.MjSpec:
-    """See TaskCore.build_spec; one model for both backends (adapted when ``adapt_geometry``).
+  def build_spec(self, for_mjx: bool | None = None) -> mujoco.MjSpec:
+    """See TaskCore.build_spec; the stock model is the adapted one (when ``adapt_geometry``).
 
-    Raises ValueError for ``for_mjx=True`` without ``adapt_geometry``.
+    Args:
+      for_mjx: the task's MJX scene: the stock (adapted) model plus `MJX_RECIPES` applied by
+        `mjx_scene.apply_recipe`; None uses the core's own ``for_mjx``. ValueError without
+        ``adapt_geometry``.
+
+    Returns:
+      The `mujoco.MjSpec`.
     """
+    for_mjx = self.for_mjx if for_mjx is None else bool(for_mjx)
     if for_mjx and not self.adapt_geometry:
       raise ValueError(
         "kitchen: for_mjx=True needs the adapted geometry (KitchenTask(task, "
@@ -292,6 +337,8 @@ class KitchenTask(TaskCore):
       )
     if self.adapt_geometry:
       adapt_geometry_for_mjx(spec)
+    if for_mjx:
+      mjx_scene.apply_recipe(spec, MJX_RECIPES[self.task])
     return spec
 
   def bind(self, model: mujoco.MjModel, data: Any = None) -> None:

@@ -22,7 +22,8 @@ START_FIELDS = BANK_DATA_FIELDS
 
 
 class KitchenJaxTask:
-  """`JaxTask` of one kitchen task; same rules and constants as `kitchen.KitchenTask`.
+  """`JaxTask` of one kitchen task; same rules and constants as `kitchen.KitchenTask`, on the
+  task's MJX scene (`kitchen.MJX_RECIPES`; ``scene=False``: the stock model).
 
   Step order (`vipro_jax.envs.jax_task`): `apply_action` -> frame_skip x mjx.step ->
   `after_physics` (counts the step) -> `observe` / `reward` / `solved`, the caller adds the flag to
@@ -39,10 +40,12 @@ class KitchenJaxTask:
   frame_skip = K.FRAME_SKIP
   model_fields: tuple[str, ...] = K.KitchenTask.per_episode_model_fields  # ("body_pos",)
 
-  def __init__(self, task: str):
+  def __init__(self, task: str, scene: bool = True):
     self.core = K.KitchenTask(task)  # raises ValueError listing the valid tasks
     self.task = task
-    self._model = self.core.build_spec(for_mjx=True).compile()
+    # The task's MJX scene (`kitchen.MJX_RECIPES`); scene=False keeps the stock (adapted) model,
+    # for before/after measurements only (it compiles for many minutes on a CPU).
+    self._model = self.core.build_spec(for_mjx=bool(scene)).compile()
     self._data = mujoco.MjData(self._model)
     c = self.core
     c.bind(self._model)
@@ -62,7 +65,7 @@ class KitchenJaxTask:
 
   # ---------------------------------------------------------------- host
   def mj_model(self) -> mujoco.MjModel:
-    """The MJX-adapted kitchen model (the same model the native backend uses).
+    """The task's MJX scene (``KitchenTask(task, for_mjx=True)`` runs it natively).
 
     Returns:
       The task's `mujoco.MjModel` itself (not a copy; its ``body_pos`` holds the XML desk pose).
