@@ -1,0 +1,153 @@
+"""Kitchen MJX scenes: only the declared contacts collide (MJX's own candidate-pair list is the
+reference), visual geoms never do, the scene reaches both backends through ``for_mjx``, the
+kitchen expert still succeeds on it natively, every deviation is listed in docs/protocol.md."""
+
+import os
+
+import mujoco
+import numpy as np
+import pytest
+from mujoco.mjx._src import collision_driver
+
+from vipro_jax.envs import kitchen as K
+from vipro_jax.envs import kitchen_expert, mjx_scene
+
+DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
+SEEDS = range(20)
+
+
+def _candidate_pairs(model):
+  """The geom pairs MJX will test, from MJX's own broadphase-free list."""
+  return {tuple(sorted((int(a), int(b)))) for a, b, _ in collision_driver.geom_pairs(model)}
+
+
+@pytest.mark.parametrize("task", K.TASKS)
+def test_kitchen_scene_collides_only_declared_pairs(task):
+  stock_spec = K.KitchenTask(task).build_spec()
+  stock_model = K.KitchenTask(task).build_spec().compile()
+  changes = mjx_scene.apply_recipe(stock_spec, K.MJX_RECIPES[task])
+  scene = K.KitchenTask(task, for_mjx=True).build_spec().compile()
+  assert scene.ngeom == stock_model.ngeom  # geom ids are the stock model's
+  declared = {
+    tuple(sorted((a, b)))
+    for c in changes["contacts"]
+    for a in c["first_ids"]
+    for b in c["second_ids"]
+  }
+  got = _candidate_pairs(scene)
+  assert got <= declared
+  for c in changes["contacts"]:  # no declared contact is dead (filtered away by body rules)
+    pairs = {tuple(sorted((a, b))) for a in c["first_ids"] for b in c["second_ids"]}
+    assert pairs & got, (task, c["first"], c["second"])
+  visual = {
+    g
+    for g in range(stock_model.ngeom)
+    if stock_model.geom_contype[g] == 0 and stock_model.geom_conaffinity[g] == 0
+  }
+  assert len(visual) > 100  # the kitchen's look: most of its geoms
+  assert not {g for pair in got for g in pair} & visual
+  # no arm mesh collides in any scene
+  assert all(scene.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH for pair in got for g in pair)
+  recipe = K.MJX_RECIPES[task]
+  assert scene.opt.iterations == recipe.iterations
+  assert scene.opt.ls_iterations == recipe.ls_iterations
+  assert scene.opt.cone == mjx_scene.CONES[recipe.cone]
+  # The stock model is what the native backend and the protocol keep.
+  assert stock_model.opt.iterations == 100
+  assert len(_candidate_pairs(stock_model)) > 20 * len(got)
+
+
+def test_scene_reaches_both_backends():
+  import vipro_jax.envs as E
+  from vipro_jax.envs import kitchen_jax
+
+  core = K.KitchenTask("light_on", for_mjx=True)
+  assert core.build_spec().compile().opt.iterations == K.MJX_RECIPES["light_on"].iterations
+  assert core.build_spec(for_mjx=False).compile().opt.iterations == 100
+  assert K.KitchenTask("light_on").build_spec().compile().opt.iterations == 100
+  nat = E.make("kitchen", "light_on", num_envs=1, render=False, core_kwargs={"for_mjx": True})
+  assert nat.model.opt.iterations == K.MJX_RECIPES["light_on"].iterations
+  nat.close()
+  nat = E.make("kitchen", "light_on", num_envs=1, render=False)
+  assert nat.model.opt.iterations == 100  # the native default stays the stock model
+  nat.close()
+  jt = kitchen_jax.KitchenJaxTask("light_on")
+  assert _candidate_pairs(jt.mj_model()) == _candidate_pairs(core.build_spec().compile())
+  with pytest.raises(ValueError, match="adapted geometry"):
+    K.KitchenTask("light_on", adapt_geometry=False, for_mjx=True)
+
+
+def test_recipe_errors_name_what_and_where():
+  spec = K.KitchenTask("knob1_on").build_spec()
+  bad = mjx_scene.SceneRecipe(
+    name="kitchen/knob1_on", contacts=(("fingers", "knob1"),), groups=K.MJX_GROUPS
+  )
+  with pytest.raises(ValueError, match=r"knob1.*knob 1"):
+    mjx_scene.apply_recipe(spec, bad)
+  with pytest.raises(ValueError, match="valid tasks"):
+    mjx_scene.recipe_for(K.MJX_RECIPES, "kitchen", "kettle_move")
+  # the desk's look is visual only: it cannot be selected
+  bad = mjx_scene.SceneRecipe(
+    name="kitchen/x", contacts=(("fingers", "desk"),), groups=K.MJX_GROUPS
+  )
+  with pytest.raises(ValueError, match="matches no geom that collides"):
+    mjx_scene.apply_recipe(spec, bad)
+
+
+def test_every_kitchen_deviation_is_listed_in_the_docs():
+  with open(DOCS) as f:
+    doc = f.read()
+  section = doc[doc.index("## MJX scenes") :]
+  section = section[: section.index("\n## ", 1)]
+  for task, recipe in K.MJX_RECIPES.items():
+    row = next((line for line in section.splitlines() if line.startswith(f"| {task} |")), None)
+    assert row is not None, task
+    for a, b in recipe.contacts:
+      assert f"`{a}` x `{b}`" in row, (task, a, b)
+    assert f"{recipe.iterations} / {recipe.ls_iterations}" in row and recipe.cone in row, row
+  for name, members in K.MJX_GROUPS.items():
+    assert f"`{name}`" in section and all(m in section for m in members)
+
+
+def _episode(task, seed, for_mjx, steps=K.HORIZON):
+  core = K.KitchenTask(task, for_mjx=for_mjx)
+  model = core.build_spec().compile()
+  data = mujoco.MjData(model)
+  expert = kitchen_expert.make_kitchen_expert(task)
+  core.reset(model, data, seed)
+  expert.reset(model, data, seed)
+  qpos, solved = [], []
+  for _ in range(steps):
+    core.set_action(model, data, expert.act(model, data))
+    mujoco.mj_step(model, data, nstep=core.frame_skip)
+    qpos.append(data.qpos.copy())
+    solved.append(core.solved(model, data))
+  return np.array(qpos), core.episode_success(solved)
+
+
+def test_expert_on_scene_short():
+  """The arm's free-space reach is the stock model's; one whole episode succeeds on the scene."""
+  q_stock, _ = _episode("sdoor_open", 0, False, steps=8)
+  q_scene, _ = _episode("sdoor_open", 0, True, steps=8)
+  np.testing.assert_allclose(q_scene[:, :9], q_stock[:, :9], atol=1e-4)
+  _, ok = _episode("light_on", 1, True)
+  assert ok
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", K.TASKS)
+def test_expert_succeeds_on_scene(task):
+  """The kitchen expert natively on the MJX scene: >= 0.9 of its stock-model rate, 20 seeds."""
+  rates = {}
+  for for_mjx in (False, True):
+    core = K.KitchenTask(task, for_mjx=for_mjx)
+    model = core.build_spec().compile()
+    data = mujoco.MjData(model)
+    expert = kitchen_expert.make_kitchen_expert(task)
+    ok = [kitchen_expert.run_episode(task, s, core, model, data, expert)[0] for s in SEEDS]
+    rates[for_mjx] = float(np.mean(ok))
+  print(
+    f"kitchen {task} expert success over {len(SEEDS)} seeds: stock {rates[False]:.2f}, "
+    f"scene {rates[True]:.2f}"
+  )
+  assert rates[True] >= 0.9 * rates[False], rates
