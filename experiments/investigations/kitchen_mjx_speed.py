@@ -5,9 +5,11 @@ scene or the stock model, at the XLA CPU options MJX programs use (`COMPILER_OPT
 Run: ``python -m experiments.investigations.kitchen_mjx_speed --task=all|T1,T2
 --variant=scene|stock|scene_novisual|scene_nokettle|scene_condim3 --batch=1,64 --steps=10``.
 Prints one line per (task, variant, batch). The bisection variants edit the scene: novisual
-deletes every geom that does not collide in the scene (116 visual, 93 stock colliders), every texture and unused mesh (bodies keep their inertia) (does the kitchen's look cost
-compile time when it does not collide?), nokettle drops the kettle-on-oven box-box contact,
-condim3 makes every colliding geom condim 3 (the finger pads are condim 6).
+deletes every geom that does not collide in the scene (the 116 visual ones and the stock
+colliders the recipe turned off), every texture and every unused mesh, bodies keeping their
+inertia (does the kitchen's look cost compile time when it does not collide?); nokettle drops
+the kettle-on-oven box-box contact; condim3 makes every colliding geom condim 3 (the finger pads
+are condim 6).
 """
 
 from __future__ import annotations
