@@ -116,7 +116,7 @@ def measure(task: str, variant: str, batch: int, steps: int) -> dict:
 
   Returns:
     {"compile_s" (wall), "compile_cpu_s" (this process's CPU time: less load-dependent),
-    "ms_per_step", "ngeom", "pairs"}.
+    "ms_per_step" (wall), "cpu_ms_per_step", "ngeom", "pairs"}.
   """
   from mujoco.mjx._src import collision_driver
 
@@ -138,15 +138,17 @@ def measure(task: str, variant: str, batch: int, steps: int) -> dict:
   compiled = f.lower(states, actions).compile()
   compile_s, compile_cpu_s = time.time() - t0, time.process_time() - c0
   jax.block_until_ready(compiled(states, actions))  # warm
-  t0 = time.time()
+  t0, c0 = time.time(), time.process_time()
   out = jax.block_until_ready(compiled(states, actions))
   ms = (time.time() - t0) / steps * 1e3
+  cpu_ms = (time.process_time() - c0) / steps * 1e3
   assert np.all(np.isfinite(np.asarray(out[1])))
   m = jt.mj_model()
   return {
     "compile_s": compile_s,
     "compile_cpu_s": compile_cpu_s,
     "ms_per_step": ms,
+    "cpu_ms_per_step": cpu_ms,
     "ngeom": m.ngeom,
     "pairs": sum(1 for _ in collision_driver.geom_pairs(m)),
   }
@@ -167,7 +169,8 @@ def main(argv: Sequence[str]) -> None:
       print(
         f"{task} {FLAGS.variant} batch {batch}: compile {r['compile_s']:.1f} s "
         f"({r['compile_cpu_s']:.1f} CPU s), "
-        f"{r['ms_per_step']:.1f} ms per env step ({FLAGS.steps} steps), ngeom {r['ngeom']}, "
+        f"{r['ms_per_step']:.1f} ms per env step ({r['cpu_ms_per_step']:.1f} CPU ms; "
+        f"{FLAGS.steps} steps), ngeom {r['ngeom']}, "
         f"candidate pairs {r['pairs']}; {load}",
         flush=True,
       )
