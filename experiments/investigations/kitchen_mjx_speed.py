@@ -3,7 +3,7 @@ task logic) of `JaxEnv(KitchenJaxTask(task)).step` under vmap in one jitted lax.
 scene or the stock model, at the XLA CPU options MJX programs use (`COMPILER_OPTIONS`).
 
 Run: ``python -m experiments.investigations.kitchen_mjx_speed --task=all|T1,T2
---variant=scene|stock|scene_novisual|scene_nokettle|scene_condim3 --batch=1,64 --steps=10``.
+--variant=scene|stock|scene_novisual|scene_nokettle|scene_condim3 --batch=1,64 --steps=10 [--nowarmup]``.
 Prints one line per (task, variant, batch). The bisection variants edit the scene: novisual
 deletes every geom that does not collide in the scene (the 116 visual ones and the stock
 colliders the recipe turned off), every texture and every unused mesh, bodies keeping their
@@ -40,6 +40,7 @@ flags.DEFINE_enum(
 )
 flags.DEFINE_string("batch", "1,64", "comma list of batch sizes")
 flags.DEFINE_integer("steps", 10, "env steps per lax.scan")
+flags.DEFINE_bool("warmup", True, "run the compiled scan once before the timed run")
 
 # The options MJX programs compile with on CPU (XLA's optimisation passes dominate the compile).
 COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
@@ -137,7 +138,8 @@ def measure(task: str, variant: str, batch: int, steps: int) -> dict:
   t0, c0 = time.time(), time.process_time()
   compiled = f.lower(states, actions).compile()
   compile_s, compile_cpu_s = time.time() - t0, time.process_time() - c0
-  jax.block_until_ready(compiled(states, actions))  # warm
+  if FLAGS.warmup:
+    jax.block_until_ready(compiled(states, actions))
   t0, c0 = time.time(), time.process_time()
   out = jax.block_until_ready(compiled(states, actions))
   ms = (time.time() - t0) / steps * 1e3
