@@ -3,7 +3,8 @@ task logic) of `JaxEnv(KitchenJaxTask(task)).step` under vmap in one jitted lax.
 scene or the stock model, at the XLA CPU options MJX programs use (`COMPILER_OPTIONS`).
 
 Run: ``python -m experiments.investigations.kitchen_mjx_speed --task=all|T1,T2
---variant=scene|stock|scene_novisual|scene_nokettle|scene_condim3 --batch=1,64 --steps=10 [--nowarmup]``.
+--variant=scene|stock|scene_novisual|scene_nokettle|scene_condim3 --batch=1,64 --steps=10
+[--nowarmup]``.
 Prints one line per (task, variant, batch). The bisection variants edit the scene: novisual
 deletes every geom that does not collide in the scene (the 116 visual ones and the stock
 colliders the recipe turned off), every texture and every unused mesh, bodies keeping their
