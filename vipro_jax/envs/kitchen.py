@@ -96,13 +96,18 @@ MJX_CONTACTS = {
   "ldoor_open": (("fingers", "hingeleftdoor/capsule"), MJX_KETTLE),
   "micro_open": (("fingers", "microdoorroot/capsule"), MJX_KETTLE),
 }
-MJX_SOLVER = {}  # task -> (iterations, ls_iterations, cone) where the default 5 / 8 / pyramidal fails
+# task -> (iterations, ls_iterations, cone) where the default fails the expert; 5 / 8 / pyramidal
+# keeps every task's success (docs/protocol.md, the table of kitchen scenes).
+MJX_SOLVER: dict[str, tuple[int, int, str]] = {}
+MJX_SOLVER_DEFAULT = (5, 8, "pyramidal")
 MJX_RECIPES = {
   task: mjx_scene.SceneRecipe(
     name=f"kitchen/{task}",
     contacts=pairs,
     groups=MJX_GROUPS,
-    **dict(zip(("iterations", "ls_iterations", "cone"), MJX_SOLVER.get(task, (5, 8, "pyramidal")))),
+    iterations=MJX_SOLVER.get(task, MJX_SOLVER_DEFAULT)[0],
+    ls_iterations=MJX_SOLVER.get(task, MJX_SOLVER_DEFAULT)[1],
+    cone=MJX_SOLVER.get(task, MJX_SOLVER_DEFAULT)[2],
   )
   for task, pairs in MJX_CONTACTS.items()
 }
