@@ -2,9 +2,10 @@
 stock model vs its MJX scene: the survey the kitchen's `MJX_CONTACTS` were read from.
 
 Run: ``python -m experiments.investigations.kitchen_mjx_contacts --mode=survey|success
-[--task=all|T1,T2] [--seeds=3] [--scene]``. survey: per task, every geom pair in contact after
-any physics substep (counted in substeps, labelled BODY/geom); success: the expert's episode
-success over ``--seeds`` seeds (0..N-1) on the stock model and on the MJX scene.
+[--task=all|T1,T2] [--seeds=3] [--scene] [--condim=3]``. survey: per task, every geom pair in
+contact after any physics substep (counted in substeps, labelled BODY/geom); success: the
+expert's episode success over ``--seeds`` seeds (0..N-1) on the stock model and on the MJX scene
+(``--condim``: the scene with that condim on every collider).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ flags.DEFINE_enum("mode", "survey", ["survey", "success"], "what to measure")
 flags.DEFINE_string("task", "all", "kitchen task, comma list, or 'all'")
 flags.DEFINE_integer("seeds", 3, "seeds 0..N-1 per task")
 flags.DEFINE_bool("scene", False, "survey: run on the MJX scene instead of the stock model")
+flags.DEFINE_integer("condim", 0, "success: set every colliding geom of the scene to this condim")
 
 
 def _label(model, g: int) -> str:
@@ -66,12 +68,13 @@ def survey(task: str, seeds: int, scene: bool) -> collections.Counter:
   return counts
 
 
-def success_rates(task: str, seeds: int) -> dict[str, float]:
+def success_rates(task: str, seeds: int, condim: int = 0) -> dict[str, float]:
   """The expert's episode success on the stock model and the MJX scene.
 
   Args:
     task: a kitchen task.
     seeds: episodes from seeds 0..seeds-1.
+    condim: > 0: the scene's colliding geoms get this condim (a candidate scene edit).
 
   Returns:
     {"stock": rate, "scene": rate, "stock_failed": [...], "scene_failed": [...]}.
@@ -79,7 +82,11 @@ def success_rates(task: str, seeds: int) -> dict[str, float]:
   out = {}
   for name, for_mjx in (("stock", False), ("scene", True)):
     core = K.KitchenTask(task, for_mjx=for_mjx)
-    model = core.build_spec().compile()
+    spec = core.build_spec()
+    for g in spec.geoms:
+      if for_mjx and condim and (g.contype or g.conaffinity):
+        g.condim = condim
+    model = spec.compile()
     data = mujoco.MjData(model)
     expert = kitchen_expert.make_kitchen_expert(task)
     ok = [kitchen_expert.run_episode(task, s, core, model, data, expert)[0] for s in range(seeds)]
@@ -104,7 +111,7 @@ def main(argv: Sequence[str]) -> None:
       for (a, b), n in counts.most_common():
         print(f"  {n:7d}  {a}  x  {b}")
     else:
-      res = success_rates(task, FLAGS.seeds)
+      res = success_rates(task, FLAGS.seeds, FLAGS.condim)
       print(f"{task}: {res} ({time.time() - t0:.0f} s)", flush=True)
 
 
