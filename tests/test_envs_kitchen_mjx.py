@@ -1,8 +1,8 @@
-"""MJX parity of the adapted kitchen model (slow: jit(mjx.step) compiles ~270 s on a 2-core CPU).
+"""MJX parity on the kitchen's MJX scene (slow: minutes of jit(mjx.step) compile on a 2-core CPU).
 
 Run: ``pytest tests/test_envs_kitchen_mjx.py -m slow -q``. Same start (KitchenTask.reset, seed 0)
-and the same expert actions on native MuJoCo and MJX, both on `KitchenTask.build_spec(for_mjx=True)`;
-the action map is `kitchen.velocity_action_to_ctrl` on both sides.
+and the same expert actions on native MuJoCo and MJX, both on `KitchenTask.build_spec(for_mjx=True)`
+(the task's scene); the action map is `kitchen.velocity_action_to_ctrl` on both sides.
 """
 
 import mujoco
@@ -56,8 +56,10 @@ def test_kitchen_mjx_matches_native_expert_episode():
   from vipro_jax.envs import experts
 
   t0 = time.time()
-  nat = E.make("kitchen", "sdoor_open", num_envs=1, render=False)
-  mj = E.make("kitchen", "sdoor_open", num_envs=1, render=False, backend="mjx")
+  # both backends on the task's MJX scene (the native default is the stock model)
+  kw = dict(num_envs=1, render=False)
+  nat = E.make("kitchen", "sdoor_open", core_kwargs={"for_mjx": True}, **kw)
+  mj = E.make("kitchen", "sdoor_open", backend="mjx", **kw)
   expert = experts.make_expert("kitchen", "sdoor_open", env=nat)
   o_n, o_m = nat.reset([0]), mj.reset([0])
   expert.reset(o_n)
