@@ -41,6 +41,7 @@ flags.DEFINE_integer("reps", 3, "timed runs (median)")
 flags.DEFINE_integer("timeout_s", 1800, "per (variant, mode) process")
 flags.DEFINE_string("out", "", "write the results as JSON here")
 flags.DEFINE_string("worker", "", "internal: VARIANT:MODE, run one measurement in this process")
+flags.DEFINE_bool("list", False, "only print each variant's candidate pairs, solver and cone")
 
 VARIANTS = ("scene", "stock", "iters50", "elliptic", "condim3", "arm_meshes", "all_colliders")
 
@@ -95,6 +96,33 @@ def patch_variant(task: str, variant: str) -> None:
 
   mw.build_spec = build
   mw._patched_class.cache_clear()  # pylint: disable=protected-access
+
+
+def describe_variant(task: str, variant: str) -> dict:
+  """A variant's size for MJX: candidate geom pairs, solver caps, cone, colliding geoms.
+
+  Args:
+    task: the MetaWorld task.
+    variant: one of `VARIANTS`.
+
+  Returns:
+    The figures.
+  """
+  from mujoco.mjx._src import collision_driver  # pylint: disable=import-outside-toplevel
+
+  from vipro_jax.envs import metaworld as mw  # pylint: disable=import-outside-toplevel
+
+  patch_variant(task, variant)
+  m = mw.build_spec(task, for_mjx=True).compile()
+  pairs = list(collision_driver.geom_pairs(m))
+  return {
+    "variant": variant,
+    "candidate_pairs": len(pairs),
+    "colliding_geoms": len({g for p in pairs for g in p[:2]}),
+    "iterations": int(m.opt.iterations),
+    "ls_iterations": int(m.opt.ls_iterations),
+    "cone": "elliptic" if int(m.opt.cone) else "pyramidal",
+  }
 
 
 def measure(task: str, variant: str, mode: str, batches: list[int], steps: int, reps: int):
@@ -157,12 +185,23 @@ def main(argv):
   batches = [int(b) for b in FLAGS.batches]
   if FLAGS.worker:
     variant, mode = FLAGS.worker.split(":")
-    res = measure(FLAGS.task, variant, mode, batches, FLAGS.steps, FLAGS.reps)
+    if mode == "list":
+      res = describe_variant(FLAGS.task, variant)
+    else:
+      res = measure(FLAGS.task, variant, mode, batches, FLAGS.steps, FLAGS.reps)
     print("RESULT " + json.dumps(res), flush=True)
     return
   bad = [v for v in FLAGS.variants if v not in VARIANTS]
   if bad:
     raise app.UsageError(f"unknown variants {bad}; valid: {list(VARIANTS)}")
+  if FLAGS.list:
+    for variant in FLAGS.variants:
+      cmd = [sys.executable, "-m", "experiments.investigations.mjx_bisect", f"--task={FLAGS.task}"]
+      cmd += [f"--worker={variant}:list"]
+      proc = subprocess.run(cmd, capture_output=True, text=True)
+      lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+      print(lines[-1][7:] if lines else proc.stderr[-500:], flush=True)
+    return
   results = []
   for variant in FLAGS.variants:
     for mode in FLAGS.modes:
