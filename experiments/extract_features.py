@@ -3,7 +3,7 @@ r"""Embed every frame of a record set with a frozen encoder
 
     python -m experiments.extract_features --encoder=SPEC --data=DIR --output=FILE.npz \
         [--batch_size=64] [--dtype=float32|bfloat16] [--image_size=0] [--allow_torchscript] \
-        [--num_workers=0]
+        [--num_workers=0] [--forward=deployed|plain]
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ def main(argv):
     allow_torchscript=F.allow_torchscript,
     num_workers=F.num_workers,
     seed=F.seed,
+    forward=F.forward,
   )
   print(
     f"wrote {F.output}: {r['features'].shape[0]} frames x {r['features'].shape[1]} features "
@@ -59,4 +60,11 @@ if __name__ == "__main__":
   flags.DEFINE_bool("allow_torchscript", False, "allow TorchScript checkpoints (they execute code)")
   flags.DEFINE_integer("num_workers", 0, "grain decode processes (0 = in this thread)")
   flags.DEFINE_integer("seed", 0, "seed of scratch:ARCH initialisation")
+  flags.DEFINE_enum(
+    "forward",
+    "deployed",
+    ["deployed", "plain"],
+    "deployed: vipro_jax.deploy's forward (BatchNorm folded for ResNets; on a CPU XLA's kernels "
+    "and Winograd 3x3s); plain: the model's own (the same features up to float rounding)",
+  )
   app.run(main)

@@ -157,10 +157,12 @@ def test_saved_policy_reproduces_protocol_actions_and_success(trained, policy):
   want1 = np.concatenate(
     [protocol_actions(frames[i : i + 1], proprio[i : i + 1]) for i in range(12)]
   )
-  # With the protocol's own computation (BatchNorm unfolded, jaxlib's default kernels) the actions
-  # agree to 1e-6; as loaded (folded, XLA's own kernels) to float rounding of the reordered sums.
-  exact = Policy.load(trained["policy"], fold_batchnorm=False, cpu_kernels="default")
-  for p, tol in ((exact, dict(rtol=0, atol=1e-6)), (policy, dict(rtol=2e-5, atol=1e-6))):
+  # The protocol encodes through the deployed forward (folded, Winograd, XLA's own kernels): as
+  # loaded the actions agree to 1e-6; with the model's own forward (unfolded, jaxlib's default
+  # kernels) to float rounding of the reordered sums.
+  assert bundle.forward == "folded+winograd/xla"
+  unfolded = Policy.load(trained["policy"], fold_batchnorm=False, cpu_kernels="default")
+  for p, tol in ((policy, dict(rtol=0, atol=1e-6)), (unfolded, dict(rtol=2e-5, atol=1e-6))):
     got4 = np.concatenate(
       [p.act_batch({CAMERA: frames[i : i + 4]}, proprio[i : i + 4]) for i in (0, 4, 8)]
     )

@@ -98,6 +98,9 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
   c.allow_torchscript = False
   c.feature_cache_dir = ""  # default WORKDIR/features
   c.embed_batch_size = 32
+  # "deployed": demo features and rollouts encode through vipro_jax.deploy's forward (BatchNorm
+  # folded for ResNets; on a CPU XLA's own kernels, Winograd 3x3s); "plain": the model's own.
+  c.encoder_forward = "deployed"
   c.vmap_seeds = True  # the seeds of a setting train in one vmap and share an env batch
   c.bc = bc_section()
   c.eval = ml_collections.ConfigDict(

@@ -47,6 +47,7 @@ def get_config(variant: str = "default") -> ml_collections.ConfigDict:
   c.allow_torchscript = False
   c.feature_cache_dir = ""  # default WORKDIR/features
   c.embed_batch_size = 32
+  c.encoder_forward = "deployed"  # or "plain" (experiments/configs/eval_bc.py)
   c.vmap_seeds = True
   c.bc = eval_bc.bc_section()  # the protocol's BC, unchanged
   c.heldout = ml_collections.ConfigDict(dict(num_episodes=5, split_seed=0))

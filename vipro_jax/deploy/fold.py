@@ -92,10 +92,15 @@ def _stride1_3x3(depth) -> list[str]:
 
 
 def can_fold(model) -> bool:
-  """Whether `fold_resnet` takes ``model``: a `vipro_jax.models.ResNet` without a classifier."""
+  """Whether `fold_resnet` takes ``model``: a float32 `vipro_jax.models.ResNet` without a
+  classifier (the folded forward computes in float32, so a bfloat16 model keeps its own)."""
   from vipro_jax.models.resnet import ResNet
 
-  return isinstance(model, ResNet) and model.num_classes is None
+  return (
+    isinstance(model, ResNet)
+    and model.num_classes is None
+    and jnp.dtype(model.dtype) == jnp.float32
+  )
 
 
 def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None, winograd: bool = False):

@@ -9,22 +9,11 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from vipro_jax.deploy import forward as forward_lib
 from vipro_jax.deploy import policy_file
 
-# XLA CPU compiler options for the batch-1 forward, by kernel choice. jaxlib 0.10 compiles
-# convolutions as YNNPACK (XNNPACK) kernels by default; at batch 1 those kept 1.5-1.7 of 2 cores
-# busy, XLA's own (Eigen) kernels 1.8-1.9, and the policy ran 1.1-1.4x faster with XLA's
-# (docs/deploy.md). An empty fusion-type list turns YNNPACK off for this one function; nothing
-# else in the process changes.
-CPU_KERNELS = {
-  "xla": {"xla_cpu_experimental_ynn_fusion_type": ""},
-  "ynnpack": {
-    "xla_cpu_experimental_ynn_fusion_type": (
-      "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
-    )
-  },
-  "default": {},
-}
+# The kernel choices (`vipro_jax.deploy.forward`), kept importable from here.
+CPU_KERNELS = forward_lib.CPU_KERNELS
 
 
 class Policy:
@@ -86,11 +75,13 @@ class Policy:
     import jax
     import jax.numpy as jnp
 
-    from vipro_jax.deploy.fold import can_fold, fold_resnet
     from vipro_jax.policies import bc as bc_lib
 
-    if cpu_kernels not in CPU_KERNELS:
-      raise ValueError(f"Policy: cpu_kernels={cpu_kernels!r}, expected one of {list(CPU_KERNELS)}")
+    try:
+      # The same rule as the protocol's encoders (`vipro_jax.evaluation` calls it too).
+      choice = forward_lib.choose_forward(model, fold_batchnorm, cpu_kernels, winograd)
+    except ValueError as e:
+      raise ValueError(f"Policy: {e}") from e
     self.cameras = tuple(cameras)
     if not self.cameras:
       raise ValueError("Policy: no cameras (a state-input policy cannot be deployed on images)")
@@ -115,25 +106,10 @@ class Policy:
     )
     act_head = bc_lib.make_act_fn(head)
 
-    if fold_batchnorm is None:
-      fold_batchnorm = can_fold(model)
-    self.folded = bool(fold_batchnorm)
-    on_cpu = jax.default_backend() == "cpu"
-    xla_cpu = on_cpu and cpu_kernels == "xla"
-    if winograd is None:
-      winograd = self.folded and xla_cpu
-    if winograd and not self.folded:
-      raise ValueError("Policy: winograd=True needs the folded ResNet forward (fold_batchnorm)")
-    self.winograd = bool(winograd)
-    if fold_batchnorm:
-      # With XLA's own CPU kernels 1x1 convolutions ran faster as convolutions than as the 2-D
-      # matrix products of the models' CPU option (which was tuned for training under YNNPACK).
-      pointwise = False if xla_cpu else None
-      encode, encoder_variables = fold_resnet(
-        model, encoder_variables, pointwise, winograd=self.winograd
-      )
-    else:
-      encode = lambda v, x: model.apply(v, x, train=False)  # noqa: E731
+    self.folded = choice.folded
+    self.winograd = choice.winograd
+    self.choice = choice
+    encode, encoder_variables = forward_lib.encoder_forward(model, encoder_variables, choice)
 
     def forward(enc_vars, head_vars, images, proprio):
       feats = [encode(enc_vars, preprocess(im)).astype(jnp.float32) for im in images]
@@ -141,7 +117,7 @@ class Policy:
       a = act_head(head_vars["params"], head_vars["batch_stats"], x)
       return jnp.clip(a, low, high)
 
-    self.compiler_options = dict(CPU_KERNELS[cpu_kernels]) if on_cpu else {}
+    self.compiler_options = dict(choice.compiler_options)
     self._forward = jax.jit(forward, compiler_options=self.compiler_options or None)
     self._enc = jax.device_put(encoder_variables)
     self._head = jax.device_put(

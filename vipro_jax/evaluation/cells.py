@@ -32,6 +32,17 @@ class EncoderBundle:
   preprocess: Any = None
   model: Any = None  # the Flax encoder and its variables (what a saved policy stores)
   variables: Any = None
+  forward: str = "plain/default"  # how embed_fn computes (`vipro_jax.deploy.ForwardChoice.tag`)
+
+  @property
+  def cache_key(self) -> str:
+    """Returns: the feature-cache key: the fingerprint, with the forward unless it is the
+    model's own (its features differ by float rounding, so they are cached apart)."""
+    if self.forward == "plain/default":
+      return self.fingerprint
+    import hashlib
+
+    return hashlib.sha256(f"{self.fingerprint}|{self.forward}".encode()).hexdigest()
 
   @property
   def uses_pixels(self) -> bool:
@@ -55,6 +66,12 @@ def scaled_preprocess(preprocess, render_size: int):
   return dataclasses.replace(preprocess, image_size=crop, resize_size=int(render_size))
 
 
+# ``config.encoder_forward``: "deployed" is `vipro_jax.deploy`'s forward (BatchNorm folded for
+# feature ResNets; on a CPU XLA's own kernels and Winograd 3x3s), "plain" the model's own forward
+# with jaxlib's kernels. Both give the same features up to float rounding (tests/test_eval_forward.py).
+ENCODER_FORWARDS = ("deployed", "plain")
+
+
 def load_encoder_bundle(
   spec: str,
   label: str,
@@ -62,6 +79,7 @@ def load_encoder_bundle(
   seed: int = 0,
   allow_torchscript: bool = False,
   loader: Callable | None = None,
+  forward: str = "deployed",
 ) -> EncoderBundle:
   """Resolve ``spec`` into a frozen embedding function.
 
@@ -73,10 +91,14 @@ def load_encoder_bundle(
     seed: initialisation seed for ``scratch:`` specs.
     allow_torchscript: as in `load_encoder`.
     loader: replaces `load_encoder` (tests).
+    forward: one of `ENCODER_FORWARDS`: the deployed policy's forward (`vipro_jax.deploy.
+      choose_forward`'s rule) or the model's own.
 
   Returns:
     An `EncoderBundle`; an unresolvable spec raises ValueError naming it.
   """
+  if forward not in ENCODER_FORWARDS:
+    raise ValueError(f"encoder_forward={forward!r}: expected one of {ENCODER_FORWARDS}")
   if spec == STATE_SPEC:
     return EncoderBundle(label=label, spec=spec, embed_fn=None, fingerprint="state")
   from vipro_jax import convert
@@ -87,11 +109,10 @@ def load_encoder_bundle(
   except (FileNotFoundError, OSError) as e:
     raise ValueError(f"encoder spec {spec!r} (label {label!r}) does not resolve: {e}") from e
   pre = scaled_preprocess(pre, image_size)
-  embed = (
-    convert.make_embed_fn(model, variables, pre)
-    if loader is None
-    else _embed_fn(model, variables, pre)
-  )
+  from vipro_jax import deploy
+
+  choice = deploy.choose_forward(model) if forward == "deployed" else deploy.forward.PLAIN
+  embed = deploy.frozen_embed_fn(model, variables, pre, choice)
   return EncoderBundle(
     label=label,
     spec=spec,
@@ -101,12 +122,8 @@ def load_encoder_bundle(
     preprocess=pre,
     model=model,
     variables=variables,
+    forward=choice.tag,
   )
-
-
-def _embed_fn(model, variables, pre):
-  f = jax.jit(lambda v, im: model.apply(v, pre(im), train=False).astype(jnp.float32))
-  return lambda images: f(variables, images)
 
 
 # --------------------------------------------------------------------------------- input checks
@@ -203,7 +220,7 @@ def _demo_arrays(cell, config, bundle: EncoderBundle, cache: FeatureCache, progr
   if bundle.uses_pixels:
     feats = cache.demo_features(
       bundle.embed_fn,
-      bundle.fingerprint,
+      bundle.cache_key,
       config.demo_dir,
       cell.suite,
       cell.task,
@@ -447,6 +464,7 @@ def run_bc_group(
         "loss_curve": res.loss_curve[i].tolist(),
         "encoder_spec": bundle.spec,
         "encoder_fingerprint": bundle.fingerprint,
+        "encoder_forward": bundle.forward,
         "num_train_samples": int(n_valid),
         "num_eval_episodes": episodes,
         "eval_episodes": [episodes] * len(evals),
@@ -672,6 +690,7 @@ def run_ppo_cell(
     "lr_curve": [m["learning_rate"] for m in res.metrics],
     "encoder_spec": bundle.spec,
     "encoder_fingerprint": bundle.fingerprint,
+    "encoder_forward": bundle.forward,
     "num_eval_episodes": episodes,
     "eval_episodes": [episodes] * len(counts),
     "eval_successes": [counts[it] for it in sorted(counts)],

@@ -25,7 +25,7 @@ def embed_frames(
   """Embeds frames in fixed-size batches (the last one padded: one compilation per shape).
 
   Args:
-    embed_fn: ``vipro_jax.convert.make_embed_fn(...)`` (frozen, inference mode).
+    embed_fn: the frozen embedder (`vipro_jax.deploy.frozen_embed_fn`; inference mode).
     frames: uint8[T, H, W, 3].
     batch_size: frames per call.
     progress: show a progress bar.
@@ -228,12 +228,13 @@ def extract_features(
   num_workers: int = 0,
   seed: int = 0,
   progress: bool = True,
+  forward: str = "deployed",
 ) -> dict[str, Any]:
   """Embeds every stored frame of a record set with a frozen encoder, in dataset order.
 
   One ordered pass (record r, frame f at flat index ``r * F + f``) of ``frame_loader``: each
   frame's shorter side resized to the encoder's ``resize_size``, the centre square taken, then
-  ``make_embed_fn``'s centre crop and normalisation (the protocol's resize-256 / centre-crop-224
+  the encoder's centre crop and normalisation (the protocol's resize-256 / centre-crop-224
   transform scaled to the checkpoint). The last, smaller batch is padded (one compile).
 
   Args:
@@ -249,6 +250,9 @@ def extract_features(
     num_workers: grain decode processes (0 = in this thread).
     seed: seed of a ``scratch:ARCH`` initialisation.
     progress: show a progress bar.
+    forward: ``"deployed"``: `vipro_jax.deploy.frozen_embed_fn` by the deployed policy's rule
+      (BatchNorm folded for float32 ResNets; on a CPU XLA's kernels and Winograd 3x3s);
+      ``"plain"``: the model's own forward (``meta["forward"]`` names the one that ran).
 
   Returns:
     The arrays written, and ``meta`` as a dict.
@@ -260,7 +264,8 @@ def extract_features(
   import jax.numpy as jnp
   from tqdm import tqdm
 
-  from vipro_jax.convert import load_encoder, make_embed_fn
+  from vipro_jax import deploy
+  from vipro_jax.convert import load_encoder
   from vipro_jax.convert.spec import parse_spec
   from vipro_jax.data import frame_loader
 
@@ -268,6 +273,8 @@ def extract_features(
     raise ValueError(f"--batch_size must be >= 1, got {batch_size}")
   if dtype not in DTYPES:
     raise ValueError(f"--dtype={dtype!r}: expected one of {DTYPES}")
+  if forward not in ("deployed", "plain"):
+    raise ValueError(f"--forward={forward!r}: expected 'deployed' or 'plain'")
   if not output.endswith(".npz"):
     raise ValueError(f"--output={output!r}: must end with .npz")
   parse_spec(encoder)  # a bad spec fails here, before the data is touched
@@ -283,7 +290,8 @@ def extract_features(
   model, variables, pre = load_encoder(
     encoder, seed=seed, allow_torchscript=allow_torchscript, **options
   )
-  embed = make_embed_fn(model, variables, pre)
+  choice = deploy.choose_forward(model) if forward == "deployed" else deploy.forward.PLAIN
+  embed = deploy.frozen_embed_fn(model, variables, pre, choice)
   size = int(pre.resize_size)
 
   total = index.num_records * index.frames_per_record
@@ -339,6 +347,7 @@ def extract_features(
     "frames_per_record": index.frames_per_record,
     "num_features": int(result["features"].shape[1]),
     "dtype": dtype,
+    "forward": choice.tag,
     "preprocess": pre.to_dict(),
   }
   with atomic_io.atomic_path(output) as tmp, open(tmp, "wb") as fh:

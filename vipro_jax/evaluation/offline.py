@@ -230,7 +230,7 @@ def _features(bundle, cache: FeatureCache, config, cell, episodes: list, lengths
   for ep, n in zip(episodes, lengths):
     f = cache.demo_features(
       bundle.embed_fn,
-      bundle.fingerprint,
+      bundle.cache_key,
       config.demo_dir,
       cell.suite,
       cell.task,
@@ -358,6 +358,7 @@ def run_offline_group(
         "baseline_train_mean": {"mse": baseline["mse"], "r2_mean": baseline["r2_mean"]},
         "encoder_spec": bundle.spec,
         "encoder_fingerprint": bundle.fingerprint,
+        "encoder_forward": bundle.forward,
         "split_seed": int(config.heldout.split_seed),
         "train_episodes": [eps[j]["file"] for j in train],
         "heldout_episodes": [eps[j]["file"] for j in heldout],

@@ -32,6 +32,9 @@ NOT_CELL_SETTINGS = (
   "demos",
   "feature_cache_dir",
   "embed_batch_size",
+  # Like the embedding batch size, the forward changes features by float rounding only; each
+  # result names the one it ran (``encoder_forward``).
+  "encoder_forward",
   "eval.workers",
   "allow_torchscript",
 )
@@ -261,7 +264,7 @@ def config_reads(config, encoders: Sequence[tuple[str, str]], explicit_encoders:
   if files:
     reads.add("allow_torchscript")
   if pixels:
-    reads |= {"image_size", "render_mesh_cell"}
+    reads |= {"image_size", "render_mesh_cell", "encoder_forward"}
   if config.method == "offline":
     reads |= {"demo_dir", "datasets", "cameras", "heldout.num_episodes", "heldout.split_seed"}
     reads |= {f"bc.{f.name}" for f in dataclasses.fields(bc_lib.BCHyper)} | {"bc.pad_to_demos"}
@@ -384,6 +387,65 @@ def plan(config, encoders: Sequence[tuple[str, str]], shard: tuple[int, int] = (
   return protocol.shard(groups, *shard)
 
 
+def prepare_sweep(
+  config,
+  encoders: Sequence[tuple[str, str]],
+  workdir: str,
+  shard: tuple[int, int] = (0, 1),
+  validate: bool = True,
+  recompute_changed: bool = False,
+  save_policy: bool = False,
+):
+  """Everything `run_sweep` does before the first cell: plan this shard, compare finished cells'
+  settings, write ``workdir/config.<method>.json``, validate the remaining cells' inputs.
+
+  Args:
+    config, encoders, workdir, shard, validate, recompute_changed, save_policy: as in `run_sweep`.
+
+  Returns:
+    ``(total cells in the shard, groups still to run, {label: cell settings}, {label: spec})``.
+  """
+  from vipro_jax.evaluation import cells as cells_lib
+
+  if save_policy:
+    if config.method != "bc":
+      raise ValueError(f"--save_policy saves BC policies; this sweep's method is {config.method!r}")
+    state = [lab for lab, spec in encoders if spec == "state"]
+    if state:
+      raise ValueError(
+        f"--save_policy: encoder(s) {state} read the true state, not images: a saved policy "
+        "needs a vision encoder"
+      )
+  groups = plan(config, encoders, shard)
+  total = sum(len(g) for g in groups)
+  settings = {label: cell_settings(config, spec) for label, spec in encoders}
+  todo = _check_settings(workdir, groups, settings, recompute_changed)
+  os.makedirs(workdir, exist_ok=True)
+  protocol.atomic_write_json(
+    os.path.join(workdir, f"config.{config.method}.json"),
+    {
+      "config": json.loads(config.to_json_best_effort()),
+      "encoders": [list(p) for p in encoders],
+      "shard": list(shard),
+      "versions": _versions(),
+      "written_at": time.time(),
+    },
+  )
+  spec_of = dict(encoders)
+  if validate:
+    for g in todo:
+      for c in g:
+        if config.method == "bc":
+          cells_lib.check_cell_inputs(c, config, needs_pixels=spec_of[c.encoder] != "state")
+        elif config.method == "offline":
+          from vipro_jax.evaluation import offline
+
+          if spec_of[c.encoder] == "state":
+            raise ValueError("offline evaluation needs a pixel encoder, not 'state'")
+          offline.check_cell_inputs(c, config)
+  return total, todo, settings, spec_of
+
+
 def run_sweep(
   config,
   encoders: Sequence[tuple[str, str]],
@@ -424,46 +486,12 @@ def run_sweep(
   """
   from tqdm.auto import tqdm
 
-  from vipro_jax.evaluation import cells as cells_lib
   from vipro_jax.evaluation.features import FeatureCache
 
-  if save_policy:
-    if config.method != "bc":
-      raise ValueError(f"--save_policy saves BC policies; this sweep's method is {config.method!r}")
-    state = [lab for lab, spec in encoders if spec == "state"]
-    if state:
-      raise ValueError(
-        f"--save_policy: encoder(s) {state} read the true state, not images: a saved policy "
-        "needs a vision encoder"
-      )
-  groups = plan(config, encoders, shard)
-  total = sum(len(g) for g in groups)
-  settings = {label: cell_settings(config, spec) for label, spec in encoders}
-  todo = _check_settings(workdir, groups, settings, recompute_changed)
-  remaining = sum(len(g) for g in todo)
-  os.makedirs(workdir, exist_ok=True)
-  protocol.atomic_write_json(
-    os.path.join(workdir, f"config.{config.method}.json"),
-    {
-      "config": json.loads(config.to_json_best_effort()),
-      "encoders": [list(p) for p in encoders],
-      "shard": list(shard),
-      "versions": _versions(),
-      "written_at": time.time(),
-    },
+  total, todo, settings, spec_of = prepare_sweep(
+    config, encoders, workdir, shard, validate, recompute_changed, save_policy
   )
-  spec_of = dict(encoders)
-  if validate:
-    for g in todo:
-      for c in g:
-        if config.method == "bc":
-          cells_lib.check_cell_inputs(c, config, needs_pixels=spec_of[c.encoder] != "state")
-        elif config.method == "offline":
-          from vipro_jax.evaluation import offline
-
-          if spec_of[c.encoder] == "state":
-            raise ValueError("offline evaluation needs a pixel encoder, not 'state'")
-          offline.check_cell_inputs(c, config)
+  remaining = sum(len(g) for g in todo)
   runner = group_runner or DefaultGroupRunner(progress=False, save_policy=save_policy)
   cache = FeatureCache(config.get("feature_cache_dir") or os.path.join(workdir, "features"))
   bundles: dict[str, object] = {}
@@ -509,6 +537,7 @@ def _run_groups(
           seed=int(config.encoder_seed),
           allow_torchscript=bool(config.allow_torchscript),
           loader=encoder_loader,
+          forward=str(config.get("encoder_forward", "deployed")),
         )
     t0 = time.perf_counter()
     results = runner(g, bundles[label], config, cache)
