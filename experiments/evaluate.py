@@ -18,6 +18,8 @@ them); a ``--config.KEY`` this sweep does not read (e.g. ``--config.encoder_seed
 WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experiments.tables
 --results=WORKDIR``. ``--save_policy`` also writes each BC cell's best policy beside its JSON
 (``<cell>.policy.msgpack``; run it with ``python -m experiments.run_policy``).
+``--workers=N --threads_per_worker=T`` runs N cells at once, each process pinned to its own T
+cores; ``--dry_run`` prints the cells, frames and estimated wall time and runs nothing.
 """
 
 from __future__ import annotations
@@ -55,6 +57,22 @@ _SAVE_POLICY = flags.DEFINE_bool(
   "load it with vipro_jax.deploy.Policy.load).",
 )
 _NO_PROGRESS = flags.DEFINE_bool("no_progress", False, "Disable progress bars.")
+_WORKERS = flags.DEFINE_integer(
+  "workers",
+  1,
+  "Cells run at once on this host, each in its own process pinned to its own cores "
+  "(vipro_jax.evaluation.parallel); 1: in this process.",
+)
+_THREADS = flags.DEFINE_integer(
+  "threads_per_worker", 0, "Cores per worker (0: this process's cores / --workers)."
+)
+_DRY_RUN = flags.DEFINE_bool(
+  "dry_run",
+  False,
+  "Print the cells, frames and estimated wall time on this host (from a short calibration run; "
+  "vipro_jax.evaluation.estimate) and run nothing.",
+)
+_CALIBRATE_S = flags.DEFINE_float("calibrate_seconds", 30.0, "--dry_run: calibration budget.")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -75,15 +93,34 @@ def main(argv):
     explicit_encoders=bool(_ENCODER.value or config.get("encoders") or config.get("official")),
   )
   logging.info("encoders: %s; shard %d/%d", encoders, *shard)
-  counts = sweep.run_sweep(
-    config,
-    encoders,
-    _WORKDIR.value,
+  kw = dict(
     shard=shard,
     progress=not _NO_PROGRESS.value,
     recompute_changed=_RECOMPUTE.value,
     save_policy=_SAVE_POLICY.value,
   )
+  if _DRY_RUN.value:
+    from vipro_jax.evaluation import estimate
+
+    est = estimate.estimate_sweep(
+      config,
+      encoders,
+      _WORKDIR.value,
+      shard=shard,
+      workers=_WORKERS.value,
+      threads_per_worker=_THREADS.value,
+      budget_s=_CALIBRATE_S.value,
+    )
+    print(estimate.format_estimate(est))
+    return
+  if _WORKERS.value > 1 or _THREADS.value:
+    from vipro_jax.evaluation import parallel
+
+    counts = parallel.run_parallel(
+      config, encoders, _WORKDIR.value, _WORKERS.value, _THREADS.value, **kw
+    )
+  else:
+    counts = sweep.run_sweep(config, encoders, _WORKDIR.value, **kw)
   logging.info("done: %s", counts)
   print(f"cells: {counts['total']} in shard, {counts['skipped']} already done, {counts['ran']} run")
 
