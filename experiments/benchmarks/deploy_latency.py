@@ -1,9 +1,9 @@
-"""Batch-1 image -> action latency of a deployed policy, JAX (`vipro_jax.deploy.Policy`) vs PyTorch
-eager doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
+"""Image -> action latency of a deployed policy, JAX (`vipro_jax.deploy.Policy`) vs PyTorch eager
+and ONNX Runtime doing the same work, for ResNet-18/34/50 at 224 px on this machine's CPU.
 
     python -m experiments.benchmarks.deploy_latency [--depths=18,34,50] [--reps=60] [--warmup=5]
         [--frame=256] [--proprio=4] [--actions=4] [--backends=jax,jax_direct,...] [--gap_ms=20]
-        [--loop_hz=10] [--loop_steps=100] [--references=1] [--json=FILE]
+        [--batch=1] [--loop_hz=10] [--loop_steps=100] [--references=1] [--json=FILE]
 
 One step = one uint8 frame (``--frame`` square, as the protocol renders: resize 256 is then a
 no-op) -> centre crop 224 -> ImageNet normalisation -> frozen ResNet (eval BatchNorm) -> pooled
@@ -12,8 +12,12 @@ Backends: ``jax`` (Policy as loaded: BatchNorm folded into the convolutions, Win
 for the stride-1 3x3s, XLA's own CPU kernels), ``jax_direct`` (folded, ``winograd=False``),
 ``jax_unfolded`` (``fold_batchnorm=False``), ``jax_ynnpack`` (unfolded, YNNPACK
 convolution and matmul kernels, ``cpu_kernels="ynnpack"``), ``jax_default`` (unfolded, jaxlib's
-default kernels: the protocol's own computation), ``torch`` (eager, channels_last,
-``torch.inference_mode``, the same weights, threads = ``torch.get_num_threads()``; always run).
+default kernels: the model's own forward), ``torch`` (eager, channels_last,
+``torch.inference_mode``, the same weights, threads = ``torch.get_num_threads()``; always run),
+``onnxruntime`` (the same PyTorch step, crop to clip, exported once with ``torch.onnx.export``
+and run by ONNX Runtime's CPU provider with ``torch.get_num_threads()`` intra-op threads, one
+inter-op thread, all graph optimisations; needs the ``dev`` extra). ``--batch=B`` times B frames
+per call (``Policy.act_batch``; the evaluation's env batch) instead of one.
 
 Each repetition calls every backend once, in a new random order (a fixed order had favoured some
 positions), each call after ``--gap_ms`` of idle time (as between a control loop's ticks;
@@ -77,6 +81,57 @@ def _torch_head(head_vars, dims):
   return nn.Sequential(*layers).eval()
 
 
+def _torch_module(tm, head, mean, std, crop, frame):
+  """The PyTorch step as one module of (uint8[B, H, W, 3], f32[B, P]) (what ONNX exports)."""
+  import torch
+
+  top = int(round((frame - crop) / 2))
+
+  class Step(torch.nn.Module):
+    def __init__(self):
+      super().__init__()
+      self.tm, self.head = tm, head
+      self.register_buffer("mean", mean)
+      self.register_buffer("std", std)
+
+    def forward(self, frames, proprio):
+      """Args: frames uint8[B, H, W, 3], proprio f32[B, P]. Returns: f32[B, A] clipped."""
+      x = frames.permute(0, 3, 1, 2).float()[..., top : top + crop, top : top + crop]
+      f = self.tm.features((x / 255.0 - self.mean) / self.std)
+      return self.head(torch.cat([f, proprio], 1)).clamp(-1, 1)
+
+  return Step().eval()
+
+
+def _onnx_session(module, frames, proprio, threads: int):
+  """``run(frames, proprio) -> f32[B, A]`` by ONNX Runtime on the exported ``module``."""
+  import io
+  import warnings
+
+  import onnxruntime as ort
+  import torch
+
+  buf = io.BytesIO()
+  with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+    # The TorchScript-based exporter (the torch.export one needs onnxscript); deprecated, working.
+    warnings.simplefilter("ignore", DeprecationWarning)
+    torch.onnx.export(
+      module,
+      (torch.from_numpy(frames), torch.from_numpy(proprio)),
+      buf,
+      dynamo=False,
+      input_names=["frames", "proprio"],
+      output_names=["action"],
+      dynamic_axes={"frames": {0: "b"}, "proprio": {0: "b"}, "action": {0: "b"}},
+    )
+  so = ort.SessionOptions()
+  so.intra_op_num_threads = int(threads)
+  so.inter_op_num_threads = 1
+  so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+  sess = ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
+  return lambda f, p: sess.run(None, {"frames": f, "proprio": p})[0]
+
+
 def _head_variables(d, hidden, a, seed=0):
   import jax
   import jax.numpy as jnp
@@ -100,6 +155,7 @@ BACKENDS = {
   "jax_ynnpack": (False, "ynnpack", None),
   "jax_default": (False, "default", None),
   "torch": None,
+  "onnxruntime": None,
 }
 # Fixed work timed in the same shuffled order: the machine's own jitter, beside the policies'.
 # "python": a pure-Python loop (one thread, no memory traffic); "gemm": one jitted 1024^3 float32
@@ -138,6 +194,7 @@ def main():
     "--backends", default=",".join(BACKENDS), help="a comma list of " + ", ".join(BACKENDS)
   )
   ap.add_argument("--gap_ms", type=float, default=20.0, help="idle time before each call")
+  ap.add_argument("--batch", type=int, default=1, help="frames per call (1: Policy.act)")
   ap.add_argument("--loop_hz", type=float, default=10.0)
   ap.add_argument(
     "--loop_steps", type=int, default=100, help="ticks of control_loop per ResNet (0: none)"
@@ -153,6 +210,13 @@ def main():
     ap.error(f"--backends: unknown {unknown}; choose from {list(BACKENDS)}")
   if "torch" not in backends:
     backends.append("torch")  # the ratios are to PyTorch
+  if "onnxruntime" in backends:
+    try:
+      import onnxruntime  # noqa: F401
+    except ImportError:
+      ap.error("--backends=onnxruntime needs onnxruntime and onnx: pip install -e '.[dev]'")
+  if args.batch < 1:
+    ap.error(f"--batch must be >= 1, got {args.batch}")
 
   import jax
   import torch
@@ -165,8 +229,10 @@ def main():
   threads = torch.get_num_threads()
   load_before = os.getloadavg()
   rng = np.random.default_rng(0)
-  frame = rng.integers(0, 256, (args.frame, args.frame, 3), dtype=np.uint8)
-  proprio = rng.standard_normal(args.proprio).astype(np.float32)
+  bsz = int(args.batch)
+  frames = rng.integers(0, 256, (bsz, args.frame, args.frame, 3), dtype=np.uint8)
+  proprios = rng.standard_normal((bsz, args.proprio)).astype(np.float32)
+  frame, proprio = frames[0], proprios[0]
   pre = Preprocess()
   mean = torch.tensor(pre.mean).view(1, 3, 1, 1)
   std = torch.tensor(pre.std).view(1, 3, 1, 1)
@@ -189,7 +255,37 @@ def main():
     for name in backends:
       if name == "torch":
         step = _torch_step(tm, _torch_head(head_vars, [*hidden, args.actions]), mean, std, 224)
-        fns[name] = lambda s=step: s(frame, proprio)
+        if bsz == 1:
+          fns[name] = lambda s=step: s(frame, proprio)
+        else:
+          mod = _torch_module(
+            tm, _torch_head(head_vars, [*hidden, args.actions]), mean, std, 224, args.frame
+          )
+
+          def batched(m=mod):
+            with torch.inference_mode():
+              return m(torch.from_numpy(frames), torch.from_numpy(proprios)).numpy()
+
+          fns[name] = batched
+        continue
+      if name == "onnxruntime":
+        t0 = time.perf_counter()
+        mod = _torch_module(
+          tm.to(memory_format=torch.contiguous_format),
+          _torch_head(head_vars, [*hidden, args.actions]),
+          mean,
+          std,
+          224,
+          args.frame,
+        )
+        run = _onnx_session(mod, frames, proprios, threads)
+        tm = tm.to(memory_format=torch.channels_last)
+        compile_s[name] = time.perf_counter() - t0
+        fns[name] = (
+          (lambda r=run: r(frame[None], proprio[None])[0])
+          if bsz == 1
+          else (lambda r=run: r(frames, proprios))
+        )
         continue
       fold, kernels, wino = BACKENDS[name]
       t0 = time.perf_counter()
@@ -204,7 +300,11 @@ def main():
         **kw,
       )
       compile_s[name] = time.perf_counter() - t0
-      fns[name] = lambda p=p: p.act({"cam": frame}, proprio)
+      fns[name] = (
+        (lambda p=p: p.act({"cam": frame}, proprio))
+        if bsz == 1
+        else (lambda p=p: p.act_batch({"cam": frames}, proprios))
+      )
     outs = {k: f() for k, f in fns.items()}
     err = {k: float(np.abs(outs[k] - outs["torch"]).max()) for k in fns if k != "torch"}
     if args.references:
@@ -236,7 +336,7 @@ def main():
     }
     rows[depth]["max_abs_action_diff_vs_torch"] = err
     rows[depth]["compile_s"] = compile_s
-    if args.loop_steps and "jax" in fns:
+    if args.loop_steps and "jax" in fns and bsz == 1:
       # The policy as loaded inside `control_loop` at the robot's rate: missed deadlines.
       rep = control_loop(
         lambda _, f=fns["jax"]: f(), itertools.repeat(None), args.loop_hz, max_steps=args.loop_steps
@@ -244,7 +344,7 @@ def main():
       rows[depth]["loop"] = rep.summary()
   load_after = os.getloadavg()
   print(
-    f"batch-1 frame {args.frame}px -> crop 224 -> ResNet -> BC head -> clipped action; "
+    f"batch-{bsz} frame {args.frame}px -> crop 224 -> ResNet -> BC head -> clipped action; "
     f"jax {jax.__version__} on {jax.devices()[0].platform}, torch {torch.__version__} "
     f"threads {threads}, cpus {os.cpu_count()}; {args.reps} shuffled reps after "
     f"{args.warmup} warm-up, {args.gap_ms:g} ms idle before each call; "
