@@ -2,7 +2,7 @@ r"""Evaluation throughput: policy learning on frozen encoders (docs/measurements
 
   python -m experiments.benchmarks.eval_throughput --part=bc            # (a)
   python -m experiments.benchmarks.eval_throughput --part=rollout \
-      --encoder=scratch:resnet50 --image_size=256 --num_envs=8         # (b)
+      --encoder=scratch:resnet50 --image_size=256 --num_envs=8 [--baseline --repeats=3]  # (b)
   python -m experiments.benchmarks.eval_throughput --part=cell          # (c) estimate from (a)+(b)
 
 (a) 20,000 BC steps on cached ResNet-50-sized features (5 MetaWorld demos = 2,500 x 2,048+4,
@@ -10,7 +10,10 @@ r"""Evaluation throughput: policy learning on frozen encoders (docs/measurements
     one vmap (per-cell time), plain autodiff JAX, and a plain PyTorch loop of the same model and
     batch (ratio). Features are random: the cost does not depend on their values.
 (b) Rollout frames/s of the whole loop (physics + render + encode + policy, pipelined over two env
-    groups and not) against each part alone; goal whole >= 0.8 x slowest part.
+    groups and not) against each part alone; goal whole >= 0.9 x slowest part. The encoder is the
+    protocol's (``--forward``, default the deployed forward); ``--baseline`` also times the
+    model's own forward (the path before the deployed one) in the same run, alternating, so
+    the two loops' frames/s compare side by side.
 (c) One full ``paper`` BC cell per suite (20 evaluations x 50 episodes x horizon + demo features +
     training), estimated from the measured parts (a full MetaWorld cell is hours on 2 CPU cores).
 Prints one JSON line per measurement.
@@ -37,6 +40,13 @@ _SIZE = flags.DEFINE_integer("image_size", 256, "Render size for (b).")
 _NENV = flags.DEFINE_integer("num_envs", 8, "Envs stepped together in (b).")
 _NSTEPS = flags.DEFINE_integer("rollout_steps", 20, "Loop steps timed in (b).")
 _OUT = flags.DEFINE_string("out", None, "Append the JSON lines to this file.")
+_FORWARD = flags.DEFINE_enum(
+  "forward", "deployed", ["deployed", "plain"], "Encoder forward for (b) (config.encoder_forward)."
+)
+_BASELINE = flags.DEFINE_bool(
+  "baseline", False, "(b): also time the plain forward (the old path) beside --forward."
+)
+_REPEATS = flags.DEFINE_integer("repeats", 1, "(b): alternating repetitions of each loop.")
 
 
 def emit(d):
@@ -161,10 +171,12 @@ def bench_bc(steps: int, k: int):
 
 def bench_rollout():
   """(b): evaluation-loop parts per second (physics, render, encode, policy) and the pipelined
-  loop, for the flags' suite, task, encoder, image size and env count.
+  loop, for the flags' suite, task, encoder, image size and env count; with ``--baseline`` the
+  plain forward's encode and loop beside ``--forward``'s, alternating in one run.
 
   Returns:
-    The emitted dict (frames per second of each part, the slowest part, the loop's fps).
+    The emitted dict (frames per second of each part, the slowest part, the loop's fps; with
+    ``--baseline`` the same under ``plain_*`` keys and the ratios).
   """
   import jax
   import jax.numpy as jnp
@@ -178,7 +190,11 @@ def bench_rollout():
   suite, task, size, n = _SUITE.value, _TASK.value, _SIZE.value, _NENV.value
   cam = _CAMERA.value or envs.list_cameras(suite)[0]
   steps = _NSTEPS.value
-  bundle = cells_lib.load_encoder_bundle(_ENCODER.value, "bench", image_size=size)
+  forwards = [_FORWARD.value] + (["plain"] if _BASELINE.value and _FORWARD.value != "plain" else [])
+  bundles = {
+    f: cells_lib.load_encoder_bundle(_ENCODER.value, "bench", image_size=size, forward=f)
+    for f in forwards
+  }
   out = {
     "bench": "rollout",
     "suite": suite,
@@ -187,7 +203,9 @@ def bench_rollout():
     "image_size": size,
     "num_envs": n,
     "encoder": _ENCODER.value,
+    "forward": bundles[forwards[0]].forward,
     "steps": steps,
+    "repeats": _REPEATS.value,
     "load": os.getloadavg()[0],
   }
   seeds = list(range(n))
@@ -210,58 +228,94 @@ def bench_rollout():
   out["render_fps"] = n * steps / max(dt_both - dt_phys, 1e-9)
   out["physics_render_fps"] = n * steps / dt_both
   pix = obs["pixels"][cam]
-  jax.block_until_ready(bundle.embed_fn(pix))
-  t = time.perf_counter()
-  for _ in range(max(2, steps // 4)):
-    f = bundle.embed_fn(pix)
-  jax.block_until_ready(f)
-  out["encode_fps"] = n * max(2, steps // 4) / (time.perf_counter() - t)
-  d = f.shape[-1] + obs["proprio"].shape[-1]
-  model = bc.make_model(int(obs["proprio"].shape[-1] and 4), bc.BCHyper())
+  half = pix[: n // 2]  # the pipelined loop encodes one group of n // 2 at a time
+  embeds = {f: b.embed_fn for f, b in bundles.items()}
+  for f in forwards:
+    jax.block_until_ready(embeds[f](pix))
+    jax.block_until_ready(embeds[f](half))
+  enc_t = {f: [] for f in forwards}
+  enc_half = {f: [] for f in forwards}
+  reps = max(2, steps // 4)
+  for _ in range(_REPEATS.value):
+    for f in forwards:
+      t = time.perf_counter()
+      for _ in range(reps):
+        r = embeds[f](pix)
+      jax.block_until_ready(r)
+      enc_t[f].append(n * reps / (time.perf_counter() - t))
+      t = time.perf_counter()
+      for _ in range(reps):
+        r = embeds[f](half)
+      jax.block_until_ready(r)
+      enc_half[f].append(len(half) * reps / (time.perf_counter() - t))
+  feat = embeds[forwards[0]](pix)
+  d = feat.shape[-1] + obs["proprio"].shape[-1]
   act_dim = 4 if suite == "metaworld" else 9
   model = bc.make_model(act_dim, bc.BCHyper())
   v = model.init(jax.random.key(0), jnp.zeros((2, d)))
   act = jax.jit(bc.make_act_fn(model))
-  xin = bc.policy_inputs(f, obs["proprio"])
+  xin = bc.policy_inputs(feat, obs["proprio"])
   jax.block_until_ready(act(v["params"], v["batch_stats"], xin))
   t = time.perf_counter()
   for _ in range(steps):
     r = act(v["params"], v["batch_stats"], xin)
   jax.block_until_ready(r)
   out["policy_fps"] = n * steps / (time.perf_counter() - t)
-  parts = {k: out[k] for k in ("physics_fps", "render_fps", "encode_fps", "policy_fps")}
-  out["slowest_part"] = min(parts, key=parts.get)
-  out["slowest_part_fps"] = min(parts.values())
-  out["serial_sum_fps"] = 1.0 / sum(1.0 / v_ for v_ in parts.values())
-
-  params = jax.tree.map(lambda z: z[None], v["params"])
-  stats = jax.tree.map(lambda z: z[None], v["batch_stats"])
 
   @jax.jit
   def pol(f, prop):
     return act(v["params"], v["batch_stats"], bc.policy_inputs(f, prop))
 
-  def actor(o, slot_cell, key):
-    return {"action": pol(bundle.embed_fn(o["pixels"][cam]), jnp.asarray(o["proprio"]))}
+  def actor_of(embed):
+    def actor(o, slot_cell, key):
+      return {"action": pol(embed(o["pixels"][cam]), jnp.asarray(o["proprio"]))}
 
-  for pipeline in (False, True):
-    groups = (
-      [
+    return actor
+
+  def make_groups(pipeline):
+    if pipeline:
+      return [
         envs.make(suite, task, cameras=[cam], image_size=size, num_envs=n // 2, render=True),
         envs.make(suite, task, cameras=[cam], image_size=size, num_envs=n - n // 2, render=True),
       ]
-      if pipeline
-      else [envs.make(suite, task, cameras=[cam], image_size=size, num_envs=n, render=True)]
-    )
-    run_episodes(groups, actor, seeds, horizon=2)  # compile both batch shapes
-    t = time.perf_counter()
-    run_episodes(groups, actor, seeds, horizon=steps)
-    fps = n * steps / (time.perf_counter() - t)
-    for g in groups:
-      g.close()
-    out["loop_pipelined_fps" if pipeline else "loop_serial_fps"] = fps
-  out["loop_vs_slowest"] = out["loop_pipelined_fps"] / out["slowest_part_fps"]
-  del params, stats
+    return [envs.make(suite, task, cameras=[cam], image_size=size, num_envs=n, render=True)]
+
+  loops = {(f, p): [] for f in forwards for p in (False, True)}
+  groups = {p: make_groups(p) for p in (False, True)}
+  try:
+    for f in forwards:
+      for p in (False, True):
+        run_episodes(groups[p], actor_of(embeds[f]), seeds, horizon=2)  # compile both shapes
+    for _ in range(_REPEATS.value):
+      for f in forwards:  # alternating: both forwards see the same machine state
+        for p in (False, True):
+          t = time.perf_counter()
+          run_episodes(groups[p], actor_of(embeds[f]), seeds, horizon=steps)
+          loops[(f, p)].append(n * steps / (time.perf_counter() - t))
+  finally:
+    for gs in groups.values():
+      for g in gs:
+        g.close()
+  for f in forwards:
+    pre = "" if f == forwards[0] else "plain_"
+    out[pre + "encode_fps"] = float(np.median(enc_t[f]))
+    out[pre + "encode_half_batch_fps"] = float(np.median(enc_half[f]))
+    parts = {
+      "physics_fps": out["physics_fps"],
+      "render_fps": out["render_fps"],
+      "encode_fps": out[pre + "encode_fps"],
+      "policy_fps": out["policy_fps"],
+    }
+    out[pre + "slowest_part"] = min(parts, key=parts.get)
+    out[pre + "slowest_part_fps"] = min(parts.values())
+    out[pre + "serial_sum_fps"] = 1.0 / sum(1.0 / v_ for v_ in parts.values())
+    out[pre + "loop_serial_fps"] = float(np.median(loops[(f, False)]))
+    out[pre + "loop_pipelined_fps"] = float(np.median(loops[(f, True)]))
+    out[pre + "loop_vs_slowest"] = out[pre + "loop_pipelined_fps"] / out[pre + "slowest_part_fps"]
+  if len(forwards) > 1:
+    out["loop_speedup_vs_plain"] = out["loop_pipelined_fps"] / out["plain_loop_pipelined_fps"]
+    out["encode_speedup_vs_plain"] = out["encode_fps"] / out["plain_encode_fps"]
+  out["load_after"] = os.getloadavg()[0]
   emit(out)
   return out
 
