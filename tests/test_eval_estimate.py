@@ -83,3 +83,13 @@ def test_estimate_within_2x_of_a_measured_tiny_cell(tmp_path):
   ratio = out["estimate"]["s"] / out["run"]["s"]
   assert 0.5 <= ratio <= 2.0, f"measured {out['run']['s']:.1f} s; {out['estimate']['text']}"
   assert not os.path.exists(str(tmp_path / "estimate" / "results"))  # a dry run writes nothing
+
+
+def test_eval_slots_cap_and_all_in_flight(tmp_path):
+  from vipro_jax.evaluation import cells as cells_lib
+
+  c = _config(str(tmp_path))
+  c.eval.num_envs = 4
+  assert cells_lib.eval_slots(c, 150) == 4 and cells_lib.eval_slots(c, 3) == 3
+  c.eval.num_envs = 0  # every episode of the evaluation in flight at once
+  assert cells_lib.eval_slots(c, 150) == 150 and cells_lib.eval_slots(c, 0) == 1

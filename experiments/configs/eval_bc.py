@@ -21,7 +21,8 @@ Variants:
   ``vipro_jax.convert.OFFICIAL_ENCODERS``; CLIP's TorchScript file also needs
   ``--config.allow_torchscript=True``).
 
-Common overrides: ``--config.demo_dir``, ``--config.eval.num_envs``, ``--config.feature_cache_dir``.
+Common overrides: ``--config.demo_dir``, ``--config.eval.num_envs`` (0: every episode of an
+evaluation in flight at once, e.g. 3 seeds x 50 on a many-core host), ``--config.feature_cache_dir``.
 """
 
 import ml_collections

@@ -318,6 +318,22 @@ def _features_of(bundle: EncoderBundle, obs: dict, camera: str):
   return jnp.asarray(obs["state"], jnp.float32)
 
 
+def eval_slots(config, episodes_in_flight: int) -> int:
+  """Envs stepped together: ``config.eval.num_envs`` caps them; 0 puts every episode of the
+  evaluation in flight at once (one round: the encoder's batch is all of them, split over the
+  two pipelined groups).
+
+  Args:
+    config: the sweep config.
+    episodes_in_flight: the episodes one evaluation runs (seeds x episodes for a BC group).
+
+  Returns:
+    The slot count, in [1, episodes_in_flight].
+  """
+  cap = int(config.eval.num_envs)
+  return max(1, min(cap, episodes_in_flight) if cap > 0 else episodes_in_flight)
+
+
 def _horizon(envs_, config) -> int:
   h = int(envs_[0].horizon)
   m = int(config.eval.get("max_steps", 0) or 0)
@@ -391,7 +407,7 @@ def run_bc_group(
 
   k = len(cells)
   episodes = int(config.eval.num_episodes)
-  slots = max(1, min(int(config.eval.num_envs), k * episodes))
+  slots = eval_slots(config, k * episodes)
   own_pool = env_pool is None
   pool = EnvPool() if own_pool else env_pool
   env_groups = pool.get(c0, config, slots, render=bundle.uses_pixels)
@@ -605,7 +621,7 @@ def run_ppo_cell(
   hyper = ppo_lib.PPOHyper.from_config(config.ppo)
   episodes = int(config.eval.num_episodes)
   per_iter = int(config.ppo.episodes_per_iteration)
-  slots = max(1, min(int(config.eval.num_envs), max(episodes, per_iter)))
+  slots = eval_slots(config, max(episodes, per_iter))
   env_groups = make_env_groups(cell, config, slots, render=bundle.uses_pixels)
   horizon = _horizon(env_groups, config)
   t0 = time.perf_counter()

@@ -77,7 +77,7 @@ def calibrate(config, cell, spec: str, num_cells: int, budget_s: float) -> dict:
     dim = None
 
   episodes = int(config.eval.num_episodes)
-  slots = max(1, min(int(config.eval.num_envs), num_cells * episodes))
+  slots = cells_lib.eval_slots(config, num_cells * episodes)
   envs = cells_lib.make_env_groups(cell, config, slots, render=bundle.uses_pixels)
   try:
     horizon = cells_lib._horizon(envs, config)
