@@ -63,6 +63,10 @@ def test_counts_and_arithmetic(tmp_path):
     estimate.estimate_sweep(c, [("tiny", "scratch:x")], str(tmp_path / "w"), calibrations=cals)
 
 
+# A timing check across two processes run one after the other: it held at load 8.7 (estimate 8.4 s,
+# measured 11.9 s) and failed at load 28 (14 s vs 68 s, the load rising between them), so it runs
+# with `make test-slow` on a quiet machine, not in the default suite.
+@pytest.mark.slow
 def test_estimate_within_2x_of_a_measured_tiny_cell(tmp_path):
   demo_dir = str(tmp_path / "demos")
   _demos(demo_dir)
