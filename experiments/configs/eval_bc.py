@@ -21,7 +21,8 @@ Variants:
   ``vipro_jax.convert.OFFICIAL_ENCODERS``; CLIP's TorchScript file also needs
   ``--config.allow_torchscript=True``).
 
-Common overrides: ``--config.demo_dir``, ``--config.eval.num_envs``, ``--config.feature_cache_dir``.
+Common overrides: ``--config.demo_dir``, ``--config.eval.num_envs`` (0: every episode of an
+evaluation in flight at once, e.g. 3 seeds x 50 on a many-core host), ``--config.feature_cache_dir``.
 """
 
 import ml_collections
@@ -98,6 +99,9 @@ def base(method: str = "bc") -> ml_collections.ConfigDict:
   c.allow_torchscript = False
   c.feature_cache_dir = ""  # default WORKDIR/features
   c.embed_batch_size = 32
+  # "deployed": demo features and rollouts encode through vipro_jax.deploy's forward (BatchNorm
+  # folded for ResNets; on a CPU XLA's own kernels, Winograd 3x3s); "plain": the model's own.
+  c.encoder_forward = "deployed"
   c.vmap_seeds = True  # the seeds of a setting train in one vmap and share an env batch
   c.bc = bc_section()
   c.eval = ml_collections.ConfigDict(

@@ -32,6 +32,17 @@ class EncoderBundle:
   preprocess: Any = None
   model: Any = None  # the Flax encoder and its variables (what a saved policy stores)
   variables: Any = None
+  forward: str = "plain/default"  # how embed_fn computes (`vipro_jax.deploy.ForwardChoice.tag`)
+
+  @property
+  def cache_key(self) -> str:
+    """Returns: the feature-cache key: the fingerprint, with the forward unless it is the
+    model's own (its features differ by float rounding, so they are cached apart)."""
+    if self.forward == "plain/default":
+      return self.fingerprint
+    import hashlib
+
+    return hashlib.sha256(f"{self.fingerprint}|{self.forward}".encode()).hexdigest()
 
   @property
   def uses_pixels(self) -> bool:
@@ -55,6 +66,12 @@ def scaled_preprocess(preprocess, render_size: int):
   return dataclasses.replace(preprocess, image_size=crop, resize_size=int(render_size))
 
 
+# ``config.encoder_forward``: "deployed" is `vipro_jax.deploy`'s forward (BatchNorm folded for
+# feature ResNets; on a CPU XLA's own kernels and Winograd 3x3s), "plain" the model's own forward
+# with jaxlib's kernels. Both give the same features up to float rounding (tests/test_eval_forward.py).
+ENCODER_FORWARDS = ("deployed", "plain")
+
+
 def load_encoder_bundle(
   spec: str,
   label: str,
@@ -62,6 +79,7 @@ def load_encoder_bundle(
   seed: int = 0,
   allow_torchscript: bool = False,
   loader: Callable | None = None,
+  forward: str = "deployed",
 ) -> EncoderBundle:
   """Resolve ``spec`` into a frozen embedding function.
 
@@ -73,10 +91,14 @@ def load_encoder_bundle(
     seed: initialisation seed for ``scratch:`` specs.
     allow_torchscript: as in `load_encoder`.
     loader: replaces `load_encoder` (tests).
+    forward: one of `ENCODER_FORWARDS`: the deployed policy's forward (`vipro_jax.deploy.
+      choose_forward`'s rule) or the model's own.
 
   Returns:
     An `EncoderBundle`; an unresolvable spec raises ValueError naming it.
   """
+  if forward not in ENCODER_FORWARDS:
+    raise ValueError(f"encoder_forward={forward!r}: expected one of {ENCODER_FORWARDS}")
   if spec == STATE_SPEC:
     return EncoderBundle(label=label, spec=spec, embed_fn=None, fingerprint="state")
   from vipro_jax import convert
@@ -87,11 +109,10 @@ def load_encoder_bundle(
   except (FileNotFoundError, OSError) as e:
     raise ValueError(f"encoder spec {spec!r} (label {label!r}) does not resolve: {e}") from e
   pre = scaled_preprocess(pre, image_size)
-  embed = (
-    convert.make_embed_fn(model, variables, pre)
-    if loader is None
-    else _embed_fn(model, variables, pre)
-  )
+  from vipro_jax import deploy
+
+  choice = deploy.choose_forward(model) if forward == "deployed" else deploy.forward.PLAIN
+  embed = deploy.frozen_embed_fn(model, variables, pre, choice)
   return EncoderBundle(
     label=label,
     spec=spec,
@@ -101,12 +122,8 @@ def load_encoder_bundle(
     preprocess=pre,
     model=model,
     variables=variables,
+    forward=choice.tag,
   )
-
-
-def _embed_fn(model, variables, pre):
-  f = jax.jit(lambda v, im: model.apply(v, pre(im), train=False).astype(jnp.float32))
-  return lambda images: f(variables, images)
 
 
 # --------------------------------------------------------------------------------- input checks
@@ -203,7 +220,7 @@ def _demo_arrays(cell, config, bundle: EncoderBundle, cache: FeatureCache, progr
   if bundle.uses_pixels:
     feats = cache.demo_features(
       bundle.embed_fn,
-      bundle.fingerprint,
+      bundle.cache_key,
       config.demo_dir,
       cell.suite,
       cell.task,
@@ -301,6 +318,22 @@ def _features_of(bundle: EncoderBundle, obs: dict, camera: str):
   return jnp.asarray(obs["state"], jnp.float32)
 
 
+def eval_slots(config, episodes_in_flight: int) -> int:
+  """Envs stepped together: ``config.eval.num_envs`` caps them; 0 puts every episode of the
+  evaluation in flight at once (one round: the encoder's batch is all of them, split over the
+  two pipelined groups).
+
+  Args:
+    config: the sweep config.
+    episodes_in_flight: the episodes one evaluation runs (seeds x episodes for a BC group).
+
+  Returns:
+    The slot count, in [1, episodes_in_flight].
+  """
+  cap = int(config.eval.num_envs)
+  return max(1, min(cap, episodes_in_flight) if cap > 0 else episodes_in_flight)
+
+
 def _horizon(envs_, config) -> int:
   h = int(envs_[0].horizon)
   m = int(config.eval.get("max_steps", 0) or 0)
@@ -374,7 +407,7 @@ def run_bc_group(
 
   k = len(cells)
   episodes = int(config.eval.num_episodes)
-  slots = max(1, min(int(config.eval.num_envs), k * episodes))
+  slots = eval_slots(config, k * episodes)
   own_pool = env_pool is None
   pool = EnvPool() if own_pool else env_pool
   env_groups = pool.get(c0, config, slots, render=bundle.uses_pixels)
@@ -447,6 +480,7 @@ def run_bc_group(
         "loss_curve": res.loss_curve[i].tolist(),
         "encoder_spec": bundle.spec,
         "encoder_fingerprint": bundle.fingerprint,
+        "encoder_forward": bundle.forward,
         "num_train_samples": int(n_valid),
         "num_eval_episodes": episodes,
         "eval_episodes": [episodes] * len(evals),
@@ -587,7 +621,7 @@ def run_ppo_cell(
   hyper = ppo_lib.PPOHyper.from_config(config.ppo)
   episodes = int(config.eval.num_episodes)
   per_iter = int(config.ppo.episodes_per_iteration)
-  slots = max(1, min(int(config.eval.num_envs), max(episodes, per_iter)))
+  slots = eval_slots(config, max(episodes, per_iter))
   env_groups = make_env_groups(cell, config, slots, render=bundle.uses_pixels)
   horizon = _horizon(env_groups, config)
   t0 = time.perf_counter()
@@ -672,6 +706,7 @@ def run_ppo_cell(
     "lr_curve": [m["learning_rate"] for m in res.metrics],
     "encoder_spec": bundle.spec,
     "encoder_fingerprint": bundle.fingerprint,
+    "encoder_forward": bundle.forward,
     "num_eval_episodes": episodes,
     "eval_episodes": [episodes] * len(counts),
     "eval_successes": [counts[it] for it in sorted(counts)],
