@@ -15,9 +15,10 @@ your cluster does (SLURM, a TPU pod, or ``JAX_COORDINATOR_ADDRESS``/``--num_proc
 from __future__ import annotations
 
 import json
+import os
 import sys
 
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -64,10 +65,17 @@ def main(argv):
   Args:
     argv: absl's leftover arguments (unused).
   """
-  from vipro_jax import verbosity
+  from vipro_jax import cli, verbosity
 
   verbosity.quiet()
   del argv
+  config = _CONFIG.value
+  # Checks that need no jax: a failing run leaves nothing behind (the loop checks the rest
+  # before it creates --workdir).
+  if "method" not in config:
+    raise ValueError("the config must name its method (config.method)")
+  if os.path.exists(_WORKDIR.value) and not os.path.isdir(_WORKDIR.value):
+    raise NotADirectoryError(f"--workdir={_WORKDIR.value!r} exists and is not a directory")
   import jax
 
   from vipro_jax.train import loop, sharding
@@ -76,9 +84,6 @@ def main(argv):
     sharding.initialize_distributed(_COORD.value, _NPROC.value, _PID.value)
   else:
     sharding.maybe_initialize_distributed()
-  config = _CONFIG.value
-  if "method" not in config:
-    raise ValueError("the config must name its method (config.method)")
   method = load_method(config.method)
   if jax.process_index() == 0:  # a result line, whatever the log level
     print(
@@ -87,14 +92,17 @@ def main(argv):
       flush=True,
     )
   overrides = config_flags.get_override_values(flags.FLAGS["config"])
-  final = loop.train(
-    method,
-    config,
-    _WORKDIR.value,
-    progress=not _NO_PROGRESS.value,
-    overrides=list(overrides),
-    allow_config_change=_ALLOW_CHANGE.value,
-  )
+  try:
+    final = loop.train(
+      method,
+      config,
+      _WORKDIR.value,
+      progress=not _NO_PROGRESS.value,
+      overrides=list(overrides),
+      allow_config_change=_ALLOW_CHANGE.value,
+    )
+  except loop.TrainInterrupted as e:
+    raise cli.Interrupted(f"pretrain: {e.message}; to resume: {cli.resume_command()}") from e
   print(
     "final metrics: "
     + json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in final.items()})
@@ -102,4 +110,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

@@ -139,3 +139,56 @@ def test_resume_drops_metric_rows_past_the_checkpoint(tmp_path):
   assert [r["step"] for r in read_metrics(str(tmp_path))] == [1, 2, 3]
   assert loop.drop_metrics_after(str(tmp_path), 3) == 0
   assert loop.drop_metrics_after(str(tmp_path / "none"), 0) == 0
+
+
+def test_rerun_of_a_finished_run_keeps_its_final_metrics(straight_run):
+  wd, final = straight_run
+  again = loop.train(toy_method, toy_method.get_config(), wd, progress=False)
+  assert again == json.load(open(os.path.join(wd, "final_metrics.json")))
+  assert again["step"] == 6 and again["loss"] == final["loss"]  # not just {"step": 6}
+
+
+def test_images_per_sec_counts_from_after_the_first_compile(tmp_path, monkeypatch):
+  import time
+
+  real = loop.make_train_step
+
+  def slow_first_step(method, config, mesh):
+    fn, calls = real(method, config, mesh), []
+
+    def step(state, batch):
+      if not calls:  # the first call stands for a long compile
+        time.sleep(3.0)
+      calls.append(1)
+      return fn(state, batch)
+
+    return step
+
+  monkeypatch.setattr(loop, "make_train_step", slow_first_step)
+  cfg = toy_method.get_config()
+  cfg.log_every = cfg.checkpoint_every = 6  # one checkpoint write, at the end (after the rate)
+  final = loop.train(toy_method, cfg, str(tmp_path / "w"), progress=False)
+  # 6 steps of 16 images: counted from the start, the rate would be below 96 / 3 s = 32 img/s.
+  assert final["images_per_sec"] > 48, final
+
+
+def test_ctrl_c_mid_run_names_the_step_and_the_kept_checkpoint(tmp_path):
+  import signal
+  import types
+
+  def make_data(config, **kw):
+    for i, b in enumerate(toy_method.make_data(config, **kw)):
+      if i == 4:
+        raise KeyboardInterrupt
+      yield b
+
+  method = types.SimpleNamespace(**{k: getattr(toy_method, k) for k in dir(toy_method)})
+  method.make_data = make_data
+  wd = str(tmp_path / "w")
+  with pytest.raises(loop.TrainInterrupted) as e:
+    loop.train(method, toy_method.get_config(), wd, progress=False)
+  assert (e.value.step, e.value.checkpoint_step) == (4, 4)
+  assert isinstance(e.value, KeyboardInterrupt)
+  assert "after step 4 of 6" in e.value.message and "checkpoint step 4" in e.value.message
+  assert Checkpointer(os.path.join(wd, "checkpoints")).all_steps() == [2, 4]
+  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

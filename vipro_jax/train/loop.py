@@ -19,12 +19,12 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from vipro_jax import atomic_io
+from vipro_jax import atomic_io, cli
 from vipro_jax.train import config_guard
 from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import save_encoder
-from vipro_jax.train.metrics import MetricWriter
+from vipro_jax.train.metrics import MetricWriter, read_metrics
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +41,28 @@ ConfigMismatchError = config_guard.ConfigMismatchError
 
 class NonFiniteLossError(FloatingPointError):
   pass
+
+
+class TrainInterrupted(cli.Interrupted):
+  """Ctrl-C during `train`, after any checkpoint write under way finished.
+
+  Attributes: ``step`` (the last finished step), ``num_steps``, ``checkpoint_step`` (the newest
+  complete checkpoint, None when there is none) and ``workdir``.
+  """
+
+  def __init__(self, step: int, num_steps: int, checkpoint_step: int | None, workdir: str):
+    kept = (
+      f"checkpoint step {checkpoint_step} in {os.path.join(workdir, 'checkpoints')} is kept"
+      if checkpoint_step
+      else "no checkpoint was written yet"
+    )
+    super().__init__(f"interrupted after step {step} of {num_steps}; {kept}")
+    self.step, self.num_steps, self.checkpoint_step, self.workdir = (
+      step,
+      num_steps,
+      checkpoint_step,
+      workdir,
+    )
 
 
 def validate_config(config: ml_collections.ConfigDict, num_devices: int | None = None) -> None:
@@ -339,6 +361,52 @@ def train(
   changes = config_guard.check_resume(
     config, workdir, allow=allow_config_change, resume_step=resume_step, write=False
   )
+  where = {"step": start_step, "ckpt": None}  # what a Ctrl-C reports
+  try:
+    final = _run(
+      method,
+      config,
+      cfg,
+      workdir,
+      mesh,
+      where,
+      overrides=overrides,
+      flat=flat,
+      changes=changes,
+      resume_step=resume_step,
+      start_step=start_step,
+      stop_after=stop_after,
+      progress=progress,
+    )
+  except KeyboardInterrupt as e:
+    ckpt = where["ckpt"]
+    if ckpt is not None:  # a save under way finishes (or is dropped whole) before the report
+      with cli.deferred_sigint(reraise=False):
+        ckpt.close()
+    kept = latest_checkpoint_step(ckpt_dir)
+    raise TrainInterrupted(where["step"], cfg.num_steps, kept, workdir) from e
+  return final
+
+
+def _run(
+  method,
+  config,
+  cfg,
+  workdir,
+  mesh,
+  where,
+  *,
+  overrides,
+  flat,
+  changes,
+  resume_step,
+  start_step,
+  stop_after,
+  progress,
+):
+  # `train`'s steps 2-5, after its checks; `where` tracks the last finished step and the
+  # checkpointer for the Ctrl-C report.
+  ckpt_dir = os.path.join(workdir, "checkpoints")
   num_steps = cfg.num_steps
   log_every = cfg.get("log_every", 10)
   ckpt_every = cfg.get("checkpoint_every", 1000)
@@ -362,6 +430,7 @@ def train(
       log.warning("resuming %s with changed config: %s", workdir, changes)
     save_config(config, workdir)
   ckpt = Checkpointer(ckpt_dir, keep=cfg.get("keep_checkpoints", 3))
+  where["ckpt"] = ckpt
   if start_step:
     state = ckpt.restore(start_step, like=state)
     if jax.process_index() == 0:  # a result line the user reads, whatever the log level
@@ -382,7 +451,8 @@ def train(
     dynamic_ncols=True,
     unit="step",
   )
-  t0, n0 = time.time(), start_step
+  # The rate counts from the end of the first step: that one includes the compile.
+  t0, n0 = None, start_step + 1
 
   def check_finite(step_now, metrics):
     ok = all(bool(f) for f in jax.device_get(pending_finite))
@@ -401,20 +471,25 @@ def train(
       state, metrics, finite = step_fn(state, batch)
       pending_finite.append(finite)
       done = step + 1
+      if t0 is None:
+        jax.block_until_ready(finite)
+        t0 = time.time()
       is_log = done % log_every == 0 or done == end
       is_ckpt = done % ckpt_every == 0 or done == end
       if is_log or is_ckpt:
         check_finite(done, metrics)
       if is_log:
         host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-        rate = (done - n0) * config.batch_size / max(time.time() - t0, 1e-9)
-        host["images_per_sec"] = rate
+        if done > n0:
+          host["images_per_sec"] = (done - n0) * config.batch_size / max(time.time() - t0, 1e-9)
         last_metrics = host
         if writer:
           writer.write(done, host)
         bar.set_postfix({k: f"{v:.4g}" for k, v in list(host.items())[:3]}, refresh=False)
       if is_ckpt:
-        ckpt.save(done, state)
+        with cli.deferred_sigint():  # a Ctrl-C mid-write would leave orbax's threads half-done
+          ckpt.save(done, state)
+      where["step"] = done
       bar.update(1)
     ckpt.wait()
   finally:
@@ -433,8 +508,17 @@ def train(
       meta["preprocess"] = pre
     save_encoder(os.path.join(workdir, "encoder"), arch, model_kwargs, variables, meta=meta)
   ckpt.close()
+  final_path = os.path.join(workdir, "final_metrics.json")
+  if end == start_step and os.path.exists(final_path):
+    # Nothing ran (a finished run started again): the numbers of the run that did stay.
+    with open(final_path) as f:
+      return json.load(f)
+  if not last_metrics:  # nothing logged by this call: the last row logged so far
+    rows = [r for r in read_metrics(workdir) if r.get("step", 0) <= end]
+    last_metrics = {
+      k: v for k, v in (rows[-1] if rows else {}).items() if k not in ("step", "time")
+    }
   final = {"step": end, **last_metrics}
   if jax.process_index() == 0:
-    with open(os.path.join(workdir, "final_metrics.json"), "w") as f:
-      json.dump(final, f, indent=2)
+    atomic_io.write_text(final_path, json.dumps(final, indent=2))
   return final
