@@ -8,7 +8,11 @@ Output (see vipro_jax/data/records.py for the record schema):
     DIR/dataset_info.json, DIR/features.json   TFDS metadata: tfds.builder_from_directory(DIR).as_data_source()
     DIR/build_plan.json   config + shard assignment (fixed at the first run; a resume must match it)
     DIR/manifest.json     written last: counts, shards, per-video outcome, every skip with its reason
-    DIR/narration_embeddings.npz   (with --embed_narrations) sentence embeddings of the narrations
+    DIR/narration_embeddings.npy, DIR/narration_embeddings.ids.npz   (with --embed_narrations)
+        sentence embeddings of the narrations and the clip ids of their rows
+
+A build that cuts no clip (every video unreadable, say) still writes manifest.json with every skip
+and its reason, then exits with status 1.
 
 Resuming: re-run the same command; finished shards (file + sidecar) are kept, the rest are rebuilt
 from the same plan, so the records equal those of an uninterrupted build.
@@ -41,6 +45,10 @@ def _process_task(args):
 
 def _init_worker():
   import cv2
+
+  from vipro_jax import cli
+
+  cli.ignore_sigint()  # the parent alone reports a Ctrl-C
 
   cv2.setNumThreads(1)  # one decode thread per worker process; parallelism comes from the pool
 
@@ -153,7 +161,9 @@ def run_local(
         bar.set_postfix(clips=written, shard=name.split("-")[1])
 
   if workers <= 1:
-    _init_worker()
+    import cv2
+
+    cv2.setNumThreads(1)
     consume(map(_process_task, tasks))
   else:
     ctx = mp.get_context("spawn")  # fork is unsafe once OpenCV/JAX threads exist
@@ -384,7 +394,7 @@ def main(argv):
     cross_pass_window_sec=F.cross_pass_window_sec,
   )
   try:
-    build(
+    manifest = build(
       F.ego4d_dir,
       F.output_dir,
       cfg,
@@ -399,6 +409,24 @@ def main(argv):
   except (FileNotFoundError, ValueError) as e:
     print(f"build_egonet: error: {e}", file=sys.stderr)
     sys.exit(2)
+  if manifest is not None and manifest["counts"]["clips_written"] == 0:
+    print(
+      f"build_egonet: error: no clip could be cut (skipped: {manifest['skip_reasons']}); "
+      f"every skip is listed in {os.path.join(F.output_dir, rec.MANIFEST)}",
+      file=sys.stderr,
+    )
+    sys.exit(1)
+
+
+def _interrupt_message() -> str:
+  from absl import flags
+
+  from vipro_jax import cli
+
+  return (
+    f"build_egonet: interrupted; the finished shards in {flags.FLAGS.output_dir} are kept (the "
+    f"others are rebuilt from the same plan); to resume: {cli.resume_command()}"
+  )
 
 
 def _define_flags():
@@ -466,7 +494,7 @@ def _define_flags():
 
 
 if __name__ == "__main__":
-  from absl import app
-
   _define_flags()
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main, on_interrupt=_interrupt_message)

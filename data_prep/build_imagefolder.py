@@ -21,6 +21,7 @@ import time
 from collections import Counter
 from typing import Any
 
+from vipro_jax import cli
 from vipro_jax.data import records as rec
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".jpe")
@@ -169,7 +170,11 @@ def build(
   if stopped:
     pending = pending[:max_shards]
   workers = workers or os.cpu_count() or 1
-  pool = mp.get_context("spawn").Pool(workers) if workers > 1 and pending else None
+  pool = (
+    mp.get_context("spawn").Pool(workers, initializer=cli.ignore_sigint)
+    if workers > 1 and pending
+    else None
+  )
   bar = tqdm(
     total=sum(len(groups[i]) for i in pending), desc="images", unit="img", disable=not progress
   )
@@ -287,8 +292,17 @@ def main(argv):
     sys.exit(2)
 
 
+def _interrupt_message() -> str:
+  from absl import flags
+
+  return (
+    f"build_imagefolder: interrupted; the finished shards in {flags.FLAGS.output_dir} are kept; "
+    f"to resume: {cli.resume_command()}"
+  )
+
+
 if __name__ == "__main__":
-  from absl import app, flags
+  from absl import flags
 
   flags.DEFINE_string(
     "input_dir", None, "ImageNet-style folder: DIR/<class>/<image>.", required=True
@@ -305,4 +319,4 @@ if __name__ == "__main__":
   )
   flags.DEFINE_string("split", "train", "Split name (TFDS): one split per --output_dir.")
   flags.DEFINE_integer("max_shards", None, "Stop after this many new shards (re-run resumes).")
-  app.run(main)
+  cli.run(main, on_interrupt=_interrupt_message)

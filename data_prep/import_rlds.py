@@ -207,4 +207,6 @@ def main(argv):
 
 if __name__ == "__main__":
   define_flags()
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

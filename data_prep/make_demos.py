@@ -310,4 +310,6 @@ def main(argv):
 
 if __name__ == "__main__":
   flags.mark_flag_as_required("output_dir")
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

@@ -323,7 +323,9 @@ def make_corpus(
   results = {}
   bar = tqdm(total=num_videos, desc="sim videos", unit="video", disable=not progress)
   if workers > 1:
-    with mp.get_context("spawn").Pool(workers) as pool:
+    from vipro_jax import cli
+
+    with mp.get_context("spawn").Pool(workers, initializer=cli.ignore_sigint) as pool:
       for uid, meta in pool.imap_unordered(_job, jobs):
         results[uid] = meta
         bar.update(1)
@@ -390,7 +392,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  from absl import app, flags
+  from absl import flags
 
   os.environ.setdefault("MUJOCO_GL", "egl")
   flags.DEFINE_string("output_dir", None, "Where the Ego4D-style corpus goes.", required=True)
@@ -403,4 +405,6 @@ if __name__ == "__main__":
   flags.DEFINE_integer("seed", 0, "Base seed (video i uses seed + i).")
   flags.DEFINE_integer("workers", 0, "Render processes (0: all cores).")
   flags.DEFINE_integer("steps_per_frame", 2, "Environment steps per video frame.")
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

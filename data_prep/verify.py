@@ -107,6 +107,8 @@ def verify(data_dir: str, decode_frames: bool = True, progress: bool = True) -> 
     total_records += len(raws)
     total_frames += nframes
   bar.close()
+  if not total_records:  # a build that cut nothing is not a dataset
+    problems.append("the dataset holds no records (see the build's skip reasons in manifest.json)")
   counts = manifest.get("counts", {})
   for key, got in (
     ("clips_written", total_records),
@@ -157,8 +159,10 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  from absl import app, flags
+  from absl import flags
 
   flags.DEFINE_string("dir", None, "Dataset directory (holds manifest.json).", required=True)
   flags.DEFINE_bool("decode_frames", True, "Also decode every JPEG frame.")
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

@@ -22,7 +22,7 @@ WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experime
 
 from __future__ import annotations
 
-from absl import app, flags, logging
+from absl import flags, logging
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -89,4 +89,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

@@ -42,7 +42,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  from absl import app, flags
+  from absl import flags
 
   flags.DEFINE_string(
     "encoder", None, "encoder spec (vipro_jax.convert.load_encoder)", required=True
@@ -59,4 +59,6 @@ if __name__ == "__main__":
   flags.DEFINE_bool("allow_torchscript", False, "allow TorchScript checkpoints (they execute code)")
   flags.DEFINE_integer("num_workers", 0, "grain decode processes (0 = in this thread)")
   flags.DEFINE_integer("seed", 0, "seed of scratch:ARCH initialisation")
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

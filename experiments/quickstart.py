@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-from absl import app, flags
+from absl import flags
 
 _WORKDIR = flags.DEFINE_string("workdir", "runs/quickstart", "Where everything goes.")
 _FRESH = flags.DEFINE_bool("fresh", False, "Delete --workdir and start over.")
@@ -405,4 +405,11 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(
+    main,
+    on_interrupt=lambda: (
+      "quickstart: interrupted; finished stages are kept (their markers in --workdir); run the same command to go on from the interrupted stage"
+    ),
+  )

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 
-from absl import app, flags
+from absl import flags
 
 _POLICY = flags.DEFINE_string("policy", None, "A *.policy.msgpack written by --save_policy.")
 _SOURCE = flags.DEFINE_string("source", None, "demos:DIR (the project's demos) or rlds:DIR.")
@@ -67,4 +67,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

@@ -434,3 +434,34 @@ def test_denser_stride_build_for_r3m(tmp_path):
     want = got
     codes = [fake_ego4d.decode_frame_code(rec.decode_jpeg(f)) for f in r["frames"]]
     assert codes == [i % 27 for i in want]
+
+
+def test_a_build_of_only_unreadable_videos_fails_and_does_not_verify(tmp_path):
+  root = tmp_path / "e"
+  (root / "v1" / "full_scale").mkdir(parents=True)
+  nar = {}
+  for uid in ("u1", "u2"):
+    (root / "v1" / "full_scale" / f"{uid}.mp4").write_bytes(b"not a video")
+    nar[uid] = {"narration_pass_1": {"narrations": [_nar(0.5, "#C C opens a drawer")]}}
+  (root / "narration.json").write_text(json.dumps(nar))
+  out = tmp_path / "out"
+  res = subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "data_prep.build_egonet",
+      f"--ego4d_dir={root}",
+      f"--output_dir={out}",
+      "--workers=1",
+      "--noembed_narrations",
+    ],
+    cwd=REPO,
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
+  assert res.returncode == 1, res.stderr[-2000:]
+  assert "no clip could be cut" in res.stderr and "video_unreadable" in res.stderr
+  assert "Traceback" not in res.stderr
+  problems = verify.verify(str(out), progress=False)
+  assert any("no records" in p for p in problems), problems

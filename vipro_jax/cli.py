@@ -101,6 +101,12 @@ def deferred_sigint(reraise: bool = True):
     raise KeyboardInterrupt
 
 
+def ignore_sigint() -> None:
+  """A worker process's initializer: Ctrl-C reaches every process of the terminal's group, and
+  the parent alone reports it (no traceback per worker)."""
+  signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _interrupted(message: str, exit_fn: Callable[[int], None]) -> None:
   signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the message
   print(_paragraph(message), file=sys.stderr)
