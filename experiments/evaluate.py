@@ -17,10 +17,15 @@ them); a ``--config.KEY`` this sweep does not read (e.g. ``--config.encoder_seed
 ``scratch:`` encoder) or a ``demo_dir`` that does not exist is an error. Demo features are cached under
 WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experiments.tables
 --results=WORKDIR``. ``--save_policy`` also writes each BC cell's best policy beside its JSON
-(``<cell>.policy.msgpack``; run it with ``python -m experiments.run_policy``).
+(``<cell>.policy.msgpack``; run it with ``python -m experiments.run_policy``). At the end it
+prints one line per setting of the shard's finished cells: the mean over seeds with its 95 %
+interval. Every check (config values, encoder files, demo sets) runs before anything is written;
+Ctrl-C ends with the number of finished cells kept and the command to resume.
 """
 
 from __future__ import annotations
+
+import os
 
 from absl import flags, logging
 from ml_collections import config_flags
@@ -59,14 +64,17 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
-  from vipro_jax import verbosity
+  from vipro_jax import cli, verbosity
 
   verbosity.quiet()
   del argv
   from vipro_jax.evaluation import protocol, sweep
 
   config = _CONFIG.value
+  if os.path.exists(_WORKDIR.value) and not os.path.isdir(_WORKDIR.value):
+    raise NotADirectoryError(f"--workdir={_WORKDIR.value!r} exists and is not a directory")
   shard = protocol.parse_shard(_SHARD.value)
+  sweep.check_values(config)
   encoders = sweep.resolve_encoders(config, _ENCODER.value, _LABEL.value)
   sweep.check_overrides(
     config,
@@ -75,17 +83,30 @@ def main(argv):
     explicit_encoders=bool(_ENCODER.value or config.get("encoders") or config.get("official")),
   )
   logging.info("encoders: %s; shard %d/%d", encoders, *shard)
-  counts = sweep.run_sweep(
-    config,
-    encoders,
-    _WORKDIR.value,
-    shard=shard,
-    progress=not _NO_PROGRESS.value,
-    recompute_changed=_RECOMPUTE.value,
-    save_policy=_SAVE_POLICY.value,
-  )
+  groups = sweep.plan(config, encoders, shard)
+  try:
+    counts = sweep.run_sweep(
+      config,
+      encoders,
+      _WORKDIR.value,
+      shard=shard,
+      progress=not _NO_PROGRESS.value,
+      recompute_changed=_RECOMPUTE.value,
+      save_policy=_SAVE_POLICY.value,
+    )
+  except KeyboardInterrupt as e:
+    done = len(sweep.finished(_WORKDIR.value, groups))
+    total = sum(len(g) for g in groups)
+    raise cli.Interrupted(
+      f"evaluate: interrupted; {done} of this shard's {total} cells are finished and kept in "
+      f"{os.path.join(_WORKDIR.value, 'results')} (a cell under way is redone); to resume: "
+      f"{cli.resume_command()}"
+    ) from e
   logging.info("done: %s", counts)
   print(f"cells: {counts['total']} in shard, {counts['skipped']} already done, {counts['ran']} run")
+  table = sweep.cells_table(sweep.finished(_WORKDIR.value, groups))
+  if table:  # mean over seeds [95 % interval]; experiments.tables makes the paper's tables
+    print(table)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -222,3 +223,51 @@ def test_sweep_refuses_changed_cell_settings_or_recomputes(tmp_path):
   np.testing.assert_allclose([r["best_success"] for r in again], 0.006)
   kept = [p for p in os.popen(f"find {wd} -name '*.replaced'").read().split() if p]
   assert len(kept) == 4
+
+
+@pytest.mark.parametrize(
+  "key, value, match",
+  [
+    ("bc.batch_size", 0, "bc.batch_size must be a positive int, got 0"),
+    ("bc.num_steps", -5, "bc.num_steps must be a positive int"),
+    ("eval.num_episodes", 0, "eval.num_episodes must be a positive int"),
+    ("eval.max_steps", -1, "eval.max_steps must be an int >= 0"),
+    ("seeds", (), "seeds is empty"),
+  ],
+)
+def test_sweep_refuses_numbers_that_cannot_work_before_writing(tmp_path, key, value, match):
+  c = eval_bc.get_config("tiny")
+  sec, _, name = key.rpartition(".")
+  (c[sec] if sec else c)[name] = value
+  wd = tmp_path / "w"
+  with pytest.raises(config_guard.ConfigError, match=re.escape(match)):
+    sweep.run_sweep(c, [("s", "state")], str(wd), group_runner=_fake_runner, progress=False)
+  assert not wd.exists()
+
+
+def test_missing_demos_name_the_make_demos_command_and_nothing_is_written(tmp_path):
+  c = eval_bc.get_config("tiny")
+  c.demo_dir = str(tmp_path / "demos")
+  wd = tmp_path / "w"
+  with pytest.raises(ValueError) as e:
+    sweep.run_sweep(c, [("s", "scratch:resnet10")], str(wd), progress=False)
+  msg = str(e.value)
+  assert (
+    "python -m data_prep.make_demos --suite=metaworld --tasks=drawer-open --cameras=top_cap2 "
+    f"--num_demos=5 --output_dir={c.demo_dir} --image_size=64" in msg
+  )
+  assert "--suite=kitchen --tasks=knob1_on --cameras=left_cap2 --num_demos=5" in msg
+  assert not wd.exists()
+
+
+def test_the_end_of_run_table_has_one_row_per_setting_with_its_interval(tmp_path):
+  c = eval_bc.get_config("tiny")
+  wd = str(tmp_path / "w")
+  sweep.run_sweep(
+    c, [("s", "state")], wd, group_runner=_fake_runner, progress=False, validate=False
+  )
+  groups = sweep.plan(c, [("s", "state")])
+  table = sweep.cells_table(sweep.finished(wd, groups)).splitlines()
+  assert len(table) == 2  # two tasks x one camera x one demo count, 2 seeds each
+  (mw,) = [row for row in table if "s metaworld drawer-open top_cap2 demos=5" in row]
+  assert re.search(r"success 0\.004 \[0\.\d+, 0\.\d+\]  \(2 seeds\)", mw), table

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from vipro_jax.evaluation import intervals
 from vipro_jax.evaluation.intervals import pooled_wilson, wilson_interval
 
 
@@ -70,3 +71,15 @@ def test_bad_input_is_refused():
   with pytest.raises(ValueError, match="bad cell"):
     pooled_wilson([(1, 3, 0)])
   assert math.isclose(sum(wilson_interval(25, 50)), 1.0)  # symmetric around 1/2
+
+
+def test_an_error_interval_never_goes_below_zero():
+  from vipro_jax.evaluation import tables
+
+  cells = [
+    {"cell": {"seed": s}, "heldout": {"mse": v, "r2_mean": None}}
+    for s, v in ((100, 0.0015), (125, 0.0644))
+  ]
+  e = tables.summarize_offline(cells)
+  assert e.ci[0] == 0.0 and e.ci[1] > e.mse  # the plain t-interval: about -0.37
+  assert intervals.t_interval([0.0015, 0.0644])[1] < 0  # unbounded, as before

@@ -156,7 +156,12 @@ def check_demo_camera(cell: protocol.Cell, man: dict, tdir: str) -> None:
     )
 
 
-def check_cell_inputs(cell: protocol.Cell, config, needs_pixels: bool) -> dict:
+def check_cell_inputs(
+  cell: protocol.Cell,
+  config,
+  needs_pixels: bool,
+  hint: str = "; make them with `python -m data_prep.make_demos`",
+) -> dict:
   """Validates the demo set of ``cell``: it exists, has enough demos, carries the camera and was
   rendered at the configured size (each failure a ValueError naming what and where).
 
@@ -164,11 +169,12 @@ def check_cell_inputs(cell: protocol.Cell, config, needs_pixels: bool) -> dict:
     cell: the protocol cell.
     config: the sweep config.
     needs_pixels: the encoder reads pixels (not ``"state"``).
+    hint: appended to a missing-demos error (the sweep adds the exact commands instead).
 
   Returns:
     The demo manifest.
   """
-  tdir, man = read_demo_manifest(cell, config, "; make them with `python -m data_prep.make_demos`")
+  tdir, man = read_demo_manifest(cell, config, hint)
   have = len(man.get("episodes", []))
   if have < cell.num_demos:
     raise ValueError(

@@ -67,7 +67,9 @@ def pooled_wilson(
   return mean, lo, hi, n_eff
 
 
-def t_interval(values, level: float = 0.95) -> tuple[float, float, float] | None:
+def t_interval(
+  values, level: float = 0.95, low: float | None = None
+) -> tuple[float, float, float] | None:
   """Student-t interval of the mean of independent values (e.g. one per training seed).
 
   ``mean -+ t_{(1 + level) / 2, n - 1} * s / sqrt(n)`` with ``s`` the sample standard deviation.
@@ -75,6 +77,8 @@ def t_interval(values, level: float = 0.95) -> tuple[float, float, float] | None
   Args:
     values: the per-seed values (finite).
     level: the coverage.
+    low: the least value the quantity can take (0 for an error): the interval is cut there, as
+      the symmetric t-interval of a few seeds can reach below it.
 
   Returns:
     ``(mean, low, high)``; None for fewer than two values (no spread to estimate).
@@ -90,4 +94,5 @@ def t_interval(values, level: float = 0.95) -> tuple[float, float, float] | None
   mean = sum(v) / n
   sd = math.sqrt(sum((x - mean) ** 2 for x in v) / (n - 1))
   half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * sd / math.sqrt(n)
-  return mean, mean - half, mean + half
+  lo = mean - half if low is None else max(float(low), mean - half)
+  return mean, lo, mean + half

@@ -11,6 +11,7 @@ import platform
 import time
 from typing import Callable, Sequence
 
+import numpy as np
 from absl import logging
 
 from vipro_jax.evaluation import protocol
@@ -315,6 +316,90 @@ def check_overrides(
   )
 
 
+def _positive_int(value) -> bool:
+  return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def check_values(config) -> None:
+  """Refuse numbers that cannot work (a zero batch, no episodes, no seeds) before any work.
+
+  Args:
+    config: the sweep config.
+
+  Returns:
+    None; ``ConfigError`` naming the key and the value.
+  """
+  bad = []
+  if config.method in ("bc", "offline") and "bc" in config:
+    from vipro_jax.policies import bc as bc_lib
+
+    try:
+      bc_lib.BCHyper.from_config(config.bc)
+    except (TypeError, ValueError) as e:
+      bad.append(str(e))
+  if not list(config.get("seeds", ())):
+    bad.append("seeds is empty")
+  for n in config.get("demos", ()):
+    if not _positive_int(n):
+      bad.append(f"demos must be positive ints, got {tuple(config.demos)!r}")
+      break
+  for key in ("image_size", "embed_batch_size"):
+    if key in config and not _positive_int(config[key]):
+      bad.append(f"{key} must be a positive int, got {config[key]!r}")
+  ev = config.get("eval") or {}
+  for key in ("num_episodes", "num_envs"):
+    if key in ev and not _positive_int(ev[key]):
+      bad.append(f"eval.{key} must be a positive int, got {ev[key]!r}")
+  if "max_steps" in ev and (not isinstance(ev["max_steps"], int) or ev["max_steps"] < 0):
+    bad.append(
+      f"eval.max_steps must be an int >= 0 (0: the task's horizon), got {ev['max_steps']!r}"
+    )
+  held = config.get("heldout") or {}
+  if "num_episodes" in held and not _positive_int(held["num_episodes"]):
+    bad.append(f"heldout.num_episodes must be a positive int, got {held['num_episodes']!r}")
+  if bad:
+    raise config_guard.ConfigError("config: " + "; ".join(bad))
+
+
+def make_demos_commands(config, cells, needs_pixels: bool = True) -> list[str]:
+  """The ``data_prep.make_demos`` commands that make every demo set ``cells`` read.
+
+  Args:
+    config: the sweep config (``demo_dir``, ``image_size``, ``render_mesh_cell``).
+    cells: the protocol cells.
+    needs_pixels: the encoders read pixels.
+
+  Returns:
+    One command per suite (its tasks, cameras and the most demos a cell needs).
+  """
+  by_suite: dict[str, dict] = {}
+  for c in cells:
+    s = by_suite.setdefault(c.suite, {"tasks": [], "cameras": [], "n": 0})
+    if c.task not in s["tasks"]:
+      s["tasks"].append(c.task)
+    if c.camera and c.camera not in s["cameras"]:
+      s["cameras"].append(c.camera)
+    s["n"] = max(s["n"], int(c.num_demos))
+  out = []
+  for suite, s in by_suite.items():
+    cmd = [
+      "python -m data_prep.make_demos",
+      f"--suite={suite}",
+      f"--tasks={','.join(s['tasks'])}",
+      f"--num_demos={s['n']}",
+      f"--output_dir={config.demo_dir}",
+    ]
+    if needs_pixels:
+      cmd.insert(3, f"--cameras={','.join(s['cameras'])}")
+      cmd.append(f"--image_size={int(config.image_size)}")
+      if float(config.get("render_mesh_cell", 0.0)):
+        cmd.append(f"--render_mesh_cell={config.render_mesh_cell}")
+    else:
+      cmd.append("--no_pixels")
+    out.append(" ".join(cmd))
+  return out
+
+
 def _check_settings(workdir, groups, settings, recompute: bool):
   """The groups' cells still to run, after comparing finished cells' settings with ``settings``."""
   changed, todo = [], []
@@ -441,6 +526,24 @@ def run_sweep(
   settings = {label: cell_settings(config, spec) for label, spec in encoders}
   todo = _check_settings(workdir, groups, settings, recompute_changed)
   remaining = sum(len(g) for g in todo)
+  spec_of = dict(encoders)
+  if validate:  # before anything is written: a sweep that fails its checks leaves nothing
+    check_values(config)
+    for g in todo:
+      for c in g:
+        if config.method == "bc":
+          pixels = spec_of[c.encoder] != "state"
+          try:
+            cells_lib.check_cell_inputs(c, config, needs_pixels=pixels, hint="")
+          except (ValueError, FileNotFoundError) as e:
+            cmds = make_demos_commands(config, [x for h in todo for x in h], pixels)
+            raise type(e)(f"{e}; make the demos with: {' && '.join(cmds)}") from e
+        elif config.method == "offline":
+          from vipro_jax.evaluation import offline
+
+          if spec_of[c.encoder] == "state":
+            raise ValueError("offline evaluation needs a pixel encoder, not 'state'")
+          offline.check_cell_inputs(c, config)
   os.makedirs(workdir, exist_ok=True)
   protocol.atomic_write_json(
     os.path.join(workdir, f"config.{config.method}.json"),
@@ -452,18 +555,6 @@ def run_sweep(
       "written_at": time.time(),
     },
   )
-  spec_of = dict(encoders)
-  if validate:
-    for g in todo:
-      for c in g:
-        if config.method == "bc":
-          cells_lib.check_cell_inputs(c, config, needs_pixels=spec_of[c.encoder] != "state")
-        elif config.method == "offline":
-          from vipro_jax.evaluation import offline
-
-          if spec_of[c.encoder] == "state":
-            raise ValueError("offline evaluation needs a pixel encoder, not 'state'")
-          offline.check_cell_inputs(c, config)
   runner = group_runner or DefaultGroupRunner(progress=False, save_policy=save_policy)
   cache = FeatureCache(config.get("feature_cache_dir") or os.path.join(workdir, "features"))
   bundles: dict[str, object] = {}
@@ -535,6 +626,64 @@ def _run_groups(
       protocol.atomic_write_json(path, r)
       ran[0] += 1
       bar.update(1)
+
+
+def finished(workdir: str, groups) -> list[dict]:
+  """The finished results among ``groups``' cells.
+
+  Args:
+    workdir: the sweep's directory.
+    groups: cell groups (`plan`).
+
+  Returns:
+    Their result dicts, in plan order (cells without a result left out).
+  """
+  out = []
+  for g in groups:
+    for c in g:
+      r = protocol.read_result(protocol.result_path(workdir, c))
+      if r is not None:
+        out.append(r)
+  return out
+
+
+def cells_table(results: Sequence[dict]) -> str:
+  """A short text table of results: one row per setting, the mean over its seeds with a 95 %
+  interval (success: Wilson over the pooled episodes; offline MSE: t over seeds, cut at 0).
+
+  Args:
+    results: cell result dicts (`finished`).
+
+  Returns:
+    The table ("" for no results).
+  """
+  from vipro_jax.evaluation.intervals import pooled_wilson, t_interval
+
+  rows: dict[tuple, list[dict]] = {}
+  for r in results:
+    c = r["cell"]
+    key = (c["encoder"], c["suite"], c["task"], c["camera"] or "-", int(c["num_demos"]))
+    rows.setdefault(key, []).append(r)
+  if not rows:
+    return ""
+  lines = []
+  for key, rs in rows.items():
+    seeds = len(rs)
+    if "heldout" in rs[0]:
+      v = [float(r["heldout"]["mse"]) for r in rs]
+      t = t_interval(v, low=0.0)
+      ci = f"[{t[1]:.4g}, {t[2]:.4g}]" if t else "[n/a: 1 seed]"
+      entry = f"held-out MSE {np.mean(v):.4g} {ci}"
+    else:
+      parts = []
+      for r in rs:
+        n = float(r.get("num_eval_episodes") or (r.get("eval_episodes") or [1])[-1])
+        parts.append((1.0, float(r["best_success"]) * n, n))
+      mean, lo, hi, _ = pooled_wilson(parts)
+      entry = f"success {mean:.3f} [{lo:.3f}, {hi:.3f}]"
+    lines.append((" ".join(f"{k}" for k in key[:4]) + f" demos={key[4]}", entry, seeds))
+  width = max(len(a) for a, _, _ in lines)
+  return "\n".join(f"  {a:<{width}}  {b}  ({n} seed{'s' if n > 1 else ''})" for a, b, n in lines)
 
 
 def _summary(results) -> str:

@@ -643,7 +643,7 @@ class OfflineEntry:
   """One offline table entry: held-out MSE over seeds and the mean R^2."""
 
   mse: float
-  ci: tuple[float, float] | None  # 95 % t-interval over seeds; None with one seed
+  ci: tuple[float, float] | None  # 95 % t-interval over seeds, cut at 0; None with one seed
   per_seed: tuple[tuple[int, float], ...]  # (seed, MSE), increasing seed
   r2: float | None  # mean over seeds of the cells' mean R^2 (None: undefined everywhere)
   per_seed_r2: tuple[tuple[int, float | None], ...]
@@ -671,7 +671,7 @@ def summarize_offline(cells: Sequence[dict]) -> OfflineEntry | None:
     r2s = [r["heldout"].get("r2_mean") for r in by_seed[s]]
     r2s = [float(v) for v in r2s if v is not None]
     per_r2.append((s, float(np.mean(r2s)) if r2s else None))
-  t = t_interval([v for _, v in per_seed])
+  t = t_interval([v for _, v in per_seed], low=0.0)  # a squared error is never negative
   defined = [v for _, v in per_r2 if v is not None]
   return OfflineEntry(
     mse=float(np.mean([v for _, v in per_seed])),

@@ -221,6 +221,15 @@ class BCHyper:
     return cls(**kw)
 
   def __post_init__(self):
+    # A zero batch trains on nothing and ends, much later, in a non-finite loss: refuse it here.
+    for name in ("batch_size", "num_steps", "eval_every"):
+      v = getattr(self, name)
+      if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise ValueError(f"bc.{name} must be a positive int, got {v!r}")
+    if not self.learning_rate > 0:
+      raise ValueError(f"bc.learning_rate must be > 0, got {self.learning_rate!r}")
+    if not self.hidden or any(int(h) < 1 for h in self.hidden):
+      raise ValueError(f"bc.hidden must list positive layer widths, got {self.hidden!r}")
     if self.num_steps % self.eval_every:
       raise ValueError(
         f"BCHyper: num_steps={self.num_steps} must be a multiple of eval_every={self.eval_every}"
