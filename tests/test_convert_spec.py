@@ -287,8 +287,19 @@ def test_pickled_code_is_refused(tmp_path, r50):
     },
     path,
   )
-  with pytest.raises(ValueError, match="weights_only"):
+  with pytest.raises(ValueError, match="weights_only") as e:
     load_encoder(f"mocov3:{path}")
+  msg = str(e.value)
+  # torch's own advice (re-run with weights_only=False, "will likely succeed") is not passed on.
+  assert "will likely succeed" not in msg and "can still be loaded" not in msg
+  assert (
+    "never do that for a file you do not trust" in msg and "system" in msg
+  )  # which global it names
+
+
+def test_an_unknown_torchvision_arch_is_refused_before_the_file_is_read(tmp_path):
+  with pytest.raises(ValueError, match=r"unknown torchvision arch 'resnet999'.*resnet50"):
+    parse_spec(f"torchvision:resnet999:{tmp_path}/absent.pth")  # no file needed to say so
 
 
 def test_official_rows_resolve_to_valid_specs():

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import os
+import re
 from typing import Any, Iterable, Mapping
 
 import numpy as np
@@ -71,11 +72,23 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
     return torch.load(path, map_location="cpu", weights_only=True)
   except Exception as e:  # torch raises UnpicklingError / RuntimeError with its own text
     raise ValueError(
-      f"{path}: could not be read with torch.load(weights_only=True) ({type(e).__name__}: "
-      f"{str(e).splitlines()[0] if str(e) else ''}). If this is a TorchScript archive or a "
-      "file that needs arbitrary pickled objects, convert it to a plain state dict or "
-      "safetensors first."
+      f"{path}: refused by torch.load(weights_only=True) ({type(e).__name__}: {_load_reason(e)}). "
+      "Loading it with weights_only=False would run whatever code the file names: never do that "
+      "for a file you do not trust. A TorchScript archive or a checkpoint of pickled objects can "
+      "be converted to a plain state dict or safetensors where it was made."
     ) from e
+
+
+def _load_reason(e: Exception) -> str:
+  # torch's own text advises re-running with weights_only=False ("will likely succeed") or
+  # allow-listing the class: for a file of unknown origin that is the one thing not to do, so
+  # only its diagnosis (which global, which opcode) is passed on.
+  text = re.sub(r"\x1b\[[0-9;]*m", "", str(e)).replace("WeightsUnpickler error:", "")
+  advice = re.compile(
+    r"weights_only|Weights only|trust|documentation|Alternatively|safe_globals|two options", re.I
+  )
+  sentences = [x.strip() for x in re.split(r"(?<=\.)\s+|\n+", text) if x.strip()]
+  return " ".join(x for x in sentences if not advice.search(x))[:300]
 
 
 def to_state_dict(obj: Any, unwrap: Iterable[str] = DEFAULT_UNWRAP) -> dict[str, np.ndarray]:

@@ -434,6 +434,10 @@ def parse_spec(spec: str) -> tuple[str, tuple[str, ...]]:
     arch, path = rest.split(":", 1)
     if not arch or not path:
       raise _bad_spec(spec, "torchvision needs an arch and a file")
+    from vipro_jax.models.resnet import RESNET_ARCHS
+
+    if arch not in RESNET_ARCHS:  # before the file is read: a name check costs nothing
+      raise _bad_spec(spec, f"unknown torchvision arch {arch!r} (valid: {', '.join(RESNET_ARCHS)})")
     return kind, (arch, path)
   if kind == "scratch":
     arch, _, opts = rest.partition(":")
