@@ -82,7 +82,7 @@ def import_dataset(
     The manifest dict.
   """
   builder = rlds.load_builder(builder_dir)
-  keys = rlds.resolve_keys(builder, image_keys, proprio_key, action_key, language_key)
+  keys = rlds.resolve_keys(builder, image_keys, proprio_key, action_key, language_key, state_key)
   steps = keys["steps"]
   if state_key:
     state = rlds.find_step_key(builder, state_key, "state")
@@ -181,6 +181,9 @@ def import_dataset(
 
 def main(argv):
   del argv
+  from vipro_jax import verbosity
+
+  verbosity.quiet()  # absl's and TFDS's INFO lines come back with --verbosity=1
   if not FLAGS.builder_dir or not FLAGS.output_dir:
     raise app.UsageError("--builder_dir and --output_dir are required")
   man = import_dataset(

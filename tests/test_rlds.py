@@ -4,6 +4,7 @@ import, a foreign-layout dataset, the TFRecord-without-TensorFlow error and load
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -140,6 +141,14 @@ def test_wrong_keys_list_real_keys(exported, tmp_path):
   with pytest.raises(rlds.RLDSKeyError, match="steps/observation/state"):
     import_rlds.import_dataset(exported, str(tmp_path), action_key="actions", progress=False)
   assert not os.path.exists(os.path.join(str(tmp_path), "rlds"))  # nothing written
+  with pytest.raises(rlds.RLDSKeyError) as e:  # every wrong key in one error
+    import_rlds.import_dataset(
+      exported, str(tmp_path), image_keys=["front"], action_key="actions", state_key="nope",
+      progress=False,
+    )  # fmt: skip
+  msg = str(e.value)
+  assert "'front'" in msg and "'actions'" in msg and "'nope'" in msg, msg
+  assert msg.count("Its features:") == 1
   with pytest.raises(ValueError, match="not an RGB uint8 Image"):
     next(rlds.iter_episodes(exported, image_keys="proprio"))
   with pytest.raises(ValueError, match="numeric"):
@@ -385,6 +394,8 @@ def test_command_lines(demos, exported, tmp_path):
   (eo, ee), (io, ie) = exp.communicate(timeout=300), imp.communicate(timeout=300)
   assert exp.returncode == 0, ee
   assert imp.returncode == 0, ie
+  # absl's and TFDS's INFO lines only with --verbosity=1 (the README's word)
+  assert not re.search(r"^I\d{4} |^INFO:", ie, re.M), ie[-2000:]
   assert (
     "3 episodes" in eo and tfds.builder_from_directory(out).info.splits["train"].num_examples == 3
   )

@@ -134,8 +134,10 @@ def resolve_keys(
   proprio_key: str | Sequence[str] | None = None,
   action_key: str | Sequence[str] | None = None,
   language_key: str | None = None,
+  state_key: str | None = None,
 ) -> dict[str, Any]:
-  """Checks the requested keys against the dataset's features, filling defaults.
+  """Checks the requested keys against the dataset's features, filling defaults; every key that
+  is not there is named in one error.
 
   Defaults (what `export` writes, and the common RLDS names): images: every 3-channel uint8 Image
   under ``steps/observation`` (an empty list or string: no cameras, for state-only data); proprio: ``observation/proprio`` else ``observation/state``; action:
@@ -145,6 +147,7 @@ def resolve_keys(
   Args:
     builder: the tfds builder.
     image_keys, proprio_key, action_key, language_key: as for `iter_episodes`.
+    state_key: a further step key to check (`data_prep.import_rlds`'s ``--state_key``).
 
   Returns:
     {"cameras": {camera: step path}, "proprio": [paths], "actions": [paths], "language": path or
@@ -162,6 +165,15 @@ def resolve_keys(
       isinstance(f, tfds.features.Image) and f.shape[-1] == 3 and np.dtype(f.np_dtype) == np.uint8
     )
 
+  missing: list[str] = []  # every wrong key at once, not the first one only
+
+  def attempt(fn, *args):
+    try:
+      return fn(*args)
+    except RLDSKeyError as e:
+      missing.append(str(e).split(" Its features:")[0].split(f"{where}: ", 1)[-1])
+      return None
+
   img = _split_keys(image_keys)  # [] (an explicit empty list or "") means no cameras
   if img is None:
     paths = sorted(k for k, f in steps.items() if k.startswith("observation/") and is_rgb(f))
@@ -171,7 +183,9 @@ def resolve_keys(
         f"Its features:\n{_key_listing(steps, episode)}"
       )
   else:
-    paths = [_resolve(k, steps, episode, "image", where, True) for k in img]
+    paths = [
+      p for p in (attempt(_resolve, k, steps, episode, "image", where, True) for k in img) if p
+    ]
   cameras: dict[str, str] = {}
   for p in paths:
     if not is_rgb(steps[p]):
@@ -194,11 +208,12 @@ def resolve_keys(
           ks = [d]
           break
       else:
-        raise RLDSKeyError(
-          f"{where}: no default {what} feature ({' or '.join('steps/' + d for d in default)}); "
-          f"pass {what}_key. Its features:\n{_key_listing(steps, episode)}"
+        missing.append(
+          f"no default {what} feature ({' or '.join('steps/' + d for d in default)}); "
+          f"pass {what}_key"
         )
-    out = [_resolve(k, steps, episode, what, where, True) for k in ks]
+        return []
+    out = [p for p in (attempt(_resolve, k, steps, episode, what, where, True) for k in ks) if p]
     for p in out:
       f = steps[p]
       numeric = np.issubdtype(np.dtype(getattr(f, "np_dtype", object)), np.number) or (
@@ -215,7 +230,13 @@ def resolve_keys(
   if language_key is None:
     language = "language_instruction" if "language_instruction" in steps else None
   else:
-    language = _resolve(language_key, steps, episode, "language", where, False)
+    language = attempt(_resolve, language_key, steps, episode, "language", where, False)
+  if state_key:
+    attempt(_resolve, state_key, steps, episode, "state", where, True)
+  if missing:
+    raise RLDSKeyError(
+      f"{where}: " + "; ".join(missing) + f". Its features:\n{_key_listing(steps, episode)}"
+    )
   return {
     "cameras": cameras,
     "proprio": proprio,
