@@ -126,6 +126,26 @@ def _shapes(root, suite, task) -> dict:
     }
 
 
+def _layouts_message(demos: str, tasks: list[tuple], shapes: dict) -> str:
+  """The error for tasks of several observation layouts: each layout's tasks and the flags that
+  export them (one ``--suite`` where a layout is a whole suite, else ``--suite --task``)."""
+  groups: dict[str, list[tuple]] = {}
+  for st in tasks:
+    groups.setdefault(repr(shapes[st]), []).append(st)
+  options = []
+  for layout, sts in groups.items():
+    suites = sorted({s for s, _ in sts})
+    if len(suites) == 1 and all(st in sts for st in tasks if st[0] == suites[0]):
+      options.append(f"--suite={suites[0]} ({len(sts)} task(s), layout {layout})")
+    else:
+      options += [f"--suite={s} --task={t} (layout {layout})" for s, t in sts]
+  return (
+    f"{demos}: its demos have {len(groups)} observation layouts (cameras, image and vector "
+    "sizes) and one RLDS dataset holds one; export each with its own --output_dir: "
+    + "; ".join(options)
+  )
+
+
 def export(
   demos: str,
   output_dir: str,
@@ -157,12 +177,8 @@ def export(
   tasks = find_tasks(demos, suite, task)
   shapes = {st: _shapes(demos, *st) for st in tasks}
   first = shapes[tasks[0]]
-  for st, sh in shapes.items():
-    if sh != first:
-      raise ValueError(
-        f"{'/'.join(st)} has cameras/sizes {sh}, {'/'.join(tasks[0])} has {first}: one RLDS "
-        "dataset needs one observation layout; export them separately with --suite/--task"
-      )
+  if any(sh != first for sh in shapes.values()):
+    raise ValueError(_layouts_message(demos, tasks, shapes))
   if os.path.exists(os.path.join(output_dir, "dataset_info.json")):
     if not overwrite:
       raise FileExistsError(f"{output_dir} already holds a dataset; pass --overwrite to replace it")
@@ -188,6 +204,9 @@ def export(
 
 def main(argv):
   del argv
+  from vipro_jax import verbosity
+
+  verbosity.quiet()
   if not FLAGS.demos or not FLAGS.output_dir:
     raise app.UsageError("--demos and --output_dir are required")
   res = export(

@@ -404,3 +404,24 @@ def test_command_lines(demos, exported, tmp_path):
   ] == ["top"]
   with pytest.raises(FileExistsError, match="--overwrite"):
     export_rlds.export(demos[0], out, progress=False)
+
+
+def test_two_layouts_name_the_flags_that_export_each(demos, tmp_path):
+  import shutil
+
+  root = str(tmp_path / "demos")
+  shutil.copytree(demos[0], root)
+  tdir = demo_io.task_dir(root, "kitchen", "knob1_on")
+  man = demo_io.new_manifest("kitchen", "knob1_on", 7, 1, ("left",), 8, True, 3)
+  ep = _episode(np.random.default_rng(1), 3, h=8, w=8)
+  ep = {k: v for k, v in ep.items() if k != "pixels_top"}
+  ep["pixels_left"] = ep.pop("pixels_wrist")
+  demo_io.write_episode(os.path.join(tdir, demo_io.episode_file(0)), ep)
+  man["episodes"].append({"file": demo_io.episode_file(0), "seed": 1, "length": 3})
+  demo_io.write_manifest(os.path.join(tdir, demo_io.MANIFEST), man)
+  out = tmp_path / "out"
+  with pytest.raises(ValueError) as e:
+    export_rlds.export(root, str(out), progress=False)
+  msg = str(e.value)
+  assert "2 observation layouts" in msg and "--suite=metaworld (1 task(s)" in msg
+  assert "--suite=kitchen (1 task(s)" in msg and not out.exists()
