@@ -442,7 +442,9 @@ def _define_flags():
   flags.DEFINE_string("output_dir", None, "Where shards and manifest.json go.", required=True)
   flags.DEFINE_string("narration_file", None, "Override the narration.json location.")
   flags.DEFINE_string("video_dir", None, "Override the video folder.")
-  flags.DEFINE_float("clip_seconds", 1.0, "Clip length around each narration (paper: 1 s).")
+  flags.DEFINE_float(
+    "clip_seconds", 1.0, "Clip length around each narration (paper: 1 s).", lower_bound=1e-3
+  )
   flags.DEFINE_float(
     "source_fps",
     30.0,
@@ -470,15 +472,17 @@ def _define_flags():
   flags.DEFINE_integer(
     "short_side", 256, "Resize frames so the short side has this many pixels (0: keep)."
   )
-  flags.DEFINE_integer("jpeg_quality", 90, "JPEG quality of the stored frames.")
-  flags.DEFINE_integer("shard_size", 1024, "Target clips per shard.")
+  flags.DEFINE_integer(
+    "jpeg_quality", 90, "JPEG quality of the stored frames.", lower_bound=1, upper_bound=100
+  )
+  flags.DEFINE_integer("shard_size", 1024, "Target clips per shard.", lower_bound=1)
   flags.DEFINE_float(
     "seek_gap_sec",
     0.0,
     "Seek (instead of decoding through) gaps between clips longer than "
     "this many seconds; 0 = always decode sequentially (exact for any video).",
   )
-  flags.DEFINE_integer("workers", 0, "Local decode processes (0: all cores).")
+  flags.DEFINE_integer("workers", 0, "Local decode processes (0: all cores).", lower_bound=0)
   flags.DEFINE_enum("runner", "local", ["local", "beam"], "Process pool or Apache Beam pipeline.")
   flags.DEFINE_string(
     "beam_options", "--runner=DirectRunner", "Beam pipeline options (space separated)."

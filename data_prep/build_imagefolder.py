@@ -311,9 +311,9 @@ if __name__ == "__main__":
   flags.DEFINE_integer(
     "short_side", 256, "Resize so the short side has this many pixels (0: keep)."
   )
-  flags.DEFINE_integer("jpeg_quality", 90, "JPEG quality.")
-  flags.DEFINE_integer("shard_size", 1024, "Images per shard.")
-  flags.DEFINE_integer("workers", 0, "Decode processes (0: all cores).")
+  flags.DEFINE_integer("jpeg_quality", 90, "JPEG quality.", lower_bound=1, upper_bound=100)
+  flags.DEFINE_integer("shard_size", 1024, "Images per shard.", lower_bound=1)
+  flags.DEFINE_integer("workers", 0, "Decode processes (0: all cores).", lower_bound=0)
   flags.DEFINE_string(
     "prefix", "images", "Dataset name: shard file prefix and TFDS dataset name (e.g. imagenet)."
   )

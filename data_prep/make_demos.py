@@ -34,14 +34,17 @@ FLAGS = flags.FLAGS
 flags.DEFINE_enum("suite", "metaworld", ["metaworld", "kitchen"], "task suite")
 flags.DEFINE_list("tasks", None, "tasks (default: all of the suite)")
 flags.DEFINE_list("cameras", None, "cameras (default: all of the suite)")
-flags.DEFINE_integer("num_demos", 25, "successful episodes to keep per task")
+flags.DEFINE_integer("num_demos", 25, "successful episodes to keep per task", lower_bound=1)
 flags.DEFINE_integer("seed", 0, "base seed of the attempt start states")
 flags.DEFINE_string("output_dir", None, "root directory (DIR/<suite>/<task>/...)")
-flags.DEFINE_integer("image_size", 256, "square render size")
+flags.DEFINE_integer("image_size", 256, "square render size", lower_bound=1)
 flags.DEFINE_bool("no_pixels", False, "skip rendering (state-only demos)")
-flags.DEFINE_integer("num_envs", 4, "attempts run in parallel (batched env)")
+flags.DEFINE_integer("num_envs", 4, "attempts run in parallel (batched env)", lower_bound=1)
 flags.DEFINE_integer(
-  "max_attempts", 0, "give up a task after this many attempts (0: 4 x num_demos + 8)"
+  "max_attempts",
+  0,
+  "give up a task after this many attempts (0: 4 x num_demos + 8)",
+  lower_bound=0,
 )
 flags.DEFINE_enum("backend", "native", ["native", "mjx"], "physics backend")
 flags.DEFINE_enum(
@@ -54,13 +57,15 @@ flags.DEFINE_enum(
 flags.DEFINE_float(
   "action_noise",
   0.0,
-  "DART noise: std of N(0, s^2) added to the EXECUTED arm actions while the clean "
+  lower_bound=0.0,
+  help="DART noise: std of N(0, s^2) added to the EXECUTED arm actions while the clean "
   "expert action is recorded (0: off; see the module docstring)",
 )
 flags.DEFINE_float(
   "render_mesh_cell",
   0.0,
-  "> 0: render visual-only meshes simplified at this cell size in metres (faster small renders); "
+  lower_bound=0.0,
+  help="> 0: render visual-only meshes simplified at this cell size in metres (faster small renders); "
   "the evaluation config's render_mesh_cell must match",
 )
 
@@ -277,8 +282,10 @@ def main(argv):
   if not FLAGS.output_dir:
     raise app.UsageError("--output_dir is required")
   tasks = FLAGS.tasks or list(envs.list_tasks(FLAGS.suite))
-  for t in tasks:
+  for t in tasks:  # every name checked before the first task's demos are made
     envs.check_task(FLAGS.suite, t)
+  if FLAGS.cameras:
+    envs.check_cameras(FLAGS.suite, FLAGS.cameras)
   summary = {}
   for task in tasks:
     man = make_task_demos(

@@ -312,6 +312,15 @@ def make_corpus(
     )
   if num_videos < 1:
     raise ValueError(f"--num_videos={num_videos}: need at least 1")
+  import metaworld  # every task name checked before the output directory is made
+
+  unknown = [
+    t
+    for t in tasks
+    if f"{t}-v3-goal-observable" not in metaworld.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+  ]
+  if unknown:
+    raise ValueError(f"--tasks: unknown MetaWorld v3 task(s) {unknown}")
   for sub in ("full_scale", "annotations", "sim_meta"):
     os.makedirs(os.path.join(output_dir, "v1", sub), exist_ok=True)
   kw = dict(seconds=seconds, size=size, steps_per_frame=steps_per_frame)
@@ -396,15 +405,15 @@ if __name__ == "__main__":
 
   os.environ.setdefault("MUJOCO_GL", "egl")
   flags.DEFINE_string("output_dir", None, "Where the Ego4D-style corpus goes.", required=True)
-  flags.DEFINE_integer("num_videos", 6, "Number of videos.")
+  flags.DEFINE_integer("num_videos", 6, "Number of videos.", lower_bound=1)
   flags.DEFINE_list(
     "tasks", list(DEFAULT_TASKS), "MetaWorld v3 tasks (not evaluation tasks), cycled."
   )
-  flags.DEFINE_float("seconds", 10.0, "Length of each video.")
-  flags.DEFINE_integer("size", 128, "Frame size in pixels (square).")
+  flags.DEFINE_float("seconds", 10.0, "Length of each video.", lower_bound=0.1)
+  flags.DEFINE_integer("size", 128, "Frame size in pixels (square).", lower_bound=8)
   flags.DEFINE_integer("seed", 0, "Base seed (video i uses seed + i).")
-  flags.DEFINE_integer("workers", 0, "Render processes (0: all cores).")
-  flags.DEFINE_integer("steps_per_frame", 2, "Environment steps per video frame.")
+  flags.DEFINE_integer("workers", 0, "Render processes (0: all cores).", lower_bound=0)
+  flags.DEFINE_integer("steps_per_frame", 2, "Environment steps per video frame.", lower_bound=1)
   from vipro_jax import cli
 
   cli.run(main)

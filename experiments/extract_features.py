@@ -19,11 +19,22 @@ def main(argv):
 
   verbosity.quiet()
   del argv
+  import os
+
   from absl import flags
 
+  F = flags.FLAGS
+  # Path checks before jax: a failing run reads and writes nothing.
+  if not os.path.isdir(F.data):
+    raise FileNotFoundError(f"--data={F.data!r} is not a directory")
+  if not F.output.endswith(".npz"):
+    raise ValueError(f"--output={F.output!r} must end in .npz")
+  if not os.path.isdir(os.path.dirname(os.path.abspath(F.output))):
+    raise FileNotFoundError(f"--output={F.output!r}: its directory does not exist")
+  from vipro_jax import convert
   from vipro_jax.evaluation import features
 
-  F = flags.FLAGS
+  convert.parse_spec(F.encoder)
   r = features.extract_features(
     F.encoder,
     F.data,
@@ -49,15 +60,20 @@ if __name__ == "__main__":
   )
   flags.DEFINE_string("data", None, "EgoNet or image-folder build directory", required=True)
   flags.DEFINE_string("output", None, "output .npz", required=True)
-  flags.DEFINE_integer("batch_size", 64, "frames per forward")
+  flags.DEFINE_integer("batch_size", 64, "frames per forward", lower_bound=1)
   flags.DEFINE_enum(
     "dtype", "float32", ["float32", "bfloat16"], "compute dtype (bfloat16 on accelerators)"
   )
   flags.DEFINE_integer(
-    "image_size", 0, "encoder input size option (ViT: resample positions); 0 = native"
+    "image_size",
+    0,
+    "encoder input size option (ViT: resample positions); 0 = native",
+    lower_bound=0,
   )
   flags.DEFINE_bool("allow_torchscript", False, "allow TorchScript checkpoints (they execute code)")
-  flags.DEFINE_integer("num_workers", 0, "grain decode processes (0 = in this thread)")
+  flags.DEFINE_integer(
+    "num_workers", 0, "grain decode processes (0 = in this thread)", lower_bound=0
+  )
   flags.DEFINE_integer("seed", 0, "seed of scratch:ARCH initialisation")
   from vipro_jax import cli
 

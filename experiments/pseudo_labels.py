@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 from absl import app, flags
@@ -22,10 +23,12 @@ def define_flags() -> None:
   flags.DEFINE_string("data", None, "Record set directory (EgoNet or image folder).")
   flags.DEFINE_string("output", None, "Output directory for labels.npz / labels.json.")
   flags.DEFINE_string("kmeans_encoder", "", "Encoder spec whose features k-means clusters.")
-  flags.DEFINE_integer("topk", 5, "Top-k probabilities stored per frame.")
-  flags.DEFINE_integer("batch_size", 64, "Frames per forward pass.")
-  flags.DEFINE_integer("kmeans_iters", 20, "Lloyd iterations.")
-  flags.DEFINE_integer("kmeans_fit_max", 200_000, "At most this many frames fit the centroids.")
+  flags.DEFINE_integer("topk", 5, "Top-k probabilities stored per frame.", lower_bound=1)
+  flags.DEFINE_integer("batch_size", 64, "Frames per forward pass.", lower_bound=1)
+  flags.DEFINE_integer("kmeans_iters", 20, "Lloyd iterations.", lower_bound=1)
+  flags.DEFINE_integer(
+    "kmeans_fit_max", 200_000, "At most this many frames fit the centroids.", lower_bound=1
+  )
   flags.DEFINE_integer("seed", 0, "Seed of the k-means fit.")
   flags.DEFINE_integer(
     "image_size", 0, "Override the teacher's input size (0 = the teacher's own)."
@@ -43,11 +46,13 @@ def main(argv):
 
   verbosity.quiet()
   del argv
-  from vipro_jax.data import pseudo_labels
-
   for name in ("teacher", "data", "output"):
     if not FLAGS[name].value:
       raise app.UsageError(f"--{name} is required")
+  if not os.path.isdir(FLAGS.data):  # before jax: a failing run reads and writes nothing
+    raise FileNotFoundError(f"--data={FLAGS.data!r} is not a directory")
+  from vipro_jax.data import pseudo_labels
+
   try:
     meta = pseudo_labels.label_dataset(
       FLAGS.teacher,

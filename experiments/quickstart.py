@@ -366,21 +366,27 @@ def main(argv):
   level = verbosity.quiet()
   del argv
   root = os.path.abspath(_WORKDIR.value)
-  if _FRESH.value and os.path.exists(root):
-    shutil.rmtree(root)
-  os.makedirs(root, exist_ok=True)
-  free_gb = shutil.disk_usage(root).free / 2**30
-  if free_gb < _MIN_FREE_GB.value:
-    raise SystemExit(
-      f"only {free_gb:.1f} GB free under {root}; the quick-start needs about "
-      f"{_MIN_FREE_GB.value} GB (free some space or pass --workdir elsewhere)"
-    )
+  # Every check before --workdir is touched: a run that fails them leaves nothing behind.
   all_stages = stages()
   names = [s.name for s in all_stages]
   wanted = names if _STAGES.value == ["all"] else _STAGES.value
   unknown = sorted(set(wanted) - set(names))
   if unknown:
-    raise SystemExit(f"unknown stage(s) {unknown}; valid: {names}")
+    raise ValueError(f"--stages: unknown stage(s) {unknown}; valid: {names}")
+  if os.path.exists(root) and not os.path.isdir(root):
+    raise NotADirectoryError(f"--workdir={_WORKDIR.value!r} exists and is not a directory")
+  existing = root
+  while not os.path.exists(existing):
+    existing = os.path.dirname(existing)
+  free_gb = shutil.disk_usage(existing).free / 2**30
+  if free_gb < _MIN_FREE_GB.value:
+    raise ValueError(
+      f"only {free_gb:.1f} GB free under {existing}; the quick-start needs about "
+      f"{_MIN_FREE_GB.value} GB (free some space or pass --workdir elsewhere)"
+    )
+  if _FRESH.value and os.path.exists(root):
+    shutil.rmtree(root)
+  os.makedirs(root, exist_ok=True)
   t0, load0 = time.time(), os.getloadavg()[0]
   chosen = [s for s in all_stages if s.name in wanted]
   for i, s in enumerate(chosen, 1):
