@@ -38,7 +38,7 @@ def define_flags() -> None:
   flags.DEFINE_string("task", None, "export only this task (with --suite)")
   flags.DEFINE_string("name", rlds.DEFAULT_NAME, "dataset name (shard prefix)")
   flags.DEFINE_string("split", "train", "split name")
-  flags.DEFINE_integer("episodes_per_shard", 100, "episodes per ArrayRecord shard")
+  flags.DEFINE_integer("episodes_per_shard", 100, "episodes per ArrayRecord shard", lower_bound=1)
   flags.DEFINE_bool("overwrite", False, "replace an existing dataset in --output_dir")
   flags.DEFINE_enum(
     "file_format",

@@ -44,7 +44,9 @@ def define_flags() -> None:
   flags.DEFINE_string("output_dir", None, "demos root (DEMOS/<suite>/<task>/...)")
   flags.DEFINE_string("suite", "rlds", "suite name of the imported demos")
   flags.DEFINE_string("task", None, "task name of the imported demos (default: the dataset's name)")
-  flags.DEFINE_integer("max_episodes", 0, "import only the first N episodes (0: all)")
+  flags.DEFINE_integer(
+    "max_episodes", 0, "import only the first N episodes (0: all)", lower_bound=0
+  )
   flags.DEFINE_bool(
     "compress", True, "np.savez_compressed episodes (--nocompress: faster, larger files)"
   )

@@ -22,7 +22,9 @@ _RESULTS = flags.DEFINE_multi_string(
   "results", None, "Results directories (experiments.evaluate --workdir)."
 )
 _OUT = flags.DEFINE_string("out", None, "Output directory (default: RESULTS/tables).")
-_NUM_DEMOS = flags.DEFINE_integer("num_demos", 5, "Demo-set size of Tables I-VI (the paper: 5).")
+_NUM_DEMOS = flags.DEFINE_integer(
+  "num_demos", 5, "Demo-set size of Tables I-VI (the paper: 5).", lower_bound=1
+)
 _NO_FIG = flags.DEFINE_bool("no_figure", False, "Skip Fig. 5.")
 flags.mark_flags_as_required(["results"])
 
