@@ -91,6 +91,9 @@ def deferred_sigint(reraise: bool = True):
   if threading.current_thread() is not threading.main_thread():
     yield
     return
+  if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # e.g. a background job of a script
+    yield
+    return
   got = []
   previous = signal.signal(signal.SIGINT, lambda *_: got.append(True))
   try:

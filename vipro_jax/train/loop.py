@@ -471,6 +471,7 @@ def _run(
       state, metrics, finite = step_fn(state, batch)
       pending_finite.append(finite)
       done = step + 1
+      where["step"] = done
       if t0 is None:
         jax.block_until_ready(finite)
         t0 = time.time()
@@ -489,7 +490,6 @@ def _run(
       if is_ckpt:
         with cli.deferred_sigint():  # a Ctrl-C mid-write would leave orbax's threads half-done
           ckpt.save(done, state)
-      where["step"] = done
       bar.update(1)
     ckpt.wait()
   finally:
