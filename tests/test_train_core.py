@@ -192,3 +192,15 @@ def test_ctrl_c_mid_run_names_the_step_and_the_kept_checkpoint(tmp_path):
   assert "after step 4 of 6" in e.value.message and "checkpoint step 4" in e.value.message
   assert Checkpointer(os.path.join(wd, "checkpoints")).all_steps() == [2, 4]
   assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_tensorboard_is_installed_and_reads_the_runs_events(straight_run):
+  # `make install` installs the viz extra: the README's `tensorboard --logdir=WORKDIR/tb` works.
+  from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+  wd, final = straight_run
+  acc = EventAccumulator(os.path.join(wd, "tb"))
+  acc.Reload()
+  loss = acc.Scalars("loss")
+  assert [e.step for e in loss] == [2, 4, 6]
+  assert loss[-1].value == pytest.approx(final["loss"], rel=1e-6)

@@ -8,7 +8,9 @@ Variants:
   renders -> resize 256 -> crop 224; BC 20,000 steps, batch 32, Adam 1e-3, evaluation every 1,000
   steps on 50 episodes (mean action), best success kept.
 - ``tiny``: minutes on 2 CPU cores: drawer-open (top_cap2) and knob1_on (one view), seeds {100, 125},
-  5 demos, 64 px, 400 steps evaluated every 200 on 4 episodes capped at 60 steps.
+  5 demos, 64 px, 400 steps evaluated every 200 on 4 episodes capped at 120 steps (the expert
+  opens the drawer at steps 86-90; the kitchen's own horizon, 50, ends its episodes: its expert
+  turns the knob by step 31), so a working pipeline can score.
 - ``quickstart``: what ``experiments.quickstart`` runs: drawer-open (top_cap2) and ldoor_open
   (left_cap2), seed 100, 5 demos at 64 px, 1,000 BC steps evaluated once on 50 episodes
   (MetaWorld capped at 120 steps).
@@ -126,7 +128,9 @@ def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
     c.image_size = 64
     c.embed_batch_size = 50
     c.bc.update(num_steps=400, eval_every=200, pad_to_demos=0)
-    c.eval.update(num_episodes=4, num_envs=8, max_steps=60)
+    # Success is the flag at an episode's last step: the cap must leave the expert time to
+    # succeed (tests/test_smoke_configs.py replays it through the same rollout code).
+    c.eval.update(num_episodes=4, num_envs=8, max_steps=120)
   elif variant == "quickstart":
     # experiments.quickstart: one task per suite, one view, 5 demos rendered at 64 px (the
     # encoders trained there at 48 px see 56 px centre crops); BC 1,000 steps evaluated once, at

@@ -1,8 +1,9 @@
 """MoCo-v3 pre-training (Vi-PRoM stage 1). `--config=experiments/configs/mocov3.py:VARIANT`.
 
 Variants:
-- `tiny`: ResNet-10 at width 8, 32-px crops of 40-px synthetic images, batch 16, 60 steps (about
-  a minute on 2 CPU cores, most of it compiling); the loss falls below chance (4T log B).
+- `tiny`: ResNet-10 at width 8, 32-px crops of 40-px synthetic images, batch 16, 60 steps (a
+  minute or two of CPU on 2 cores, most of it compiling; 3 min wall on a loaded machine,
+  docs/measurements.md); the loss falls below chance (4T log B).
 - `quickstart`: `tiny`'s recipe at T = 0.2 on EgoNet records, ResNet-10 width 16 at 48 px, 150
   steps.
 - `paper`: MoCo-v3's R50 100-epoch recipe (docs/pretraining.md) on EgoNet records: batch 4096, LARS
