@@ -95,13 +95,8 @@ def main(argv):
       save_policy=_SAVE_POLICY.value,
     )
   except KeyboardInterrupt as e:
-    done = len(sweep.finished(_WORKDIR.value, groups))
-    total = sum(len(g) for g in groups)
-    raise cli.Interrupted(
-      f"evaluate: interrupted; {done} of this shard's {total} cells are finished and kept in "
-      f"{os.path.join(_WORKDIR.value, 'results')} (a cell under way is redone); to resume: "
-      f"{cli.resume_command()}"
-    ) from e
+    msg = sweep.interrupted_message(_WORKDIR.value, groups, cli.resume_command())
+    raise cli.Interrupted(msg) from e
   logging.info("done: %s", counts)
   print(f"cells: {counts['total']} in shard, {counts['skipped']} already done, {counts['ran']} run")
   table = sweep.cells_table(sweep.finished(_WORKDIR.value, groups))

@@ -209,3 +209,37 @@ def test_ctrl_c_during_the_first_compile_of_a_pretraining(tmp_path):
     in err
   )
   assert len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_a_checkpoint_write_keeps_it_and_prints_one_line(tmp_path):
+  # Minutes on a CPU (the tiny run's compile); the default suite interrupts during the compile.
+  wd = tmp_path / "w"
+  p = subprocess.Popen(
+    [
+      sys.executable,
+      "-m",
+      "experiments.pretrain",
+      "--config=experiments/configs/mocov3.py:tiny",
+      f"--workdir={wd}",
+      "--no_progress",
+      "--config.checkpoint_every=10",
+    ],
+    cwd=ROOT,
+    env=_env(),
+    stderr=subprocess.PIPE,
+    text=True,
+  )
+  metrics = wd / "metrics.jsonl"
+  deadline = time.time() + 1200
+  while not (metrics.exists() and '"step": 10' in metrics.read_text()):
+    assert p.poll() is None and time.time() < deadline, p.stderr.read()[-3000:]
+    time.sleep(0.05)
+  p.send_signal(signal.SIGINT)  # step 10 is logged, then checkpointed: the write is under way
+  err = p.stderr.read()
+  p.wait(timeout=300)
+  assert p.returncode == cli.INTERRUPT_EXIT, err[-3000:]
+  lines = err.strip().splitlines()
+  assert len(lines) == 2 and lines[0].startswith("method mocov3"), err[-3000:]
+  assert "checkpoint step 10 in" in lines[1] and "is kept; to resume:" in lines[1]
+  assert sorted(os.listdir(wd / "checkpoints")) == ["10"]

@@ -271,3 +271,22 @@ def test_the_end_of_run_table_has_one_row_per_setting_with_its_interval(tmp_path
   assert len(table) == 2  # two tasks x one camera x one demo count, 2 seeds each
   (mw,) = [row for row in table if "s metaworld drawer-open top_cap2 demos=5" in row]
   assert re.search(r"success 0\.004 \[0\.\d+, 0\.\d+\]  \(2 seeds\)", mw), table
+
+
+def test_ctrl_c_mid_sweep_names_the_finished_cells_kept(tmp_path):
+  c = eval_bc.get_config("tiny")
+  encs = [("s", "state")]
+  calls = []
+
+  def runner(cells, bundle, config, cache):
+    calls.append(1)
+    if len(calls) == 2:
+      raise KeyboardInterrupt
+    return _fake_runner(cells, bundle, config, cache)
+
+  wd = str(tmp_path / "w")
+  with pytest.raises(KeyboardInterrupt):
+    sweep.run_sweep(c, encs, wd, group_runner=runner, progress=False, validate=False)
+  msg = sweep.interrupted_message(wd, sweep.plan(c, encs), "python -m experiments.evaluate ARGS")
+  assert "2 of this shard's 4 cells are finished and kept in" in msg
+  assert msg.endswith("to resume: python -m experiments.evaluate ARGS")

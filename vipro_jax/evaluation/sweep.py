@@ -647,6 +647,25 @@ def finished(workdir: str, groups) -> list[dict]:
   return out
 
 
+def interrupted_message(workdir: str, groups, command: str) -> str:
+  """The one line a Ctrl-C ends a sweep with: what is kept and the command that resumes.
+
+  Args:
+    workdir: the sweep's directory.
+    groups: this shard's cell groups (`plan`).
+    command: the command that resumes (``experiments.evaluate``'s own command line).
+
+  Returns:
+    The message.
+  """
+  done = len(finished(workdir, groups))
+  total = sum(len(g) for g in groups)
+  return (
+    f"evaluate: interrupted; {done} of this shard's {total} cells are finished and kept in "
+    f"{os.path.join(workdir, 'results')} (a cell under way is redone); to resume: {command}"
+  )
+
+
 def cells_table(results: Sequence[dict]) -> str:
   """A short text table of results: one row per setting, the mean over its seeds with a 95 %
   interval (success: Wilson over the pooled episodes; offline MSE: t over seeds, cut at 0).
