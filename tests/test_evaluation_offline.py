@@ -217,7 +217,7 @@ def test_offline_sweep_learns_resumes_and_tabulates(tmp_path):
     per = [r["heldout"]["mse"] for r in results if r["cell"]["num_demos"] == n]
     e = tables.summarize_offline([r for r in results if r["cell"]["num_demos"] == n])
     assert e.mse == pytest.approx(np.mean(per)) and [v for _, v in e.per_seed] == per
-    assert e.ci == pytest.approx(intervals.t_interval(per)[1:])
+    assert e.ci == pytest.approx(intervals.t_interval(per, low=0.0)[1:])  # an MSE: cut at 0
     assert tables.fmt_offline(e) in md
 
 

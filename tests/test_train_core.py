@@ -149,27 +149,26 @@ def test_rerun_of_a_finished_run_keeps_its_final_metrics(straight_run):
 
 
 def test_images_per_sec_counts_from_after_the_first_compile(tmp_path, monkeypatch):
-  import time
+  import types
 
+  # A clock that moves only inside steps: the first one (the compile) takes 100 s, the others 1 s.
+  clock = [0.0]
+  monkeypatch.setattr(loop, "time", types.SimpleNamespace(time=lambda: clock[0]))
   real = loop.make_train_step
 
-  def slow_first_step(method, config, mesh):
-    fn, calls = real(method, config, mesh), []
+  def timed_steps(method, config, mesh):
+    fn = real(method, config, mesh)
 
     def step(state, batch):
-      if not calls:  # the first call stands for a long compile
-        time.sleep(3.0)
-      calls.append(1)
+      clock[0] += 100.0 if clock[0] == 0 else 1.0
       return fn(state, batch)
 
     return step
 
-  monkeypatch.setattr(loop, "make_train_step", slow_first_step)
-  cfg = toy_method.get_config()
-  cfg.log_every = cfg.checkpoint_every = 6  # one checkpoint write, at the end (after the rate)
-  final = loop.train(toy_method, cfg, str(tmp_path / "w"), progress=False)
-  # 6 steps of 16 images: counted from the start, the rate would be below 96 / 3 s = 32 img/s.
-  assert final["images_per_sec"] > 48, final
+  monkeypatch.setattr(loop, "make_train_step", timed_steps)
+  final = loop.train(toy_method, toy_method.get_config(), str(tmp_path / "w"), progress=False)
+  # Steps 2-6 (5 x 16 images) in 5 s; counted from the start it would be 96 / 105 s.
+  assert final["images_per_sec"] == pytest.approx(16.0)
 
 
 def test_ctrl_c_mid_run_names_the_step_and_the_kept_checkpoint(tmp_path):
