@@ -44,7 +44,9 @@ def define_flags() -> None:
   flags.DEFINE_string("output_dir", None, "demos root (DEMOS/<suite>/<task>/...)")
   flags.DEFINE_string("suite", "rlds", "suite name of the imported demos")
   flags.DEFINE_string("task", None, "task name of the imported demos (default: the dataset's name)")
-  flags.DEFINE_integer("max_episodes", 0, "import only the first N episodes (0: all)")
+  flags.DEFINE_integer(
+    "max_episodes", 0, "import only the first N episodes (0: all)", lower_bound=0
+  )
   flags.DEFINE_bool(
     "compress", True, "np.savez_compressed episodes (--nocompress: faster, larger files)"
   )
@@ -82,7 +84,7 @@ def import_dataset(
     The manifest dict.
   """
   builder = rlds.load_builder(builder_dir)
-  keys = rlds.resolve_keys(builder, image_keys, proprio_key, action_key, language_key)
+  keys = rlds.resolve_keys(builder, image_keys, proprio_key, action_key, language_key, state_key)
   steps = keys["steps"]
   if state_key:
     state = rlds.find_step_key(builder, state_key, "state")
@@ -181,6 +183,9 @@ def import_dataset(
 
 def main(argv):
   del argv
+  from vipro_jax import verbosity
+
+  verbosity.quiet()  # absl's and TFDS's INFO lines come back with --verbosity=1
   if not FLAGS.builder_dir or not FLAGS.output_dir:
     raise app.UsageError("--builder_dir and --output_dir are required")
   man = import_dataset(
@@ -207,4 +212,6 @@ def main(argv):
 
 if __name__ == "__main__":
   define_flags()
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

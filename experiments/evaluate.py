@@ -20,11 +20,17 @@ WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experime
 (``<cell>.policy.msgpack``; run it with ``python -m experiments.run_policy``).
 ``--workers=N --threads_per_worker=T`` runs N cells at once, each process pinned to its own T
 cores; ``--dry_run`` prints the cells, frames and estimated wall time and runs nothing.
+At the end it
+prints one line per setting of the shard's finished cells: the mean over seeds with its 95 %
+interval. Every check (config values, encoder files, demo sets) runs before anything is written;
+Ctrl-C ends with the number of finished cells kept and the command to resume.
 """
 
 from __future__ import annotations
 
-from absl import app, flags, logging
+import os
+
+from absl import flags, logging
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -77,14 +83,17 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
-  from vipro_jax import verbosity
+  from vipro_jax import cli, verbosity
 
   verbosity.quiet()
   del argv
   from vipro_jax.evaluation import protocol, sweep
 
   config = _CONFIG.value
+  if os.path.exists(_WORKDIR.value) and not os.path.isdir(_WORKDIR.value):
+    raise NotADirectoryError(f"--workdir={_WORKDIR.value!r} exists and is not a directory")
   shard = protocol.parse_shard(_SHARD.value)
+  sweep.check_values(config)
   encoders = sweep.resolve_encoders(config, _ENCODER.value, _LABEL.value)
   sweep.check_overrides(
     config,
@@ -113,17 +122,27 @@ def main(argv):
     )
     print(estimate.format_estimate(est))
     return
-  if _WORKERS.value > 1 or _THREADS.value:
-    from vipro_jax.evaluation import parallel
+  groups = sweep.plan(config, encoders, shard)
+  try:
+    if _WORKERS.value > 1 or _THREADS.value:
+      from vipro_jax.evaluation import parallel
 
-    counts = parallel.run_parallel(
-      config, encoders, _WORKDIR.value, _WORKERS.value, _THREADS.value, **kw
-    )
-  else:
-    counts = sweep.run_sweep(config, encoders, _WORKDIR.value, **kw)
+      counts = parallel.run_parallel(
+        config, encoders, _WORKDIR.value, _WORKERS.value, _THREADS.value, **kw
+      )
+    else:
+      counts = sweep.run_sweep(config, encoders, _WORKDIR.value, **kw)
+  except KeyboardInterrupt as e:
+    msg = sweep.interrupted_message(_WORKDIR.value, groups, cli.resume_command())
+    raise cli.Interrupted(msg) from e
   logging.info("done: %s", counts)
   print(f"cells: {counts['total']} in shard, {counts['skipped']} already done, {counts['ran']} run")
+  table = sweep.cells_table(sweep.finished(_WORKDIR.value, groups))
+  if table:  # mean over seeds [95 % interval]; experiments.tables makes the paper's tables
+    print(table)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

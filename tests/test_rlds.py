@@ -4,6 +4,7 @@ import, a foreign-layout dataset, the TFRecord-without-TensorFlow error and load
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -140,6 +141,14 @@ def test_wrong_keys_list_real_keys(exported, tmp_path):
   with pytest.raises(rlds.RLDSKeyError, match="steps/observation/state"):
     import_rlds.import_dataset(exported, str(tmp_path), action_key="actions", progress=False)
   assert not os.path.exists(os.path.join(str(tmp_path), "rlds"))  # nothing written
+  with pytest.raises(rlds.RLDSKeyError) as e:  # every wrong key in one error
+    import_rlds.import_dataset(
+      exported, str(tmp_path), image_keys=["front"], action_key="actions", state_key="nope",
+      progress=False,
+    )  # fmt: skip
+  msg = str(e.value)
+  assert "'front'" in msg and "'actions'" in msg and "'nope'" in msg, msg
+  assert msg.count("Its features:") == 1
   with pytest.raises(ValueError, match="not an RGB uint8 Image"):
     next(rlds.iter_episodes(exported, image_keys="proprio"))
   with pytest.raises(ValueError, match="numeric"):
@@ -385,6 +394,8 @@ def test_command_lines(demos, exported, tmp_path):
   (eo, ee), (io, ie) = exp.communicate(timeout=300), imp.communicate(timeout=300)
   assert exp.returncode == 0, ee
   assert imp.returncode == 0, ie
+  # absl's and TFDS's INFO lines only with --verbosity=1 (the README's word)
+  assert not re.search(r"^I\d{4} |^INFO:", ie, re.M), ie[-2000:]
   assert (
     "3 episodes" in eo and tfds.builder_from_directory(out).info.splits["train"].num_examples == 3
   )
@@ -393,3 +404,24 @@ def test_command_lines(demos, exported, tmp_path):
   ] == ["top"]
   with pytest.raises(FileExistsError, match="--overwrite"):
     export_rlds.export(demos[0], out, progress=False)
+
+
+def test_two_layouts_name_the_flags_that_export_each(demos, tmp_path):
+  import shutil
+
+  root = str(tmp_path / "demos")
+  shutil.copytree(demos[0], root)
+  tdir = demo_io.task_dir(root, "kitchen", "knob1_on")
+  man = demo_io.new_manifest("kitchen", "knob1_on", 7, 1, ("left",), 8, True, 3)
+  ep = _episode(np.random.default_rng(1), 3, h=8, w=8)
+  ep = {k: v for k, v in ep.items() if k != "pixels_top"}
+  ep["pixels_left"] = ep.pop("pixels_wrist")
+  demo_io.write_episode(os.path.join(tdir, demo_io.episode_file(0)), ep)
+  man["episodes"].append({"file": demo_io.episode_file(0), "seed": 1, "length": 3})
+  demo_io.write_manifest(os.path.join(tdir, demo_io.MANIFEST), man)
+  out = tmp_path / "out"
+  with pytest.raises(ValueError) as e:
+    export_rlds.export(root, str(out), progress=False)
+  msg = str(e.value)
+  assert "2 observation layouts" in msg and "--suite=metaworld (1 task(s)" in msg
+  assert "--suite=kitchen (1 task(s)" in msg and not out.exists()

@@ -139,3 +139,67 @@ def test_resume_drops_metric_rows_past_the_checkpoint(tmp_path):
   assert [r["step"] for r in read_metrics(str(tmp_path))] == [1, 2, 3]
   assert loop.drop_metrics_after(str(tmp_path), 3) == 0
   assert loop.drop_metrics_after(str(tmp_path / "none"), 0) == 0
+
+
+def test_rerun_of_a_finished_run_keeps_its_final_metrics(straight_run):
+  wd, final = straight_run
+  again = loop.train(toy_method, toy_method.get_config(), wd, progress=False)
+  assert again == json.load(open(os.path.join(wd, "final_metrics.json")))
+  assert again["step"] == 6 and again["loss"] == final["loss"]  # not just {"step": 6}
+
+
+def test_images_per_sec_counts_from_after_the_first_compile(tmp_path, monkeypatch):
+  import types
+
+  # A clock that moves only inside steps: the first one (the compile) takes 100 s, the others 1 s.
+  clock = [0.0]
+  monkeypatch.setattr(loop, "time", types.SimpleNamespace(time=lambda: clock[0]))
+  real = loop.make_train_step
+
+  def timed_steps(method, config, mesh):
+    fn = real(method, config, mesh)
+
+    def step(state, batch):
+      clock[0] += 100.0 if clock[0] == 0 else 1.0
+      return fn(state, batch)
+
+    return step
+
+  monkeypatch.setattr(loop, "make_train_step", timed_steps)
+  final = loop.train(toy_method, toy_method.get_config(), str(tmp_path / "w"), progress=False)
+  # Steps 2-6 (5 x 16 images) in 5 s; counted from the start it would be 96 / 105 s.
+  assert final["images_per_sec"] == pytest.approx(16.0)
+
+
+def test_ctrl_c_mid_run_names_the_step_and_the_kept_checkpoint(tmp_path):
+  import signal
+  import types
+
+  def make_data(config, **kw):
+    for i, b in enumerate(toy_method.make_data(config, **kw)):
+      if i == 4:
+        raise KeyboardInterrupt
+      yield b
+
+  method = types.SimpleNamespace(**{k: getattr(toy_method, k) for k in dir(toy_method)})
+  method.make_data = make_data
+  wd = str(tmp_path / "w")
+  with pytest.raises(loop.TrainInterrupted) as e:
+    loop.train(method, toy_method.get_config(), wd, progress=False)
+  assert (e.value.step, e.value.checkpoint_step) == (4, 4)
+  assert isinstance(e.value, KeyboardInterrupt)
+  assert "after step 4 of 6" in e.value.message and "checkpoint step 4" in e.value.message
+  assert Checkpointer(os.path.join(wd, "checkpoints")).all_steps() == [2, 4]
+  assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_tensorboard_is_installed_and_reads_the_runs_events(straight_run):
+  # `make install` installs the viz extra: the README's `tensorboard --logdir=WORKDIR/tb` works.
+  from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+  wd, final = straight_run
+  acc = EventAccumulator(os.path.join(wd, "tb"))
+  acc.Reload()
+  loss = acc.Scalars("loss")
+  assert [e.step for e in loss] == [2, 4, 6]
+  assert loss[-1].value == pytest.approx(final["loss"], rel=1e-6)
