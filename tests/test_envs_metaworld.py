@@ -1,6 +1,7 @@
 """MetaWorld task core + native batched backend against metaworld's own (unmodified) env."""
 
 import copy
+import os
 
 import mujoco
 import numpy as np
@@ -243,6 +244,23 @@ def test_process_workers_equal_threads():
   for a, b in zip(out["threads"], out["processes"]):
     np.testing.assert_array_equal(a["state"], b["state"])
     np.testing.assert_array_equal(a["pixels"]["right_cap2"], b["pixels"]["right_cap2"])
+
+
+def test_process_workers_leave_ctrl_c_to_the_parent():
+  """A Ctrl-C reaches every process of the group: workers ignore it (no traceback of their own,
+  no env lost mid-step); the parent's KeyboardInterrupt is what ends a run."""
+  import signal
+
+  env = E.make(
+    "metaworld", "drawer-open", num_envs=2, num_threads=2, workers="processes", render=False
+  )
+  env.reset([1, 2])
+  for p in env._procs:  # pylint: disable=protected-access
+    os.kill(p.pid, signal.SIGINT)
+  obs, _, _, _ = env.step(np.zeros((2, 4), np.float32))
+  assert obs["state"].shape == (2, 39)
+  assert all(p.is_alive() for p in env._procs)  # pylint: disable=protected-access
+  env.close()
 
 
 def test_simplified_visual_meshes_render_alike_and_leave_physics_alone():

@@ -7,6 +7,7 @@ from __future__ import annotations
 import concurrent.futures
 import copy
 import os
+import signal
 from typing import Any, Callable, Sequence
 
 import mujoco
@@ -207,6 +208,9 @@ def make_native(
 
 def _worker_main(conn, suite: str, task: str, env_kwargs: dict) -> None:
   """Subprocess loop of `ProcessBatchedEnv`: owns a single-threaded NativeBatchedEnv."""
+  # Ctrl-C reaches the whole process group: the parent decides (its KeyboardInterrupt closes
+  # the workers), so a worker neither dies mid-step nor prints a traceback of its own.
+  signal.signal(signal.SIGINT, signal.SIG_IGN)
   os.environ.setdefault("MUJOCO_GL", "egl")
   env = None
   try:
