@@ -209,6 +209,7 @@ def test_ppo_mjx_entry_point_writes_its_files_and_its_own_table_column(
   lines = (tmp_path / "progress.jsonl").read_text().splitlines()
   assert len(lines) == 2 and "eval/episode_reward" in json.loads(lines[-1])
   assert any(os.scandir(tmp_path / "checkpoints"))
+  assert (tmp_path / "curve.png").stat().st_size > 0
   loaded = protocol.load_results(str(tmp_path))
   assert len(loaded) == 1 and loaded[0]["best_success"] == res["best_success"]
   # Its own column: present in the all-encoders table, absent from Table IV's native PPO column.

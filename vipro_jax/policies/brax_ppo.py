@@ -101,7 +101,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   Writes ``WORKDIR/config.json`` (the resolved config, seeds of both start banks included),
   ``WORKDIR/progress.jsonl`` (one line per evaluation point: step, wall time, eval return and
   success, brax's training metrics), ``WORKDIR/checkpoints/<step>/`` (brax's orbax checkpoints;
-  ``ppo.checkpoint.load_policy``) and ``WORKDIR/results/<cell_id>.json``: an
+  ``ppo.checkpoint.load_policy``), ``WORKDIR/curve.png`` (`plot_curve`) and
+  ``WORKDIR/results/<cell_id>.json``: an
   `evaluation.protocol` cell with method "ppo_mjx", encoder "state", camera "none", num_demos 0
   (its own column in the tables), ``best_success`` = max over evaluation points of the
   deterministic policy's success rate, and its curve. Training starts are disjoint from the
@@ -144,7 +145,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
     point = {"step": int(step), "wall_s": time.time() - t0, **m}
     if EVAL_SUCCESS_KEY in m:
       points.append(
-        {"step": int(step), "success": m[EVAL_SUCCESS_KEY], "return": m.get(EVAL_RETURN_KEY)}
+        {
+          "step": int(step),
+          "success": m[EVAL_SUCCESS_KEY],
+          "return": m.get(EVAL_RETURN_KEY),
+          "wall_s": point["wall_s"],
+        }
       )
     with open(progress_path, "a") as f:
       f.write(json.dumps(point, sort_keys=True) + "\n")
@@ -181,7 +187,36 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
     "config": resolved,
   }
   protocol.atomic_write_json(protocol.result_path(workdir, c), result)
+  plot_curve(points, os.path.join(workdir, "curve.png"), f"{c.suite}/{c.task} (MJX, brax PPO)")
   return result
+
+
+def plot_curve(points: list[dict], path: str, title: str) -> str:
+  """The learning curve: evaluation success and return against env steps and wall time.
+
+  Args:
+    points: the result's ``curve`` (``step``, ``success``, ``return``, ``wall_s``).
+    path: the PNG to write.
+    title: the figure's title.
+
+  Returns:
+    `path`.
+  """
+  import matplotlib  # pylint: disable=import-outside-toplevel
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+
+  steps = [p["step"] for p in points]
+  fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.2))
+  ax1.plot(steps, [p["success"] for p in points], marker="o")
+  ax1.set(xlabel="env steps", ylabel="eval success", ylim=(-0.05, 1.05), title=title)
+  ax2.plot([p.get("wall_s", 0.0) / 60 for p in points], [p["return"] for p in points], marker="o")
+  ax2.set(xlabel="wall minutes", ylabel="eval return")
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+  return path
 
 
 def _train(env, eval_env, p, seed: int, progress, checkpoint_dir: str) -> None:
