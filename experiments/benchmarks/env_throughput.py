@@ -16,7 +16,7 @@ Measures, each after a warm-up:
   logic, one jitted `lax.scan` of --mjx_steps vmapped steps, median of --mjx_reps) for each
   --impls x --compile_modes x --mjx_batches, compile seconds separately, and the ratio to the
   native backend's env steps/s on one core (`native_env_steps_per_s_n1_thr1_norender`) and on
-  both cores (the best ``..._proc2_norender``: one process per core), measured in the same run.
+  both cores (the best of two threads and two processes), measured in the same run.
   `--cache_dir` turns on jax's persistent compilation cache: a second run reads its compiles.
 `--gpu` uses the defaults for a lent accelerator (MJX batches 1, 64, 1024, 4096; 20 steps).
 """
@@ -215,11 +215,13 @@ def main(argv):
     bench_mjx(FLAGS.suite, FLAGS.task, results, batches, steps)
     refs = {
       "1core": results.get("native_env_steps_per_s_n1_thr1_norender"),
+      # Both cores: the best of two threads or two processes (the native env scales either way).
       "2cores": max(
         [
           v
           for k, v in results.items()
-          if k.startswith("native_env_steps_per_s_n") and k.endswith("_proc2_norender")
+          if k.startswith("native_env_steps_per_s_n")
+          and (k.endswith("_proc2_norender") or k.endswith("_thr2_norender"))
         ]
         or [0.0]
       ),
