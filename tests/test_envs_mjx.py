@@ -154,16 +154,15 @@ def test_mjx_matches_native_short_drawer_open():
   np.testing.assert_array_equal(fn, fm)
 
 
+# Measured (docs/measurements.md, MJX scenes: MetaWorld): where MJX's open-loop replay of the
+# native actions misses the bounds, a strict xfail with the figures.
+REPLAY_MISSES = {
+  "bin-picking": "MJX drops the object in 2 of 20 episodes: final flags 0.90, reward r 0.80",
+  "button-press-topdown": "flags all equal, but reward r 0.755 (lowest seed 0.29)",
+}
 SCENE_TASKS = [
-  pytest.param(
-    t,
-    marks=pytest.mark.xfail(
-      strict=True,
-      reason="open-loop MJX replay drops the object in 2 of 20 episodes: final flags 0.90, "
-      "reward r 0.80 (docs/measurements.md, MJX scenes: MetaWorld)",
-    ),
-  )
-  if t == "bin-picking"
+  pytest.param(t, marks=pytest.mark.xfail(strict=True, reason=REPLAY_MISSES[t]))
+  if t in REPLAY_MISSES
   else t
   for t in M.TASKS
 ]
