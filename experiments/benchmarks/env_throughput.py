@@ -177,7 +177,11 @@ def bench_mjx(suite, task, results, batches, steps):
         states = jax.jit(jax.vmap(env.reset))(keys)
         acts = rng.uniform(-1, 1, (steps, b, env.action_size)).astype(np.float32)
         t = time.perf_counter()
-        run = run_fn.lower(states, acts).compile()
+        lowered = run_fn.lower(states, acts)  # tracing: not in the persistent cache
+        t_lower = time.perf_counter()
+        run = lowered.compile()  # XLA: read from the persistent cache on a hit
+        results[f"{tag}_trace_s_b{b}"] = t_lower - t
+        results[f"{tag}_xla_compile_s_b{b}"] = time.perf_counter() - t_lower
         results[f"{tag}_compile_s_b{b}"] = time.perf_counter() - t
         jax.block_until_ready(run(states, acts))
         ts = []
