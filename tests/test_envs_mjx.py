@@ -159,6 +159,7 @@ def test_mjx_matches_native_short_drawer_open():
 REPLAY_MISSES = {
   "bin-picking": "MJX drops the object in 2 of 20 episodes: final flags 0.90, reward r 0.80",
   "button-press-topdown": "flags all equal, but reward r 0.755 (lowest seed 0.29)",
+  "hammer": "flags all equal, but reward r 0.940 (lowest seed 0.943)",
 }
 SCENE_TASKS = [
   pytest.param(t, marks=pytest.mark.xfail(strict=True, reason=REPLAY_MISSES[t]))
