@@ -6,17 +6,12 @@ import os
 
 import mujoco
 import pytest
-from mujoco.mjx._src import collision_driver
 
+from tests import scene_checks
 from vipro_jax.envs import metaworld as mw
 from vipro_jax.envs import mjx_scene
 
 DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
-
-
-def _candidate_pairs(model):
-  """The geom pairs MJX will test, from MJX's own broadphase-free list."""
-  return {tuple(sorted((int(a), int(b)))) for a, b, _ in collision_driver.geom_pairs(model)}
 
 
 @pytest.mark.parametrize("task", mw.TASKS)
@@ -25,32 +20,12 @@ def test_metaworld_scene_collides_only_declared_pairs(task):
   stock_model = mw.build_spec(task).compile()
   changes = mjx_scene.apply_recipe(stock, mw.MJX_RECIPES[task])
   scene = mw.build_spec(task, for_mjx=True).compile()
-  assert scene.ngeom == stock_model.ngeom  # geom ids are the stock model's
-  declared = {
-    tuple(sorted((a, b)))
-    for c in changes["contacts"]
-    for a in c["first_ids"]
-    for b in c["second_ids"]
-  }
-  got = _candidate_pairs(scene)
-  assert got <= declared
-  for c in changes["contacts"]:  # no declared contact is dead (filtered away by body rules)
-    pairs = {tuple(sorted((a, b))) for a in c["first_ids"] for b in c["second_ids"]}
-    assert pairs & got, (task, c["first"], c["second"])
-  visual = {
-    g
-    for g in range(stock_model.ngeom)
-    if stock_model.geom_contype[g] == 0 and stock_model.geom_conaffinity[g] == 0
-  }
-  colliding = {g for pair in got for g in pair}
-  assert not colliding & visual
-  recipe = mw.MJX_RECIPES[task]
-  assert scene.opt.iterations == recipe.iterations
-  assert scene.opt.ls_iterations == recipe.ls_iterations
-  assert scene.opt.cone == mjx_scene.CONES[recipe.cone]
+  got = scene_checks.check_only_declared_pairs(
+    stock_model, scene, changes, mw.MJX_RECIPES[task], task
+  )
   # The stock model is what the native backend and the protocol keep.
   assert stock_model.opt.iterations == 50
-  assert len(_candidate_pairs(stock_model)) > 2 * len(got)
+  assert len(scene_checks.candidate_pairs(stock_model)) > 2 * len(got)
 
 
 def test_recipe_errors_name_what_and_where():

@@ -7,18 +7,13 @@ import os
 import mujoco
 import numpy as np
 import pytest
-from mujoco.mjx._src import collision_driver
 
+from tests import scene_checks
 from vipro_jax.envs import kitchen as K
 from vipro_jax.envs import kitchen_expert, mjx_scene
 
 DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
 SEEDS = range(20)
-
-
-def _candidate_pairs(model):
-  """The geom pairs MJX will test, from MJX's own broadphase-free list."""
-  return {tuple(sorted((int(a), int(b)))) for a, b, _ in collision_driver.geom_pairs(model)}
 
 
 @pytest.mark.parametrize("task", K.TASKS)
@@ -27,34 +22,16 @@ def test_kitchen_scene_collides_only_declared_pairs(task):
   stock_model = K.KitchenTask(task).build_spec().compile()
   changes = mjx_scene.apply_recipe(stock_spec, K.MJX_RECIPES[task])
   scene = K.KitchenTask(task, for_mjx=True).build_spec().compile()
-  assert scene.ngeom == stock_model.ngeom  # geom ids are the stock model's
-  declared = {
-    tuple(sorted((a, b)))
-    for c in changes["contacts"]
-    for a in c["first_ids"]
-    for b in c["second_ids"]
-  }
-  got = _candidate_pairs(scene)
-  assert got <= declared
-  for c in changes["contacts"]:  # no declared contact is dead (filtered away by body rules)
-    pairs = {tuple(sorted((a, b))) for a in c["first_ids"] for b in c["second_ids"]}
-    assert pairs & got, (task, c["first"], c["second"])
-  visual = {
-    g
-    for g in range(stock_model.ngeom)
-    if stock_model.geom_contype[g] == 0 and stock_model.geom_conaffinity[g] == 0
-  }
+  got = scene_checks.check_only_declared_pairs(
+    stock_model, scene, changes, K.MJX_RECIPES[task], task
+  )
+  visual = [g for g in range(stock_model.ngeom) if not stock_model.geom_contype[g]]
   assert len(visual) > 100  # the kitchen's look: most of its geoms
-  assert not {g for pair in got for g in pair} & visual
   # no arm mesh collides in any scene
   assert all(scene.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH for pair in got for g in pair)
-  recipe = K.MJX_RECIPES[task]
-  assert scene.opt.iterations == recipe.iterations
-  assert scene.opt.ls_iterations == recipe.ls_iterations
-  assert scene.opt.cone == mjx_scene.CONES[recipe.cone]
   # The stock model is what the native backend and the protocol keep.
   assert stock_model.opt.iterations == 100
-  assert len(_candidate_pairs(stock_model)) > 20 * len(got)
+  assert len(scene_checks.candidate_pairs(stock_model)) > 20 * len(got)
 
 
 def test_scene_reaches_both_backends():
@@ -72,7 +49,9 @@ def test_scene_reaches_both_backends():
   assert nat.model.opt.iterations == 100  # the native default stays the stock model
   nat.close()
   jt = kitchen_jax.KitchenJaxTask("light_on")
-  assert _candidate_pairs(jt.mj_model()) == _candidate_pairs(core.build_spec().compile())
+  assert scene_checks.candidate_pairs(jt.mj_model()) == scene_checks.candidate_pairs(
+    core.build_spec().compile()
+  )
   with pytest.raises(ValueError, match="adapted geometry"):
     K.KitchenTask("light_on", adapt_geometry=False, for_mjx=True)
 

@@ -9,7 +9,6 @@ import dataclasses
 from typing import Iterable, Mapping
 
 import mujoco
-import numpy as np
 
 CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 GEOM_TYPES = {
@@ -186,24 +185,6 @@ def apply_recipe(spec: mujoco.MjSpec, recipe: SceneRecipe) -> dict[str, object]:
     "non_colliding": [geom_label(g) for g in before if not _colliding(g)],
     "option": option,
   }
-
-
-def declared_pairs(model: mujoco.MjModel) -> set[tuple[int, int]]:
-  """Geom pairs whose contype/conaffinity masks match (no body filters applied).
-
-  Args:
-    model: a compiled model.
-
-  Returns:
-    ``{(g1, g2)}`` with g1 < g2.
-  """
-  ct, ca = np.asarray(model.geom_contype), np.asarray(model.geom_conaffinity)
-  out = set()
-  for g1 in range(model.ngeom):
-    for g2 in range(g1 + 1, model.ngeom):
-      if (ct[g1] & ca[g2]) or (ct[g2] & ca[g1]):
-        out.add((g1, g2))
-  return out
 
 
 def check_recipes(recipes: Mapping[str, SceneRecipe], tasks: Iterable[str], suite: str) -> None:
