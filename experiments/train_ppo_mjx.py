@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -30,9 +30,12 @@ def main(argv):
 
   verbosity.quiet()
   del argv
-  from vipro_jax.envs import mjx_compile
+  from vipro_jax.envs import mjx_compile, suites
 
   config = _CONFIG.value
+  # The cheap checks before any compile or output: the task, the settings the env reads.
+  suites.check_task(str(config.suite), str(config.task))
+  mjx_compile.check_mode(str(config.compile_mode))
   # brax jits the trainer itself: the MJX compile options go in through XLA_FLAGS, set before
   # the first compile (this process compiles MJX programs and small MLPs only).
   settings = mjx_compile.configure_process(
@@ -47,4 +50,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from vipro_jax import cli
+
+  cli.run(main)

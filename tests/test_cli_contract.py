@@ -24,6 +24,15 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # message must say)
 BAD_INPUTS = [
   (
+    "experiments.train_ppo_mjx",
+    [
+      "--config=experiments/configs/ppo_mjx.py:tiny",
+      "--config.task=drawer-close",
+      "--workdir={t}/w",
+    ],
+    "unknown metaworld task 'drawer-close'",
+  ),
+  (
     "experiments.pretrain",
     ["--config=experiments/configs/mocov3.py:tiny", "--config.batch_size=0", "--workdir={t}/w"],
     "batch_size must be a positive int, got 0",
