@@ -17,7 +17,9 @@ Measures, each after a warm-up:
   --impls x --compile_modes x --mjx_batches, compile seconds separately, and the ratio to the
   native backend's env steps/s on one core (`native_env_steps_per_s_n1_thr1_norender`) and on
   both cores (the best of two threads and two processes), measured in the same run.
-  `--cache_dir` turns on jax's persistent compilation cache: a second run reads its compiles.
+  `--cache_dir` turns on jax's persistent compilation cache and stores the traced program beside
+  it (`mjx_compile.StoredProgram`): a second run neither traces nor compiles
+  (`--no_stored_program`: it still traces).
 `--gpu` uses the defaults for a lent accelerator (MJX batches 1, 64, 1024, 4096; 20 steps).
 """
 
@@ -48,6 +50,9 @@ flags.DEFINE_integer("solver_iterations", 0, "MJX solver + line-search iteration
 flags.DEFINE_list("impls", ["jax", "warp"], "MJX implementations (warp: skipped if not installed)")
 flags.DEFINE_list("compile_modes", ["fast_compile"], "mjx_compile modes timed")
 flags.DEFINE_string("cache_dir", "", "persistent compilation cache directory (default: off)")
+flags.DEFINE_bool(
+  "no_stored_program", False, "trace MJX every run (no traced program stored beside --cache_dir)"
+)
 flags.DEFINE_bool("no_mjx", False, "skip MJX")
 flags.DEFINE_bool("no_native", False, "skip native")
 flags.DEFINE_bool("gpu", False, "accelerator defaults (MJX batches up to 4096)")
@@ -170,19 +175,22 @@ def bench_mjx(suite, task, results, batches, steps):
     results["mjx_solver_iterations"] = int(env.mj_model.opt.iterations)
     results["mjx_ls_iterations"] = int(env.mj_model.opt.ls_iterations)
     for mode in FLAGS.compile_modes:
-      run_fn = mjx_env.scan_rollout(env, mode)
+      run_fn = mjx_env.scan_rollout(env, mode, stored=not FLAGS.no_stored_program)
       for b in batches:
         tag = f"mjx_{impl}_{mode}"
         keys = jax.random.split(jax.random.PRNGKey(0), b)
         states = jax.jit(jax.vmap(env.reset))(keys)
         acts = rng.uniform(-1, 1, (steps, b, env.action_size)).astype(np.float32)
         t = time.perf_counter()
-        lowered = run_fn.lower(states, acts)  # tracing: not in the persistent cache
+        # Tracing (jax's persistent cache cannot hold it; the stored program can), then XLA's
+        # compile (a persistent-cache hit when a process compiled it before).
+        lowered = run_fn.lower(states, acts)
         t_lower = time.perf_counter()
-        run = lowered.compile()  # XLA: read from the persistent cache on a hit
+        run = lowered.compile()
         results[f"{tag}_trace_s_b{b}"] = t_lower - t
         results[f"{tag}_xla_compile_s_b{b}"] = time.perf_counter() - t_lower
         results[f"{tag}_compile_s_b{b}"] = time.perf_counter() - t
+        results[f"{tag}_trace_read_from_disk_b{b}"] = bool(getattr(run, "stats", {}).get("stored"))
         jax.block_until_ready(run(states, acts))
         ts = []
         for _ in range(FLAGS.mjx_reps):

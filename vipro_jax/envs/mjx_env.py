@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import os
 from typing import Any, Sequence
@@ -201,6 +202,25 @@ class MjxEnv(brax_base.Env):
     """Returns: env steps per episode (the truncation `wrap_for_training` applies)."""
     return self.horizon
 
+  def fingerprint(self) -> str:
+    """A hash of everything this env's programs close over (a `mjx_compile.StoredProgram` key).
+
+    Returns:
+      The hex digest of the compiled model, the settings, the start bank and the task's name.
+    """
+    import mujoco  # pylint: disable=import-outside-toplevel
+
+    h = hashlib.sha256()
+    buf = np.zeros(mujoco.mj_sizeModel(self.mj_model), np.uint8)
+    mujoco.mj_saveModel(self.mj_model, None, buf)
+    h.update(buf.tobytes())
+    h.update(self.config.to_json(sort_keys=True).encode())
+    h.update(f"{self.task.suite}/{self.task.task}/{self.frame_skip}/{self.model_fields}".encode())
+    for k in sorted(self.bank):
+      h.update(k.encode())
+      h.update(np.asarray(self.bank[k]).tobytes())
+    return h.hexdigest()
+
   # --- pieces ----------------------------------------------------------------------------------
   def model(self, fields: dict) -> Any:
     """The mjx.Model with one episode's model fields.
@@ -352,16 +372,20 @@ class MjxEnv(brax_base.Env):
     )
 
 
-def scan_rollout(env: MjxEnv, mode: str | None = None):
-  """jit((states [N], actions f32[T, N, A]) -> (states [N], rewards f32[T, N])): T steps of N envs
-  (physics, frame skip and task logic; no auto-reset) in one `lax.scan`.
+def scan_rollout(env: MjxEnv, mode: str | None = None, stored: bool = True):
+  """(states [N], actions f32[T, N, A]) -> (states [N], rewards f32[T, N]): T steps of N envs
+  (physics, frame skip and task logic; no auto-reset) in one `lax.scan`, jitted.
 
   Args:
     env: the `MjxEnv`.
     mode: a `mjx_compile` mode (default: the env's ``compile_mode``).
+    stored: a `mjx_compile.StoredProgram` (its trace kept beside the persistent compilation
+      cache, when that is on, so a second process neither traces nor compiles); else a plain
+      `mjx_compile.jit`.
 
   Returns:
-    The jitted function.
+    The program: call it, or ``lower(states, actions).compile()`` it as a jitted function (a
+    StoredProgram's compiled function has ``stats``: read or traced, seconds of each part).
   """
 
   def run(states, actions):
@@ -371,7 +395,10 @@ def scan_rollout(env: MjxEnv, mode: str | None = None):
 
     return jax.lax.scan(body, states, actions)
 
-  return mjx_compile.jit(run, mode=mode or env.compile_mode)
+  mode = mode or env.compile_mode
+  if not stored:
+    return mjx_compile.jit(run, mode=mode)
+  return mjx_compile.StoredProgram(run, "scan_rollout", env.fingerprint(), mode=mode)
 
 
 class BankAutoResetWrapper(brax_base.Wrapper):
