@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from tests import toy_method
-from vipro_jax.train import config_guard, loop, sharding
+from vipro_jax import config_guard
+from vipro_jax.train import loop, sharding
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import load_exported_encoder
 from vipro_jax.train.metrics import read_metrics

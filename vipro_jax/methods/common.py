@@ -14,8 +14,8 @@ import ml_collections
 import numpy as np
 import optax
 
+from vipro_jax import config_guard
 from vipro_jax.models import get_model
-from vipro_jax.train import config_guard
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 

@@ -19,8 +19,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from vipro_jax import atomic_io, cli
-from vipro_jax.train import config_guard
+from vipro_jax import atomic_io, cli, config_guard
 from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import save_encoder
