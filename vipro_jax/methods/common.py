@@ -1,5 +1,6 @@
 """Pieces every pre-training method shares: backbone from config, optimisers and schedules (optax),
-batch validation, the data source switch (synthetic / records) and the encoder export.
+batch validation and the data source switch (synthetic / records). The encoder export a state
+carries (`ApplyFn`, `backbone_export`) lives in `vipro_jax.train.state`.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import ml_collections
 import numpy as np
 import optax
 
-from vipro_jax import config_guard
+from vipro_jax import config_guard, deprecation
 from vipro_jax.models import get_model
+from vipro_jax.train import state as _state
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -603,53 +605,5 @@ def base_config() -> ml_collections.ConfigDict:
   return c
 
 
-# ----------------------------------------------------------------------------------------- export
-class ApplyFn:
-  """`TrainState.apply_fn` that also remembers the backbone's (arch, model_kwargs), so that
-  `encoder_variables(state)` can name the exported architecture without the config. A static field
-  of the state pytree: equal (and hashed) by value, so that states built twice from one config
-  share a jit cache entry (Flax modules compare by their fields)."""
-
-  def __init__(self, module, arch: str, model_kwargs: dict):
-    self.module, self.arch, self.model_kwargs = module, arch, dict(model_kwargs)
-
-  def __call__(self, *args, **kwargs):
-    return self.module.apply(*args, **kwargs)
-
-  def _key(self):
-    return (
-      self.module,
-      self.arch,
-      tuple(sorted((k, repr(v)) for k, v in self.model_kwargs.items())),
-    )
-
-  def __eq__(self, other):
-    return isinstance(other, ApplyFn) and self._key() == other._key()
-
-  def __hash__(self):
-    return hash(self._key())
-
-  def __repr__(self):
-    return f"ApplyFn({type(self.module).__name__}, arch={self.arch!r})"
-
-
-def backbone_export(state) -> tuple[str, dict, dict]:
-  """The default ``encoder_variables``: the backbone its `ApplyFn` names.
-
-  Args:
-    state: a train state built by a `vipro_jax.methods` init.
-
-  Returns:
-    ``(arch, model_kwargs, {"params", "batch_stats"})`` of ``state.params["backbone"]``.
-  """
-  fn = state.apply_fn
-  if not isinstance(fn, ApplyFn):
-    raise ValueError(
-      "encoder_variables: state.apply_fn does not carry the backbone arch (state "
-      "not built by a vipro_jax.methods init)"
-    )
-  return (
-    fn.arch,
-    fn.model_kwargs,
-    {"params": state.params["backbone"], "batch_stats": state.batch_stats.get("backbone", {})},
-  )
+# Moved to vipro_jax.train.state (the loop's default export needs them, below every method).
+__getattr__ = deprecation.moved(__name__, _state, ["ApplyFn", "backbone_export"])

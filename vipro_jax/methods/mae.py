@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from vipro_jax import augment, losses
 from vipro_jax.methods import common
 from vipro_jax.models.mae import MAE, MAEDecoder, patchify, random_masking
-from vipro_jax.train.state import TrainState
+from vipro_jax.train.state import ApplyFn, TrainState
 
 
 def make_model(config) -> dict:
@@ -85,7 +85,7 @@ def init(rng, config, batch) -> TrainState:
   tx = common.make_optimizer(config, params)
   _, kw = common.make_backbone(config)
   return TrainState.create(
-    apply_fn=common.ApplyFn(net, config.model.arch, kw),
+    apply_fn=ApplyFn(net, config.model.arch, kw),
     params=params,
     tx=tx,
     rng=k_state,

@@ -12,7 +12,7 @@ import optax
 from vipro_jax import augment, losses
 from vipro_jax.methods import common
 from vipro_jax.models.heads import MLPHead
-from vipro_jax.train.state import TrainState
+from vipro_jax.train.state import ApplyFn, TrainState
 
 
 class MoCoV3Net(nn.Module):
@@ -120,7 +120,7 @@ def init(rng, config, batch) -> TrainState:
     "momentum_batch_stats": {k: batch_stats[k] for k in momentum_keys},
   }
   _, kw = common.make_backbone(config)
-  apply_fn = common.ApplyFn(net, config.model.arch, kw)
+  apply_fn = ApplyFn(net, config.model.arch, kw)
   return TrainState.create(
     apply_fn=apply_fn,
     params=params,
@@ -203,7 +203,7 @@ def train_step(state: TrainState, batch, config):
   return state, {"loss": loss, "lr": lr, "moco_momentum": m}
 
 
-# encoder_variables: the loop's default, `common.backbone_export` (the base encoder's backbone;
-# MoCo-v3 exports the base encoder, not the momentum one).
+# encoder_variables: the loop's default, `vipro_jax.train.state.backbone_export` (the base
+# encoder's backbone; MoCo-v3 exports the base encoder, not the momentum one).
 resolve_config = common.epochs_resolver("frames")
 make_data = common.data_maker("frames")

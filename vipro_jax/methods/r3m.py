@@ -13,7 +13,7 @@ import numpy as np
 from vipro_jax import augment, losses
 from vipro_jax.methods import common
 from vipro_jax.models.heads import ScoreMLP
-from vipro_jax.train.state import TrainState
+from vipro_jax.train.state import ApplyFn, TrainState
 
 NUM_FRAMES = 5
 
@@ -150,7 +150,7 @@ def init(rng, config, batch) -> TrainState:
   tx = common.make_optimizer(config, params)
   _, kw = common.make_backbone(config)
   return TrainState.create(
-    apply_fn=common.ApplyFn(net, config.model.arch, kw),
+    apply_fn=ApplyFn(net, config.model.arch, kw),
     params=params,
     tx=tx,
     rng=k_state,

@@ -24,6 +24,7 @@ from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import save_encoder
 from vipro_jax.train.metrics import MetricWriter, read_metrics
+from vipro_jax.train.state import backbone_export
 
 log = logging.getLogger(__name__)
 
@@ -159,14 +160,10 @@ def encoder_variables(method, state) -> tuple[str, dict, dict]:
     state: its final train state.
 
   Returns:
-    (arch, model_kwargs, variables); by default ``common.backbone_export(state)``, the backbone
-    that ``common.ApplyFn`` names.
+    (arch, model_kwargs, variables); by default ``backbone_export(state)``, the backbone that the
+    state's ``ApplyFn`` names (`vipro_jax.train.state`).
   """
-  fn = getattr(method, "encoder_variables", None)
-  if fn is None:
-    from vipro_jax.methods import common  # pylint: disable=import-outside-toplevel
-
-    fn = common.backbone_export
+  fn = getattr(method, "encoder_variables", None) or backbone_export
   return fn(state)
 
 
@@ -324,8 +321,8 @@ def train(
     (``common.data_maker(kind)`` builds the usual one);
   * ``validate(config, batch)``: raises on a config or batch the method cannot use;
   * optional ``resolve_config(config)`` (``common.epochs_resolver(unit)``: epochs -> steps) and
-    ``encoder_variables(state)`` (default: ``common.backbone_export``, the backbone its
-    ``common.ApplyFn`` names).
+    ``encoder_variables(state)`` (default: ``train.state.backbone_export``, the backbone its
+    ``train.state.ApplyFn`` names).
 
   Args:
     method: a method module implementing the contract above.

@@ -1,5 +1,6 @@
 """The train state every method shares (`TrainState`): a pytree, so it is checkpointed and sharded
-as a whole.
+as a whole; its `ApplyFn` names the backbone, which `backbone_export` (the loop's default export)
+reads back.
 """
 
 from __future__ import annotations
@@ -75,3 +76,54 @@ class TrainState:
     updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
     params = optax.apply_updates(self.params, updates)
     return self.replace(step=self.step + 1, params=params, opt_state=opt_state, **changes)
+
+
+class ApplyFn:
+  """`TrainState.apply_fn` that also remembers the backbone's (arch, model_kwargs), so that
+  `encoder_variables(state)` can name the exported architecture without the config. A static field
+  of the state pytree: equal (and hashed) by value, so that states built twice from one config
+  share a jit cache entry (Flax modules compare by their fields)."""
+
+  def __init__(self, module, arch: str, model_kwargs: dict):
+    self.module, self.arch, self.model_kwargs = module, arch, dict(model_kwargs)
+
+  def __call__(self, *args, **kwargs):
+    return self.module.apply(*args, **kwargs)
+
+  def _key(self):
+    return (
+      self.module,
+      self.arch,
+      tuple(sorted((k, repr(v)) for k, v in self.model_kwargs.items())),
+    )
+
+  def __eq__(self, other):
+    return isinstance(other, ApplyFn) and self._key() == other._key()
+
+  def __hash__(self):
+    return hash(self._key())
+
+  def __repr__(self):
+    return f"ApplyFn({type(self.module).__name__}, arch={self.arch!r})"
+
+
+def backbone_export(state) -> tuple[str, dict, dict]:
+  """The default ``encoder_variables``: the backbone its `ApplyFn` names.
+
+  Args:
+    state: a train state built by a `vipro_jax.methods` init.
+
+  Returns:
+    ``(arch, model_kwargs, {"params", "batch_stats"})`` of ``state.params["backbone"]``.
+  """
+  fn = state.apply_fn
+  if not isinstance(fn, ApplyFn):
+    raise ValueError(
+      "encoder_variables: state.apply_fn does not carry the backbone arch (state "
+      "not built by a vipro_jax.methods init)"
+    )
+  return (
+    fn.arch,
+    fn.model_kwargs,
+    {"params": state.params["backbone"], "batch_stats": state.batch_stats.get("backbone", {})},
+  )
