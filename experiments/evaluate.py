@@ -87,7 +87,8 @@ def main(argv):
 
   verbosity.quiet()
   del argv
-  from vipro_jax.evaluation import protocol, sweep
+  from vipro_jax import protocol
+  from vipro_jax.evaluation import sweep
 
   config = _CONFIG.value
   if os.path.exists(_WORKDIR.value) and not os.path.isdir(_WORKDIR.value):

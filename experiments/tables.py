@@ -34,7 +34,8 @@ def main(argv):
 
   verbosity.quiet()
   del argv
-  from vipro_jax.evaluation import protocol, tables
+  from vipro_jax import protocol
+  from vipro_jax.evaluation import tables
 
   results, seen = [], set()
   for d in _RESULTS.value:

@@ -20,8 +20,8 @@ import pytest
 
 from experiments.configs import eval_bc, eval_ppo
 from experiments.configs import mocov3 as mocov3_cfg
-from vipro_jax import config_guard
-from vipro_jax.evaluation import protocol, sweep
+from vipro_jax import config_guard, protocol
+from vipro_jax.evaluation import sweep
 from vipro_jax.train import loop
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -16,10 +16,11 @@ import pytest
 
 from experiments.configs import eval_bc
 from tests.test_evaluation_rollout import PointEnv, towards_one
+from vipro_jax import protocol
 from vipro_jax.data import demos as demo_io
 from vipro_jax.deploy import CPU_KERNELS, Policy, control_loop, loop, policy_file
 from vipro_jax.evaluation import cells as cells_lib
-from vipro_jax.evaluation import protocol, sweep
+from vipro_jax.evaluation import sweep
 from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes
 
 SIZE = 32

@@ -194,7 +194,8 @@ def test_ppo_mjx_entry_point_writes_its_files_and_its_own_table_column(
 ):
   """The tiny config end to end through brax's ppo.train (shimmed), physics replaced."""
   from experiments.configs import ppo_mjx
-  from vipro_jax.evaluation import protocol, tables
+  from vipro_jax import protocol
+  from vipro_jax.evaluation import tables
   from vipro_jax.policies import brax_ppo
 
   cfg = ppo_mjx.get_config("tiny")

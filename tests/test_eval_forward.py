@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from tests.test_deploy import SIZE, _config, _demos, _export_encoder
+from vipro_jax import protocol
 from vipro_jax.convert.spec import Preprocess
 from vipro_jax.deploy import forward as forward_lib
 from vipro_jax.evaluation import cells as cells_lib
-from vipro_jax.evaluation import protocol, sweep
+from vipro_jax.evaluation import sweep
 
 
 def _randomised(v, seed):

@@ -9,7 +9,8 @@ import os
 import pytest
 
 from tests.test_deploy import _config, _demos, _export_encoder
-from vipro_jax.evaluation import parallel, protocol
+from vipro_jax import protocol
+from vipro_jax.evaluation import parallel
 
 
 def test_core_sets_split_and_refuse():

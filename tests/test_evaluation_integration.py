@@ -13,8 +13,8 @@ import pytest
 pytest.importorskip("metaworld")
 
 from experiments.configs import eval_bc  # noqa: E402
+from vipro_jax import protocol  # noqa: E402
 from vipro_jax.evaluation import cells as cells_lib  # noqa: E402
-from vipro_jax.evaluation import protocol  # noqa: E402
 from vipro_jax.evaluation.features import FeatureCache  # noqa: E402
 
 

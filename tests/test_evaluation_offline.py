@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from experiments.configs import eval_offline
+from vipro_jax import protocol
 from vipro_jax.convert import Preprocess
 from vipro_jax.data import demos as demo_io
-from vipro_jax.evaluation import intervals, offline, protocol, sweep, tables
+from vipro_jax.evaluation import intervals, offline, sweep, tables
 
 # Never built: the sweeps here load `pooled_projection` in its place (no ResNet compile), and the
 # entry-point rerun must skip every cell, so it never resolves this arch.

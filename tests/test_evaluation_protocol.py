@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from experiments.configs import eval_bc
-from vipro_jax.evaluation import protocol, sweep, tables
+from vipro_jax import protocol
+from vipro_jax.evaluation import sweep, tables
 from vipro_jax.evaluation.cells import check_cell_inputs
 
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from experiments.configs import eval_bc
+from vipro_jax import protocol
 from vipro_jax.data import demos as demo_io
 from vipro_jax.evaluation import cells as cells_lib
-from vipro_jax.evaluation import protocol
 from vipro_jax.evaluation.features import FeatureCache, embed_frames, encoder_fingerprint
 from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes
 

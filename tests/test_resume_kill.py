@@ -157,7 +157,7 @@ def _evaluate_cmd(workdir, demo_dir):
 
 
 def _results(workdir):
-  from vipro_jax.evaluation import protocol
+  from vipro_jax import protocol
 
   out = {}
   for r in protocol.load_results(workdir):

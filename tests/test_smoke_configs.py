@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from experiments.configs import eval_bc
+from vipro_jax import protocol
 from vipro_jax.envs import experts
-from vipro_jax.evaluation import cells, protocol, rollout
+from vipro_jax.evaluation import cells, rollout
 
 
 def _tasks(config):

@@ -9,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from vipro_jax.evaluation import protocol, tables
+from vipro_jax import protocol
+from vipro_jax.evaluation import tables
 from vipro_jax.evaluation.intervals import pooled_wilson, wilson_interval
 
 

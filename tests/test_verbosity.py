@@ -9,8 +9,7 @@ import sys
 import textwrap
 
 from tests.test_tables import R
-from vipro_jax import verbosity
-from vipro_jax.evaluation import protocol
+from vipro_jax import protocol, verbosity
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _LOG_LINE = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d", re.M)

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vipro_jax.evaluation import protocol
+from vipro_jax import protocol
 from vipro_jax.evaluation.features import FeatureCache, encoder_fingerprint
 from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes, select_cells
 from vipro_jax.policies import bc as bc_lib

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vipro_jax.evaluation import protocol
+from vipro_jax import protocol
 from vipro_jax.evaluation.features import FeatureCache
 from vipro_jax.policies import bc as bc_lib
 

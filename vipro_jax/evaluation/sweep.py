@@ -14,8 +14,7 @@ from typing import Callable, Sequence
 import numpy as np
 from absl import logging
 
-from vipro_jax import config_guard
-from vipro_jax.evaluation import protocol
+from vipro_jax import config_guard, protocol
 
 # Config keys that choose which cells run (or how fast), not what a finished cell computed: they
 # may differ between runs over one results directory.

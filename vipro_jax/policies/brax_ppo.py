@@ -13,7 +13,7 @@ from typing import Any
 import ml_collections
 import numpy as np
 
-from vipro_jax.evaluation import protocol
+from vipro_jax import protocol
 
 METHOD = "ppo_mjx"
 ENCODER = "state"
