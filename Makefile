@@ -40,10 +40,12 @@ sysdeps:
 demo: install
 	$(PY) -m experiments.quickstart
 
-# One enforced style (ruff format + ruff check, settings in pyproject.toml); `make test` runs it first.
+# One enforced style (ruff format + ruff check) and the import layers (import-linter), settings in
+# pyproject.toml; `make test` runs it first.
 lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports --no-cache --no-logo
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .

@@ -1,19 +1,15 @@
 """One registry idiom: lazy ``module:attr`` entries with errors listing the valid names, tables that
-match what their modules define, one source of task/camera lists, and no import cycles."""
+match what their modules define, and one source of task/camera lists. (Import cycles and layers:
+the import-linter contracts, tests/test_layers.py.)"""
 
-import ast
-import os
 import pkgutil
 
 import pytest
 
-import vipro_jax
 from vipro_jax import registry
 from vipro_jax.envs import experts, suites
 from vipro_jax.methods import METHODS
 from vipro_jax.models import MODELS, get_model, list_models
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_load_resolves_modules_and_attributes_and_names_what_is_missing():
@@ -89,65 +85,3 @@ def test_every_suite_has_an_expert_and_its_lists_come_from_the_numpy_core():
   from data_prep import make_sim_videos
 
   assert tuple(make_sim_videos.EVAL_TASKS) == metaworld.TASKS
-
-
-def _module_level_imports(path: str, module: str, is_pkg: bool, known: set[str]) -> set[str]:
-  """vipro_jax modules imported when ``module`` is imported (imports inside functions excluded)."""
-  tree = ast.parse(open(path).read())
-  pkg = module if is_pkg else module.rpartition(".")[0]
-  out = set()
-  for node in tree.body:
-    stmts = [node]
-    if isinstance(node, ast.If | ast.Try):  # guarded imports still run at import time
-      stmts = [n for n in ast.walk(node) if isinstance(n, ast.Import | ast.ImportFrom)]
-    for n in stmts:
-      if isinstance(n, ast.Import):
-        out |= {a.name for a in n.names}
-      elif isinstance(n, ast.ImportFrom):
-        base = n.module or ""
-        if n.level:
-          parts = pkg.split(".")[: len(pkg.split(".")) - (n.level - 1)]
-          base = ".".join(parts + ([base] if base else []))
-        # `from pkg import submodule` imports the submodule; `from pkg import name` runs pkg.
-        subs = {f"{base}.{a.name}" for a in n.names} & known
-        out |= subs if len(subs) == len(n.names) else subs | {base}
-  return {m for m in out if m.startswith("vipro_jax")}
-
-
-def test_no_import_cycles_between_vipro_jax_modules():
-  mods = {}
-  for info in pkgutil.walk_packages(vipro_jax.__path__, "vipro_jax."):
-    spec = info.module_finder.find_spec(info.name.rpartition(".")[2], None)
-    mods[info.name] = (spec.origin, info.ispkg)
-  mods["vipro_jax"] = (vipro_jax.__file__, True)
-  known = set(mods)
-  graph = {m: _module_level_imports(p, m, pkg, known) & known - {m} for m, (p, pkg) in mods.items()}
-  # Tarjan's strongly connected components: a component of more than one module is a cycle.
-  index, low, stack, on, cycles, counter = {}, {}, [], set(), [], [0]
-
-  def visit(v):
-    index[v] = low[v] = counter[0]
-    counter[0] += 1
-    stack.append(v)
-    on.add(v)
-    for w in graph[v]:
-      if w not in index:
-        visit(w)
-        low[v] = min(low[v], low[w])
-      elif w in on:
-        low[v] = min(low[v], index[w])
-    if low[v] == index[v]:
-      comp = []
-      while True:
-        w = stack.pop()
-        on.discard(w)
-        comp.append(w)
-        if w == v:
-          break
-      if len(comp) > 1:
-        cycles.append(sorted(comp))
-
-  for v in sorted(graph):
-    if v not in index:
-      visit(v)
-  assert len(mods) > 60 and not cycles, cycles
