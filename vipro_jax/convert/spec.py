@@ -16,10 +16,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vipro_jax import models
 from vipro_jax.convert import checkpoint_io
+from vipro_jax.convert import torchvision as tv
 from vipro_jax.convert.checkpoint_io import select_prefix, strip_prefixes
+from vipro_jax.convert.clip import load_clip_resnet
 from vipro_jax.convert.common import CheckpointMismatchError, read_checkpoint
+from vipro_jax.convert.vit import load_timm_vit
+from vipro_jax.models.clip_resnet import CLIP_MEAN, CLIP_STD
+from vipro_jax.models.resnet import RESNET_ARCHS
 from vipro_jax.registry import Registry
+from vipro_jax.train.export import load_exported_encoder
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -201,8 +208,6 @@ def _resnet_arch_from_keys(sd: dict, where: str) -> str:
 def _load_resnet(
   sd: dict, arch: str, where: str, dtype: Any = jnp.float32, num_classes: int | None = None
 ):
-  from vipro_jax.convert import torchvision as tv
-
   try:
     model, variables = tv.load_resnet(
       sd, arch=arch, num_classes=num_classes, prefixes=(), dtype=dtype
@@ -264,8 +269,6 @@ def _mocov3(
   )
   sd = _take_prefix(sd, ("module.base_encoder.", "base_encoder."), where, "moco-v3 base encoder")
   if "patch_embed.proj.weight" in sd:  # moco-v3 ViT: timm layout, projector under head.*
-    from vipro_jax.convert.vit import load_timm_vit
-
     model, variables = load_timm_vit(sd, img_size=image_size, dtype=dtype, where=where)
     return model, variables, Preprocess.for_size(model.img_size)
   sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}  # the projector MLP
@@ -298,8 +301,6 @@ def _vit(kind: str):
     dtype: Any = jnp.float32,
     **_,
   ):
-    from vipro_jax.convert.vit import load_timm_vit
-
     where = f"{kind}:{path}"
     sd = _read(
       path,
@@ -318,9 +319,6 @@ def _vit(kind: str):
 
 
 def _clip(path: str, allow_torchscript: bool, pool: str = "attn", dtype: Any = jnp.float32, **_):
-  from vipro_jax.convert.clip import load_clip_resnet
-  from vipro_jax.models.clip_resnet import CLIP_MEAN, CLIP_STD
-
   where = f"clip:{path}"
   sd = _read(
     path,
@@ -362,9 +360,6 @@ def _parse_model_options(spec: str, text: str) -> dict:
 
 
 def _scratch(arch: str, seed: int, **kw):
-  from vipro_jax import models
-  from vipro_jax.models.clip_resnet import CLIP_MEAN, CLIP_STD
-
   size_opt = kw.pop("image_size", None)
   model_kwargs = {
     k: v for k, v in kw.items() if k not in ("dtype", "global_pool", "pool") and v is not None
@@ -387,8 +382,6 @@ def _scratch(arch: str, seed: int, **kw):
 
 
 def _vipro(directory: str, **_):
-  from vipro_jax.train.export import load_exported_encoder
-
   model, variables, meta = load_exported_encoder(directory)
   pre = meta.get("preprocess") or {}
   fields = {f.name for f in dataclasses.fields(Preprocess)}
@@ -434,8 +427,6 @@ def parse_spec(spec: str) -> tuple[str, tuple[str, ...]]:
     arch, path = rest.split(":", 1)
     if not arch or not path:
       raise _bad_spec(spec, "torchvision needs an arch and a file")
-    from vipro_jax.models.resnet import RESNET_ARCHS
-
     if arch not in RESNET_ARCHS:  # before the file is read: a name check costs nothing
       raise _bad_spec(spec, f"unknown torchvision arch {arch!r} (valid: {', '.join(RESNET_ARCHS)})")
     return kind, (arch, path)

@@ -14,6 +14,7 @@ import grain
 import numpy as np
 
 from vipro_jax.data import records as rec
+from vipro_jax.data import text
 
 # Modules the map functions use, imported by every loader worker process before its threads start:
 # Python 3.11 can deadlock when several threads import one package for the first time at once.
@@ -725,8 +726,6 @@ def r3m_loader(
   Returns:
     The checkpointable batch iterator.
   """
-  from vipro_jax.data import text
-
   index = DatasetIndex(data_dir)
   if index.kind != "egonet":
     raise ValueError(f"r3m_loader needs an EgoNet dataset; {data_dir} is an image folder")

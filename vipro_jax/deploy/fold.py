@@ -11,6 +11,7 @@ import numpy as np
 from flax import traverse_util
 
 from vipro_jax.deploy.winograd import winograd_conv3x3, winograd_kernel
+from vipro_jax.models.resnet import BOTTLENECK, STAGE_SIZES, ResNet
 
 BN_EPS = 1e-5
 
@@ -73,8 +74,6 @@ def _max_pool_3x3_s2(x):
 def _blocks(depth):
   """``(path prefix, stride)`` of each residual block of a ResNet, in order (torchvision v1.5:
   the first block of stages 2-4 strides)."""
-  from vipro_jax.models.resnet import STAGE_SIZES
-
   for stage, n in enumerate(STAGE_SIZES[depth]):
     for b in range(n):
       yield f"layer{stage + 1}_{b}", 2 if stage > 0 and b == 0 else 1
@@ -82,8 +81,6 @@ def _blocks(depth):
 
 def _stride1_3x3(depth) -> list[str]:
   """The paths of a ResNet's stride-1 3x3 convolutions (those Winograd F(2x2, 3x3) covers)."""
-  from vipro_jax.models.resnet import BOTTLENECK
-
   # The strided 3x3 is a bottleneck's conv2 and a basic block's conv1.
   convs = ["conv2"] if BOTTLENECK[depth] else ["conv1", "conv2"]
   return [
@@ -94,8 +91,6 @@ def _stride1_3x3(depth) -> list[str]:
 def can_fold(model) -> bool:
   """Whether `fold_resnet` takes ``model``: a float32 `vipro_jax.models.ResNet` without a
   classifier (the folded forward computes in float32, so a bfloat16 model keeps its own)."""
-  from vipro_jax.models.resnet import ResNet
-
   return (
     isinstance(model, ResNet)
     and model.num_classes is None
@@ -119,8 +114,6 @@ def fold_resnet(model, variables, pointwise_as_matmul: bool | None = None, winog
     ``(forward, folded)``: ``forward(folded, x f32[B, H, W, 3]) -> f32[B, num_features]``.
     ValueError for a model with a classifier (``num_classes``) or a non-ResNet.
   """
-  from vipro_jax.models.resnet import BOTTLENECK
-
   if not can_fold(model):
     raise ValueError(f"fold_resnet: needs a feature ResNet, got {type(model).__name__}")
   depth = model.depth

@@ -14,6 +14,8 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from vipro_jax import atomic_io
+
 
 @dataclasses.dataclass
 class LoopReport:
@@ -354,8 +356,6 @@ def write_actions(path: str, report: LoopReport, episode, step, summary: dict) -
   Returns:
     ``path``.
   """
-  from vipro_jax import atomic_io
-
   arrays = {
     "actions": report.actions.astype(np.float32),
     "episode": np.asarray(episode, np.int64),

@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from vipro_jax import atomic_io
+
 FORMAT = "vipro_jax.policy/1"
 SUFFIX = ".policy.msgpack"
 # Model classes a policy file may name: only this project's encoders are rebuilt from a file.
@@ -100,8 +102,6 @@ def write_policy(path: str, meta: dict, head_variables: dict, encoder_variables:
     ``path``.
   """
   from flax import serialization
-
-  from vipro_jax import atomic_io
 
   payload = {
     "format": FORMAT,

@@ -11,6 +11,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from vipro_jax import verbosity
 from vipro_jax.envs import kitchen as K
 
 TCP_SITE = "end_effector"
@@ -552,8 +553,6 @@ def main(argv: Sequence[str]) -> None:
   Args:
     argv: absl's leftover arguments (unused).
   """
-  from vipro_jax import verbosity
-
   verbosity.quiet()
   del argv
   tasks = K.TASKS if FLAGS.task == "all" else tuple(FLAGS.task.split(","))

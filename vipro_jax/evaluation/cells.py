@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vipro_jax import protocol
+from vipro_jax import convert, deploy, envs, protocol
+from vipro_jax.deploy import policy_file
 from vipro_jax.evaluation.features import FeatureCache, encoder_fingerprint
 from vipro_jax.evaluation.rollout import rollout_seeds, run_episodes, select_cells
 from vipro_jax.policies import bc as bc_lib
@@ -101,16 +102,12 @@ def load_encoder_bundle(
     raise ValueError(f"encoder_forward={forward!r}: expected one of {ENCODER_FORWARDS}")
   if spec == STATE_SPEC:
     return EncoderBundle(label=label, spec=spec, embed_fn=None, fingerprint="state")
-  from vipro_jax import convert
-
   load = loader or convert.load_encoder
   try:
     model, variables, pre = load(spec, seed=seed, allow_torchscript=allow_torchscript)
   except (FileNotFoundError, OSError) as e:
     raise ValueError(f"encoder spec {spec!r} (label {label!r}) does not resolve: {e}") from e
   pre = scaled_preprocess(pre, image_size)
-  from vipro_jax import deploy
-
   choice = deploy.choose_forward(model) if forward == "deployed" else deploy.forward.PLAIN
   embed = deploy.frozen_embed_fn(model, variables, pre, choice)
   return EncoderBundle(
@@ -254,8 +251,6 @@ def make_env_groups(cell, config, num_slots: int, render: bool):
   Returns:
     The list of envs.
   """
-  from vipro_jax import envs
-
   make = config.get("env_factory_override", None) or envs.make
   kw = dict(
     cameras=[cell.camera], image_size=int(config.image_size), render=render, seed=int(cell.seed)
@@ -567,8 +562,6 @@ def policy_record(
   Returns:
     The record.
   """
-  from vipro_jax.deploy import policy_file
-
   enc = jax.tree.map(np.asarray, jax.device_get(bundle.variables))
   meta = {
     "cell": cell.to_dict(),

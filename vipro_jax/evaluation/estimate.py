@@ -12,6 +12,9 @@ import pickle
 import time
 from typing import Sequence
 
+from vipro_jax import verbosity
+from vipro_jax.evaluation import parallel
+
 
 def _demo_length(config, cell, horizon: int) -> int:
   from vipro_jax.data import demos as demo_io
@@ -137,13 +140,9 @@ def _calibrate_main(cores, payload: bytes, results) -> None:
   """Spawned calibration process: pinned to a worker's cores before JAX starts."""
   import traceback
 
-  from vipro_jax.evaluation import parallel
-
   parallel.pin_worker(cores)
   try:
     import jax  # noqa: F401  (main thread, after pinning)
-
-    from vipro_jax import verbosity
 
     verbosity.quiet()
     config, cell, spec, k, budget = pickle.loads(payload)

@@ -12,7 +12,7 @@ from typing import Any, Callable, Sequence
 import jax
 import numpy as np
 
-from vipro_jax import atomic_io
+from vipro_jax import atomic_io, deploy
 
 
 def embed_frames(
@@ -264,7 +264,6 @@ def extract_features(
   import jax.numpy as jnp
   from tqdm import tqdm
 
-  from vipro_jax import deploy
   from vipro_jax.convert import load_encoder
   from vipro_jax.convert.spec import parse_spec
   from vipro_jax.data import frame_loader

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vipro_jax import protocol
+from vipro_jax.evaluation import cells
 from vipro_jax.evaluation.features import FeatureCache
 from vipro_jax.policies import bc as bc_lib
 
@@ -172,8 +173,6 @@ def check_cell_inputs(cell: protocol.Cell, config) -> dict:
   Returns:
     The demo manifest.
   """
-  from vipro_jax.evaluation import cells
-
   tdir, man = cells.read_demo_manifest(cell, config)
   have = len(man.get("episodes", []))
   held = int(config.heldout.num_episodes)

@@ -12,6 +12,8 @@ import time
 import traceback
 from typing import Sequence
 
+from vipro_jax import verbosity
+
 # Thread-count variables a worker sets to its T cores before anything starts threads: OpenMP
 # (PyTorch when it reads a checkpoint), MKL / OpenBLAS (numpy), llvmpipe (MuJoCo's software GL).
 THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS")
@@ -78,7 +80,6 @@ def _worker_main(index: int, cores: list[int], payload: bytes, tasks, events) ->
   try:
     import jax  # noqa: F401  (first import here, in the main thread, after pinning)
 
-    from vipro_jax import verbosity
     from vipro_jax.evaluation import sweep
     from vipro_jax.evaluation.features import FeatureCache
 

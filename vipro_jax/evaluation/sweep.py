@@ -14,7 +14,9 @@ from typing import Callable, Sequence
 import numpy as np
 from absl import logging
 
-from vipro_jax import config_guard, protocol
+from vipro_jax import config_guard, envs, protocol
+from vipro_jax.deploy import policy_file
+from vipro_jax.evaluation.intervals import pooled_wilson, t_interval
 
 # Config keys that choose which cells run (or how fast), not what a finished cell computed: they
 # may differ between runs over one results directory.
@@ -127,8 +129,6 @@ def resolve_suites(config) -> dict[str, dict]:
     ``{suite: {"tasks": [...], "cameras": [...]}}``; raises ValueError on a name that matches
     nothing.
   """
-  from vipro_jax import envs
-
   out = {}
   only_suites = [x for x in str(config.get("only_suites", "") or "").split(",") if x]
   only_tasks = [x for x in str(config.get("only_tasks", "") or "").split(",") if x]
@@ -647,8 +647,6 @@ def _run_groups(
       path = protocol.result_path(workdir, c)
       record = r.pop("_policy", None)
       if record is not None:  # before the JSON: a result on disk implies its policy is there
-        from vipro_jax.deploy import policy_file
-
         ppath = policy_file.policy_path(path)
         policy_file.write_policy(ppath, record["meta"], record["head"], record["encoder"])
         r["policy_file"] = os.path.basename(ppath)
@@ -705,8 +703,6 @@ def cells_table(results: Sequence[dict]) -> str:
   Returns:
     The table ("" for no results).
   """
-  from vipro_jax.evaluation.intervals import pooled_wilson, t_interval
-
   rows: dict[tuple, list[dict]] = {}
   for r in results:
     c = r["cell"]

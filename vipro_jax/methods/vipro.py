@@ -13,6 +13,7 @@ import numpy as np
 from vipro_jax import augment, losses
 from vipro_jax.methods import common
 from vipro_jax.models.heads import LinearHead, SetOrderHead
+from vipro_jax.train.export import load_exported_encoder
 from vipro_jax.train.state import ApplyFn, TrainState
 
 ORDER_HEADS = ("set", "frame")
@@ -140,8 +141,6 @@ def load_stage1(config):
   Returns:
     ``(variables, meta)`` of the export.
   """
-  from vipro_jax.train.export import load_exported_encoder
-
   src = config.vipro.init_from
   try:
     _, variables, meta = load_exported_encoder(src)

@@ -13,6 +13,7 @@ import numpy as np
 from flax import serialization
 
 from vipro_jax import atomic_io
+from vipro_jax.models import get_model
 
 ENCODER_FILE = "encoder.msgpack"
 META_FILE = "encoder.json"
@@ -39,8 +40,6 @@ def save_encoder(
   variables.setdefault("batch_stats", {})
   # The export is for frozen evaluation: compute dtype is the evaluator's choice, not the trainer's.
   model_kwargs = {k: v for k, v in dict(model_kwargs).items() if k not in ("dtype", "bn_axis_name")}
-  from vipro_jax.models import get_model
-
   model = get_model(arch, **model_kwargs)
   meta = dict(meta or {})
   meta.update(
@@ -89,7 +88,5 @@ def load_exported_encoder(directory: str):
     meta = json.load(f)
   with open(os.path.join(directory, ENCODER_FILE), "rb") as f:
     variables = serialization.msgpack_restore(f.read())
-  from vipro_jax.models import get_model
-
   model = get_model(meta["arch"], **meta.get("model_kwargs", {}))
   return model, variables, meta
