@@ -27,18 +27,16 @@ def _lint(cwd) -> subprocess.CompletedProcess:
   )
 
 
+def _not_python(directory, names):
+  keep = lambda n: n.endswith(".py") or os.path.isdir(os.path.join(directory, n))
+  return [n for n in names if n == "__pycache__" or not keep(n)]
+
+
 @pytest.fixture
 def scratch(tmp_path):
   """The three packages' Python files and pyproject.toml, copied."""
   for p in PACKAGES:
-    shutil.copytree(
-      os.path.join(ROOT, p),
-      tmp_path / p,
-      ignore=lambda d, names: (
-        [n for n in names if not (n.endswith(".py") or os.path.isdir(os.path.join(d, n)))]
-        + ["__pycache__"]
-      ),
-    )
+    shutil.copytree(os.path.join(ROOT, p), tmp_path / p, ignore=_not_python)
   shutil.copy(os.path.join(ROOT, "pyproject.toml"), tmp_path)
   return tmp_path
 
