@@ -292,11 +292,41 @@ def main(argv):
     sys.exit(2)
 
 
+def finished_shards(output_dir: str) -> tuple[int, int] | None:
+  """How far a build in `output_dir` got, from its plan.
+
+  Args:
+    output_dir: the dataset directory.
+
+  Returns:
+    ``(finished, planned)`` shard counts (a shard is finished when its file and sidecar exist),
+    or None before the plan is written.
+  """
+  try:
+    with open(os.path.join(output_dir, PLAN_FILE)) as f:
+      names = json.load(f)["shards"]
+  except (OSError, ValueError, KeyError):
+    return None
+  done = sum(
+    os.path.isfile(os.path.join(output_dir, n))
+    and os.path.isfile(os.path.join(output_dir, n + ".json"))
+    for n in names
+  )
+  return done, len(names)
+
+
 def _interrupt_message() -> str:
   from absl import flags
 
+  out = flags.FLAGS.output_dir
+  got = finished_shards(out)
+  if not got or not got[0]:  # nothing to resume from: the same command starts again
+    return (
+      "build_imagefolder: interrupted; no shard was finished yet; "
+      f"to start again: {cli.resume_command()}"
+    )
   return (
-    f"build_imagefolder: interrupted; the finished shards in {flags.FLAGS.output_dir} are kept; "
+    f"build_imagefolder: interrupted; {got[0]} of {got[1]} shards are finished and kept in {out}; "
     f"to resume: {cli.resume_command()}"
   )
 

@@ -102,7 +102,7 @@ def main(argv):
       allow_config_change=_ALLOW_CHANGE.value,
     )
   except loop.TrainInterrupted as e:
-    raise cli.Interrupted(f"pretrain: {e.message}; to resume: {cli.resume_command()}") from e
+    raise cli.Interrupted(f"pretrain: {e.message}; {e.what_to_run(cli.resume_command())}") from e
   print(
     "final metrics: "
     + json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in final.items()})

@@ -213,11 +213,28 @@ def test_ctrl_c_during_the_first_compile_of_a_pretraining(tmp_path):
   assert p.returncode == cli.INTERRUPT_EXIT, err[-3000:]
   assert "Traceback" not in err and "Fatal Python error" not in err, err[-3000:]
   assert "pretrain: interrupted after step 0 of 60; no checkpoint was written yet" in err
+  # Nothing to resume from: the same command starts the run again.
+  assert "to resume" not in err, err
   assert (
-    f"to resume: python -m experiments.pretrain --config=experiments/configs/mocov3.py:tiny --workdir={wd}"
-    in err
+    "no checkpoint was written yet; to start again: python -m experiments.pretrain"
+    f" --config=experiments/configs/mocov3.py:tiny --workdir={wd}" in err
   )
   assert len(err.strip().splitlines()) == 1, err
+
+
+def test_the_pretraining_interrupt_line_says_resume_only_with_a_checkpoint(tmp_path):
+  from vipro_jax.train import loop
+
+  cmd = "python -m experiments.pretrain --workdir=W"
+  none = loop.TrainInterrupted(0, 60, None, str(tmp_path))
+  assert f"{none.message}; {none.what_to_run(cmd)}" == (
+    f"interrupted after step 0 of 60; no checkpoint was written yet; to start again: {cmd}"
+  )
+  kept = loop.TrainInterrupted(12, 60, 10, str(tmp_path))
+  assert f"{kept.message}; {kept.what_to_run(cmd)}" == (
+    f"interrupted after step 12 of 60; checkpoint step 10 in {tmp_path / 'checkpoints'} is kept;"
+    f" to resume: {cmd}"
+  )
 
 
 @pytest.mark.slow

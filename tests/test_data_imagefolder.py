@@ -115,3 +115,60 @@ def test_minilm_embeddings_offline():
   assert e.shape == (3, 384) and e.dtype == np.float32
   np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, rtol=1e-5)
   assert e[0] @ e[1] > e[0] @ e[2]
+
+
+def test_ctrl_c_mid_build_keeps_the_finished_shards_and_a_rerun_finishes(tmp_path):
+  """A real SIGINT to the CLI while it waits on its last shard's input (a FIFO posing as an
+  image: the build blocks there until the signal), then the same command again."""
+  import signal
+  import subprocess
+  import sys
+  import time
+
+  root = tmp_path / "in"
+  for c in ("a", "b"):
+    (root / c).mkdir(parents=True)
+    for i in range(2):
+      cv2.imwrite(str(root / c / f"{i}.png"), np.full((40, 50, 3), 60 * i, np.uint8))
+  fifo = root / "b" / "z.png"  # sorted last: shards 0 and 1 finish, shard 2 waits on it
+  os.mkfifo(fifo)
+  out = tmp_path / "out"
+  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  args = [
+    sys.executable,
+    "-m",
+    "data_prep.build_imagefolder",
+    f"--input_dir={root}",
+    f"--output_dir={out}",
+    "--shard_size=2",
+    "--workers=1",
+    "--short_side=16",
+  ]
+  # Bytes, not text: universal newlines would turn the progress bar's "\r" into line breaks.
+  p = subprocess.Popen(args, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+  names = [rec.shard_name("images", i, 3, "train") for i in range(3)]
+  deadline = time.time() + 120
+  while not all((out / f"{n}.json").exists() for n in names[:2]):
+    assert p.poll() is None and time.time() < deadline, p.communicate()
+    time.sleep(0.05)
+  before = {n: os.stat(out / n).st_mtime_ns for n in names[:2]}
+  time.sleep(0.3)  # into the FIFO's open(), where it waits
+  p.send_signal(signal.SIGINT)
+  err = p.communicate(timeout=60)[1].decode()
+  assert p.returncode == 130, err
+  assert "Traceback" not in err, err
+  lines = [ln for ln in err.split("\n") if ln.strip() and not ln.startswith("\r")]  # not tqdm's
+  assert lines == [
+    f"build_imagefolder: interrupted; 2 of 3 shards are finished and kept in {out}; "
+    f"to resume: python -m data_prep.build_imagefolder {' '.join(args[3:])}"
+  ], err
+  assert not (out / names[2]).exists() and not (out / rec.MANIFEST).exists()
+  # The input is fixed (the FIFO becomes an image) and the same command finishes the build.
+  fifo.unlink()
+  cv2.imwrite(str(fifo), np.full((40, 50, 3), 200, np.uint8))
+  r = subprocess.run(args, cwd=repo, capture_output=True, text=True, timeout=120)
+  assert r.returncode == 0, r.stderr
+  assert "3 shards (2 already done)" in r.stdout
+  assert {n: os.stat(out / n).st_mtime_ns for n in names[:2]} == before  # kept, not rebuilt
+  assert rec.load_manifest(str(out))["counts"]["records_written"] == 5
+  assert verify.verify(str(out), progress=False) == []

@@ -64,6 +64,18 @@ class TrainInterrupted(cli.Interrupted):
       workdir,
     )
 
+  def what_to_run(self, command: str) -> str:
+    """What to do next, for the line a Ctrl-C ends with.
+
+    Args:
+      command: the command that started the run (`cli.resume_command`).
+
+    Returns:
+      ``to resume: COMMAND`` when a checkpoint is kept, else ``to start again: COMMAND`` (the
+      same command: nothing was saved to resume from).
+    """
+    return f"{'to resume' if self.checkpoint_step else 'to start again'}: {command}"
+
 
 def validate_config(config: ml_collections.ConfigDict, num_devices: int | None = None) -> None:
   """Fail before any work on a missing key or a value that cannot work.
