@@ -13,7 +13,8 @@ held-out action error on recorded demos instead of rollouts, docs/offline_evalua
 WORKDIR/results/, written atomically; cells already there are skipped, so a killed run resumes
 and shards (``--shard=i/n``, or SLURM array variables) split the sweep without overlap. A
 finished cell whose recorded settings differ from this run's config stops the sweep, naming the cells and keys (``--recompute_changed`` reruns
-them); a ``--config.KEY`` this sweep does not read (e.g. ``--config.encoder_seed`` without a
+them); so does a result file that does not read (not JSON, another schema version:
+``--recompute_unreadable`` renames it to ``<cell>.json.unreadable`` and reruns its cell); a ``--config.KEY`` this sweep does not read (e.g. ``--config.encoder_seed`` without a
 ``scratch:`` encoder) or a ``demo_dir`` that does not exist is an error. Demo features are cached under
 WORKDIR/features (or ``--config.feature_cache_dir``). Then: ``python -m experiments.tables
 --results=WORKDIR``. ``--save_policy`` also writes each BC cell's best policy beside its JSON
@@ -54,6 +55,13 @@ _RECOMPUTE = flags.DEFINE_bool(
   False,
   "Rerun finished cells whose recorded settings differ from this run's config (the old results "
   "are kept as <cell>.json.replaced).",
+)
+_RECOMPUTE_UNREADABLE = flags.DEFINE_bool(
+  "recompute_unreadable",
+  False,
+  "Rerun cells whose result file does not read (not JSON, another schema version, a missing "
+  "field); each such file is kept, renamed to <cell>.json.unreadable. Without it such a file "
+  "stops the sweep, named.",
 )
 _SAVE_POLICY = flags.DEFINE_bool(
   "save_policy",
@@ -107,6 +115,7 @@ def main(argv):
     progress=not _NO_PROGRESS.value,
     recompute_changed=_RECOMPUTE.value,
     save_policy=_SAVE_POLICY.value,
+    recompute_unreadable=_RECOMPUTE_UNREADABLE.value,
   )
   if _DRY_RUN.value:
     from vipro_jax.evaluation import estimate

@@ -13,6 +13,7 @@ import pytest
 from experiments.configs import eval_bc
 from vipro_jax.evaluation import protocol, sweep, tables
 from vipro_jax.evaluation.cells import check_cell_inputs
+from vipro_jax.results import ResultError
 
 
 def small_config(tmp_path):
@@ -67,8 +68,9 @@ def test_atomic_results_and_partial_files(tmp_path):
   os.makedirs(os.path.dirname(p))
   with open(p, "w") as f:
     f.write('{"cell": {"method": "bc"')  # a torn write from a non-atomic writer
-  assert not protocol.is_done(str(tmp_path), cell)
-  protocol.atomic_write_json(p, fake_result(cell) | {"arr": np.arange(3), "x": np.float32(0.5)})
+  with pytest.raises(ResultError, match="seed100.json: is not valid JSON"):  # not "to run"
+    protocol.is_done(str(tmp_path), cell)
+  protocol.write_result(p, fake_result(cell) | {"arr": np.arange(3), "x": np.float32(0.5)})
   assert protocol.is_done(str(tmp_path), cell)
   assert protocol.read_result(p)["arr"] == [0, 1, 2]
   assert [r["cell_id"] for r in protocol.load_results(str(tmp_path))] == [cell.cell_id]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from tests import toy_method
+from vipro_jax import results
 from vipro_jax.train import config_guard, loop, sharding
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import load_exported_encoder
@@ -144,7 +145,9 @@ def test_resume_drops_metric_rows_past_the_checkpoint(tmp_path):
 def test_rerun_of_a_finished_run_keeps_its_final_metrics(straight_run):
   wd, final = straight_run
   again = loop.train(toy_method, toy_method.get_config(), wd, progress=False)
-  assert again == json.load(open(os.path.join(wd, "final_metrics.json")))
+  on_disk = json.load(open(os.path.join(wd, "final_metrics.json")))
+  assert on_disk.pop("schema") == results.SCHEMA and on_disk.pop("kind") == "pretrain"
+  assert again == on_disk == final
   assert again["step"] == 6 and again["loss"] == final["loss"]  # not just {"step": 6}
 
 

@@ -123,6 +123,7 @@ def run_parallel(
   validate: bool = True,
   recompute_changed: bool = False,
   save_policy: bool = False,
+  recompute_unreadable: bool = False,
 ) -> dict:
   """Runs this shard's unfinished cells in ``workers`` pinned processes on this host.
 
@@ -141,7 +142,7 @@ def run_parallel(
     threads_per_worker: T cores each (0: this process's cores // N).
     shard: ``(i, n)`` of the whole sweep (a SLURM array task's); the workers split that shard.
     progress: a progress bar over cells.
-    validate, recompute_changed, save_policy: as in `sweep.run_sweep`.
+    validate, recompute_changed, save_policy, recompute_unreadable: as in `sweep.run_sweep`.
 
   Returns:
     Counts ``{"total", "skipped", "ran", "workers", "threads_per_worker"}``.
@@ -154,7 +155,7 @@ def run_parallel(
 
   sets = core_sets(workers, threads_per_worker)
   total, todo, settings, spec_of = sweep.prepare_sweep(
-    config, encoders, workdir, shard, validate, recompute_changed, save_policy
+    config, encoders, workdir, shard, validate, recompute_changed, save_policy, recompute_unreadable
   )
   remaining = sum(len(g) for g in todo)
   counts = {

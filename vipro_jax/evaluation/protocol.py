@@ -6,13 +6,11 @@ enumeration, seed groups, round-robin shards of groups, and atomic result files 
 from __future__ import annotations
 
 import dataclasses
-import glob
-import json
 import os
 import re
 from typing import Any, Iterable, Sequence
 
-from vipro_jax import atomic_io
+from vipro_jax import atomic_io, results
 
 PAPER_SEEDS = (100, 125, 150)
 PAPER_DEMOS = (5, 10, 25)
@@ -191,52 +189,60 @@ def _json_default(o):
   raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
+def write_result(path: str, result: dict) -> None:
+  """Writes a cell's result dict as its typed result (`vipro_jax.results.write`).
+
+  Args:
+    path: the destination (`result_path`).
+    result: the result dict (``"cell"`` and the fields of its kind); a `results.ResultError` when
+      it is not a result of the current schema.
+  """
+  results.write(path, results.from_dict(results.to_jsonable(result), path))
+
+
 def read_result(path: str) -> dict | None:
-  """A finished result, or None when missing or unreadable (then the cell is rerun).
+  """A finished result as a dict (`vipro_jax.results.read`, then ``to_dict``).
 
   Args:
     path: a result JSON.
 
   Returns:
-    The result dict (with ``"cell"`` and ``"best_success"``, or ``"heldout"`` for an offline
-    cell) or None.
+    The result dict (with ``"cell"``, ``"schema"``, ``"kind"`` and ``"best_success"``, or
+    ``"heldout"`` for an offline cell), None when the file does not exist (the cell is to run);
+    `results.ResultError` naming the file and the problem when it exists and does not read.
   """
-  try:
-    with open(path) as f:
-      r = json.load(f)
-  except (OSError, ValueError):
-    return None
-  if not isinstance(r, dict) or "cell" not in r:
-    return None
-  return r if "best_success" in r or "heldout" in r else None
+  r = results.read(path)
+  return None if r is None else _view(r)
+
+
+def _view(r) -> dict:
+  d = r.to_dict()
+  d.setdefault("cell_id", Cell(**d["cell"]).cell_id)  # brax PPO results do not store it
+  return d
 
 
 def is_done(workdir: str, cell: Cell) -> bool:
-  """Whether a cell has a readable result.
+  """Whether a cell has a result.
 
   Args:
     workdir: the evaluation workdir.
     cell: the cell.
 
   Returns:
-    True when its result JSON exists and holds a finished result (`read_result`).
+    True when its result JSON exists and reads (`read_result`; an unreadable one raises).
   """
   return read_result(result_path(workdir, cell)) is not None
 
 
 def load_results(results_dir: str) -> list[dict]:
-  """Every finished result JSON under ``results_dir`` (recursively), sorted by cell id.
+  """Every cell result under ``results_dir`` (``.../seed<S>.json``, recursively), by cell id.
 
   Args:
-    results_dir: a directory of result JSONs.
+    results_dir: a workdir or its ``results/`` folder.
 
   Returns:
-    The list of result dicts.
+    The result dicts; `results.ResultError` naming every file that does not read.
   """
-  out = []
-  for p in sorted(glob.glob(os.path.join(results_dir, "**", "*.json"), recursive=True)):
-    r = read_result(p)
-    if r is not None:
-      out.append(r)
-  out.sort(key=lambda r: Cell(**r["cell"]).cell_id)
+  out = [_view(r) for _, r in results.read_all(results_dir)]
+  out.sort(key=lambda r: r["cell_id"])
   return out

@@ -14,6 +14,7 @@ from typing import Callable, Sequence
 import numpy as np
 from absl import logging
 
+from vipro_jax import results as results_lib
 from vipro_jax.evaluation import protocol
 from vipro_jax.train import config_guard
 
@@ -403,13 +404,30 @@ def make_demos_commands(config, cells, needs_pixels: bool = True) -> list[str]:
   return out
 
 
-def _check_settings(workdir, groups, settings, recompute: bool):
-  """The groups' cells still to run, after comparing finished cells' settings with ``settings``."""
-  changed, todo = [], []
+class UnreadableResultsError(ValueError):
+  pass
+
+
+def _check_settings(workdir, groups, settings, recompute: bool, recompute_unreadable: bool = False):
+  """The groups' cells still to run, after comparing finished cells' settings with ``settings``.
+
+  A missing result is a cell to run; an unreadable one (`vipro_jax.results.ResultError`) stops
+  the sweep naming every such file, or with ``recompute_unreadable`` is renamed
+  (``<cell>.json.unreadable``) and its cell runs again.
+  """
+  changed, todo, unreadable = [], [], []
   for g in groups:
     rest = []
     for c in g:
-      r = protocol.read_result(protocol.result_path(workdir, c))
+      path = protocol.result_path(workdir, c)
+      try:
+        r = protocol.read_result(path)
+        if r is not None and r["cell"] != c.to_dict():
+          raise results_lib.ResultError(path, f"holds the result of cell {r['cell_id']}")
+      except results_lib.ResultError as e:
+        unreadable.append((c, e))
+        rest.append(c)
+        continue
       if r is None:
         rest.append(c)
         continue
@@ -423,6 +441,14 @@ def _check_settings(workdir, groups, settings, recompute: bool):
           rest.append(c)
     if rest:
       todo.append(rest)
+  if unreadable and not recompute_unreadable:
+    more = f" (and {len(unreadable) - 3} more)" if len(unreadable) > 3 else ""
+    raise UnreadableResultsError(
+      f"{len(unreadable)} result file(s) in {workdir}/results do not read{more}: "
+      + " | ".join(f"{e.path}: {e.problem}" for _, e in unreadable[:3])
+      + ". Pass --recompute_unreadable to run those cells again (each file is kept, renamed to "
+      "<cell>.json.unreadable), or use another --workdir."
+    )
   if changed and not recompute:
     lines = [
       f"{c.cell_id}: "
@@ -435,6 +461,9 @@ def _check_settings(workdir, groups, settings, recompute: bool):
       f"{more}: " + " | ".join(lines) + ". Pass --recompute_changed to run them again (the old "
       "results are kept as <cell>.json.replaced), or use another --workdir."
     )
+  for c, e in unreadable:
+    moved = results_lib.move_aside(e.path)
+    logging.warning("recomputing %s (%s; the file is kept as %s)", c.cell_id, e.problem, moved)
   for c, _ in changed:
     path = protocol.result_path(workdir, c)
     os.replace(path, path + ".replaced")
@@ -480,13 +509,15 @@ def prepare_sweep(
   validate: bool = True,
   recompute_changed: bool = False,
   save_policy: bool = False,
+  recompute_unreadable: bool = False,
 ):
   """Everything `run_sweep` does before the first cell: plan this shard, compare finished cells'
   settings, validate the remaining cells' inputs (nothing is written when a check fails), write
   ``workdir/config.<method>.json``.
 
   Args:
-    config, encoders, workdir, shard, validate, recompute_changed, save_policy: as in `run_sweep`.
+    config, encoders, workdir, shard, validate, recompute_changed, save_policy,
+      recompute_unreadable: as in `run_sweep`.
 
   Returns:
     ``(total cells in the shard, groups still to run, {label: cell settings}, {label: spec})``.
@@ -505,7 +536,7 @@ def prepare_sweep(
   groups = plan(config, encoders, shard)
   total = sum(len(g) for g in groups)
   settings = {label: cell_settings(config, spec) for label, spec in encoders}
-  todo = _check_settings(workdir, groups, settings, recompute_changed)
+  todo = _check_settings(workdir, groups, settings, recompute_changed, recompute_unreadable)
   spec_of = dict(encoders)
   if validate:  # before anything is written: a sweep that fails its checks leaves nothing
     check_values(config)
@@ -549,6 +580,7 @@ def run_sweep(
   validate: bool = True,
   recompute_changed: bool = False,
   save_policy: bool = False,
+  recompute_unreadable: bool = False,
 ) -> dict:
   """Runs this shard's unfinished cells.
 
@@ -572,6 +604,9 @@ def run_sweep(
       ``<cell>.json.replaced``) instead of stopping.
     save_policy: BC only: each cell also writes the policy of its best evaluation point beside
       its result JSON (``<cell>.policy.msgpack``, `vipro_jax.deploy.Policy.load` reads it).
+    recompute_unreadable: rerun cells whose result file does not read (not JSON, another schema
+      version, a missing field; the file is kept as ``<cell>.json.unreadable``) instead of
+      stopping with `UnreadableResultsError`.
 
   Returns:
     Counts ``{"total", "skipped", "ran"}``.
@@ -581,7 +616,7 @@ def run_sweep(
   from vipro_jax.evaluation.features import FeatureCache
 
   total, todo, settings, spec_of = prepare_sweep(
-    config, encoders, workdir, shard, validate, recompute_changed, save_policy
+    config, encoders, workdir, shard, validate, recompute_changed, save_policy, recompute_unreadable
   )
   remaining = sum(len(g) for g in todo)
   runner = group_runner or DefaultGroupRunner(progress=False, save_policy=save_policy)
@@ -653,7 +688,7 @@ def _run_groups(
         ppath = policy_file.policy_path(path)
         policy_file.write_policy(ppath, record["meta"], record["head"], record["encoder"])
         r["policy_file"] = os.path.basename(ppath)
-      protocol.atomic_write_json(path, r)
+      protocol.write_result(path, r)
       ran[0] += 1
       bar.update(1)
 
@@ -666,7 +701,8 @@ def finished(workdir: str, groups) -> list[dict]:
     groups: cell groups (`plan`).
 
   Returns:
-    Their result dicts, in plan order (cells without a result left out).
+    Their result dicts, in plan order (cells without a result left out; an unreadable one raises
+    `vipro_jax.results.ResultError`).
   """
   out = []
   for g in groups:
@@ -688,7 +724,13 @@ def interrupted_message(workdir: str, groups, command: str) -> str:
   Returns:
     The message.
   """
-  done = len(finished(workdir, groups))
+  done = 0
+  for g in groups:
+    for c in g:
+      try:  # the count only: an unreadable file is not finished
+        done += protocol.read_result(protocol.result_path(workdir, c)) is not None
+      except results_lib.ResultError:
+        pass
   total = sum(len(g) for g in groups)
   return (
     f"evaluate: interrupted; {done} of this shard's {total} cells are finished and kept in "

@@ -186,7 +186,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
     "wall_s": time.time() - t0,
     "config": resolved,
   }
-  protocol.atomic_write_json(protocol.result_path(workdir, c), result)
+  protocol.write_result(protocol.result_path(workdir, c), result)
   plot_curve(points, os.path.join(workdir, "curve.png"), f"{c.suite}/{c.task} (MJX, brax PPO)")
   return result
 

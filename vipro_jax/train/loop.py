@@ -19,7 +19,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from vipro_jax import atomic_io, cli
+from vipro_jax import atomic_io, cli, results
 from vipro_jax.train import config_guard
 from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
@@ -523,14 +523,13 @@ def _run(
   final_path = os.path.join(workdir, "final_metrics.json")
   if end == start_step and os.path.exists(final_path):
     # Nothing ran (a finished run started again): the numbers of the run that did stay.
-    with open(final_path) as f:
-      return json.load(f)
+    return results.read(final_path, results.PretrainResult).metrics_row()
   if not last_metrics:  # nothing logged by this call: the last row logged so far
     rows = [r for r in read_metrics(workdir) if r.get("step", 0) <= end]
     last_metrics = {
       k: v for k, v in (rows[-1] if rows else {}).items() if k not in ("step", "time")
     }
-  final = {"step": end, **last_metrics}
+  final = results.PretrainResult(step=int(end), metrics=dict(last_metrics))
   if jax.process_index() == 0:
-    atomic_io.write_text(final_path, json.dumps(final, indent=2))
-  return final
+    results.write(final_path, final)
+  return final.metrics_row()

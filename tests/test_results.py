@@ -1,0 +1,213 @@
+"""Typed result files: today's layouts read as schema 1; a corrupted or other-schema file stops a
+sweep naming it (``--recompute_unreadable`` renames it and reruns its cell) and the tables."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import zlib
+
+import pytest
+
+from experiments.configs import eval_bc
+from vipro_jax import results
+from vipro_jax.evaluation import protocol, sweep
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENCODERS = [("vipro", "state")]
+
+
+def small_config(tmp_path):
+  """1 encoder x (2 metaworld tasks x 1 camera) x 1 demo size x 2 seeds = 4 cells."""
+  c = eval_bc.get_config("paper")
+  c.suites = eval_bc._suites(["drawer-open", "hammer"], ["top_cap2"], [], [])
+  c.seeds, c.demos = (100, 125), (5,)
+  c.demo_dir = str(tmp_path / "demos")
+  return c
+
+
+def fake_runner(calls):
+  def run(cells, bundle, config, cache):
+    calls.extend(c.cell_id for c in cells)
+    out = []
+    for c in cells:
+      k = zlib.crc32(c.cell_id.encode()) % 11
+      out.append(
+        {
+          "cell": c.to_dict(),
+          "cell_id": c.cell_id,
+          "method": c.method,
+          "best_success": k / 10,
+          "num_eval_episodes": 10,
+          "eval_episodes": [10, 10],
+          "eval_successes": [0, k],
+        }
+      )
+    return out
+
+  return run
+
+
+def run(config, wd, calls=None, **kw):
+  calls = [] if calls is None else calls
+  return sweep.run_sweep(
+    config,
+    ENCODERS,
+    str(wd),
+    group_runner=fake_runner(calls),
+    progress=False,
+    validate=False,
+    **kw,
+  )
+
+
+def cell_paths(wd):
+  return results.cell_files(str(wd))
+
+
+# What this code wrote before results carried a schema (sweep results and final_metrics.json).
+V1_BC = {
+  "best_step": 2000,
+  "best_success": 0.4,
+  "cell": {
+    "camera": "top_cap2",
+    "encoder": "vipro",
+    "method": "bc",
+    "num_demos": 5,
+    "seed": 100,
+    "suite": "metaworld",
+    "task": "drawer-open",
+  },
+  "cell_id": "bc/vipro/metaworld/drawer-open/top_cap2/demos5/seed100",
+  "encoder_fingerprint": "abc",
+  "encoder_label": "vipro",
+  "encoder_spec": "state",
+  "eval_episodes": [10, 10],
+  "eval_successes": [2, 4],
+  "method": "bc",
+  "num_eval_episodes": 10,
+  "settings": {"bc.num_steps": 20000, "encoder_spec": "state"},
+  "success_curve": [0.2, 0.4],
+  "timing": {"train_s": 1.0},
+}
+V1_OFFLINE = {
+  "cell": dict(V1_BC["cell"], method="offline", camera="top_cap2"),
+  "cell_id": "offline/vipro/metaworld/drawer-open/top_cap2/demos5/seed100",
+  "method": "offline",
+  "heldout": {"mse": 0.03, "r2_mean": 0.5},
+  "curve": [{"step": 10, "mse": 0.03}],
+}
+V1_BRAX_PPO = {  # policies/brax_ppo.py: no cell_id, method ppo_mjx
+  "cell": dict(V1_BC["cell"], method="ppo_mjx", encoder="state", camera="none", num_demos=0),
+  "best_success": 0.0,
+  "final_success": 0.0,
+  "curve": [{"step": 0, "success": 0.0, "return": 1.0, "wall_s": 1.0}],
+}
+V1_PRETRAIN = {"step": 60, "loss": 0.88, "lr": 1e-4, "images_per_sec": 152.6}
+
+
+def test_todays_layouts_read_as_schema_1_and_round_trip(tmp_path):
+  for d, kind in [
+    (V1_BC, results.BCCellResult),
+    (V1_OFFLINE, results.OfflineCellResult),
+    (V1_BRAX_PPO, results.PPOCellResult),
+    (V1_PRETRAIN, results.PretrainResult),
+  ]:
+    p = tmp_path / f"{kind.KIND}.json"
+    p.write_text(json.dumps(d))
+    r = results.read(str(p), kind)
+    assert type(r) is kind and r.schema == 1
+    again = tmp_path / f"{kind.KIND}.again.json"
+    results.write(str(again), r)
+    written = json.loads(again.read_text())
+    assert written.pop("schema") == 1 and written.pop("kind") == kind.KIND
+    assert written == d  # nothing dropped, nothing added
+  r = results.read(str(tmp_path / "bc.json"))
+  assert (r.best_success, r.num_eval_episodes, r.encoder_label) == (0.4, 10, "vipro")
+  assert r.settings["bc.num_steps"] == 20000 and r.extra["best_step"] == 2000
+  assert results.read(str(tmp_path / "pretrain.json")).metrics["loss"] == 0.88
+  assert results.read(str(tmp_path / "absent.json")) is None  # missing: to run, not an error
+  with pytest.raises(results.ResultError, match="holds a bc result, not a pretrain one"):
+    results.read(str(tmp_path / "bc.json"), results.PretrainResult)
+
+
+@pytest.mark.parametrize(
+  "content, problem",
+  [
+    ('{"cell": {"method": "bc"', "is not valid JSON"),
+    (json.dumps(V1_BC | {"schema": 2}), "schema version 2; this code reads version 1"),
+    (
+      json.dumps({k: v for k, v in V1_BC.items() if k != "best_success"}),
+      "a bc result needs ['best_success']",
+    ),
+    (json.dumps(V1_BC | {"best_success": 40}), "best_success must be a rate in [0, 1]"),
+    (json.dumps(V1_BC | {"kind": "dagger"}), "kind 'dagger' is not one of"),
+    ("[1, 2]", "holds a JSON list"),
+  ],
+  ids=["corrupted", "other-schema", "no-best-success", "percent", "unknown-kind", "list"],
+)
+def test_an_unreadable_result_stops_the_sweep_naming_it_or_is_moved_aside_and_rerun(
+  tmp_path, content, problem
+):
+  c = small_config(tmp_path)
+  wd = tmp_path / "w"
+  assert run(c, wd)["ran"] == 4
+  bad = cell_paths(wd)[1]
+  with open(bad, "w") as f:
+    f.write(content)
+  calls = []
+  with pytest.raises(sweep.UnreadableResultsError) as e:
+    run(c, wd, calls)
+  msg = str(e.value)
+  assert f"{bad}: {problem}" in msg and "--recompute_unreadable" in msg, msg
+  assert calls == [] and open(bad).read() == content  # nothing ran, nothing overwritten
+  # The tables refuse it too, naming the file (today it disappeared from them).
+  with pytest.raises(results.ResultError, match=re.escape(problem)):
+    protocol.load_results(str(wd))
+  counts = run(c, wd, calls, recompute_unreadable=True)
+  cell_id = os.path.relpath(bad, wd / "results")[: -len(".json")]
+  assert counts == {"total": 4, "skipped": 3, "ran": 1} and calls == [cell_id]
+  assert open(bad + ".unreadable").read() == content  # kept, renamed
+  assert results.read(bad).schema == results.SCHEMA
+  assert len(protocol.load_results(str(wd))) == 4
+
+
+def test_a_deleted_result_reruns_only_its_cell_as_a_typed_result(tmp_path):
+  c = small_config(tmp_path)
+  wd = tmp_path / "w"
+  run(c, wd)
+  gone = cell_paths(wd)[2]
+  os.remove(gone)
+  calls = []
+  assert run(c, wd, calls) == {"total": 4, "skipped": 3, "ran": 1}
+  assert calls == [os.path.relpath(gone, wd / "results")[: -len(".json")]]
+  on_disk = json.load(open(gone))
+  assert on_disk["schema"] == results.SCHEMA and on_disk["kind"] == "bc"
+  assert isinstance(results.read(gone), results.BCCellResult)
+
+
+def _tables_cli(*args):
+  return subprocess.run(
+    [sys.executable, "-m", "experiments.tables", *args, "--no_figure"],
+    cwd=ROOT,
+    env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+
+
+def test_tables_cli_names_an_unreadable_file(tmp_path):
+  c = small_config(tmp_path)
+  wd = tmp_path / "w"
+  run(c, wd)
+  bad = cell_paths(wd)[0]
+  with open(bad, "w") as f:
+    f.write(json.dumps(V1_BC | {"schema": 7}))
+  r = _tables_cli(f"--results={wd}", f"--out={tmp_path / 't'}")
+  assert r.returncode == 1, r.stdout[-2000:]
+  err = r.stderr.strip()
+  assert f"{bad}: schema version 7; this code reads version 1" in err, err
+  assert "Traceback" not in err and len(err.splitlines()) == 1
+  assert not (tmp_path / "t").exists()
