@@ -1,6 +1,8 @@
 """Typed result files: today's layouts read as schema 1; a corrupted or other-schema file stops a
-sweep naming it (``--recompute_unreadable`` renames it and reruns its cell) and the tables."""
+sweep naming it (``--recompute_unreadable`` renames it and reruns its cell); tables name the cells
+they lack and write a long-format CSV."""
 
+import csv
 import json
 import os
 import re
@@ -196,6 +198,59 @@ def _tables_cli(*args):
     text=True,
     timeout=300,
   )
+
+
+def test_tables_name_a_lacking_cell_and_write_a_long_csv(tmp_path):
+  c = small_config(tmp_path)
+  wd = tmp_path / "w"
+  run(c, wd)
+  paths = cell_paths(wd)
+  gone = os.path.relpath(paths[0], wd / "results")[: -len(".json")]
+  os.remove(paths[0])
+  present = protocol.load_results(str(wd))
+  assert [m["cell_id"] for m in sweep.lacking_cells([str(wd)], present)] == [gone]
+  out, csv_path = tmp_path / "t", tmp_path / "cells.csv"
+  r = _tables_cli(f"--results={wd}", f"--out={out}", f"--csv={csv_path}")
+  assert r.returncode == 0, r.stderr[-3000:]
+  md = (out / "tables.md").read_text()
+  line = f"Lacks 1 planned cell (no result file): {gone}."
+  assert "(3 cells; 1 planned cells have no result)" in md
+  # Under each table that shows MetaWorld BC cells of label vipro, and only those.
+  sections = {s.split("\n", 1)[0]: s for s in md.split("### ")[1:]}
+  lacking = [t.split(":")[0].split(" (")[0] for t, s in sections.items() if line in s]
+  assert lacking == ["Table IV", "Table V", "Table VI", "All encoders", "Per task"]
+  assert f"# {line}" in (out / "per_task.csv").read_text()
+  with open(csv_path, newline="") as f:
+    rows = list(csv.DictReader(f))
+  assert [r["cell_id"] for r in rows] == [m["cell_id"] for m in present]
+  assert list(rows[0])[:8] == [
+    "method",
+    "encoder",
+    "suite",
+    "task",
+    "camera",
+    "num_demos",
+    "seed",
+    "best_success",
+  ]
+  by_id = {m["cell_id"]: m for m in present}
+  for row in rows:
+    m = by_id[row["cell_id"]]
+    assert (row["encoder"], row["suite"], row["task"], row["camera"]) == (
+      "vipro",
+      "metaworld",
+      m["cell"]["task"],
+      "top_cap2",
+    )
+    assert int(row["seed"]) == m["cell"]["seed"] and int(row["num_demos"]) == 5
+    assert float(row["best_success"]) == m["best_success"] and int(row["num_eval_episodes"]) == 10
+    assert row["heldout_mse"] == ""  # a BC cell has no held-out error
+  try:
+    import pandas as pd
+  except ImportError:
+    return
+  df = pd.read_csv(csv_path)
+  assert len(df) == 3 and df["best_success"].dtype.kind == "f" and df["seed"].dtype.kind == "i"
 
 
 def test_tables_cli_names_an_unreadable_file(tmp_path):

@@ -713,6 +713,69 @@ def finished(workdir: str, groups) -> list[dict]:
   return out
 
 
+# Methods whose sweeps enumerate a grid (every encoder x task x camera x demos x seed); brax PPO
+# runs on an MJX scene are one cell each.
+GRID_METHODS = ("bc", "ppo", "offline")
+
+
+def lacking_cells(results_dirs: Sequence[str], present: Sequence[dict]) -> list[dict]:
+  """The planned cells that have no result in any of ``results_dirs``.
+
+  Planned: each directory's sweep plan (``config.<method>.json``, with every encoder label that
+  wrote results there, since one workdir often gathers one ``--encoder`` run at a time), and the
+  grid the results themselves span: per (method, suite), every encoder x (task, camera) x demos
+  x seed seen.
+
+  Args:
+    results_dirs: the evaluation workdirs.
+    present: every result read from them (dicts with ``cell`` and ``cell_id``).
+
+  Returns:
+    ``Cell.to_dict()`` plus ``cell_id`` of each lacking cell, sorted by id.
+  """
+  import glob
+
+  import ml_collections
+
+  expected: dict[str, protocol.Cell] = {}
+  grid: dict[tuple, list[set]] = {}
+  for r in present:
+    c = r["cell"]
+    if c["method"] in GRID_METHODS:
+      g = grid.setdefault((c["method"], c["suite"]), [set(), set(), set(), set()])
+      for part, v in zip(g, (c["encoder"], (c["task"], c["camera"]), c["num_demos"], c["seed"])):
+        part.add(v)
+  for (method, suite), (encs, tasks, demos, seeds) in grid.items():
+    for e in encs:
+      for t, cam in tasks:
+        for n in demos:
+          for sd in seeds:
+            c = protocol.Cell(method, e, suite, t, cam, int(n), int(sd))
+            expected[c.cell_id] = c
+  for d in results_dirs:
+    for path in sorted(glob.glob(os.path.join(d, "config.*.json"))):
+      try:
+        with open(path) as f:
+          saved = json.load(f)
+        config = ml_collections.ConfigDict(saved["config"])
+        labels = [lab for lab, _ in saved["encoders"]]
+        labels += sorted(
+          {r["cell"]["encoder"] for r in present if r["cell"]["method"] == config.method}
+          - set(labels)
+        )
+        groups = plan(config, [(lab, "") for lab in labels])
+      except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        logging.warning(
+          "cannot list the cells planned by %s (%s); listing the results' grid", path, e
+        )
+        continue
+      for g in groups:
+        for c in g:
+          expected[c.cell_id] = c
+  have = {r["cell_id"] for r in present}
+  return [c.to_dict() | {"cell_id": i} for i, c in sorted(expected.items()) if i not in have]
+
+
 def interrupted_message(workdir: str, groups, command: str) -> str:
   """The one line a Ctrl-C ends a sweep with: what is kept and the command that resumes.
 

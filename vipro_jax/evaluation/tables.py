@@ -804,18 +804,131 @@ def build_offline_entries(results: list[dict]) -> Table:
   return Table("Offline entries", header, rows)
 
 
-def write_offline_tables(results: list[dict], out_dir: str) -> tuple[list[str], dict]:
+MAX_LISTED = 8  # cell ids named in a "lacks" line; the rest are counted
+
+
+def lacking_note(missing: Sequence[dict], keep=lambda c: True) -> list[str]:
+  """The line under a table naming the planned cells it lacks (no result file).
+
+  Args:
+    missing: the planned cells without a result (``Cell.to_dict()`` form with ``cell_id``).
+    keep: which of them feed this table (a predicate on such a dict).
+
+  Returns:
+    ``[]`` when none is lacking, else one line.
+  """
+  ids = sorted(c["cell_id"] for c in missing if keep(c))
+  if not ids:
+    return []
+  more = f" (and {len(ids) - MAX_LISTED} more)" if len(ids) > MAX_LISTED else ""
+  return [
+    f"Lacks {len(ids)} planned cell{'s' if len(ids) > 1 else ''} (no result file): "
+    + ", ".join(ids[:MAX_LISTED])
+    + more
+    + "."
+  ]
+
+
+def _paper_table_feeds(name: str, num_demos: int):
+  _, _, rows, cols = TABLES[name]
+  labels = {lab for row in rows for lab in row.labels}
+  columns = {(m, s) for _, m, s in cols}
+  return lambda c: (
+    (c["method"], c["suite"]) in columns
+    and c["encoder"] in labels
+    and (c["method"] != "bc" or int(c["num_demos"]) == int(num_demos))
+  )
+
+
+TIDY_COLUMNS = (
+  "method",
+  "encoder",
+  "suite",
+  "task",
+  "camera",
+  "num_demos",
+  "seed",
+  "best_success",
+  "num_eval_episodes",
+  "heldout_mse",
+  "heldout_r2_mean",
+  "encoder_spec",
+  "cell_id",
+)
+
+
+def tidy_rows(results: Sequence[dict]) -> list[dict]:
+  """One row per cell result (encoder x suite x task x camera x demos x seed), long format.
+
+  Args:
+    results: cell result dicts.
+
+  Returns:
+    Dicts with `TIDY_COLUMNS`: the cell's fields, ``best_success`` (0-1; BC and PPO),
+    ``num_eval_episodes``, ``heldout_mse`` and ``heldout_r2_mean`` (offline); None where a
+    kind has no such number.
+  """
+  out = []
+  for r in sorted(results, key=lambda r: r["cell_id"]):
+    c, held = r["cell"], r.get("heldout") or {}
+    out.append(
+      {
+        **{k: c[k] for k in ("method", "encoder", "suite", "task", "camera")},
+        "num_demos": int(c["num_demos"]),
+        "seed": int(c["seed"]),
+        "best_success": r.get("best_success"),
+        "num_eval_episodes": r.get("num_eval_episodes"),
+        "heldout_mse": held.get("mse"),
+        "heldout_r2_mean": held.get("r2_mean"),
+        "encoder_spec": r.get("encoder_spec"),
+        "cell_id": r["cell_id"],
+      }
+    )
+  return out
+
+
+def write_tidy_csv(results: Sequence[dict], path: str) -> str:
+  """Writes `tidy_rows` as CSV (empty where a kind has no such number; ``pandas.read_csv`` and
+  seaborn read it as it is).
+
+  Args:
+    results: cell result dicts.
+    path: the CSV file.
+
+  Returns:
+    ``path``.
+  """
+  parent = os.path.dirname(os.path.abspath(path))
+  os.makedirs(parent, exist_ok=True)
+  with open(path, "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=list(TIDY_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for row in tidy_rows(results):
+      w.writerow({k: "" if v is None else v for k, v in row.items()})
+  return path
+
+
+def write_offline_tables(
+  results: list[dict], out_dir: str, missing: Sequence[dict] = ()
+) -> tuple[list[str], dict]:
   """Writes ``offline.csv`` (the tables' entries, long form) and ``offline_<k>.csv`` per table.
 
   Args:
     results: offline result dicts.
     out_dir: output directory.
+    missing: planned offline cells without a result (`lacking_note`); each table names its own,
+      the section's head those of a demo set with no table.
 
   Returns:
     (Markdown parts, ``{name: path}``).
   """
   parts, paths = ["## Offline evaluation\n", OFFLINE_LEGEND + "\n"], {}
-  for k, t in enumerate(build_offline_tables(results)):
+  keys = set(_offline_keys(results))
+  parts += [n + "\n" for n in lacking_note(missing, lambda c: (c["suite"], c["task"]) not in keys)]
+  for k, (key, t) in enumerate(zip(sorted(keys), build_offline_tables(results))):
+    t = t._replace(
+      notes=[*t.notes, *lacking_note(missing, lambda c, key=key: (c["suite"], c["task"]) == key)]
+    )
     parts.append(to_markdown(t.title, t.header, t.rows, t.notes))
     p = os.path.join(out_dir, f"offline_{k}.csv")
     with open(p, "w") as f:
@@ -829,7 +942,11 @@ def write_offline_tables(results: list[dict], out_dir: str) -> tuple[list[str], 
 
 
 def write_tables(
-  results: list[dict], out_dir: str, num_demos: int = 5, figure: bool = True
+  results: list[dict],
+  out_dir: str,
+  num_demos: int = 5,
+  figure: bool = True,
+  missing: Sequence[dict] = (),
 ) -> dict:
   """Writes every table and the figure.
 
@@ -845,6 +962,9 @@ def write_tables(
     out_dir: output directory.
     num_demos: the demonstration-set size of BC cells in Tables I-VI.
     figure: also write ``fig5.png`` (success vs demonstrations, matplotlib Agg).
+    missing: planned cells without a result (dicts with the cell's fields and ``cell_id``, e.g.
+      `vipro_jax.evaluation.sweep.lacking_cells`): each table ends with a line naming those it
+      would show (`lacking_note`).
 
   Returns:
     ``{name: path}`` of ``tables.md``, one CSV per table (``table_I.csv`` ... ``table_VI.csv``,
@@ -857,10 +977,12 @@ def write_tables(
   results = sorted(results, key=lambda r: r["cell_id"])
   offline = [r for r in results if r["cell"]["method"] == OFFLINE]
   results = [r for r in results if r["cell"]["method"] != OFFLINE]
-  parts = [f"# Results ({len(results) + len(offline)} cells)\n"]
+  lacking = f"; {len(missing)} planned cells have no result" if missing else ""
+  parts = [f"# Results ({len(results) + len(offline)} cells{lacking})\n"]
   paths = {}
-  if offline:
-    off_parts, off_paths = write_offline_tables(offline, out_dir)
+  off_missing = [c for c in missing if c["method"] == OFFLINE]
+  if offline or off_missing:
+    off_parts, off_paths = write_offline_tables(offline, out_dir, off_missing)
     parts += off_parts
     paths.update(off_paths)
   if not results:
@@ -875,7 +997,10 @@ def write_tables(
     ("all_encoders", build_all_encoders(results, num_demos)),
     ("per_task", build_per_task(results, num_demos)),
   ]
+  sim_missing = [c for c in missing if c["method"] != OFFLINE]
+  feeds = {f"table_{n}": _paper_table_feeds(n, num_demos) for n in TABLES}
   for name, t in built:
+    t = t._replace(notes=[*t.notes, *lacking_note(sim_missing, feeds.get(name, lambda c: True))])
     parts.append(to_markdown(t.title, t.header, t.rows, t.notes))
     p = os.path.join(out_dir, f"{name}.csv")
     with open(p, "w") as f:
