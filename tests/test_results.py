@@ -266,3 +266,42 @@ def test_tables_cli_names_an_unreadable_file(tmp_path):
   assert f"{bad}: schema version 7; this code reads version 1" in err, err
   assert "Traceback" not in err and len(err.splitlines()) == 1
   assert not (tmp_path / "t").exists()
+
+
+def test_the_keys_that_choose_cells_are_derived_from_what_the_plan_reads(tmp_path, monkeypatch):
+  from experiments.configs import eval_offline
+
+  c = small_config(tmp_path)
+  ex = sweep.not_cell_settings(c, ENCODERS)
+  assert {"seeds", "demos", "only_tasks", "suites.metaworld.tasks", "encoders"} <= ex
+  assert set(sweep.RUN_KNOBS) <= ex and not ex & {"demo_dir", "vmap_seeds", "bc.num_steps"}
+  from vipro_jax.data import demos as demo_io
+
+  off = eval_offline.get_config()
+  off.demo_dir, off.datasets = str(tmp_path / "demos"), "metaworld/drawer-open"
+  man = demo_io.new_manifest("metaworld", "drawer-open", 0, 3, ("top_cap2",), 64, True, 500)
+  tdir = demo_io.task_dir(off.demo_dir, "metaworld", "drawer-open")
+  demo_io.write_manifest(os.path.join(tdir, "manifest.json"), man)
+  ex = sweep.not_cell_settings(off, ENCODERS)
+  # The offline plan reads the demo sets' names, cameras and folder; the folder still counts.
+  assert {"datasets", "cameras"} <= ex and "demo_dir" not in ex
+  # A key a new plan reads (here: a camera filter) chooses cells without being listed anywhere.
+  resolve = sweep.resolve_suites
+
+  def with_camera_filter(config):
+    out = resolve(config)
+    keep = config.get("only_cameras", "")
+    return {s: dict(v, cameras=[x for x in v["cameras"] if x in keep]) for s, v in out.items()}
+
+  monkeypatch.setattr(sweep, "resolve_suites", with_camera_filter)
+  c.only_cameras = "top_cap2"
+  wd = tmp_path / "w"
+  assert run(c, wd)["ran"] == 4
+  c.only_cameras = "top_cap2,left_cap2"
+  assert run(c, wd) == {"total": 4, "skipped": 4, "ran": 0}  # not "settings changed"
+  # Results recording a key that no longer counts (every file before: "method") still resume.
+  for p in cell_paths(wd):
+    d = json.load(open(p))
+    d["settings"] = d["settings"] | {"method": "bc"}
+    open(p, "w").write(json.dumps(d))
+  assert run(c, wd)["skipped"] == 4

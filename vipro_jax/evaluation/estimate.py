@@ -223,8 +223,9 @@ def estimate_sweep(
   if config.method != "bc":
     raise ValueError(f"--dry_run estimates BC sweeps; this one's method is {config.method!r}")
   groups = sweep.plan(config, encoders, shard)
-  settings = {label: sweep.cell_settings(config, spec) for label, spec in encoders}
-  todo = sweep._check_settings(workdir, groups, settings, recompute=False)
+  excluded = sweep.not_cell_settings(config, encoders)
+  settings = {label: sweep.cell_settings(config, spec, excluded) for label, spec in encoders}
+  todo = sweep._check_settings(workdir, groups, settings, recompute=False, excluded=excluded)
   total = sum(len(g) for g in groups)
   spec_of = dict(encoders)
   pinned = workers > 1 or threads_per_worker > 0

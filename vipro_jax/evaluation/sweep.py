@@ -18,28 +18,23 @@ from vipro_jax import results as results_lib
 from vipro_jax.evaluation import protocol
 from vipro_jax.train import config_guard
 
-# Config keys that choose which cells run (or how fast), not what a finished cell computed: they
-# may differ between runs over one results directory.
-NOT_CELL_SETTINGS = (
+# Keys that change how fast a cell runs or where its inputs are cached, not what it computes
+# (float rounding at most): nothing in the config tells them apart, so they are listed. Like the
+# embedding batch size, the forward changes features by float rounding only; each result names
+# the one it ran (``encoder_forward``). The keys that choose which cells run are derived
+# (`not_cell_settings`).
+RUN_KNOBS = (
   "variant",
-  "encoders",
-  "official",
-  "use_state",
-  "only_suites",
-  "only_tasks",
-  "suites",
-  "datasets",
-  "cameras",
-  "seeds",
-  "demos",
   "feature_cache_dir",
   "embed_batch_size",
-  # Like the embedding batch size, the forward changes features by float rounding only; each
-  # result names the one it ran (``encoder_forward``).
   "encoder_forward",
   "eval.workers",
   "allow_torchscript",
 )
+# Keys the plan reads that also change what a cell computes: they stay cell settings (the demo
+# sets an offline plan looks up are the cell's data; seeds trained in one vmap share their
+# evaluation envs).
+PLAN_READS_THAT_COUNT = ("demo_dir", "vmap_seeds")
 
 
 class CellSettingsError(ValueError):
@@ -211,22 +206,46 @@ def _versions() -> dict:
   return v
 
 
-def cell_settings(config, spec: str) -> dict:
-  """What a cell's result depends on: the flattened config less ``NOT_CELL_SETTINGS``, plus the
+def not_cell_settings(config, encoders: Sequence[tuple[str, str]]) -> frozenset[str]:
+  """The keys that may differ between runs over one results directory: `RUN_KNOBS` and every key
+  that chooses which cells run, i.e. what `plan` and `resolve_encoders` read (each cell records
+  its own suite, task, camera, demos and seed), less `PLAN_READS_THAT_COUNT`.
+
+  Args:
+    config: the sweep config.
+    encoders: ``[(label, spec)]``.
+
+  Returns:
+    Dotted keys; a key under one of them (``suites.metaworld.tasks``) is not a cell setting.
+  """
+  rec = config_guard.ReadRecorder(config)
+  plan(rec, encoders)
+  try:  # reads only: its checks ran when the sweep's encoders were resolved
+    resolve_encoders(rec, encoders[0][1] if encoders else "state")
+  except ValueError:
+    pass
+  return (frozenset(rec.reads) - frozenset(PLAN_READS_THAT_COUNT)) | frozenset(RUN_KNOBS)
+
+
+def _is_cell_setting(key: str, excluded) -> bool:
+  return not any(key == x or key.startswith(x + ".") for x in excluded)
+
+
+def cell_settings(config, spec: str, excluded=None) -> dict:
+  """What a cell's result depends on: the flattened config less `not_cell_settings`, plus the
   encoder spec (the encoder's weights are in the result's ``encoder_fingerprint``).
 
   Args:
     config: the sweep config.
     spec: the cell's encoder spec.
+    excluded: `not_cell_settings` of the sweep (default: computed for this spec alone).
 
   Returns:
     ``{dotted key: value}``.
   """
-  out = {
-    k: v
-    for k, v in config_guard.flatten(config).items()
-    if not any(k == x or k.startswith(x + ".") for x in NOT_CELL_SETTINGS)
-  }
+  if excluded is None:
+    excluded = not_cell_settings(config, [("_", spec)])
+  out = {k: v for k, v in config_guard.flatten(config).items() if _is_cell_setting(k, excluded)}
   out["encoder_spec"] = spec
   # Off, the render option is left out, so results written before it existed compare equal.
   if not out.get("render_mesh_cell"):
@@ -408,12 +427,15 @@ class UnreadableResultsError(ValueError):
   pass
 
 
-def _check_settings(workdir, groups, settings, recompute: bool, recompute_unreadable: bool = False):
+def _check_settings(
+  workdir, groups, settings, recompute: bool, recompute_unreadable: bool = False, excluded=()
+):
   """The groups' cells still to run, after comparing finished cells' settings with ``settings``.
 
   A missing result is a cell to run; an unreadable one (`vipro_jax.results.ResultError`) stops
   the sweep naming every such file, or with ``recompute_unreadable`` is renamed
-  (``<cell>.json.unreadable``) and its cell runs again.
+  (``<cell>.json.unreadable``) and its cell runs again. A recorded setting under ``excluded``
+  (`not_cell_settings`) is not compared: results written when it still counted stay valid.
   """
   changed, todo, unreadable = [], [], []
   for g in groups:
@@ -434,6 +456,7 @@ def _check_settings(workdir, groups, settings, recompute: bool, recompute_unread
       old = r.get("settings")
       if old is None:  # written before results recorded their settings: taken as they are
         continue
+      old = {k: v for k, v in old.items() if _is_cell_setting(k, excluded)}
       diff = config_guard.config_diff(old, settings[c.encoder])
       if diff:
         changed.append((c, diff))
@@ -535,8 +558,11 @@ def prepare_sweep(
       )
   groups = plan(config, encoders, shard)
   total = sum(len(g) for g in groups)
-  settings = {label: cell_settings(config, spec) for label, spec in encoders}
-  todo = _check_settings(workdir, groups, settings, recompute_changed, recompute_unreadable)
+  excluded = not_cell_settings(config, encoders)
+  settings = {label: cell_settings(config, spec, excluded) for label, spec in encoders}
+  todo = _check_settings(
+    workdir, groups, settings, recompute_changed, recompute_unreadable, excluded
+  )
   spec_of = dict(encoders)
   if validate:  # before anything is written: a sweep that fails its checks leaves nothing
     check_values(config)
