@@ -418,15 +418,37 @@ def main(argv):
     sys.exit(1)
 
 
+def interrupt_message(output_dir: str, command: str) -> str:
+  """The line a Ctrl-C of a build ends with: how many shards are finished and kept, what to run.
+
+  Args:
+    output_dir: the build's ``--output_dir``.
+    command: the command that started it (`vipro_jax.cli.resume_command`).
+
+  Returns:
+    ``build_egonet: interrupted; K of N shards are finished and kept in DIR ...; to resume:
+    COMMAND``; with nothing finished yet (or no plan written), "to start again".
+  """
+  try:
+    with open(os.path.join(output_dir, PLAN_FILE)) as f:
+      names = [s["file"] for s in json.load(f)["shards"]]
+  except (OSError, ValueError, KeyError, TypeError):
+    names = []
+  done = sum(lib.shard_done(output_dir, n) for n in names)
+  if not done:
+    return f"build_egonet: interrupted; no shard was finished yet; to start again: {command}"
+  return (
+    f"build_egonet: interrupted; {done} of {len(names)} shards are finished and kept in "
+    f"{output_dir} (the others are rebuilt from the same plan); to resume: {command}"
+  )
+
+
 def _interrupt_message() -> str:
   from absl import flags
 
   from vipro_jax import cli
 
-  return (
-    f"build_egonet: interrupted; the finished shards in {flags.FLAGS.output_dir} are kept (the "
-    f"others are rebuilt from the same plan); to resume: {cli.resume_command()}"
-  )
+  return interrupt_message(flags.FLAGS.output_dir, cli.resume_command())
 
 
 def _define_flags():

@@ -315,20 +315,30 @@ def finished_shards(output_dir: str) -> tuple[int, int] | None:
   return done, len(names)
 
 
+def interrupt_message(output_dir: str, command: str) -> str:
+  """The line a Ctrl-C of a build ends with: how many shards are finished and kept, what to run.
+
+  Args:
+    output_dir: the build's ``--output_dir``.
+    command: the command that started it (`vipro_jax.cli.resume_command`).
+
+  Returns:
+    ``build_imagefolder: interrupted; K of N shards are finished and kept in DIR; to resume:
+    COMMAND``; with nothing finished yet (or no plan written), "to start again".
+  """
+  got = finished_shards(output_dir)
+  if not got or not got[0]:  # nothing to resume from: the same command starts again
+    return f"build_imagefolder: interrupted; no shard was finished yet; to start again: {command}"
+  return (
+    f"build_imagefolder: interrupted; {got[0]} of {got[1]} shards are finished and kept in "
+    f"{output_dir}; to resume: {command}"
+  )
+
+
 def _interrupt_message() -> str:
   from absl import flags
 
-  out = flags.FLAGS.output_dir
-  got = finished_shards(out)
-  if not got or not got[0]:  # nothing to resume from: the same command starts again
-    return (
-      "build_imagefolder: interrupted; no shard was finished yet; "
-      f"to start again: {cli.resume_command()}"
-    )
-  return (
-    f"build_imagefolder: interrupted; {got[0]} of {got[1]} shards are finished and kept in {out}; "
-    f"to resume: {cli.resume_command()}"
-  )
+  return interrupt_message(flags.FLAGS.output_dir, cli.resume_command())
 
 
 if __name__ == "__main__":

@@ -465,3 +465,26 @@ def test_a_build_of_only_unreadable_videos_fails_and_does_not_verify(tmp_path):
   assert "Traceback" not in res.stderr
   problems = verify.verify(str(out), progress=False)
   assert any("no records" in p for p in problems), problems
+
+
+def test_the_ctrl_c_line_counts_the_finished_shards(fake, built, tmp_path):
+  root, _ = fake
+  out, m = built
+  cmd = "python -m data_prep.build_egonet --ego4d_dir=E --output_dir=O"
+  n = len(m["shards"])
+  assert build_egonet.interrupt_message(out, cmd) == (
+    f"build_egonet: interrupted; {n} of {n} shards are finished and kept in {out} (the others "
+    f"are rebuilt from the same plan); to resume: {cmd}"
+  )
+  part = str(tmp_path / "part")
+  build_egonet.build(root, part, CFG, workers=1, max_shards=1, progress=False, log=lambda *_: None)
+  assert f"; 1 of {n} shards are finished" in build_egonet.interrupt_message(part, cmd)
+  fresh = tmp_path / "fresh"  # a plan, no shard
+  fresh.mkdir()
+  (fresh / build_egonet.PLAN_FILE).write_bytes(
+    open(os.path.join(out, build_egonet.PLAN_FILE), "rb").read()
+  )
+  for where in (str(tmp_path / "none"), str(fresh)):
+    assert build_egonet.interrupt_message(where, cmd) == (
+      f"build_egonet: interrupted; no shard was finished yet; to start again: {cmd}"
+    )
