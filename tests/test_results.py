@@ -214,7 +214,7 @@ def test_tables_name_a_lacking_cell_and_write_a_long_csv(tmp_path):
   assert r.returncode == 0, r.stderr[-3000:]
   md = (out / "tables.md").read_text()
   line = f"Lacks 1 planned cell (no result file): {gone}."
-  assert "(3 cells; 1 planned cells have no result)" in md
+  assert "(3 cells; 1 planned cell has no result)" in md
   # Under each table that shows MetaWorld BC cells of label vipro, and only those.
   sections = {s.split("\n", 1)[0]: s for s in md.split("### ")[1:]}
   lacking = [t.split(":")[0].split(" (")[0] for t, s in sections.items() if line in s]

@@ -176,6 +176,9 @@ def from_dict(d: Any, path: str = "<result>"):
     _is_real(body["best_success"]) and 0.0 <= body["best_success"] <= 1.0
   ):
     raise ResultError(path, f"best_success must be a rate in [0, 1], got {body['best_success']!r}")
+  episodes = body.get("num_eval_episodes")
+  if "num_eval_episodes" in names and episodes is not None and not _is_int(episodes):
+    raise ResultError(path, f"num_eval_episodes must be an int, got {episodes!r}")
   if kind == "offline" and not (
     isinstance(body["heldout"], dict) and _is_real(body["heldout"].get("mse"))
   ):

@@ -977,7 +977,8 @@ def write_tables(
   results = sorted(results, key=lambda r: r["cell_id"])
   offline = [r for r in results if r["cell"]["method"] == OFFLINE]
   results = [r for r in results if r["cell"]["method"] != OFFLINE]
-  lacking = f"; {len(missing)} planned cells have no result" if missing else ""
+  n = len(missing)
+  lacking = f"; {n} planned cell{'s have' if n > 1 else ' has'} no result" if n else ""
   parts = [f"# Results ({len(results) + len(offline)} cells{lacking})\n"]
   paths = {}
   off_missing = [c for c in missing if c["method"] == OFFLINE]
