@@ -305,3 +305,42 @@ def test_the_keys_that_choose_cells_are_derived_from_what_the_plan_reads(tmp_pat
     d["settings"] = d["settings"] | {"method": "bc"}
     open(p, "w").write(json.dumps(d))
   assert run(c, wd)["skipped"] == 4
+
+
+def test_evaluate_cli_names_an_unreadable_result_and_renames_nothing_while_a_check_fails(tmp_path):
+  config = eval_bc.get_config("tiny")
+  wd = tmp_path / "w"
+  first = sweep.plan(config, [("state", "state")])[0][0]
+  bad = protocol.result_path(str(wd), first)
+  os.makedirs(os.path.dirname(bad))
+  with open(bad, "w") as f:
+    f.write('{"cell": ')
+
+  def evaluate(*flags):
+    return subprocess.run(
+      [
+        sys.executable,
+        "-m",
+        "experiments.evaluate",
+        f"--config={ROOT}/experiments/configs/eval_bc.py:tiny",
+        "--encoder=state",
+        f"--workdir={wd}",
+        *flags,
+      ],
+      cwd=tmp_path,  # the tiny config's relative demo folder does not exist here
+      env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"),
+      capture_output=True,
+      text=True,
+      timeout=300,
+    )
+
+  r = evaluate()
+  err = r.stderr.strip()
+  assert r.returncode == 1 and "Traceback" not in err and len(err.splitlines()) == 1, err
+  assert f"{bad}: is not valid JSON" in err and "--recompute_unreadable" in err, err
+  # With the flag the file would be renamed, but the missing demos stop the run first: nothing
+  # is renamed or written by a run that fails its checks.
+  r = evaluate("--recompute_unreadable")
+  assert r.returncode == 1 and "make the demos with" in r.stderr, r.stderr[-2000:]
+  assert open(bad).read() == '{"cell": ' and not os.path.exists(bad + ".unreadable")
+  assert sorted(os.listdir(wd)) == ["results"]

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -428,14 +429,22 @@ class UnreadableResultsError(ValueError):
 
 
 def _check_settings(
-  workdir, groups, settings, recompute: bool, recompute_unreadable: bool = False, excluded=()
+  workdir,
+  groups,
+  settings,
+  recompute: bool,
+  recompute_unreadable: bool = False,
+  excluded=(),
+  moves: list | None = None,
 ):
   """The groups' cells still to run, after comparing finished cells' settings with ``settings``.
 
   A missing result is a cell to run; an unreadable one (`vipro_jax.results.ResultError`) stops
   the sweep naming every such file, or with ``recompute_unreadable`` is renamed
   (``<cell>.json.unreadable``) and its cell runs again. A recorded setting under ``excluded``
-  (`not_cell_settings`) is not compared: results written when it still counted stay valid.
+  (`not_cell_settings`) is not compared: results written when it still counted stay valid. The
+  renames of files to recompute happen here, or with ``moves`` (a list) are appended to it as
+  calls, for the caller to make once its other checks have passed.
   """
   changed, todo, unreadable = [], [], []
   for g in groups:
@@ -484,16 +493,27 @@ def _check_settings(
       f"{more}: " + " | ".join(lines) + ". Pass --recompute_changed to run them again (the old "
       "results are kept as <cell>.json.replaced), or use another --workdir."
     )
-  for c, e in unreadable:
-    moved = results_lib.move_aside(e.path)
-    logging.warning("recomputing %s (%s; the file is kept as %s)", c.cell_id, e.problem, moved)
-  for c, _ in changed:
-    path = protocol.result_path(workdir, c)
-    os.replace(path, path + ".replaced")
-    logging.warning(
-      "recomputing %s (settings changed; old result kept as %s.replaced)", c.cell_id, path
-    )
+  renames = [functools.partial(_move_unreadable, c, e) for c, e in unreadable]
+  renames += [functools.partial(_move_changed, workdir, c) for c, _ in changed]
+  if moves is None:
+    for move in renames:
+      move()
+  else:
+    moves.extend(renames)
   return todo
+
+
+def _move_unreadable(cell, error) -> None:
+  moved = results_lib.move_aside(error.path)
+  logging.warning("recomputing %s (%s; the file is kept as %s)", cell.cell_id, error.problem, moved)
+
+
+def _move_changed(workdir, cell) -> None:
+  path = protocol.result_path(workdir, cell)
+  os.replace(path, path + ".replaced")
+  logging.warning(
+    "recomputing %s (settings changed; old result kept as %s.replaced)", cell.cell_id, path
+  )
 
 
 def plan(config, encoders: Sequence[tuple[str, str]], shard: tuple[int, int] = (0, 1)):
@@ -560,8 +580,9 @@ def prepare_sweep(
   total = sum(len(g) for g in groups)
   excluded = not_cell_settings(config, encoders)
   settings = {label: cell_settings(config, spec, excluded) for label, spec in encoders}
+  moves: list = []  # renames of results to recompute, made once every check has passed
   todo = _check_settings(
-    workdir, groups, settings, recompute_changed, recompute_unreadable, excluded
+    workdir, groups, settings, recompute_changed, recompute_unreadable, excluded, moves
   )
   spec_of = dict(encoders)
   if validate:  # before anything is written: a sweep that fails its checks leaves nothing
@@ -581,6 +602,8 @@ def prepare_sweep(
           if spec_of[c.encoder] == "state":
             raise ValueError("offline evaluation needs a pixel encoder, not 'state'")
           offline.check_cell_inputs(c, config)
+  for move in moves:
+    move()
   os.makedirs(workdir, exist_ok=True)
   protocol.atomic_write_json(
     os.path.join(workdir, f"config.{config.method}.json"),
