@@ -292,13 +292,53 @@ def main(argv):
     sys.exit(2)
 
 
+def finished_shards(output_dir: str) -> tuple[int, int] | None:
+  """How far a build in `output_dir` got, from its plan.
+
+  Args:
+    output_dir: the dataset directory.
+
+  Returns:
+    ``(finished, planned)`` shard counts (a shard is finished when its file and sidecar exist),
+    or None before the plan is written.
+  """
+  try:
+    with open(os.path.join(output_dir, PLAN_FILE)) as f:
+      names = json.load(f)["shards"]
+  except (OSError, ValueError, KeyError):
+    return None
+  done = sum(
+    os.path.isfile(os.path.join(output_dir, n))
+    and os.path.isfile(os.path.join(output_dir, n + ".json"))
+    for n in names
+  )
+  return done, len(names)
+
+
+def interrupt_message(output_dir: str, command: str) -> str:
+  """The line a Ctrl-C of a build ends with: how many shards are finished and kept, what to run.
+
+  Args:
+    output_dir: the build's ``--output_dir``.
+    command: the command that started it (`vipro_jax.cli.resume_command`).
+
+  Returns:
+    ``build_imagefolder: interrupted; K of N shards are finished and kept in DIR; to resume:
+    COMMAND``; with nothing finished yet (or no plan written), "to start again".
+  """
+  got = finished_shards(output_dir)
+  if not got or not got[0]:  # nothing to resume from: the same command starts again
+    return f"build_imagefolder: interrupted; no shard was finished yet; to start again: {command}"
+  return (
+    f"build_imagefolder: interrupted; {got[0]} of {got[1]} shards are finished and kept in "
+    f"{output_dir}; to resume: {command}"
+  )
+
+
 def _interrupt_message() -> str:
   from absl import flags
 
-  return (
-    f"build_imagefolder: interrupted; the finished shards in {flags.FLAGS.output_dir} are kept; "
-    f"to resume: {cli.resume_command()}"
-  )
+  return interrupt_message(flags.FLAGS.output_dir, cli.resume_command())
 
 
 if __name__ == "__main__":

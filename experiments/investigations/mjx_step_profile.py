@@ -154,8 +154,10 @@ def main(argv):
       res["rows"].append(row)
       print(json.dumps(row), flush=True)
   res["load_avg_end"] = os.getloadavg()
-  print(f"\n{what}, {FLAGS.suite}/{FLAGS.task}, {res['ngeom']} geoms, solver "
-        f"{res['iterations']} / {res['ls_iterations']}, {FLAGS.compile_mode}")
+  print(
+    f"\n{what}, {FLAGS.suite}/{FLAGS.task}, {res['ngeom']} geoms, solver "
+    f"{res['iterations']} / {res['ls_iterations']}, {FLAGS.compile_mode}"
+  )
   print("| batch | stage | trace+lower s (own) | XLA s (own) | ms per call (own) |")
   print("|---|---|---|---|---|")
   prev = {}

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -15,31 +16,27 @@ import numpy as np
 from absl import logging
 
 from vipro_jax import config_guard, envs, protocol
+from vipro_jax import results as results_lib
 from vipro_jax.deploy import policy_file
 from vipro_jax.evaluation.intervals import pooled_wilson, t_interval
 
-# Config keys that choose which cells run (or how fast), not what a finished cell computed: they
-# may differ between runs over one results directory.
-NOT_CELL_SETTINGS = (
+# Keys that change how fast a cell runs or where its inputs are cached, not what it computes
+# (float rounding at most): nothing in the config tells them apart, so they are listed. Like the
+# embedding batch size, the forward changes features by float rounding only; each result names
+# the one it ran (``encoder_forward``). The keys that choose which cells run are derived
+# (`not_cell_settings`).
+RUN_KNOBS = (
   "variant",
-  "encoders",
-  "official",
-  "use_state",
-  "only_suites",
-  "only_tasks",
-  "suites",
-  "datasets",
-  "cameras",
-  "seeds",
-  "demos",
   "feature_cache_dir",
   "embed_batch_size",
-  # Like the embedding batch size, the forward changes features by float rounding only; each
-  # result names the one it ran (``encoder_forward``).
   "encoder_forward",
   "eval.workers",
   "allow_torchscript",
 )
+# Keys the plan reads that also change what a cell computes: they stay cell settings (the demo
+# sets an offline plan looks up are the cell's data; seeds trained in one vmap share their
+# evaluation envs).
+PLAN_READS_THAT_COUNT = ("demo_dir", "vmap_seeds")
 
 
 class CellSettingsError(ValueError):
@@ -209,22 +206,46 @@ def _versions() -> dict:
   return v
 
 
-def cell_settings(config, spec: str) -> dict:
-  """What a cell's result depends on: the flattened config less ``NOT_CELL_SETTINGS``, plus the
+def not_cell_settings(config, encoders: Sequence[tuple[str, str]]) -> frozenset[str]:
+  """The keys that may differ between runs over one results directory: `RUN_KNOBS` and every key
+  that chooses which cells run, i.e. what `plan` and `resolve_encoders` read (each cell records
+  its own suite, task, camera, demos and seed), less `PLAN_READS_THAT_COUNT`.
+
+  Args:
+    config: the sweep config.
+    encoders: ``[(label, spec)]``.
+
+  Returns:
+    Dotted keys; a key under one of them (``suites.metaworld.tasks``) is not a cell setting.
+  """
+  rec = config_guard.ReadRecorder(config)
+  plan(rec, encoders)
+  try:  # reads only: its checks ran when the sweep's encoders were resolved
+    resolve_encoders(rec, encoders[0][1] if encoders else "state")
+  except ValueError:
+    pass
+  return (frozenset(rec.reads) - frozenset(PLAN_READS_THAT_COUNT)) | frozenset(RUN_KNOBS)
+
+
+def _is_cell_setting(key: str, excluded) -> bool:
+  return not any(key == x or key.startswith(x + ".") for x in excluded)
+
+
+def cell_settings(config, spec: str, excluded=None) -> dict:
+  """What a cell's result depends on: the flattened config less `not_cell_settings`, plus the
   encoder spec (the encoder's weights are in the result's ``encoder_fingerprint``).
 
   Args:
     config: the sweep config.
     spec: the cell's encoder spec.
+    excluded: `not_cell_settings` of the sweep (default: computed for this spec alone).
 
   Returns:
     ``{dotted key: value}``.
   """
-  out = {
-    k: v
-    for k, v in config_guard.flatten(config).items()
-    if not any(k == x or k.startswith(x + ".") for x in NOT_CELL_SETTINGS)
-  }
+  if excluded is None:
+    excluded = not_cell_settings(config, [("_", spec)])
+  out = {k: v for k, v in config_guard.flatten(config).items() if _is_cell_setting(k, excluded)}
   out["encoder_spec"] = spec
   # Off, the render option is left out, so results written before it existed compare equal.
   if not out.get("render_mesh_cell"):
@@ -402,19 +423,48 @@ def make_demos_commands(config, cells, needs_pixels: bool = True) -> list[str]:
   return out
 
 
-def _check_settings(workdir, groups, settings, recompute: bool):
-  """The groups' cells still to run, after comparing finished cells' settings with ``settings``."""
-  changed, todo = [], []
+class UnreadableResultsError(ValueError):
+  pass
+
+
+def _check_settings(
+  workdir,
+  groups,
+  settings,
+  recompute: bool,
+  recompute_unreadable: bool = False,
+  excluded=(),
+  moves: list | None = None,
+):
+  """The groups' cells still to run, after comparing finished cells' settings with ``settings``.
+
+  A missing result is a cell to run; an unreadable one (`vipro_jax.results.ResultError`) stops
+  the sweep naming every such file, or with ``recompute_unreadable`` is renamed
+  (``<cell>.json.unreadable``) and its cell runs again. A recorded setting under ``excluded``
+  (`not_cell_settings`) is not compared: results written when it still counted stay valid. The
+  renames of files to recompute happen here, or with ``moves`` (a list) are appended to it as
+  calls, for the caller to make once its other checks have passed.
+  """
+  changed, todo, unreadable = [], [], []
   for g in groups:
     rest = []
     for c in g:
-      r = protocol.read_result(protocol.result_path(workdir, c))
+      path = protocol.result_path(workdir, c)
+      try:
+        r = protocol.read_result(path)
+        if r is not None and r["cell"] != c.to_dict():
+          raise results_lib.ResultError(path, f"holds the result of cell {r['cell_id']}")
+      except results_lib.ResultError as e:
+        unreadable.append((c, e))
+        rest.append(c)
+        continue
       if r is None:
         rest.append(c)
         continue
       old = r.get("settings")
       if old is None:  # written before results recorded their settings: taken as they are
         continue
+      old = {k: v for k, v in old.items() if _is_cell_setting(k, excluded)}
       diff = config_guard.config_diff(old, settings[c.encoder])
       if diff:
         changed.append((c, diff))
@@ -422,6 +472,14 @@ def _check_settings(workdir, groups, settings, recompute: bool):
           rest.append(c)
     if rest:
       todo.append(rest)
+  if unreadable and not recompute_unreadable:
+    more = f" (and {len(unreadable) - 3} more)" if len(unreadable) > 3 else ""
+    raise UnreadableResultsError(
+      f"{len(unreadable)} result file(s) in {workdir}/results do not read{more}: "
+      + " | ".join(f"{e.path}: {e.problem}" for _, e in unreadable[:3])
+      + ". Pass --recompute_unreadable to run those cells again (each file is kept, renamed to "
+      "<cell>.json.unreadable), or use another --workdir."
+    )
   if changed and not recompute:
     lines = [
       f"{c.cell_id}: "
@@ -434,13 +492,27 @@ def _check_settings(workdir, groups, settings, recompute: bool):
       f"{more}: " + " | ".join(lines) + ". Pass --recompute_changed to run them again (the old "
       "results are kept as <cell>.json.replaced), or use another --workdir."
     )
-  for c, _ in changed:
-    path = protocol.result_path(workdir, c)
-    os.replace(path, path + ".replaced")
-    logging.warning(
-      "recomputing %s (settings changed; old result kept as %s.replaced)", c.cell_id, path
-    )
+  renames = [functools.partial(_move_unreadable, c, e) for c, e in unreadable]
+  renames += [functools.partial(_move_changed, workdir, c) for c, _ in changed]
+  if moves is None:
+    for move in renames:
+      move()
+  else:
+    moves.extend(renames)
   return todo
+
+
+def _move_unreadable(cell, error) -> None:
+  moved = results_lib.move_aside(error.path)
+  logging.warning("recomputing %s (%s; the file is kept as %s)", cell.cell_id, error.problem, moved)
+
+
+def _move_changed(workdir, cell) -> None:
+  path = protocol.result_path(workdir, cell)
+  os.replace(path, path + ".replaced")
+  logging.warning(
+    "recomputing %s (settings changed; old result kept as %s.replaced)", cell.cell_id, path
+  )
 
 
 def plan(config, encoders: Sequence[tuple[str, str]], shard: tuple[int, int] = (0, 1)):
@@ -479,13 +551,15 @@ def prepare_sweep(
   validate: bool = True,
   recompute_changed: bool = False,
   save_policy: bool = False,
+  recompute_unreadable: bool = False,
 ):
   """Everything `run_sweep` does before the first cell: plan this shard, compare finished cells'
   settings, validate the remaining cells' inputs (nothing is written when a check fails), write
   ``workdir/config.<method>.json``.
 
   Args:
-    config, encoders, workdir, shard, validate, recompute_changed, save_policy: as in `run_sweep`.
+    config, encoders, workdir, shard, validate, recompute_changed, save_policy,
+      recompute_unreadable: as in `run_sweep`.
 
   Returns:
     ``(total cells in the shard, groups still to run, {label: cell settings}, {label: spec})``.
@@ -503,8 +577,12 @@ def prepare_sweep(
       )
   groups = plan(config, encoders, shard)
   total = sum(len(g) for g in groups)
-  settings = {label: cell_settings(config, spec) for label, spec in encoders}
-  todo = _check_settings(workdir, groups, settings, recompute_changed)
+  excluded = not_cell_settings(config, encoders)
+  settings = {label: cell_settings(config, spec, excluded) for label, spec in encoders}
+  moves: list = []  # renames of results to recompute, made once every check has passed
+  todo = _check_settings(
+    workdir, groups, settings, recompute_changed, recompute_unreadable, excluded, moves
+  )
   spec_of = dict(encoders)
   if validate:  # before anything is written: a sweep that fails its checks leaves nothing
     check_values(config)
@@ -523,6 +601,8 @@ def prepare_sweep(
           if spec_of[c.encoder] == "state":
             raise ValueError("offline evaluation needs a pixel encoder, not 'state'")
           offline.check_cell_inputs(c, config)
+  for move in moves:
+    move()
   os.makedirs(workdir, exist_ok=True)
   protocol.atomic_write_json(
     os.path.join(workdir, f"config.{config.method}.json"),
@@ -548,6 +628,7 @@ def run_sweep(
   validate: bool = True,
   recompute_changed: bool = False,
   save_policy: bool = False,
+  recompute_unreadable: bool = False,
 ) -> dict:
   """Runs this shard's unfinished cells.
 
@@ -571,6 +652,9 @@ def run_sweep(
       ``<cell>.json.replaced``) instead of stopping.
     save_policy: BC only: each cell also writes the policy of its best evaluation point beside
       its result JSON (``<cell>.policy.msgpack``, `vipro_jax.deploy.Policy.load` reads it).
+    recompute_unreadable: rerun cells whose result file does not read (not JSON, another schema
+      version, a missing field; the file is kept as ``<cell>.json.unreadable``) instead of
+      stopping with `UnreadableResultsError`.
 
   Returns:
     Counts ``{"total", "skipped", "ran"}``.
@@ -580,7 +664,7 @@ def run_sweep(
   from vipro_jax.evaluation.features import FeatureCache
 
   total, todo, settings, spec_of = prepare_sweep(
-    config, encoders, workdir, shard, validate, recompute_changed, save_policy
+    config, encoders, workdir, shard, validate, recompute_changed, save_policy, recompute_unreadable
   )
   remaining = sum(len(g) for g in todo)
   runner = group_runner or DefaultGroupRunner(progress=False, save_policy=save_policy)
@@ -650,7 +734,7 @@ def _run_groups(
         ppath = policy_file.policy_path(path)
         policy_file.write_policy(ppath, record["meta"], record["head"], record["encoder"])
         r["policy_file"] = os.path.basename(ppath)
-      protocol.atomic_write_json(path, r)
+      protocol.write_result(path, r)
       ran[0] += 1
       bar.update(1)
 
@@ -663,7 +747,8 @@ def finished(workdir: str, groups) -> list[dict]:
     groups: cell groups (`plan`).
 
   Returns:
-    Their result dicts, in plan order (cells without a result left out).
+    Their result dicts, in plan order (cells without a result left out; an unreadable one raises
+    `vipro_jax.results.ResultError`).
   """
   out = []
   for g in groups:
@@ -672,6 +757,69 @@ def finished(workdir: str, groups) -> list[dict]:
       if r is not None:
         out.append(r)
   return out
+
+
+# Methods whose sweeps enumerate a grid (every encoder x task x camera x demos x seed); brax PPO
+# runs on an MJX scene are one cell each.
+GRID_METHODS = ("bc", "ppo", "offline")
+
+
+def lacking_cells(results_dirs: Sequence[str], present: Sequence[dict]) -> list[dict]:
+  """The planned cells that have no result in any of ``results_dirs``.
+
+  Planned: each directory's sweep plan (``config.<method>.json``, with every encoder label that
+  wrote results there, since one workdir often gathers one ``--encoder`` run at a time), and the
+  grid the results themselves span: per (method, suite), every encoder x (task, camera) x demos
+  x seed seen.
+
+  Args:
+    results_dirs: the evaluation workdirs.
+    present: every result read from them (dicts with ``cell`` and ``cell_id``).
+
+  Returns:
+    ``Cell.to_dict()`` plus ``cell_id`` of each lacking cell, sorted by id.
+  """
+  import glob
+
+  import ml_collections
+
+  expected: dict[str, protocol.Cell] = {}
+  grid: dict[tuple, list[set]] = {}
+  for r in present:
+    c = r["cell"]
+    if c["method"] in GRID_METHODS:
+      g = grid.setdefault((c["method"], c["suite"]), [set(), set(), set(), set()])
+      for part, v in zip(g, (c["encoder"], (c["task"], c["camera"]), c["num_demos"], c["seed"])):
+        part.add(v)
+  for (method, suite), (encs, tasks, demos, seeds) in grid.items():
+    for e in encs:
+      for t, cam in tasks:
+        for n in demos:
+          for sd in seeds:
+            c = protocol.Cell(method, e, suite, t, cam, int(n), int(sd))
+            expected[c.cell_id] = c
+  for d in results_dirs:
+    for path in sorted(glob.glob(os.path.join(d, "config.*.json"))):
+      try:
+        with open(path) as f:
+          saved = json.load(f)
+        config = ml_collections.ConfigDict(saved["config"])
+        labels = [lab for lab, _ in saved["encoders"]]
+        labels += sorted(
+          {r["cell"]["encoder"] for r in present if r["cell"]["method"] == config.method}
+          - set(labels)
+        )
+        groups = plan(config, [(lab, "") for lab in labels])
+      except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        logging.warning(
+          "cannot list the cells planned by %s (%s); listing the results' grid", path, e
+        )
+        continue
+      for g in groups:
+        for c in g:
+          expected[c.cell_id] = c
+  have = {r["cell_id"] for r in present}
+  return [c.to_dict() | {"cell_id": i} for i, c in sorted(expected.items()) if i not in have]
 
 
 def interrupted_message(workdir: str, groups, command: str) -> str:
@@ -685,7 +833,13 @@ def interrupted_message(workdir: str, groups, command: str) -> str:
   Returns:
     The message.
   """
-  done = len(finished(workdir, groups))
+  done = 0
+  for g in groups:
+    for c in g:
+      try:  # the count only: an unreadable file is not finished
+        done += protocol.read_result(protocol.result_path(workdir, c)) is not None
+      except results_lib.ResultError:
+        pass
   total = sum(len(g) for g in groups)
   return (
     f"evaluate: interrupted; {done} of this shard's {total} cells are finished and kept in "

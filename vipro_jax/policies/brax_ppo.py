@@ -103,7 +103,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   success, brax's training metrics), ``WORKDIR/checkpoints/<step>/`` (brax's orbax checkpoints;
   ``ppo.checkpoint.load_policy``), ``WORKDIR/curve.png`` (`plot_curve`) and
   ``WORKDIR/results/<cell_id>.json``: an
-  `evaluation.protocol` cell with method "ppo_mjx", encoder "state", camera "none", num_demos 0
+  `vipro_jax.protocol` cell with method "ppo_mjx", encoder "state", camera "none", num_demos 0
   (its own column in the tables), ``best_success`` = max over evaluation points of the
   deterministic policy's success rate, and its curve. Training starts are disjoint from the
   evaluation starts (`start_seeds`). ``config.time_limit_s`` > 0 ends the run at the first
@@ -186,7 +186,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
     "wall_s": time.time() - t0,
     "config": resolved,
   }
-  protocol.atomic_write_json(protocol.result_path(workdir, c), result)
+  protocol.write_result(protocol.result_path(workdir, c), result)
   plot_curve(points, os.path.join(workdir, "curve.png"), f"{c.suite}/{c.task} (MJX, brax PPO)")
   return result
 

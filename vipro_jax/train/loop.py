@@ -19,7 +19,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from vipro_jax import atomic_io, cli, config_guard
+from vipro_jax import atomic_io, cli, config_guard, results
 from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import save_encoder
@@ -63,6 +63,18 @@ class TrainInterrupted(cli.Interrupted):
       checkpoint_step,
       workdir,
     )
+
+  def what_to_run(self, command: str) -> str:
+    """What to do next, for the line a Ctrl-C ends with.
+
+    Args:
+      command: the command that started the run (`cli.resume_command`).
+
+    Returns:
+      ``to resume: COMMAND`` when a checkpoint is kept, else ``to start again: COMMAND`` (the
+      same command: nothing was saved to resume from).
+    """
+    return f"{'to resume' if self.checkpoint_step else 'to start again'}: {command}"
 
 
 def validate_config(config: ml_collections.ConfigDict, num_devices: int | None = None) -> None:
@@ -507,14 +519,13 @@ def _run(
   final_path = os.path.join(workdir, "final_metrics.json")
   if end == start_step and os.path.exists(final_path):
     # Nothing ran (a finished run started again): the numbers of the run that did stay.
-    with open(final_path) as f:
-      return json.load(f)
+    return results.read(final_path, results.PretrainResult).metrics_row()
   if not last_metrics:  # nothing logged by this call: the last row logged so far
     rows = [r for r in read_metrics(workdir) if r.get("step", 0) <= end]
     last_metrics = {
       k: v for k, v in (rows[-1] if rows else {}).items() if k not in ("step", "time")
     }
-  final = {"step": end, **last_metrics}
+  final = results.PretrainResult(step=int(end), metrics=dict(last_metrics))
   if jax.process_index() == 0:
-    atomic_io.write_text(final_path, json.dumps(final, indent=2))
-  return final
+    results.write(final_path, final)
+  return final.metrics_row()
