@@ -231,3 +231,28 @@ def test_tables_cli(tmp_path):
     text=True,
   )
   assert p.returncode != 0 and "not a directory" in p.stderr
+
+
+def test_brax_ppo_on_mjx_is_its_own_column_with_its_counts():
+  """A brax PPO result of the MJX backend (as `brax_ppo.train_and_evaluate` writes it) and a
+  native PPO cell of the same task: two columns, neither mixed into the other, the MJX one with an
+  interval from its evaluation episodes."""
+  native = R("state", "metaworld", "drawer-open", "none", 100, 0.42, demos=0, method="ppo")
+  c = protocol.Cell("ppo_mjx", "state", "metaworld", "drawer-open", "none", 0, 0)
+  mjx = {
+    "cell": c.to_dict(),
+    "cell_id": c.cell_id,
+    "best_success": 0.25,
+    "backend": "mjx",
+    "num_eval_episodes": 16,
+    "success_curve": [0.0, 0.125, 0.25],
+  }
+  table = tables.build_all_encoders([native, mjx])
+  cols = {h: i for i, h in enumerate(table.header)}
+  assert "MetaWorld PPO" in cols and "MetaWorld PPO (MJX backend)" in cols, table.header
+  (row,) = [r for r in table.rows if r[0] == "state"]
+  assert row[cols["MetaWorld PPO"]].startswith("42.0")
+  lo, hi = wilson_interval(4, 16)
+  assert row[cols["MetaWorld PPO (MJX backend)"]].startswith(
+    f"25.0 [{100 * lo:.1f}, {100 * hi:.1f}]"
+  )

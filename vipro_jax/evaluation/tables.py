@@ -36,6 +36,10 @@ class Row(NamedTuple):
   fallbacks: tuple[str, ...] = ()  # which of ``labels`` are fallbacks (notes in FALLBACKS)
 
 
+# Column titles of the cell methods; brax's PPO on the MJX scenes is its own column, never mixed
+# with the protocol's PPO on the native backend.
+METHOD_TITLES = {"bc": "BC", "ppo": "PPO", "ppo_mjx": "PPO (MJX backend)", "offline": "offline"}
+
 # name -> (title, first-column headers, rows, columns [(header, method, suite)])
 _KM = [("Franka Kitchen", "bc", "kitchen"), ("MetaWorld", "bc", "metaworld")]
 TABLES = {
@@ -382,7 +386,9 @@ def build_all_encoders(results: list[dict], num_demos: int | None = None) -> Tab
   """
   labels = sorted({r["cell"]["encoder"] for r in results})
   methods = sorted({r["cell"]["method"] for r in results})
-  header = ["Encoder", "Demos"] + [f"{t} {m.upper()}" for m in methods for _, t in SUITE_COLUMNS]
+  header = ["Encoder", "Demos"] + [
+    f"{t} {METHOD_TITLES.get(m, m.upper())}" for m in methods for _, t in SUITE_COLUMNS
+  ]
   rows = []
   for lab in labels:
     sizes = sorted({n for m in methods for n in _demo_sizes(results, m, lab) if m == "bc"}) or [

@@ -177,6 +177,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
     "cell": {f: getattr(c, f) for f in c.__dataclass_fields__},
     "best_success": max(pt["success"] for pt in points),
     "final_success": points[-1]["success"],
+    # brax evaluates num_eval_envs episodes per point: the counts behind the tables' intervals.
+    "num_eval_episodes": int(config.ppo.num_eval_envs),
+    "success_curve": [pt["success"] for pt in points],
     "curve": points,
     "backend": "mjx",
     "trainer": "brax.training.agents.ppo.train",
