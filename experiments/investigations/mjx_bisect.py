@@ -16,7 +16,6 @@ the fingers' are 4), ``arm_meshes`` (scene plus the arm's two collision meshes a
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -26,6 +25,8 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from absl import app, flags  # noqa: E402
+
+from experiments.investigations.mjx_variants import VARIANTS, patch_variant  # noqa: E402, F401
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("task", "drawer-open", "MetaWorld task")
@@ -42,60 +43,6 @@ flags.DEFINE_integer("timeout_s", 1800, "per (variant, mode) process")
 flags.DEFINE_string("out", "", "write the results as JSON here")
 flags.DEFINE_string("worker", "", "internal: VARIANT:MODE, run one measurement in this process")
 flags.DEFINE_bool("list", False, "only print each variant's candidate pairs, solver and cone")
-
-VARIANTS = ("scene", "stock", "iters50", "elliptic", "condim3", "arm_meshes", "all_colliders")
-
-
-def patch_variant(task: str, variant: str) -> None:
-  """Makes `metaworld.build_spec(task, for_mjx=True)` build the variant (in this process).
-
-  Args:
-    task: the MetaWorld task.
-    variant: one of `VARIANTS`.
-  """
-  import mujoco  # pylint: disable=import-outside-toplevel
-
-  from vipro_jax.envs import metaworld as mw  # pylint: disable=import-outside-toplevel
-  from vipro_jax.envs import mjx_geometry  # pylint: disable=import-outside-toplevel
-
-  if variant not in VARIANTS:
-    raise ValueError(f"unknown variant {variant!r}; valid: {list(VARIANTS)}")
-  recipe = mw.MJX_RECIPES[task]
-  original = mw.build_spec
-
-  def build(t, for_mjx=False):
-    if not for_mjx or t != task or variant == "scene":
-      return original(t, for_mjx)
-    spec = original(t, False)
-    if variant == "stock":
-      mjx_geometry.adapt_for_mjx(spec)
-      return spec
-    r = recipe
-    if variant == "iters50":
-      r = dataclasses.replace(recipe, iterations=50, ls_iterations=50)
-    elif variant == "elliptic":
-      r = dataclasses.replace(recipe, cone="elliptic")
-    elif variant == "arm_meshes":
-      r = dataclasses.replace(
-        recipe, contacts=recipe.contacts + (("right_l6", "tablelink"), ("right_hand", "tablelink"))
-      )
-    if variant == "all_colliders":
-      mjx_geometry.adapt_for_mjx(spec)
-      spec.option.iterations, spec.option.ls_iterations = recipe.iterations, recipe.ls_iterations
-      spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
-      return spec
-    from vipro_jax.envs import mjx_scene  # pylint: disable=import-outside-toplevel
-
-    mjx_scene.apply_recipe(spec, r)
-    if variant == "condim3":
-      for g in spec.geoms:
-        if g.contype or g.conaffinity:
-          g.condim = 3
-    mjx_geometry.adapt_for_mjx(spec)
-    return spec
-
-  mw.build_spec = build
-  mw._patched_class.cache_clear()  # pylint: disable=protected-access
 
 
 def describe_variant(task: str, variant: str) -> dict:

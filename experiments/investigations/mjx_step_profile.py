@@ -10,7 +10,7 @@ fwd_position), "+velocity" (sensors, fwd_velocity, fwd_actuation, fwd_accelerati
 (solver.solve: the end of forward) and "+integrate" (euler: a whole `mjx.step`). A stage's cost
 is its prefix's figure minus the previous prefix's. States: the task's resets, vmapped; MJX does
 the same dense work whatever the state (no early exit), so any state is representative.
-``--variant`` (MetaWorld) profiles one of `mjx_bisect.VARIANTS` instead of the scene, e.g.
+``--variant`` (MetaWorld) profiles one of `mjx_variants.VARIANTS` instead of the scene, e.g.
 "stock" (the stock model MJX-adapted: every collider, the stock solver and cone).
 """
 
@@ -31,7 +31,7 @@ flags.DEFINE_string("task", "drawer-open", "task")
 flags.DEFINE_list("batches", ["1", "64"], "batch sizes")
 flags.DEFINE_integer("reps", 5, "timed calls per program (median)")
 flags.DEFINE_string("compile_mode", "fast_compile", "mjx_compile mode")
-flags.DEFINE_string("variant", "scene", "MetaWorld: a mjx_bisect variant of the scene")
+flags.DEFINE_string("variant", "scene", "MetaWorld: a mjx_variants variant of the scene")
 flags.DEFINE_string("out", "", "write the results as JSON here")
 
 
@@ -82,23 +82,23 @@ def stages():
 
 
 def load(suite: str, task: str, variant: str):
-  """The mj_model of a task's scene (or of a `mjx_bisect` variant of it).
+  """The mj_model of a task's scene (or of a `mjx_variants` variant of it).
 
   Args:
     suite, task: the task.
-    variant: "scene" or (MetaWorld) one of `mjx_bisect.VARIANTS`.
+    variant: "scene" or (MetaWorld) one of `mjx_variants.VARIANTS`.
 
   Returns:
     The `mujoco.MjModel`.
   """
   # pylint: disable=import-outside-toplevel
-  from experiments.investigations import mjx_bisect
+  from experiments.investigations import mjx_variants
   from vipro_jax.envs import jax_task
 
   if variant != "scene":
     if suite != "metaworld":
       raise ValueError("--variant: MetaWorld only (the kitchen's stock model does not compile)")
-    mjx_bisect.patch_variant(task, variant)
+    mjx_variants.patch_variant(task, variant)
   return jax_task.make_jax_task(suite, task).mj_model()
 
 
