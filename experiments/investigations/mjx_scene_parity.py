@@ -31,6 +31,9 @@ flags.DEFINE_string("out", "", "write the results as JSON here")
 flags.DEFINE_list(
   "recipe", [], "try a recipe change on every task: cone=elliptic, iterations=10, ls_iterations=8"
 )
+flags.DEFINE_string(
+  "variant", "scene", "MetaWorld: run a `mjx_variants` variant as the scene (e.g. noeulerdamp)"
+)
 
 
 def expert_episodes(suite: str, task: str, seeds: list[int], for_mjx: bool) -> dict:
@@ -174,7 +177,14 @@ def main(argv):
     raise app.UsageError(f"--seeds must be >= 1, got {FLAGS.seeds}")
   results = []
   for task in tasks:
+    if FLAGS.variant != "scene":
+      from experiments.investigations import mjx_variants  # pylint: disable=import-outside-toplevel
+
+      if FLAGS.suite != "metaworld":
+        raise app.UsageError("--variant: MetaWorld only")
+      mjx_variants.patch_variant(task, FLAGS.variant)
     res = task_parity(FLAGS.suite, task, FLAGS.seeds, replay=not FLAGS.no_replay)
+    res["variant"] = FLAGS.variant
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in res.items()}))
     results.append(res)
   if FLAGS.out:

@@ -132,17 +132,19 @@ def main(argv):
   for b in [int(x) for x in FLAGS.batches]:
     ds = jax.tree.map(lambda x, b=b: np.broadcast_to(np.asarray(x), (b,) + np.shape(x)).copy(), d0)
     for name, fn in stages():
-      prog = mjx_compile.jit(jax.vmap(fn, in_axes=(None, 0)), mode=FLAGS.compile_mode)
+      # The model closed over, as MjxEnv does (passed as an argument, its hundreds of buffers
+      # dominate a small program's call).
+      prog = mjx_compile.jit(jax.vmap(lambda d, fn=fn: fn(m, d)), mode=FLAGS.compile_mode)
       t0 = time.perf_counter()
-      lowered = prog.lower(m, ds)
+      lowered = prog.lower(ds)
       t1 = time.perf_counter()
       compiled = lowered.compile()
       t2 = time.perf_counter()
-      jax.block_until_ready(compiled(m, ds))
+      jax.block_until_ready(compiled(ds))
       ts = []
       for _ in range(FLAGS.reps):
         t = time.perf_counter()
-        jax.block_until_ready(compiled(m, ds))
+        jax.block_until_ready(compiled(ds))
         ts.append(time.perf_counter() - t)
       row = {
         "batch": b,

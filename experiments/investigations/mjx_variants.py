@@ -1,12 +1,22 @@
-"""Variants of a MetaWorld task's MJX scene that put back one stock setting each (`VARIANTS`,
-`patch_variant`), shared by the investigations that measure them (no flags defined here).
+"""Variants of a MetaWorld task's MJX scene that put back one stock setting each, or try one of
+mujoco_playground's ("noeulerdamp": implicit joint damping off), as `VARIANTS` and
+`patch_variant`, shared by the investigations that measure them (no flags defined here).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-VARIANTS = ("scene", "stock", "iters50", "elliptic", "condim3", "arm_meshes", "all_colliders")
+VARIANTS = (
+  "scene",
+  "stock",
+  "iters50",
+  "elliptic",
+  "condim3",
+  "arm_meshes",
+  "all_colliders",
+  "noeulerdamp",
+)
 
 
 def patch_variant(task: str, variant: str) -> None:
@@ -50,6 +60,8 @@ def patch_variant(task: str, variant: str) -> None:
     from vipro_jax.envs import mjx_scene  # pylint: disable=import-outside-toplevel
 
     mjx_scene.apply_recipe(spec, r)
+    if variant == "noeulerdamp":
+      spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
     if variant == "condim3":
       for g in spec.geoms:
         if g.contype or g.conaffinity:
