@@ -176,17 +176,7 @@ def atomic_write_json(path: str, obj: Any) -> None:
   Returns:
     None.
   """
-  atomic_io.write_json(path, obj, indent=1, sort_keys=True, default=_json_default)
-
-
-def _json_default(o):
-  import numpy as np
-
-  if isinstance(o, np.generic):
-    return o.item()
-  if isinstance(o, np.ndarray):
-    return o.tolist()
-  raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+  atomic_io.write_json(path, obj, indent=1, sort_keys=True, default=results.json_default)
 
 
 def write_result(path: str, result: dict) -> None:

@@ -206,7 +206,8 @@ def _check_cell(cell, kind: str, path: str) -> None:
     raise ResultError(path, f"kind {kind!r} but cell.method {cell['method']!r}")
 
 
-def _json_default(o):
+def json_default(o):
+  """``json.dump``'s ``default``: numpy scalars and arrays as Python numbers and lists."""
   import numpy as np
 
   if isinstance(o, np.generic):
@@ -225,7 +226,7 @@ def to_jsonable(d: dict) -> dict:
   Returns:
     The same content as plain JSON types.
   """
-  return json.loads(json.dumps(d, default=_json_default))
+  return json.loads(json.dumps(d, default=json_default))
 
 
 def write(path: str, result) -> None:
