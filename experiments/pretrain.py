@@ -1,9 +1,10 @@
 """Pre-train an encoder with any method: ``python -m experiments.pretrain --config=FILE:VARIANT --workdir=DIR``.
 
-The config file's ``get_config(variant)`` names the method (``config.method`` -> the module
-``vipro_jax.methods.<method>``); flags override single values (``--config.batch_size=8``; a key the
-config lacks is an error, and so is a key this run does not read, e.g. ``--config.data.data_dir``
-with ``data.source=synthetic``, or an input path that does not exist). The resolved config is
+The config file's ``get_config(variant)`` names the method (``config.method`` ->
+``vipro_jax.methods.get(config.method)``, built by the loop from the resolved config); flags
+override single values (``--config.batch_size=8``; a key the config lacks is an error, and so
+is a key this run does not read, e.g. ``--config.data.data_dir`` with ``data.source=synthetic``,
+or an input path that does not exist). The resolved config is
 written to ``DIR/config.json``; re-running with the same ``--workdir`` resumes from the last
 checkpoint, under the same config only: ``--allow_config_change=num_steps,log_every`` lets those
 keys differ (the change is logged in ``DIR/config_changes.jsonl``, the old config kept in
@@ -42,30 +43,13 @@ _NO_PROGRESS = flags.DEFINE_bool("no_progress", False, "Disable the progress bar
 flags.mark_flags_as_required(["config", "workdir"])
 
 
-def load_method(name: str):
-  """The method module of ``config.method`` (``vipro_jax.methods.METHODS``).
-
-  Args:
-    name: the method name.
-
-  Returns:
-    The module; ValueError listing the valid names when `name` is not one.
-  """
-  from vipro_jax.methods import METHODS
-
-  try:
-    return METHODS.get(name)
-  except ValueError as e:
-    raise ValueError(f"config.method={name!r} is not a method; valid: {METHODS.names()}") from e
-
-
 def main(argv):
   """Pre-trains the ``--config`` method (``config.method``) with checkpoints in ``--workdir``.
 
   Args:
     argv: absl's leftover arguments (unused).
   """
-  from vipro_jax import cli, verbosity
+  from vipro_jax import cli, methods, verbosity
 
   verbosity.quiet()
   del argv
@@ -84,7 +68,7 @@ def main(argv):
     sharding.initialize_distributed(_COORD.value, _NPROC.value, _PID.value)
   else:
     sharding.maybe_initialize_distributed()
-  method = load_method(config.method)
+  make_method = methods.get(config.method)  # ValueError naming the valid methods
   if jax.process_index() == 0:  # a result line, whatever the log level
     print(
       f"method {config.method}, {jax.device_count()} devices over {jax.process_count()} processes",
@@ -94,7 +78,7 @@ def main(argv):
   overrides = config_flags.get_override_values(flags.FLAGS["config"])
   try:
     final = loop.train(
-      method,
+      make_method,
       config,
       _WORKDIR.value,
       progress=not _NO_PROGRESS.value,

@@ -84,7 +84,7 @@ def test_read_recorder_records_what_is_read():
   r = config_guard.ReadRecorder(c)
   assert r.batch_size == 16 and r.data.source == "synthetic" and r.get("missing", 3) == 3
   assert "data" in r and "log_every" in r  # membership is not a read
-  r.to_json_best_effort()  # nor is the JSON form (cache keys)
+  r.to_json_best_effort()  # nor is the JSON form (config.json)
   assert r.reads == {"batch_size", "data.source", "missing"}
   assert config_guard.unread(["data.dir", "batch_size", "log_every"], r.reads) == [
     "data.dir",
@@ -97,12 +97,12 @@ def test_read_recorder_records_what_is_read():
 
 
 def test_mocov3_reads_depend_on_the_chosen_data_source_and_optimizer(tmp_path):
-  """The recorded reads of the real MoCo-v3 setup (data, checks, init, one traced step)."""
+  """The recorded reads of the real MoCo-v3 setup (the method's build, data, checks, init)."""
   cfg = mocov3_cfg.get_config("tiny")
   over = ["data.data_dir", "optim.b1", "optim.trust_coefficient", "mocov3.temperature", "seed"]
   with pytest.raises(loop.ConfigError) as e:
     loop.train(
-      __import__("vipro_jax.methods.mocov3", fromlist=["x"]),
+      __import__("vipro_jax.methods.mocov3", fromlist=["x"]).MoCoV3Method,
       cfg,
       str(tmp_path / "w"),
       progress=False,

@@ -267,7 +267,12 @@ def test_r3m_objective_matches_r3m_trainer_transcription():
   )
   score = lambda a, c, lg: head.apply({"params": params}, a, c, lg)
   total, metrics = r3m_method.r3m_losses(
-    jnp.asarray(ours), score, jnp.asarray(lang), jnp.asarray(neg_rows), config, jnp.asarray(mask)
+    jnp.asarray(ours),
+    score,
+    jnp.asarray(lang),
+    jnp.asarray(neg_rows),
+    config.r3m,
+    jnp.asarray(mask),
   )
   # torch LanguageReward with the same weights (Linear weight = kernel.T)
   layers = []

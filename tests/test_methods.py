@@ -43,7 +43,7 @@ def _assert_falls(workdir, frac=0.9):
 def mocov3_run(tmp_path_factory, mesh):
   wd = str(tmp_path_factory.mktemp("mocov3"))
   config = mocov3_cfg.get_config("tiny")
-  final = loop.train(mocov3, config, wd, mesh=mesh, progress=False)
+  final = loop.train(mocov3.MoCoV3Method, config, wd, mesh=mesh, progress=False)
   return wd, config, final
 
 
@@ -60,11 +60,26 @@ def test_mocov3_tiny_trains_and_beats_chance(mocov3_run):
   assert feats.shape == (2, model.num_features)
 
 
-def test_mocov3_momentum_is_ema_of_base(mocov3_run, mesh):
-  _, config, _ = mocov3_run
-  batch = next(mocov3.make_data(config))
-  state = loop.init_state(mocov3, config, batch, mesh)
-  step = loop.make_train_step(mocov3, config, mesh)  # the cached, already compiled step
+@pytest.fixture(scope="module")
+def mocov3_step(mesh):
+  """A tiny MoCo-v3 method, its jitted step (`loop.make_train_step`) and the step's trace count."""
+  config = mocov3_cfg.get_config("tiny")
+  method = mocov3.MoCoV3Method(config)
+  traces = []
+  bound = method.train_step
+
+  def counted(state, batch):  # runs once per trace, not per call
+    traces.append(1)
+    return bound(state, batch)
+
+  method.train_step = counted
+  return config, method, loop.make_train_step(method, mesh), traces
+
+
+def test_mocov3_momentum_is_ema_of_base(mocov3_step, mesh):
+  config, method, step, _ = mocov3_step
+  batch = next(method.make_data())
+  state = loop.init_state(method, config, batch, mesh)
   from vipro_jax.train import sharding
 
   p0 = jax.device_get(state.params["backbone"])
@@ -85,6 +100,58 @@ def test_mocov3_momentum_is_ema_of_base(mocov3_run, mesh):
     lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), mp3, want
   )
   assert not np.allclose(mp3["conv1"]["kernel"], mp2["conv1"]["kernel"])
+
+
+def test_a_methods_step_compiles_once_and_takes_no_config(mocov3_step, mesh):
+  import inspect
+
+  from vipro_jax.train import sharding
+
+  config, method, step, traces = mocov3_step
+  data = method.make_data(start_step=5)
+  state = loop.init_state(method, config, next(data), mesh)
+  for _ in range(3):  # new batches each call: no new trace, one compiled program
+    state, metrics, finite = step(state, sharding.shard_batch(next(data), mesh))
+  assert bool(finite) and np.isfinite(float(metrics["loss"]))
+  assert len(traces) == 1 and step._cache_size() == 1
+  # What is jitted is a function of the state and the batch: its arguments are their arrays.
+  assert list(inspect.signature(mocov3.MoCoV3Method.train_step).parameters) == [
+    "self",
+    "state",
+    "batch",
+  ]
+  sb = sharding.shard_batch(next(data), mesh)
+  args = step.lower(state, sb).args_info
+  assert len(jax.tree_util.tree_leaves(args)) == len(jax.tree_util.tree_leaves((state, sb)))
+
+
+@pytest.mark.parametrize("name", ["mae", "mocov3", "r3m", "supervised", "vipro"])
+def test_a_method_reads_its_config_once_when_built(name):
+  """Built from a recording config, a method reads nothing more when it is initialised or its
+  step traced (jax.eval_shape: no compile)."""
+  from vipro_jax import config_guard, methods, registry
+
+  cfg = registry.load(f"experiments.configs.{name}").get_config("tiny")
+  rec = config_guard.ReadRecorder(cfg)
+  method = methods.get(name)(rec)
+  assert isinstance(method, common.Method)
+  batch = next(method.make_data())
+  method.validate(batch)
+  read = set(rec.reads)
+  state = jax.eval_shape(method.init, jax.random.PRNGKey(0), batch)
+  _, metrics = jax.eval_shape(method.train_step, state, batch)
+  assert "loss" in metrics and rec.reads == read, sorted(rec.reads - read)
+
+
+def test_methods_get_names_the_valid_methods():
+  from vipro_jax import methods
+
+  assert methods.get("mocov3") is mocov3.MoCoV3Method
+  with pytest.raises(
+    ValueError,
+    match=r"unknown method 'nope'; valid: \['mae', 'mocov3', 'r3m', 'supervised', 'vipro'\]",
+  ):
+    methods.get("nope")
 
 
 def test_momentum_schedule_and_lars_masks():
@@ -137,8 +204,8 @@ def _check_vipro_from(stage1, mesh, tmp_path):
   config.log_every = 1
   config.num_steps = 60
   config.vipro.init_from = stage1
-  batch = next(vipro.make_data(config))
-  state = vipro.init(jax.random.PRNGKey(0), config, batch)
+  batch = next(vipro.ViProMethod(config).make_data())
+  state = vipro.ViProMethod(config).init(jax.random.PRNGKey(0), batch)
   _, exported, _ = load_exported_encoder(stage1)
   jax.tree_util.tree_map(
     np.testing.assert_array_equal, jax.device_get(state.params["backbone"]), exported["params"]
@@ -149,7 +216,7 @@ def _check_vipro_from(stage1, mesh, tmp_path):
     exported["batch_stats"],
   )
   wd = str(tmp_path / "vipro")
-  final = loop.train(vipro, config, wd, mesh=mesh, progress=False)
+  final = loop.train(vipro.ViProMethod, config, wd, mesh=mesh, progress=False)
   _assert_falls(wd)
   rows = read_metrics(wd)
   assert rows[-1]["loss_td"] < rows[0]["loss_td"] and rows[-1]["loss_vs"] < rows[0]["loss_vs"]
@@ -163,53 +230,55 @@ def test_vipro_bad_checkpoint_and_bad_frames(stage1_export, mesh, tmp_path):
   stage1 = stage1_export
   config = vipro_cfg.get_config("tiny")
   config.vipro.init_from = stage1
-  batch = next(vipro.make_data(config))
+  batch = next(vipro.ViProMethod(config).make_data())
   wrong = vipro_cfg.get_config("tiny")
   wrong.vipro.init_from = stage1
   wrong.model.arch = "resnet34"
   with pytest.raises(ValueError, match="holds a 'resnet10' encoder"):
-    loop.train(vipro, wrong, str(tmp_path / "w1"), mesh=mesh, progress=False)
+    loop.train(vipro.ViProMethod, wrong, str(tmp_path / "w1"), mesh=mesh, progress=False)
   assert not os.path.exists(tmp_path / "w1" / "checkpoints" / "1")
   wrong.model.arch, wrong.model.width = "resnet10", 16
   with pytest.raises(ValueError, match="width=8"):
-    vipro.init(jax.random.PRNGKey(0), wrong, batch)
+    vipro.ViProMethod(wrong).init(jax.random.PRNGKey(0), batch)
   missing = vipro_cfg.get_config("tiny")
   missing.vipro.init_from = str(tmp_path / "nothing_here")
   with pytest.raises(FileNotFoundError, match="init_from"):
-    vipro.init(jax.random.PRNGKey(0), missing, batch)
+    vipro.ViProMethod(missing).init(jax.random.PRNGKey(0), batch)
   n4 = vipro_cfg.get_config("tiny")
   n4.vipro.num_frames = 4
   with pytest.raises(ValueError, match=r"num_frames=4 .* N=3"):
-    vipro.validate(n4, batch)
+    vipro.ViProMethod(n4).validate(batch)
   bad = dict(batch, order=batch["order"][:, ::-1] * 0)
   with pytest.raises(ValueError, match="permutations"):
-    vipro.validate(config, bad)
+    vipro.ViProMethod(config).validate(bad)
   bad = dict(batch, pseudo_label=batch["pseudo_label"] + 100)
   with pytest.raises(ValueError, match="num_classes"):
-    vipro.validate(config, bad)
+    vipro.ViProMethod(config).validate(bad)
   off = vipro_cfg.get_config("tiny")
   off.vipro.use_vs = off.vipro.use_td = False
   with pytest.raises(ValueError, match="both off"):
-    vipro.validate(off, batch)
+    vipro.ViProMethod(off).validate(batch)
 
 
 def test_supervised_tiny_trains(mesh, tmp_path):
   config = sup_cfg.get_config("tiny")
-  final = loop.train(supervised, config, str(tmp_path), mesh=mesh, progress=False)
+  final = loop.train(supervised.SupervisedMethod, config, str(tmp_path), mesh=mesh, progress=False)
   _assert_falls(str(tmp_path), 0.8)
   assert final["accuracy"] > 1 / 6
-  batch = next(supervised.make_data(config))
+  batch = next(supervised.SupervisedMethod(config).make_data())
   with pytest.raises(ValueError, match="'label'"):
-    supervised.validate(config, dict(batch, label=batch["label"] + 6))
+    supervised.SupervisedMethod(config).validate(dict(batch, label=batch["label"] + 6))
   with pytest.raises(ValueError, match="dtype uint8"):
-    supervised.validate(config, dict(batch, image=batch["image"].astype(np.float32)))
+    supervised.SupervisedMethod(config).validate(
+      dict(batch, image=batch["image"].astype(np.float32))
+    )
   with pytest.raises(ValueError, match="4 dims"):
-    supervised.validate(config, dict(batch, image=batch["image"][0]))
+    supervised.SupervisedMethod(config).validate(dict(batch, image=batch["image"][0]))
 
 
 def test_mae_tiny_trains(mesh, tmp_path):
   config = mae_cfg.get_config("tiny")
-  loop.train(mae, config, str(tmp_path), mesh=mesh, progress=False)
+  loop.train(mae.MAEMethod, config, str(tmp_path), mesh=mesh, progress=False)
   _assert_falls(str(tmp_path))
   model, variables, meta = load_exported_encoder(os.path.join(tmp_path, "encoder"))
   assert meta["arch"] == "vit_tiny_patch16" and meta["model_kwargs"]["patch_size"] == 8
@@ -223,43 +292,43 @@ def test_mae_tiny_trains(mesh, tmp_path):
   wrong = mae_cfg.get_config("tiny")
   wrong.model.arch = "resnet18"
   with pytest.raises(ValueError, match="ViT"):
-    mae.validate(wrong, next(mae.make_data(config)))
+    mae.MAEMethod(wrong).validate(next(mae.MAEMethod(config).make_data()))
 
 
 def test_r3m_tiny_trains(mesh, tmp_path):
   config = r3m_cfg.get_config("tiny")
-  loop.train(r3m, config, str(tmp_path), mesh=mesh, progress=False)
+  loop.train(r3m.R3MMethod, config, str(tmp_path), mesh=mesh, progress=False)
   _assert_falls(str(tmp_path))
-  batch = next(r3m.make_data(config))
+  batch = next(r3m.R3MMethod(config).make_data())
   with pytest.raises(ValueError, match="5"):
-    r3m.validate(config, dict(batch, frames=batch["frames"][:, :3]))
+    r3m.R3MMethod(config).validate(dict(batch, frames=batch["frames"][:, :3]))
   with pytest.raises(ValueError, match="lang_dim"):
-    r3m.validate(config, dict(batch, lang=np.zeros((8, 7), np.float32)))
+    r3m.R3MMethod(config).validate(dict(batch, lang=np.zeros((8, 7), np.float32)))
 
 
 def test_bad_batches_fail_validation():
   mc = mocov3_cfg.get_config("tiny")
-  b = next(mocov3.make_data(mc))
+  b = next(mocov3.MoCoV3Method(mc).make_data())
   with pytest.raises(ValueError, match="missing key 'image'"):
-    mocov3.validate(mc, {"frames": b["image"]})
+    mocov3.MoCoV3Method(mc).validate({"frames": b["image"]})
   with pytest.raises(ValueError, match="dtype uint8"):
-    mocov3.validate(mc, {"image": b["image"].astype(np.float32)})
+    mocov3.MoCoV3Method(mc).validate({"image": b["image"].astype(np.float32)})
   with pytest.raises(ValueError, match="RGB"):
-    mocov3.validate(mc, {"image": b["image"][..., :1]})
+    mocov3.MoCoV3Method(mc).validate({"image": b["image"][..., :1]})
   rc = r3m_cfg.get_config("tiny")
-  rb = next(r3m.make_data(rc))
+  rb = next(r3m.R3MMethod(rc).make_data())
   assert rb["frames"].shape[1] == 5
-  r3m.validate(rc, rb)
+  r3m.R3MMethod(rc).validate(rb)
   with pytest.raises(ValueError, match="R3M needs 5"):
-    r3m.validate(rc, dict(rb, frames=rb["frames"][:, :3]))
+    r3m.R3MMethod(rc).validate(dict(rb, frames=rb["frames"][:, :3]))
   with pytest.raises(ValueError, match="lang_dim"):
-    r3m.validate(rc, dict(rb, lang=np.zeros((8, 7), np.float32)))
+    r3m.R3MMethod(rc).validate(dict(rb, lang=np.zeros((8, 7), np.float32)))
   ac = mae_cfg.get_config("tiny")
-  ab = next(mae.make_data(ac))
-  mae.validate(ac, ab)
+  ab = next(mae.MAEMethod(ac).make_data())
+  mae.MAEMethod(ac).validate(ab)
   ac.model.arch = "resnet18"
   with pytest.raises(ValueError, match="ViT"):
-    mae.validate(ac, ab)
+    mae.MAEMethod(ac).validate(ab)
 
 
 def test_paper_configs_follow_protocol():
@@ -316,52 +385,52 @@ def test_paper_epochs_count_the_data_actually_built(tmp_path):
   ego = _manifest(tmp_path / "ego", clips_written=10_000, frames_written=30_000)
   c = mocov3_cfg.get_config("paper")
   c.data.data_dir = ego
-  r = mocov3.resolve_config(c)
+  r = mocov3.MoCoV3Method.resolve_config(c)
   assert r.num_steps == 100 * (30_000 // 4096) and r.data.num_examples == 30_000
   assert r.optim.warmup_steps * 10 == r.num_steps and c.num_steps == 0  # input left as it was
   v = vipro_cfg.get_config("paper")
   v.data.data_dir = ego
-  rv = vipro.resolve_config(v)
+  rv = vipro.ViProMethod.resolve_config(v)
   assert (rv.num_steps, rv.optim.warmup_steps) == (20 * (10_000 // 512), 10_000 // 512)
   m = mae_cfg.get_config("paper")
   m.data.data_dir = ego
-  assert mae.resolve_config(m).num_steps == 400 * (30_000 // 4096)
+  assert mae.MAEMethod.resolve_config(m).num_steps == 400 * (30_000 // 4096)
   s = sup_cfg.get_config("paper")
   s.data.data_dir = _manifest(tmp_path / "inet", records_written=1_281_167)
-  rs = supervised.resolve_config(s)
+  rs = supervised.SupervisedMethod.resolve_config(s)
   assert (rs.num_steps, rs.optim.warmup_steps) == (90 * 1251, 5 * 1251)
   # Fixed-step variants are untouched; an epoch count needs records data.
   t = mocov3_cfg.get_config("tiny")
-  assert mocov3.resolve_config(t) is t
+  assert mocov3.MoCoV3Method.resolve_config(t) is t
   c.data.source = "synthetic"
   with pytest.raises(ValueError, match="set config.num_steps"):
-    mocov3.resolve_config(c)
+    mocov3.MoCoV3Method.resolve_config(c)
   c.data.source, c.data.data_dir = "records", _manifest(tmp_path / "few", frames_written=100)
   with pytest.raises(ValueError, match="less than one batch"):
-    mocov3.resolve_config(c)
+    mocov3.MoCoV3Method.resolve_config(c)
 
 
 def test_vipro_per_frame_labels_and_masks_are_validated():
   config = vipro_cfg.get_config("tiny")
-  batch = next(vipro.make_data(config))
+  batch = next(vipro.ViProMethod(config).make_data())
   b, n = batch["order"].shape
   assert vipro_cfg.get_config("paper").vipro.per_frame_labels
   pf = vipro_cfg.get_config("tiny")
   pf.vipro.per_frame_labels = True
   with pytest.raises(ValueError, match="frame_pseudo_label"):
-    vipro.validate(pf, batch)  # per-clip labels only: say what is missing
+    vipro.ViProMethod(pf).validate(batch)  # per-clip labels only: say what is missing
   lab = np.repeat(batch["pseudo_label"][:, None], n, 1)
   good = dict(batch, frame_pseudo_label=lab, frame_pseudo_mask=np.ones((b, n), bool))
-  vipro.validate(pf, good)
+  vipro.ViProMethod(pf).validate(good)
   with pytest.raises(ValueError, match="negative label"):
-    vipro.validate(pf, dict(good, frame_pseudo_label=lab - 1 - lab.max()))
+    vipro.ViProMethod(pf).validate(dict(good, frame_pseudo_label=lab - 1 - lab.max()))
   with pytest.raises(ValueError, match="negative label"):
-    vipro.validate(config, dict(batch, pseudo_label=batch["pseudo_label"] * 0 - 1))
+    vipro.ViProMethod(config).validate(dict(batch, pseudo_label=batch["pseudo_label"] * 0 - 1))
   with pytest.raises(ValueError, match="frame_pseudo_mask"):
-    vipro.validate(pf, dict(good, frame_pseudo_mask=np.ones((b,), bool)))
+    vipro.ViProMethod(pf).validate(dict(good, frame_pseudo_mask=np.ones((b,), bool)))
   with pytest.raises(ValueError, match="image_hw"):
-    vipro.validate(config, dict(batch, image_hw=np.full((b, 2), 1000, np.int32)))
+    vipro.ViProMethod(config).validate(dict(batch, image_hw=np.full((b, 2), 1000, np.int32)))
   bad_head = vipro_cfg.get_config("tiny")
   bad_head.vipro.order_head = "pairs"
   with pytest.raises(ValueError, match="order_head"):
-    vipro.validate(bad_head, batch)
+    vipro.ViProMethod(bad_head).validate(batch)

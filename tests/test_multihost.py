@@ -108,16 +108,17 @@ def _overrides(data_dir):
 # One process, two devices, fed the global batches of the two-process job: process i's half
 # (the loader with process_index=i, process_count=2) on device i.
 _REFERENCE = textwrap.dedent("""
-  import sys, types
+  import sys
   import numpy as np
   from absl import flags
   from experiments import pretrain
+  from vipro_jax import methods
   from vipro_jax.train import loop
   from vipro_jax.data import loaders
 
   flags.FLAGS(sys.argv)  # pretrain's own flags: --config, --config.*, --workdir
   config, workdir = pretrain._CONFIG.value, pretrain._WORKDIR.value
-  base = pretrain.load_method(config.method)
+  base = methods.get(config.method)
 
   def halves_ids(pi):
     it = loaders.frame_loader(config.data.data_dir, config.batch_size // 2, config.data.image_size,
@@ -127,17 +128,15 @@ _REFERENCE = textwrap.dedent("""
   a, b = halves_ids(0), halves_ids(1)
   assert a and b and not (a & b), "the two processes' records overlap"
 
-  def make_data(cfg, *, start_step=0, process_index=0, process_count=1):
-    its = [base.make_data(cfg, start_step=start_step, process_index=i, process_count=2)
-           for i in range(2)]
-    while True:
-      parts = [next(it) for it in its]
-      yield {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+  class TwoHostReference(base):
+    def make_data(self, *, start_step=0, process_index=0, process_count=1):
+      its = [base.make_data(self, start_step=start_step, process_index=i, process_count=2)
+             for i in range(2)]
+      while True:
+        parts = [next(it) for it in its]
+        yield {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
-  method = types.SimpleNamespace(**{k: getattr(base, k) for k in
-                                    ("init", "train_step", "validate")})
-  method.make_data, method.__name__ = make_data, "two_host_reference"
-  loop.train(method, config, workdir, progress=False)
+  loop.train(TwoHostReference, config, workdir, progress=False)
 """)
 
 

@@ -62,7 +62,7 @@ def test_methods_table_is_every_method_module_and_every_config_names_one():
   modules = {i.name for i in pkgutil.iter_modules(m.__path__) if i.name != "common"}
   assert set(METHODS) == modules
   for name in METHODS:  # each method's config file names it
-    assert METHODS.get(name).__name__ == f"vipro_jax.methods.{name}"
+    assert METHODS.get(name).__module__ == f"vipro_jax.methods.{name}"
     cfg = registry.load(f"experiments.configs.{name}").get_config("tiny")
     assert cfg.method == name
   # (not experiments.pretrain in-process: its absl flags clash with other entry points' in one

@@ -29,7 +29,7 @@ def _flat(tree):
 @pytest.fixture(scope="module")
 def straight_run(tmp_path_factory):
   wd = str(tmp_path_factory.mktemp("straight"))
-  final = loop.train(toy_method, toy_method.get_config(), wd, progress=False)
+  final = loop.train(toy_method.Toy, toy_method.get_config(), wd, progress=False)
   return wd, final
 
 
@@ -51,9 +51,9 @@ def test_run_writes_config_metrics_checkpoints_and_encoder(straight_run):
 def test_resume_is_exact(tmp_path, straight_run):
   wd = str(tmp_path / "resumed")
   cfg = toy_method.get_config()
-  first = loop.train(toy_method, cfg, wd, progress=False, stop_after=3)
+  first = loop.train(toy_method.Toy, cfg, wd, progress=False, stop_after=3)
   assert first["step"] == 3 and not os.path.exists(os.path.join(wd, "encoder"))
-  loop.train(toy_method, cfg, wd, progress=False)
+  loop.train(toy_method.Toy, cfg, wd, progress=False)
   a, _ = _params(straight_run[0])
   b, _ = _params(wd)
   np.testing.assert_array_equal(_flat(a), _flat(b))
@@ -62,12 +62,13 @@ def test_resume_is_exact(tmp_path, straight_run):
 def test_sharded_step_matches_single_device():
   assert jax.device_count() == 8, "conftest forces 8 CPU devices"
   cfg = toy_method.get_config()
-  batch = next(toy_method.make_data(cfg))
+  method = toy_method.Toy(cfg)
+  batch = next(method.make_data())
   results = []
   for devices in (jax.devices()[:1], jax.devices()):
     mesh = sharding.make_mesh(devices)
-    state = loop.init_state(toy_method, cfg, batch, mesh)
-    step = loop.make_train_step(toy_method, cfg, mesh)
+    state = loop.init_state(method, cfg, batch, mesh)
+    step = loop.make_train_step(method, mesh)
     for _ in range(2):
       state, metrics, _ = step(state, sharding.shard_batch(batch, mesh))
     results.append(
@@ -84,7 +85,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
   cfg.nan_at_step = 3  # steps 0..2 are fine; step index 3 (the 4th) is NaN
   wd = str(tmp_path / "nan")
   with pytest.raises(loop.NonFiniteLossError, match="step 4") as e:
-    loop.train(toy_method, cfg, wd, progress=False)
+    loop.train(toy_method.Toy, cfg, wd, progress=False)
   assert "loss" in str(e.value)
   assert Checkpointer(os.path.join(wd, "checkpoints")).latest_step() == 2
 
@@ -97,22 +98,22 @@ def test_bad_config_stops_before_work(tmp_path, key, value, match):
   cfg = toy_method.get_config()
   cfg[key] = value
   with pytest.raises(loop.ConfigError, match=match):
-    loop.train(toy_method, cfg, str(tmp_path / "bad"), progress=False)
+    loop.train(toy_method.Toy, cfg, str(tmp_path / "bad"), progress=False)
   assert not os.path.exists(tmp_path / "bad" / "checkpoints")
 
 
 def test_trainer_refuses_a_changed_config_and_logs_an_allowed_one(tmp_path):
   wd = str(tmp_path / "run")
   cfg = toy_method.get_config()
-  loop.train(toy_method, cfg, wd, progress=False, stop_after=2)
+  loop.train(toy_method.Toy, cfg, wd, progress=False, stop_after=2)
   changed = toy_method.get_config()
   changed.log_every = 3
   changed.lr = 0.1
   with pytest.raises(loop.ConfigMismatchError, match=r"lr: 0\.05 -> 0\.1.*log_every: 2 -> 3"):
-    loop.train(toy_method, changed, wd, progress=False, allow_config_change=["log_every"])
+    loop.train(toy_method.Toy, changed, wd, progress=False, allow_config_change=["log_every"])
   assert json.load(open(os.path.join(wd, "config.json")))["log_every"] == 2  # untouched
   changed.lr = 0.05
-  final = loop.train(toy_method, changed, wd, progress=False, allow_config_change=["log_every"])
+  final = loop.train(toy_method.Toy, changed, wd, progress=False, allow_config_change=["log_every"])
   assert final["step"] == 6
   assert json.load(open(os.path.join(wd, "config.json")))["log_every"] == 3
   (line,) = config_guard.read_changes(wd)
@@ -126,7 +127,7 @@ def test_trainer_refuses_overrides_it_does_not_read(tmp_path):
   cfg.unused_knob = 3  # a key nothing in the toy method reads
   wd = str(tmp_path / "w")
   with pytest.raises(loop.ConfigError) as e:
-    loop.train(toy_method, cfg, wd, progress=False, overrides=["unused_knob", "lr", "seed"])
+    loop.train(toy_method.Toy, cfg, wd, progress=False, overrides=["unused_knob", "lr", "seed"])
   msg = str(e.value)
   assert "--config.unused_knob" in msg and "--config.lr" not in msg and "--config.seed" not in msg
   assert not os.path.exists(os.path.join(wd, "config.json"))  # stopped before any work
@@ -144,7 +145,7 @@ def test_resume_drops_metric_rows_past_the_checkpoint(tmp_path):
 
 def test_rerun_of_a_finished_run_keeps_its_final_metrics(straight_run):
   wd, final = straight_run
-  again = loop.train(toy_method, toy_method.get_config(), wd, progress=False)
+  again = loop.train(toy_method.Toy, toy_method.get_config(), wd, progress=False)
   on_disk = json.load(open(os.path.join(wd, "final_metrics.json")))
   assert on_disk.pop("schema") == results.SCHEMA and on_disk.pop("kind") == "pretrain"
   assert again == on_disk == final
@@ -159,8 +160,8 @@ def test_images_per_sec_counts_from_after_the_first_compile(tmp_path, monkeypatc
   monkeypatch.setattr(loop, "time", types.SimpleNamespace(time=lambda: clock[0]))
   real = loop.make_train_step
 
-  def timed_steps(method, config, mesh):
-    fn = real(method, config, mesh)
+  def timed_steps(method, mesh):
+    fn = real(method, mesh)
 
     def step(state, batch):
       clock[0] += 100.0 if clock[0] == 0 else 1.0
@@ -169,26 +170,24 @@ def test_images_per_sec_counts_from_after_the_first_compile(tmp_path, monkeypatc
     return step
 
   monkeypatch.setattr(loop, "make_train_step", timed_steps)
-  final = loop.train(toy_method, toy_method.get_config(), str(tmp_path / "w"), progress=False)
+  final = loop.train(toy_method.Toy, toy_method.get_config(), str(tmp_path / "w"), progress=False)
   # Steps 2-6 (5 x 16 images) in 5 s; counted from the start it would be 96 / 105 s.
   assert final["images_per_sec"] == pytest.approx(16.0)
 
 
 def test_ctrl_c_mid_run_names_the_step_and_the_kept_checkpoint(tmp_path):
   import signal
-  import types
 
-  def make_data(config, **kw):
-    for i, b in enumerate(toy_method.make_data(config, **kw)):
-      if i == 4:
-        raise KeyboardInterrupt
-      yield b
+  class Interrupted(toy_method.Toy):
+    def make_data(self, **kw):
+      for i, b in enumerate(super().make_data(**kw)):
+        if i == 4:
+          raise KeyboardInterrupt
+        yield b
 
-  method = types.SimpleNamespace(**{k: getattr(toy_method, k) for k in dir(toy_method)})
-  method.make_data = make_data
   wd = str(tmp_path / "w")
   with pytest.raises(loop.TrainInterrupted) as e:
-    loop.train(method, toy_method.get_config(), wd, progress=False)
+    loop.train(Interrupted, toy_method.get_config(), wd, progress=False)
   assert (e.value.step, e.value.checkpoint_step) == (4, 4)
   assert isinstance(e.value, KeyboardInterrupt)
   assert "after step 4 of 6" in e.value.message and "checkpoint step 4" in e.value.message

@@ -319,7 +319,7 @@ class ReadRecorder:
     return self._cfg.to_dict()
 
   def to_json_best_effort(self, **kw):
-    """``ConfigDict.to_json_best_effort`` (not recorded: used for cache keys).
+    """``ConfigDict.to_json_best_effort`` (not recorded: writing the config reads no setting).
 
     Args:
       **kw: passed to ``ConfigDict.to_json_best_effort``.

@@ -170,61 +170,99 @@ def _images(seed: int, batch: int, size: int) -> np.ndarray:
   return np.random.default_rng(seed).integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
 
 
-_STEPS: dict = {}
-_INITS: dict = {}
-
-
-def train_step_fn(c):
-  """One jitted ``mocov3.train_step`` per config (state donated), shared by the throughput row and
-  the check when their configs agree (one compile in ``--smoke --train_dtype=float32``).
+class Trainer:
+  """One MoCo-v3 method of a config (`train_config`), its jitted init and step (state donated),
+  built on first use: the throughput row and the check share one when their configs agree (one
+  compile in ``--smoke --train_dtype=float32``).
 
   Args:
-    c: the MoCo-v3 config (`train_config`).
+    config: the MoCo-v3 config.
+  """
+
+  def __init__(self, config):
+    self.config = config
+    self._method = self._step = self._init = None
+
+  def _build(self):
+    import jax
+
+    from vipro_jax import methods
+
+    if self._method is None:
+      self._method = methods.get("mocov3")(self.config)
+      self._step = jax.jit(self._method.train_step, donate_argnums=(0,))
+      # one compile of the whole init instead of many eager dispatches
+      self._init = jax.jit(self._method.init)
+    return self._method
+
+  def step(self, state, batch):
+    """``train_step(state, batch) -> (state, metrics)``, jitted, the state donated."""
+    self._build()
+    return self._step(state, batch)
+
+  def init_state(self, device):
+    """A fresh state (``PRNGKey(0)``) on ``device``."""
+    import jax
+
+    method = self._build()
+    example = {"image": _images(0, 2, self.config.data.image_size)}
+    with jax.default_device(device):
+      try:
+        return self._init(jax.random.PRNGKey(0), example)
+      except Exception:  # pylint: disable=broad-except  (a method whose init is not traceable)
+        return method.init(jax.random.PRNGKey(0), example)
+
+
+def check_config(args):
+  """The config of check (d): f32, ``--check_batch`` (and ``--check_image_size`` when not smoke).
+
+  Args:
+    args: the parsed flags (`parse_args`).
 
   Returns:
-    ``step(state, batch) -> (state, metrics)``, cached by the config's JSON.
+    The ConfigDict.
   """
-  import jax
-
-  from vipro_jax.methods import mocov3
-
-  key = c.to_json()
-  if key not in _STEPS:
-    _STEPS[key] = jax.jit(lambda s, b: mocov3.train_step(s, b, c), donate_argnums=(0,))
-  return _STEPS[key]
-
-
-def _init_state(c, device):
-  import jax
-
-  from vipro_jax.methods import mocov3
-
-  example = {"image": _images(0, 2, c.data.image_size)}
-  key = c.to_json()
-  if key not in _INITS:  # jitted once per config: one compile instead of many eager dispatches
-    _INITS[key] = jax.jit(lambda k: mocov3.init(k, c, example))
-  with jax.default_device(device):
-    try:
-      return _INITS[key](jax.random.PRNGKey(0))
-    except Exception:  # pylint: disable=broad-except  (a method whose init is not traceable)
-      return mocov3.init(jax.random.PRNGKey(0), c, example)
+  c = train_config(args.smoke, args.check_batch, "float32")
+  if not args.smoke:
+    c.data.image_size, c.aug.out_size = (
+      args.check_image_size + args.check_image_size // 8,
+      args.check_image_size,
+    )
+  return c
 
 
-def bench_train(args, acc, rows: list) -> None:
+def trainers(args) -> tuple[Trainer, Trainer]:
+  """The trainers of row (a) and check (d): one object when their configs are equal.
+
+  Args:
+    args: the parsed flags (`parse_args`).
+
+  Returns:
+    ``(trainer of (a), trainer of (d))``.
+  """
+  a = train_config(args.smoke, args.train_batch, args.train_dtype)
+  d = check_config(args)
+  ta = Trainer(a)
+  return ta, (ta if a.to_dict() == d.to_dict() else Trainer(d))
+
+
+def bench_train(args, acc, rows: list, trainer: Trainer | None = None) -> None:
   """Row (a): MoCo-v3 train-step throughput on the accelerator (batch built on the device).
 
   Args:
     args: the parsed flags (`parse_args`).
     acc: the accelerator `jax.Device`.
     rows: the result rows; one row dict is appended.
+    trainer: the row's `Trainer` (default: one of `train_config` from the flags).
   """
   import jax
   import jax.numpy as jnp
 
-  c = train_config(args.smoke, args.train_batch, args.train_dtype)
+  trainer = trainer or trainers(args)[0]
+  c = trainer.config
   arch = f"{c.model.arch} w{c.model.width}"
   size = c.data.image_size
-  state = _init_state(c, acc)
+  state = trainer.init_state(acc)
   with jax.default_device(acc):
 
     @jax.jit
@@ -234,7 +272,7 @@ def bench_train(args, acc, rows: list) -> None:
       }
 
     batch = make_batch(jax.random.PRNGKey(1))
-  step = train_step_fn(c)
+  step = trainer.step
   holder = {"state": state}
 
   def run():
@@ -260,7 +298,7 @@ def _short(dtype: str) -> str:
   return {"float32": "f32", "bfloat16": "bf16"}.get(dtype, dtype)
 
 
-def check_train(args, acc, cpu, rows: list) -> None:
+def check_train(args, acc, cpu, rows: list, trainer: Trainer | None = None) -> None:
   """Check (d): one f32 train step on the accelerator vs the CPU, same state and batch.
 
   Args:
@@ -269,18 +307,15 @@ def check_train(args, acc, cpu, rows: list) -> None:
     cpu: a CPU `jax.Device`.
     rows: the result rows; one row dict is appended (ok when loss, update norm and update agree
       within `TOL`).
+    trainer: the check's `Trainer` (default: one of `check_config`).
   """
   import jax
 
-  c = train_config(args.smoke, args.check_batch, "float32")
-  if not args.smoke:
-    c.data.image_size, c.aug.out_size = (
-      args.check_image_size + args.check_image_size // 8,
-      args.check_image_size,
-    )
-  state = jax.device_get(_init_state(c, cpu))  # host copy: each device gets fresh buffers
+  trainer = trainer or Trainer(check_config(args))
+  c = trainer.config
+  state = jax.device_get(trainer.init_state(cpu))  # host copy: each device gets fresh buffers
   batch = {"image": _images(2, c.batch_size, c.data.image_size)}
-  step = train_step_fn(c)
+  step = trainer.step
   out = {}
   # f32 at full precision on the accelerator (GPUs default to TF32/bf16 passes for f32 matmuls);
   # XLA:CPU is always full precision, and the context would only force a second compile there.
@@ -685,10 +720,14 @@ def main(argv=None) -> list:
   if not args.skip_features:
     plan.append(("(b) features", lambda rows: bench_features(args, acc, cpu, rows)))
   if not args.skip_train:
+    t_a, t_d = trainers(args)  # nothing built yet: each row builds (and compiles) in its own try
     plan.append(
-      (f"(a) train mocov3 {_short(args.train_dtype)}", lambda rows: bench_train(args, acc, rows))
+      (
+        f"(a) train mocov3 {_short(args.train_dtype)}",
+        lambda rows: bench_train(args, acc, rows, t_a),
+      )
     )
-    plan.append(("(d) train f32 acc-vs-cpu", lambda rows: check_train(args, acc, cpu, rows)))
+    plan.append(("(d) train f32 acc-vs-cpu", lambda rows: check_train(args, acc, cpu, rows, t_d)))
   if not args.skip_mjx:
     plan.append((f"(c) mjx {args.mjx_task}", lambda rows: bench_mjx(args, acc, rows)))
   if args.ppo:

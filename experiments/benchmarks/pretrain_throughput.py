@@ -45,30 +45,27 @@ def _config(method: str):
   cfg.data.image_size = int(round(FLAGS.image_size * 1.15))
   cfg.aug.out_size = FLAGS.image_size
   cfg.model.dtype = FLAGS.dtype
-  if method == "mae":
+  if cfg.model.arch.startswith("vit"):  # MAE
     cfg.model.arch = FLAGS.vit_arch
   else:
     cfg.model.arch, cfg.model.width = FLAGS.arch, FLAGS.width
-  if method == "vipro":
-    cfg.data.num_classes = cfg.vipro.num_classes
-  if method == "r3m":
-    cfg.data.lang_dim = cfg.r3m.lang_dim
-  if method == "supervised":
-    cfg.data.num_classes = cfg.supervised.num_classes
+  own = cfg[method]  # the method's section: the synthetic data matches its heads
+  for key in ("num_classes", "lang_dim"):
+    if key in own:
+      cfg.data[key] = own[key]
   return cfg
 
 
-def images_per_batch(method: str, batch: dict) -> int:
+def images_per_batch(batch: dict) -> int:
   """Images in one batch of a method (every frame of every clip for the video methods).
 
   Args:
-    method: the method name.
     batch: one batch of its data (``"frames"`` [B, N, ...] for vipro/r3m, else ``"image"``).
 
   Returns:
     The image count.
   """
-  if method in ("vipro", "r3m"):
+  if "frames" in batch:
     return int(np.prod(batch["frames"].shape[:2]))
   return int(batch["image"].shape[0])
 
@@ -77,23 +74,22 @@ def time_method(method: str) -> dict:
   """Times the method's jitted train step (sizes and dtype from the flags) on one batch.
 
   Args:
-    method: a `vipro_jax.methods.METHODS` name.
+    method: a `vipro_jax.methods.get` name.
 
   Returns:
     The row: method, arch, image_size, batch_images, dtype, step_s (mean over ``--steps``),
     images_per_s, compile_s, loss, device, num_devices.
   """
-  from vipro_jax.methods import METHODS
+  from vipro_jax import methods
   from vipro_jax.train import loop, sharding
 
-  mod = METHODS.get(method)
   cfg = _config(method)
+  built = methods.get(method)(cfg)
   mesh = sharding.make_mesh()
-  data = mod.make_data(cfg)
-  batch = next(data)
-  mod.validate(cfg, batch)
-  state = loop.init_state(mod, cfg, batch, mesh)
-  step = loop.make_train_step(mod, cfg, mesh)
+  batch = next(built.make_data())
+  built.validate(batch)
+  state = loop.init_state(built, cfg, batch, mesh)
+  step = loop.make_train_step(built, mesh)
   sb = sharding.shard_batch(batch, mesh)
   t0 = time.perf_counter()
   state, metrics, _ = step(state, sb)
@@ -104,7 +100,7 @@ def time_method(method: str) -> dict:
     state, metrics, _ = step(state, sb)
   jax.block_until_ready((state, metrics))
   dt = (time.perf_counter() - t0) / FLAGS.steps
-  n = images_per_batch(method, batch)
+  n = images_per_batch(batch)
   return {
     "method": method,
     "arch": cfg.model.arch,

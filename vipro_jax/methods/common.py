@@ -1,13 +1,15 @@
-"""Pieces every pre-training method shares: backbone from config, optimisers and schedules (optax),
-batch validation and the data source switch (synthetic / records). The encoder export a state
-carries (`ApplyFn`, `backbone_export`) lives in `vipro_jax.train.state`.
+"""Pieces every pre-training method shares: `Method`, the base of every method (its settings bound
+once), the backbone from config, optimisers and schedules (optax), batch validation and the data
+source switch (synthetic / records). The train state (`TrainState`, `ApplyFn`) lives in
+`vipro_jax.train.state`.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import os
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -148,41 +150,27 @@ def make_schedule(config) -> optax.Schedule:
   return optax.warmup_cosine_decay_schedule(0.0, lr, warmup, config.num_steps, 0.0)
 
 
-_TX_CACHE: dict = {}
+def make_optimizer(config, params=None) -> optax.GradientTransformation:
+  """The optax transformation of config.optim.
 
-
-def make_optimizer(config, params) -> optax.GradientTransformation:
-  """The optax transformation of config.optim for `params`.
-
-  Memoised on (config, parameter tree): `TrainState.tx` is a static pytree field compared by
-  identity, so two states built from one config must share one `tx` object for a jitted step to be
-  reused rather than recompiled (resume in-process, tests, benchmarks).
+  Built once per `Method` (it is `TrainState.tx`, a static field of the state: one object for the
+  method's whole run, so the jitted step sees one state structure).
 
   Args:
-    config: a method config (``optim``).
-    params: the parameter pytree (for the weight-decay mask).
+    config: a method config (``optim``, and the schedule's keys).
+    params: a parameter pytree for the weight-decay mask; None (the default): the mask is
+      `weight_decay_mask` applied by optax to the parameters it is given (the same mask).
 
   Returns:
     The optax ``GradientTransformation``.
   """
-  key = (
-    config.to_json_best_effort(sort_keys=True),
-    jax.tree_util.tree_structure(params),
-    tuple(np.shape(p) for p in jax.tree_util.tree_leaves(params)),
-  )
-  if key not in _TX_CACHE:
-    _TX_CACHE[key] = _build_optimizer(config, params)
-  elif hasattr(config, "reads"):
-    # A config_guard.ReadRecorder: build once more (cheap, no arrays) so that the keys the
-    # optimiser reads are recorded, and return the cached object.
-    _build_optimizer(config, params)
-  return _TX_CACHE[key]
+  return _build_optimizer(config, params)
 
 
 def _build_optimizer(config, params) -> optax.GradientTransformation:
   o = config.optim
   sched = make_schedule(config)
-  mask = weight_decay_mask(params)
+  mask = weight_decay_mask if params is None else weight_decay_mask(params)
   name = o.name
   if name == "lars":
     # optax.lars = decayed weights -> trust ratio -> lr -> momentum (PyTorch MoCo-v3 applies the
@@ -409,52 +397,6 @@ def make_data(
 
 
 # ------------------------------------------------------------------------------- epochs -> steps
-def data_maker(kind: str, num_frames: int | Callable[[Any], int] | None = None):
-  """A method's ``make_data``: :func:`make_data` of one ``kind``.
-
-  Args:
-    kind: "frames", "clips" or "r3m" (see :func:`make_data`).
-    num_frames: frames per example (clips, r3m): an int, or a function of the config.
-
-  Returns:
-    ``make_data(config, *, start_step=0, process_index=0, process_count=1) -> Iterator[dict]``.
-  """
-
-  def method_make_data(config, *, start_step=0, process_index=0, process_count=1):
-    n = num_frames(config) if callable(num_frames) else num_frames
-    extra = {} if n is None else {"num_frames": int(n)}
-    return make_data(
-      config,
-      kind,
-      start_step=start_step,
-      process_index=process_index,
-      process_count=process_count,
-      **extra,
-    )
-
-  method_make_data.__doc__ = f"Batches of {kind!r} for this method (`common.make_data`)."
-  return method_make_data
-
-
-def epochs_resolver(unit: str):
-  """A method's ``resolve_config``: :func:`resolve_epochs` counting ``unit`` of the data.
-
-  Args:
-    unit: what one example is in the dataset manifest ("frames" or "clips").
-
-  Returns:
-    ``resolve_config(config) -> config`` with ``config.epochs`` turned into steps.
-  """
-
-  def resolve_config(config):
-    return resolve_epochs(config, unit)
-
-  resolve_config.__doc__ = (
-    f"`config.epochs` -> steps over the {unit} of config.data.data_dir (`common.resolve_epochs`)."
-  )
-  return resolve_config
-
-
 def dataset_size(data_dir: str, unit: str) -> int:
   """Examples in a built dataset, from its manifest.json: unit "frames" (every stored frame) or
   "clips" (records). Image folders: one frame per record.
@@ -603,6 +545,157 @@ def base_config() -> ml_collections.ConfigDict:
     )
   )
   return c
+
+
+# ----------------------------------------------------------------------------------------- Method
+class Method:
+  """A pre-training method with its settings bound: ``Method(config)`` reads the config once.
+
+  What the training loop runs (the contract is in `vipro_jax.train.loop.train`):
+
+  * ``init(rng, example_batch) -> TrainState``;
+  * ``train_step(state, batch) -> (state, metrics)``: a function of arrays and pytrees only, every
+    setting bound at construction (jit it as it is: no config argument, nothing static);
+  * ``encoder(state) -> (arch, model_kwargs, variables)``: the frozen encoder to export;
+  * ``make_data(*, start_step, process_index, process_count)`` and ``validate(batch)``: host-side,
+    over the config the method was built from;
+  * the class method ``resolve_config(config)``, run before the method is built (epochs -> steps).
+
+  This base binds the keys every method shares: the backbone (``model``), its compute dtype, the
+  augmentation's ``aug.out_size`` / ``aug.crop_scale``, the learning-rate schedule and the optax
+  transformation (``optim``, ``num_steps``, ``batch_size``). A subclass reads its own section in
+  its ``__init__`` (raising ValueError on values it cannot use) and sets ``data_kind`` (what
+  :func:`make_data` builds), ``num_frames`` (frames per example of clip data) and ``epoch_unit``
+  (what ``config.epochs`` counts; None: the method trains by steps only).
+
+  Attributes:
+    config: the config it was built from (read by ``make_data`` and ``validate`` only).
+    arch, model_kwargs, backbone: ``config.model``'s backbone (its kwargs as exported).
+    dtype: the compute dtype.
+    out_size, crop_scale: the augmentation's output size and crop scale range.
+    schedule, tx: the learning-rate schedule and the optimiser (one object per method).
+    net: the method's Flax module (set by the subclass).
+  """
+
+  data_kind: str = "frames"
+  epoch_unit: str | None = "frames"
+  num_frames: int | None = None
+
+  def __init__(self, config):
+    self.config = config
+    self.arch = config.model.arch
+    self.backbone, self.model_kwargs = make_backbone(config)
+    self.dtype = compute_dtype(config)
+    self.out_size = config.aug.out_size
+    self.crop_scale = tuple(config.aug.crop_scale)
+    self.schedule = make_schedule(config)
+    self.tx = make_optimizer(config)
+
+  @classmethod
+  def resolve_config(cls, config):
+    """The config this method is built from: ``config.epochs`` turned into steps.
+
+    Args:
+      config: the run's config (or a ``config_guard.ReadRecorder`` of it).
+
+    Returns:
+      :func:`resolve_epochs` over ``epoch_unit``; without one, the plain config as given.
+    """
+    if cls.epoch_unit is None:
+      return config.unwrap() if isinstance(config, config_guard.ReadRecorder) else config
+    return resolve_epochs(config, cls.epoch_unit)
+
+  def make_data(self, *, start_step=0, process_index=0, process_count=1) -> Iterator[dict]:
+    """This method's batches (:func:`make_data` of ``data_kind``).
+
+    Args:
+      start_step: the first step's batch (resume).
+      process_index, process_count: this process's shard of the global batch.
+
+    Returns:
+      An iterator of host batch dicts.
+    """
+    extra = {} if self.num_frames is None else {"num_frames": int(self.num_frames)}
+    return make_data(
+      self.config,
+      self.data_kind,
+      start_step=start_step,
+      process_index=process_index,
+      process_count=process_count,
+      **extra,
+    )
+
+  def validate(self, batch) -> None:
+    """Checks one host batch; raises ValueError naming the key and shape that do not match.
+
+    Args:
+      batch: one host batch.
+    """
+    raise NotImplementedError
+
+  def init(self, rng, example_batch) -> _state.TrainState:
+    """A fresh train state.
+
+    Args:
+      rng: PRNG key of the initialisation.
+      example_batch: a host batch (shapes only).
+
+    Returns:
+      The `TrainState`.
+    """
+    raise NotImplementedError
+
+  def train_step(self, state, batch):
+    """One optimiser step.
+
+    Args:
+      state: the train state.
+      batch: the device batch (sharded on ``data``).
+
+    Returns:
+      ``(new state, {metric: scalar})``.
+    """
+    raise NotImplementedError
+
+  @functools.cached_property
+  def apply_fn(self) -> _state.ApplyFn:
+    """The states' ``apply_fn``: ``self.net`` (the subclass's Flax module) and the backbone it
+    holds; one object per method, so every state it makes has one structure (one trace)."""
+    return _state.ApplyFn(self.net, self.arch, self.model_kwargs)
+
+  def create_state(self, rng, params, batch_stats=None, extra=None) -> _state.TrainState:
+    """``TrainState.create`` with this method's ``apply_fn`` and optimiser.
+
+    Args:
+      rng: the state's base key.
+      params, batch_stats, extra: as in ``TrainState.create``.
+
+    Returns:
+      The state at step 0.
+    """
+    return _state.TrainState.create(
+      apply_fn=self.apply_fn,
+      params=params,
+      tx=self.tx,
+      rng=rng,
+      batch_stats=batch_stats,
+      extra=extra,
+    )
+
+  def encoder(self, state) -> tuple[str, dict, dict]:
+    """The encoder to export: the backbone (``params["backbone"]``).
+
+    Args:
+      state: a state of this method.
+
+    Returns:
+      ``(arch, model_kwargs, {"params", "batch_stats"})``.
+    """
+    return (
+      self.arch,
+      dict(self.model_kwargs),
+      {"params": state.params["backbone"], "batch_stats": state.batch_stats.get("backbone", {})},
+    )
 
 
 # Moved to vipro_jax.train.state (the loop's default export needs them, below every method).

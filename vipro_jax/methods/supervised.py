@@ -1,5 +1,6 @@
 """Supervised classification pre-training (the ImageNet-supervised baseline) over ``{"image":
-uint8[B, H, W, 3], "label": int32[B], optional "image_hw"}``; exports the backbone alone.
+uint8[B, H, W, 3], "label": int32[B], optional "image_hw"}``: `SupervisedMethod`, the training
+loop's method; exports the backbone alone.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import numpy as np
 from vipro_jax import augment, losses
 from vipro_jax.methods import common
 from vipro_jax.models.heads import LinearHead
-from vipro_jax.train.state import ApplyFn, TrainState
+from vipro_jax.train.state import TrainState
 
 
 class Classifier(nn.Module):
@@ -33,108 +34,92 @@ class Classifier(nn.Module):
     return self.head(self.backbone(x, train=train))
 
 
-def make_model(config) -> dict:
-  """The method's Flax modules.
+class SupervisedMethod(common.Method):
+  """Supervised classification with its settings bound (``config.supervised``, the shared ones).
 
   Args:
-    config: the method config.
-
-  Returns:
-    ``{"net": the supervised flax module}``.
+    config: the method config (`experiments/configs/supervised.py`).
   """
-  backbone, _ = common.make_backbone(config)
-  return {"net": Classifier(backbone, int(config.supervised.num_classes))}
 
+  def __init__(self, config):
+    super().__init__(config)
+    sup = config.supervised
+    self.num_classes, self.label_smoothing = int(sup.num_classes), sup.label_smoothing
+    self.image_size = config.data.image_size
+    self.net = Classifier(self.backbone, self.num_classes)
 
-def validate(config, batch) -> None:
-  """Checks a supervised batch against ``config``.
+  def validate(self, batch) -> None:
+    """Checks a supervised batch: ``{"image": uint8[B, H, W, 3], "label": int32[B]}``.
 
-  Args:
-    config: the method config.
-    batch: one host batch.
+    Args:
+      batch: one host batch.
 
-  Returns:
-    None; raises ValueError naming the key and shape that do not match.
-  """
-  where = "supervised batch"
-  common.check_images(batch, "image", 4, config.data.image_size, where)
-  common.check_image_hw(batch, "image", where)
-  b = batch["image"].shape[0]
-  lab = common.check_array(batch, "label", dtype="int", shape=(b,), where=where)
-  if np.any(lab < 0) or np.any(lab >= config.supervised.num_classes):
-    raise ValueError(
-      f"{where}['label'] outside [0, config.supervised.num_classes={config.supervised.num_classes})"
+    Returns:
+      None; raises ValueError naming the key and shape that do not match.
+    """
+    where = "supervised batch"
+    common.check_images(batch, "image", 4, self.image_size, where)
+    common.check_image_hw(batch, "image", where)
+    b = batch["image"].shape[0]
+    lab = common.check_array(batch, "label", dtype="int", shape=(b,), where=where)
+    if np.any(lab < 0) or np.any(lab >= self.num_classes):
+      raise ValueError(
+        f"{where}['label'] outside [0, config.supervised.num_classes={self.num_classes})"
+      )
+
+  def init(self, rng, example_batch) -> TrainState:
+    """A fresh supervised ``TrainState``.
+
+    Args:
+      rng: PRNG key of the initialisation.
+      example_batch: a host batch (shapes only).
+
+    Returns:
+      The state, parameters initialised from ``rng``.
+    """
+    k_init, k_state = jax.random.split(rng)
+    s = self.out_size
+    variables = common.init_variables(
+      self.net, k_init, jnp.zeros((2, s, s, 3), jnp.float32), train=True
     )
+    return self.create_state(k_state, variables["params"], variables["batch_stats"])
 
+  def train_step(self, state: TrainState, batch):
+    """One supervised optimiser step on the cross-entropy of the class labels.
 
-def init(rng, config, batch) -> TrainState:
-  """A fresh supervised ``TrainState``.
+    Backbone + a linear classifier; torchvision's ResNet recipe: SGD momentum 0.9 + cosine, lr 0.1
+    x batch / 256, wd 1e-4, 90 epochs; RandomResizedCrop (0.08, 1) over the whole image (inside
+    ``image_hw`` when given) + flip.
 
-  Args:
-    rng: PRNG key of the initialisation.
-    config: the method config.
-    batch: a host batch (shapes only).
+    Args:
+      state: the train state.
+      batch: the device batch (sharded on ``data``).
 
-  Returns:
-    The state, parameters initialised from ``rng``.
-  """
-  net = make_model(config)["net"]
-  k_init, k_state = jax.random.split(rng)
-  s = config.aug.out_size
-  variables = common.init_variables(net, k_init, jnp.zeros((2, s, s, 3), jnp.float32), train=True)
-  params, bs = variables["params"], variables["batch_stats"]
-  tx = common.make_optimizer(config, params)
-  _, kw = common.make_backbone(config)
-  return TrainState.create(
-    apply_fn=ApplyFn(net, config.model.arch, kw),
-    params=params,
-    tx=tx,
-    rng=k_state,
-    batch_stats=bs,
-  )
-
-
-def train_step(state: TrainState, batch, config):
-  """One supervised optimiser step on the cross-entropy of the class labels.
-
-  Backbone + a linear classifier; torchvision's ResNet recipe: SGD momentum 0.9 + cosine, lr 0.1
-  x batch / 256, wd 1e-4, 90 epochs; RandomResizedCrop (0.08, 1) over the whole image (inside
-  ``image_hw`` when given) + flip.
-
-  Args:
-    state: the train state.
-    batch: the device batch (sharded on ``data``).
-    config: the method config.
-
-  Returns:
-    ``(new state, {metric: scalar})``; the method contract is in `vipro_jax.train.loop.train`.
-  """
-  net = make_model(config)["net"]
-  view = augment.ViewConfig(
-    out_size=config.aug.out_size,
-    crop_scale=tuple(config.aug.crop_scale),
-    jitter_p=0.0,
-    grayscale_p=0.0,
-  )
-  x = augment.augment_batch(state.step_rng(), batch["image"], view, batch.get("image_hw"))
-  x = x.astype(common.compute_dtype(config))
-  labels = batch["label"].astype(jnp.int32)
-
-  def loss_fn(params):
-    logits, upd = net.apply(
-      {"params": params, "batch_stats": state.batch_stats}, x, train=True, mutable=["batch_stats"]
+    Returns:
+      ``(new state, {metric: scalar})``.
+    """
+    net = self.net
+    view = augment.ViewConfig(
+      out_size=self.out_size, crop_scale=self.crop_scale, jitter_p=0.0, grayscale_p=0.0
     )
-    loss = losses.cross_entropy(logits, labels, label_smoothing=config.supervised.label_smoothing)
-    return loss, (
-      upd["batch_stats"],
-      jnp.mean((jnp.argmax(logits, -1) == labels).astype(jnp.float32)),
-    )
+    x = augment.augment_batch(state.step_rng(), batch["image"], view, batch.get("image_hw"))
+    x = x.astype(self.dtype)
+    labels = batch["label"].astype(jnp.int32)
 
-  (loss, (new_bs, acc)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-  lr = common.make_schedule(config)(state.step)
-  state = state.apply_gradients(grads, batch_stats=new_bs)
-  return state, {"loss": loss, "accuracy": acc, "lr": lr}
+    def loss_fn(params):
+      logits, upd = net.apply(
+        {"params": params, "batch_stats": state.batch_stats},
+        x,
+        train=True,
+        mutable=["batch_stats"],
+      )
+      loss = losses.cross_entropy(logits, labels, label_smoothing=self.label_smoothing)
+      return loss, (
+        upd["batch_stats"],
+        jnp.mean((jnp.argmax(logits, -1) == labels).astype(jnp.float32)),
+      )
 
-
-resolve_config = common.epochs_resolver("frames")
-make_data = common.data_maker("frames")
+    (loss, (new_bs, acc)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    lr = self.schedule(state.step)
+    state = state.apply_gradients(grads, batch_stats=new_bs)
+    return state, {"loss": loss, "accuracy": acc, "lr": lr}

@@ -1,5 +1,6 @@
-"""The generic training loop every pre-training method runs through: `train(method, config,
-workdir)` validates, initialises or resumes, steps, checkpoints and exports the encoder.
+"""The generic training loop every pre-training method runs through: `train(make_method, config,
+workdir)` validates, builds the method (its settings bound), initialises or resumes, steps,
+checkpoints and exports the encoder.
 """
 
 from __future__ import annotations
@@ -24,16 +25,12 @@ from vipro_jax.train import sharding as sh
 from vipro_jax.train.checkpoint import Checkpointer
 from vipro_jax.train.export import save_encoder
 from vipro_jax.train.metrics import MetricWriter, read_metrics
-from vipro_jax.train.state import backbone_export
 
 log = logging.getLogger(__name__)
 
 REQUIRED_KEYS = ("seed", "batch_size", "num_steps")
 # Inputs a run reads from disk: a value set for one of them must exist.
 PATH_KEYS = ("data.data_dir", "data.pseudo_labels", "vipro.init_from")
-
-# Keys only the loop reads (a method's train_step must not).
-LOOP_ONLY_KEYS = ("log_every", "checkpoint_every", "keep_checkpoints")
 
 ConfigError = config_guard.ConfigError
 ConfigMismatchError = config_guard.ConfigMismatchError
@@ -164,83 +161,52 @@ def save_config(config: ml_collections.ConfigDict, workdir: str) -> str:
   return path
 
 
-def encoder_variables(method, state) -> tuple[str, dict, dict]:
-  """The encoder to export: ``method.encoder_variables(state)`` where the method defines one.
-
-  Args:
-    method: a method module (the contract is in `train`).
-    state: its final train state.
-
-  Returns:
-    (arch, model_kwargs, variables); by default ``backbone_export(state)``, the backbone that the
-    state's ``ApplyFn`` names (`vipro_jax.train.state`).
-  """
-  fn = getattr(method, "encoder_variables", None) or backbone_export
-  return fn(state)
-
-
-def _make_data(method, config, start_step: int):
+def _make_data(method, start_step: int):
   fn = method.make_data
   params = inspect.signature(fn).parameters
   kwargs = dict(process_index=jax.process_index(), process_count=jax.process_count())
   if "start_step" in params:
-    return fn(config, start_step=start_step, **kwargs)
-  it = fn(config, **kwargs)
+    return fn(start_step=start_step, **kwargs)
+  it = fn(**kwargs)
   # A data source that cannot seek: skip to the resumed position (costly, but exact).
   return itertools.islice(it, start_step, None)
 
 
-_STEP_CACHE: dict = {}
-
-
-def make_train_step(method, config, mesh):
+def make_train_step(method, mesh):
   """``jit(method.train_step)`` with the state replicated and the batch sharded on ``data``.
 
+  The method's settings are bound when it is built, so the jitted function takes arrays and
+  pytrees only: it compiles once per method and state structure, whatever the batches.
+
   Args:
-    method: a method module.
-    config: the resolved config (the loop-only keys are dropped before it enters the step).
+    method: a built method (the contract is in `train`).
     mesh: the device mesh.
 
   Returns:
     ``step(state, batch) -> (state, metrics, finite)``; ``finite`` says whether every metric is
-    finite, computed on device so that the host only syncs at logging and checkpoint steps. One
-    compiled step is shared per (method, config, devices).
+    finite, computed on device so that the host only syncs at logging and checkpoint steps. The
+    state is donated.
   """
 
   def step(state, batch):
-    state, metrics = method.train_step(state, batch, config)
+    state, metrics = method.train_step(state, batch)
     finite = jnp.all(
       jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree_util.tree_leaves(metrics)])
     )
     return state, metrics, finite
 
-  # One compiled step per (method, resolved config, devices): a resumed run in the same process
-  # (and the test-suite) reuses it instead of compiling again.
-  # The loop's own cadence keys never enter a step (method contract), so changing them on resume
-  # keeps the compiled step.
-  step_keys = ml_collections.ConfigDict(config.to_dict() if hasattr(config, "to_dict") else config)
-  for k in LOOP_ONLY_KEYS:
-    if k in step_keys:
-      del step_keys[k]
-  key = (
-    getattr(method, "__name__", id(method)),
-    step_keys.to_json_best_effort(sort_keys=True),
-    tuple(d.id for d in mesh.devices.flat),
+  repl, data = sh.replicated(mesh), sh.data_sharding(mesh)
+  return jax.jit(
+    step, in_shardings=(repl, data), out_shardings=(repl, repl, repl), donate_argnums=(0,)
   )
-  if key not in _STEP_CACHE:
-    repl, data = sh.replicated(mesh), sh.data_sharding(mesh)
-    _STEP_CACHE[key] = jax.jit(
-      step, in_shardings=(repl, data), out_shardings=(repl, repl, repl), donate_argnums=(0,)
-    )
-  return _STEP_CACHE[key]
 
 
 def init_state(method, config, batch, mesh):
   """``method.init`` from ``PRNGKey(config.seed)``, replicated on ``mesh``.
 
   Args:
-    method: the method module.
-    config: its config.
+    method: a built method.
+    config: its config (``seed``).
     batch: a first batch (for shapes).
     mesh: the device mesh.
 
@@ -248,7 +214,7 @@ def init_state(method, config, batch, mesh):
     The replicated train state.
   """
   rng = jax.random.PRNGKey(config.seed)
-  state = method.init(rng, config, batch)
+  state = method.init(rng, batch)
   return sh.replicate(state, mesh)
 
 
@@ -291,7 +257,7 @@ def describe_setting(config) -> str:
 
 
 def train(
-  method,
+  make_method,
   config: ml_collections.ConfigDict,
   workdir: str,
   *,
@@ -301,19 +267,22 @@ def train(
   overrides: Iterable[str] = (),
   allow_config_change: Iterable[str] = (),
 ) -> dict[str, float]:
-  """Run (or resume) ``method`` for ``config.num_steps`` steps in ``workdir``.
+  """Run (or resume) the method ``make_method(config)`` for ``config.num_steps`` steps in
+  ``workdir``.
 
-  1. Validates the config (`validate_config`) and the first batch (``method.validate``) before any
-     work; refuses to resume a workdir whose ``config.json`` differs from the config unless every
-     difference is allowed (``config_guard.check_resume``: a new ``num_steps``, log or checkpoint
+  1. Resolves the config (``make_method.resolve_config``: epochs -> steps), validates it
+     (`validate_config`), builds the method (``make_method(config)``: every setting it uses is
+     read here, once) and checks the first batch (``method.validate``) before any work; refuses
+     to resume a workdir whose ``config.json`` differs from the config unless every difference
+     is allowed (``config_guard.check_resume``: a new ``num_steps``, log or checkpoint
      cadence, recorded in ``workdir/config_changes.jsonl``); refuses command-line ``overrides``
      that the run does not read (the config is seen through a ``config_guard.ReadRecorder`` while
-     the data, the first batch's checks, ``init`` and a trace of ``train_step`` read it) and input
-     paths that do not exist; then writes the resolved config to ``workdir/config.json``.
+     the method is built and its data, first batch's checks and ``init`` read it) and input paths
+     that do not exist; then writes the resolved config to ``workdir/config.json``.
   2. Builds the mesh (all devices, ``data`` axis), restores the latest checkpoint of ``workdir``
      or initialises with ``method.init``, and places the state replicated.
-  3. Steps ``jax.jit(method.train_step)`` over batches sharded on ``data`` (multi-host: each
-     process feeds its own slice), logging metrics to JSON lines and TensorBoard.
+  3. Steps ``jax.jit(method.train_step)`` (`make_train_step`) over batches sharded on ``data``
+     (multi-host: each process feeds its own slice), logging metrics to JSON lines and TensorBoard.
   4. Checkpoints atomically every ``config.checkpoint_every`` steps and at the end (keeping the
      last ``config.keep_checkpoints``), only after checking that every loss since the last check
      was finite; a NaN/Inf stops the run with `NonFiniteLossError` naming the step and metric, and
@@ -324,20 +293,23 @@ def train(
   randomness is ``fold_in(state.rng, step)`` and the data iterator is rebuilt at ``start_step``,
   so N steps, stop, resume and N more give the same parameters as 2N steps straight.
 
-  Method contract (what a new method module implements):
+  Method contract (`vipro_jax.methods.common.Method` is the base that implements the shared
+  parts): ``make_method(config)`` builds an object with
 
-  * ``init(rng, config, batch)`` -> the train state;
-  * ``train_step(state, batch, config)`` -> ``(state, metrics)``; must not read the loop's
-    ``LOOP_ONLY_KEYS``;
-  * ``make_data(config, *, start_step, process_index, process_count)`` -> batch iterator
-    (``common.data_maker(kind)`` builds the usual one);
-  * ``validate(config, batch)``: raises on a config or batch the method cannot use;
-  * optional ``resolve_config(config)`` (``common.epochs_resolver(unit)``: epochs -> steps) and
-    ``encoder_variables(state)`` (default: ``train.state.backbone_export``, the backbone its
-    ``train.state.ApplyFn`` names).
+  * ``init(rng, example_batch)`` -> the train state;
+  * ``train_step(state, batch)`` -> ``(state, metrics)``, a function of arrays and pytrees only
+    (the settings are bound at build time; it is jitted as it is);
+  * ``make_data(*, start_step, process_index, process_count)`` -> batch iterator;
+  * ``validate(batch)``: raises on a batch the method cannot use (a config it cannot use raises
+    when the method is built);
+  * ``encoder(state)`` -> ``(arch, model_kwargs, variables)``, the encoder to export;
+
+  and ``make_method.resolve_config(config)`` (optional) resolves the config before the build
+  (``common.Method``'s: ``config.epochs`` -> steps).
 
   Args:
-    method: a method module implementing the contract above.
+    make_method: ``config -> method`` (a `vipro_jax.methods.get` class) implementing the contract
+      above.
     config: the resolved config.
     workdir: run directory (checkpoints, metrics, config, encoder); resumed when it has a
       checkpoint.
@@ -359,8 +331,9 @@ def train(
   cfg = config_guard.ReadRecorder(config) if overrides else config
   flat = config_guard.flatten(config)
   config_guard.check_paths(flat, [k for k in PATH_KEYS if k in set(overrides)])
-  if hasattr(method, "resolve_config"):  # e.g. epochs -> steps from the dataset's manifest
-    config = method.resolve_config(cfg)
+  resolve = getattr(make_method, "resolve_config", None)
+  if resolve is not None:  # e.g. epochs -> steps from the dataset's manifest
+    config = resolve(cfg)
     cfg = config_guard.ReadRecorder(config, reads=cfg.reads) if overrides else config
   validate_config(cfg, num_devices=mesh.devices.size)
   ckpt_dir = os.path.join(workdir, "checkpoints")
@@ -372,7 +345,7 @@ def train(
   where = {"step": start_step, "ckpt": None}  # what a Ctrl-C reports
   try:
     final = _run(
-      method,
+      make_method,
       config,
       cfg,
       workdir,
@@ -397,7 +370,7 @@ def train(
 
 
 def _run(
-  method,
+  make_method,
   config,
   cfg,
   workdir,
@@ -420,15 +393,14 @@ def _run(
   ckpt_every = cfg.get("checkpoint_every", 1000)
   desc = f"train {cfg.get('method', '')}".strip()
 
-  data = _make_data(method, cfg, start_step)
+  method = make_method(cfg)  # reads every setting it uses, once
+  data = _make_data(method, start_step)
   first = next(iter(data))
-  if hasattr(method, "validate"):
-    method.validate(cfg, first)
+  method.validate(first)
   data = itertools.chain([first], data)
 
   state = init_state(method, cfg, first, mesh)
   if overrides:
-    jax.eval_shape(lambda s, b: method.train_step(s, b, cfg), state, sh.shard_batch(first, mesh))
     export_preprocess(cfg)
     config_guard.check_unread(overrides, cfg.reads, describe_setting(config))
     config_guard.check_paths(flat, [k for k in PATH_KEYS if k in cfg.reads])
@@ -443,7 +415,7 @@ def _run(
     state = ckpt.restore(start_step, like=state)
     if jax.process_index() == 0:  # a result line the user reads, whatever the log level
       tqdm.write(f"resumed from step {start_step} in {workdir}", file=sys.stderr)
-  step_fn = make_train_step(method, config, mesh)
+  step_fn = make_train_step(method, mesh)
 
   if jax.process_index() == 0:
     drop_metrics_after(workdir, start_step)
@@ -505,7 +477,7 @@ def _run(
     if writer:
       writer.close()
   if end == num_steps and jax.process_index() == 0:
-    arch, model_kwargs, variables = encoder_variables(method, state)
+    arch, model_kwargs, variables = method.encoder(state)
     meta = {
       "method": config.get("method", ""),
       "steps": num_steps,

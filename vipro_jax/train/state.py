@@ -1,6 +1,5 @@
 """The train state every method shares (`TrainState`): a pytree, so it is checkpointed and sharded
-as a whole; its `ApplyFn` names the backbone, which `backbone_export` (the loop's default export)
-reads back.
+as a whole; its `ApplyFn` names the backbone, which `backbone_export` reads back.
 """
 
 from __future__ import annotations
@@ -79,10 +78,9 @@ class TrainState:
 
 
 class ApplyFn:
-  """`TrainState.apply_fn` that also remembers the backbone's (arch, model_kwargs), so that
-  `encoder_variables(state)` can name the exported architecture without the config. A static field
-  of the state pytree: equal (and hashed) by value, so that states built twice from one config
-  share a jit cache entry (Flax modules compare by their fields)."""
+  """`TrainState.apply_fn` that also remembers the backbone's (arch, model_kwargs), so that a state
+  names the architecture it holds (`backbone_export`). A static field of the state pytree, equal
+  by identity: one method builds one, and every state of its run carries that object."""
 
   def __init__(self, module, arch: str, model_kwargs: dict):
     self.module, self.arch, self.model_kwargs = module, arch, dict(model_kwargs)
@@ -90,25 +88,12 @@ class ApplyFn:
   def __call__(self, *args, **kwargs):
     return self.module.apply(*args, **kwargs)
 
-  def _key(self):
-    return (
-      self.module,
-      self.arch,
-      tuple(sorted((k, repr(v)) for k, v in self.model_kwargs.items())),
-    )
-
-  def __eq__(self, other):
-    return isinstance(other, ApplyFn) and self._key() == other._key()
-
-  def __hash__(self):
-    return hash(self._key())
-
   def __repr__(self):
     return f"ApplyFn({type(self.module).__name__}, arch={self.arch!r})"
 
 
 def backbone_export(state) -> tuple[str, dict, dict]:
-  """The default ``encoder_variables``: the backbone its `ApplyFn` names.
+  """The backbone a state's `ApplyFn` names (what `Method.encoder` exports by default).
 
   Args:
     state: a train state built by a `vipro_jax.methods` init.
