@@ -1,6 +1,7 @@
-"""PPO pieces on hand-computed cases, plus a tiny end-to-end run on a 1-D reaching task."""
+"""PPO's loop and networks: the running input statistics, a tiny end-to-end run on a 1-D reaching
+task, and one compilation per setting (the loss maths: tests/test_ppo_losses.py)."""
 
-import math
+import collections
 
 import jax
 import jax.numpy as jnp
@@ -8,90 +9,7 @@ import numpy as np
 
 from tests import toy_reach
 from vipro_jax.policies import ppo
-
-
-def test_gae_hand_computed():
-  r = np.array([[1.0], [0.0], [2.0]])
-  v = np.array([[0.5], [1.0], [0.2]])
-  # No episode end: deltas 1.4, -0.82, 3.15; A = delta + 0.72 * A_next.
-  adv, ret = ppo.compute_gae(r, v, np.zeros_like(r), np.array([1.5]), gamma=0.9, lam=0.8)
-  np.testing.assert_allclose(adv[:, 0], [2.44256, 1.448, 3.15], rtol=1e-5)
-  np.testing.assert_allclose(ret, adv + v, rtol=1e-6)
-  # Episode ends after step 1: no bootstrap from V_2 and no advantage carried back across it.
-  adv, _ = ppo.compute_gae(
-    r, v, np.array([[0.0], [1.0], [0.0]]), np.array([1.5]), gamma=0.9, lam=0.8
-  )
-  np.testing.assert_allclose(adv[:, 0], [0.68, -1.0, 3.15], rtol=1e-5)
-
-
-def test_gae_lambda_one_is_discounted_return_minus_value():
-  rng = np.random.default_rng(0)
-  r = rng.normal(size=(6, 2))
-  v = rng.normal(size=(6, 2))
-  adv, ret = ppo.compute_gae(r, v, np.zeros_like(r), np.zeros(2), gamma=0.95, lam=1.0)
-  g = np.zeros(2)
-  want = np.zeros_like(r)
-  for t in reversed(range(6)):
-    g = r[t] + 0.95 * g
-    want[t] = g
-  np.testing.assert_allclose(ret, want, rtol=1e-5)
-
-
-def _fixed_apply(params, x):
-  b = x.shape[0]
-  return (
-    jnp.broadcast_to(params["mean"], (b, 1)),
-    params["log_std"],
-    jnp.broadcast_to(params["value"], (b,)),
-  )
-
-
-def _batch(adv, ratio, action=0.3, mean=0.1, log_std=-0.5):
-  logp = float(ppo.gaussian_log_prob(jnp.array([action]), jnp.array([mean]), jnp.array([log_std])))
-  return (
-    {"mean": jnp.array([mean]), "log_std": jnp.array([log_std]), "value": jnp.array(1.0)},
-    {
-      "x": jnp.zeros((1, 2)),
-      "action": jnp.array([[action]]),
-      "logp": jnp.array([logp - math.log(ratio)]),
-      "value": jnp.array([0.5]),
-      "adv": jnp.array([adv]),
-      "ret": jnp.array([2.0]),
-    },
-  )
-
-
-def test_ppo_loss_hand_computed_clipping():
-  hyper = ppo.PPOHyper(clip_eps=0.2, value_coef=1.0, entropy_coef=0.0)
-  params, batch = _batch(adv=2.0, ratio=1.5)
-  loss, m = ppo.ppo_loss(params, _fixed_apply, batch, hyper)
-  # Policy: min(1.5 * 2, 1.2 * 2) = 2.4. Value: max((1 - 2)^2, (0.5 + 0.2 - 2)^2) / 2 = 0.845.
-  np.testing.assert_allclose(m["policy_loss"], -2.4, rtol=1e-5)
-  np.testing.assert_allclose(m["value_loss"], 0.845, rtol=1e-5)
-  np.testing.assert_allclose(loss, -2.4 + 0.845, rtol=1e-5)
-  assert float(m["clip_frac"]) == 1.0
-  # Clipped ratio: no gradient reaches the policy mean.
-  g = jax.grad(lambda p: ppo.ppo_loss(p, _fixed_apply, batch, hyper)[0])(params)
-  assert float(jnp.abs(g["mean"]).max()) == 0.0
-  # Negative advantage, ratio above 1 + eps: the unclipped (pessimistic) term wins.
-  params, batch = _batch(adv=-2.0, ratio=1.5)
-  _, m = ppo.ppo_loss(params, _fixed_apply, batch, hyper)
-  np.testing.assert_allclose(m["policy_loss"], 3.0, rtol=1e-5)
-  # Inside the trust region the objective is ratio * A; gradient d/dmean = -A * ratio * dlogp/dmean.
-  params, batch = _batch(adv=1.0, ratio=1.1)
-  g = jax.grad(lambda p: ppo.ppo_loss(p, _fixed_apply, batch, hyper)[1]["policy_loss"])(params)
-  dlogp = (0.3 - 0.1) / math.exp(-0.5) ** 2
-  np.testing.assert_allclose(g["mean"], [-1.1 * dlogp], rtol=1e-4)
-
-
-def test_entropy_and_log_prob_match_closed_form():
-  ls = jnp.array([0.2, -1.0])
-  np.testing.assert_allclose(
-    ppo.gaussian_entropy(ls), np.sum(0.5 * np.log(2 * np.pi * np.e * np.exp(2 * ls))), rtol=1e-6
-  )
-  x, mu = np.array([0.5, -0.3]), np.array([0.1, 0.0])
-  want = np.sum(-0.5 * ((x - mu) / np.exp(ls)) ** 2 - np.asarray(ls) - 0.5 * np.log(2 * np.pi))
-  np.testing.assert_allclose(ppo.gaussian_log_prob(x, mu, ls), want, rtol=1e-6)
+from vipro_jax.policies.ppo import train as ppo_train
 
 
 def test_running_obs_stats_equal_full_batch_stats():
@@ -141,3 +59,40 @@ def test_obs_normalisation_is_brax_running_statistics():
   z = (allx[:5] - allx.mean(0)) / np.sqrt(allx.var(0) + 1e-8)
   want = model.apply({"params": params}, jnp.asarray(z), jnp.zeros(3), jnp.ones(3))[0]
   np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+# jax.monitoring's event for one trace of a jitted function to a jaxpr (kwarg fun_name).
+TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
+
+
+def _traced(fn):
+  """Runs fn(); returns (its value, the number of traces per function name meanwhile)."""
+  counts = collections.Counter()
+
+  def listener(event, duration, **kw):
+    if event == TRACE_EVENT:
+      counts[kw.get("fun_name")] += 1
+
+  jax.monitoring.register_event_duration_secs_listener(listener)
+  try:
+    return fn(), counts
+  finally:
+    jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def test_train_ppo_compiles_once_per_settings():
+  """A second train_ppo with the same settings and shapes traces nothing (the learner of those
+  settings is kept); other settings build and trace their own."""
+  hyper = ppo.PPOHyper(num_iterations=2, num_epochs=2, num_minibatches=2, hidden=(8,))
+  collect, evaluate = toy_reach.reach_1d(n_env=8, horizon=4)
+  ppo_train.learner_for.cache_clear()
+  run = lambda h, seed: ppo.train_ppo(collect, evaluate, 1, 1, jax.random.key(seed), h)
+  first, n1 = _traced(lambda: run(hyper, 0))
+  ours = ("init", "sample", "mean_action", "update")
+  assert all(n1[f] >= 1 for f in ours), n1
+  second, n2 = _traced(lambda: run(hyper, 1))
+  assert sum(n2.values()) == 0, n2  # nothing at all is traced again
+  assert ppo.learner_for(hyper, 1, 1) is ppo.learner_for(ppo.PPOHyper(**vars(hyper)), 1, 1)
+  assert second.metrics[0]["loss"] != first.metrics[0]["loss"]  # another seed, another run
+  _, n3 = _traced(lambda: run(ppo.PPOHyper(**dict(vars(hyper), clip_eps=0.3)), 0))
+  assert all(n3[f] >= 1 for f in ours), n3

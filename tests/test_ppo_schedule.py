@@ -1,5 +1,5 @@
-"""PPO learning-rate schedules: rsl_rl's KL-adaptive rule, MVP's cosine, the Gaussian KL, and
-train_ppo moving the lr held in its optimizer state (optax.inject_hyperparams)."""
+"""PPO learning-rate schedules: rsl_rl's KL-adaptive rule, MVP's cosine, and train_ppo
+moving the lr held in its optimizer state (optax.inject_hyperparams)."""
 
 import math
 
@@ -32,24 +32,6 @@ def test_adaptive_kl_lr_hand_computed():
     max_lr=1.5e-3,
   )
   np.testing.assert_allclose(out, [5e-4, 1.5e-3], rtol=1e-6)
-
-
-def test_gaussian_kl_hand_computed():
-  # 1-D: KL(N(0, 1) || N(1, 2^2)) = log 2 + (1 + 1) / 8 - 1/2.
-  kl = ppo.gaussian_kl(
-    jnp.array([0.0]), jnp.array([0.0]), jnp.array([1.0]), jnp.array([math.log(2.0)])
-  )
-  np.testing.assert_allclose(kl, math.log(2.0) + 0.25 - 0.5, rtol=1e-6)
-  # Sum over dimensions; zero for identical Gaussians; batch axes kept.
-  m, ls = jnp.array([[0.3, -0.2], [1.0, 0.0]]), jnp.array([[-0.5, 0.1], [0.0, 0.2]])
-  np.testing.assert_allclose(ppo.gaussian_kl(m, ls, m, ls), [0.0, 0.0], atol=1e-7)
-  want = sum(
-    ppo.gaussian_kl(
-      m[:, i : i + 1], ls[:, i : i + 1], m[:, i : i + 1] + 0.5, ls[:, i : i + 1] * 0.5
-    )
-    for i in range(2)
-  )
-  np.testing.assert_allclose(ppo.gaussian_kl(m, ls, m + 0.5, ls * 0.5), want, rtol=1e-6)
 
 
 def test_cosine_lr_is_mvps():

@@ -93,17 +93,53 @@ def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new):
   )
 
 
-def ppo_loss(params, apply_fn: Callable, batch: dict, hyper):
-  """Clipped PPO objective (Schulman et al. 2017, eq. 7) + clipped value loss - entropy bonus.
+def clipped_policy_loss(ratio, adv, clip_eps: float):
+  """PPO's clipped surrogate, negated to a loss (Schulman et al. 2017, eq. 7).
 
-  ratio = exp(logp - logp_old); L_pi = -mean(min(ratio A, clip(ratio, 1-eps, 1+eps) A));
-  L_v = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2));
-  loss = L_pi + c_v L_v - c_e H.
+  -mean(min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)): the pessimistic bound; once the ratio
+  leaves [1 - eps, 1 + eps] on the side the advantage favours, no gradient reaches it.
+
+  Args:
+    ratio: f[B], pi(a|s) / pi_old(a|s).
+    adv: f[B] advantages.
+    clip_eps: eps.
+
+  Returns:
+    f[] loss.
+  """
+  clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
+  return -jnp.mean(jnp.minimum(ratio * adv, clipped * adv))
+
+
+def clipped_value_loss(value, value_old, ret, clip_eps: float):
+  """The clipped value loss of PPO's reference code (baselines ppo2, MVP, rsl_rl).
+
+  0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -eps, eps) - R)^2)).
+
+  Args:
+    value: f[B], the current value estimates V.
+    value_old: f[B], those of the collecting policy V_old.
+    ret: f[B] returns R.
+    clip_eps: eps.
+
+  Returns:
+    f[] loss.
+  """
+  v_clipped = value_old + jnp.clip(value - value_old, -clip_eps, clip_eps)
+  return 0.5 * jnp.mean(jnp.maximum(jnp.square(value - ret), jnp.square(v_clipped - ret)))
+
+
+def ppo_loss(params, apply_fn: Callable, batch: dict, hyper):
+  """Clipped PPO objective + clipped value loss - entropy bonus.
+
+  ratio = exp(logp - logp_old); L_pi = `clipped_policy_loss`; L_v = `clipped_value_loss`;
+  loss = L_pi + c_v L_v - c_e H (H = `gaussian_entropy`, the minibatch mean).
 
   Args:
     params: actor-critic parameters.
-    apply_fn: ``make_apply``'s function.
-    batch: {"x", "action", "logp", "value", "adv", "ret"} of one minibatch.
+    apply_fn: ``apply_fn(params, x) -> (mean, log_std, value)``.
+    batch: {"x", "action", "logp", "value", "adv", "ret"} of one minibatch; with "old_mean" and
+      "old_log_std" (the collecting policy's Gaussian) the metrics hold its exact "kl".
     hyper: the settings: a `PPOHyper` (its clip_eps, value_coef, entropy_coef).
 
   Returns:
@@ -112,13 +148,9 @@ def ppo_loss(params, apply_fn: Callable, batch: dict, hyper):
   mean, log_std, value = apply_fn(params, batch["x"])
   logp = gaussian_log_prob(batch["action"], mean, log_std)
   ratio = jnp.exp(logp - batch["logp"])
-  adv = batch["adv"]
   eps = hyper.clip_eps
-  pg = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - eps, 1 + eps) * adv))
-  v_clipped = batch["value"] + jnp.clip(value - batch["value"], -eps, eps)
-  v_loss = 0.5 * jnp.mean(
-    jnp.maximum(jnp.square(value - batch["ret"]), jnp.square(v_clipped - batch["ret"]))
-  )
+  pg = clipped_policy_loss(ratio, batch["adv"], eps)
+  v_loss = clipped_value_loss(value, batch["value"], batch["ret"], eps)
   ent = jnp.mean(jnp.broadcast_to(gaussian_entropy(log_std), logp.shape))
   loss = pg + hyper.value_coef * v_loss - hyper.entropy_coef * ent
   metrics = {

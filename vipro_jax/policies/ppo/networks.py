@@ -7,6 +7,7 @@ import math
 from typing import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 from brax.training.acme import running_statistics
 
@@ -60,6 +61,21 @@ class ActorCritic(nn.Module):
       "log_std", lambda k, s: jnp.full(s, math.log(self.init_std)), (self.action_dim,)
     )
     return mean, log_std, value
+
+
+def init_params(model: ActorCritic, key: jax.Array, input_dim: int):
+  """The actor-critic's parameters for f[input_dim] inputs.
+
+  Args:
+    model: the `ActorCritic`.
+    key: PRNG key.
+    input_dim: D.
+
+  Returns:
+    The ``params`` collection.
+  """
+  d = int(input_dim)
+  return model.init(key, jnp.zeros((1, d)), jnp.zeros((d,)), jnp.ones((d,)))["params"]
 
 
 def init_obs_stats(input_dim: int) -> running_statistics.RunningStatisticsState:

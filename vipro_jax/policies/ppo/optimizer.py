@@ -4,6 +4,7 @@ cosine, on the learning rate held in an ``optax.inject_hyperparams`` optimizer s
 from __future__ import annotations
 
 import jax.numpy as jnp
+import optax
 
 SCHEDULES = ("fixed", "adaptive", "cos")
 
@@ -71,3 +72,23 @@ def current_lr(opt_state) -> float:
     The learning rate as a Python float.
   """
   return float(opt_state.hyperparams["learning_rate"])
+
+
+def make_optimizer(learning_rate: float, max_grad_norm: float) -> optax.GradientTransformation:
+  """Adam after global-norm gradient clipping, its learning rate held in the optimizer state.
+
+  The lr is a hyperparameter of the state (``optax.inject_hyperparams``): the schedules change it
+  inside the jitted update (`set_lr`, brax's ``adaptive_kl_learning_rate``) without recompiling.
+
+  Args:
+    learning_rate: the initial learning rate.
+    max_grad_norm: the clipping norm.
+
+  Returns:
+    The optax transformation.
+  """
+  return optax.inject_hyperparams(
+    lambda learning_rate: optax.chain(
+      optax.clip_by_global_norm(max_grad_norm), optax.adam(learning_rate)
+    )
+  )(learning_rate=learning_rate)

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable
 
 import flax
@@ -74,6 +75,7 @@ class PPOHyper:
     )
 
   def __post_init__(self):
+    object.__setattr__(self, "hidden", tuple(self.hidden))  # hashable: the learner's key
     if self.schedule not in optimizer.SCHEDULES:
       raise ValueError(
         f"PPO schedule {self.schedule!r} unknown; valid: {', '.join(optimizer.SCHEDULES)}"
@@ -123,6 +125,145 @@ class PPOResult:
   state: PPOState
 
 
+class PPOLearner:
+  """PPO's jitted pieces for one setting: the actor-critic, the optimizer and four functions of
+  arrays, traced once per input shape (jit's own cache) and reused by every `train_ppo` call with
+  the same settings (`learner_for`).
+
+  Attributes:
+    hyper: the `PPOHyper` (bound here; nothing jitted takes it).
+    input_dim: D.
+    action_dim: A.
+    model: the `networks.ActorCritic`.
+    tx: the optimizer (`optimizer.make_optimizer`).
+    init: ``init(key) -> PPOState`` (statistics mean 0, std 1).
+    sample: ``sample(state, x f[B, D], key) -> dict(action, logp, value)``.
+    mean_action: ``mean_action(state, x f[B, D]) -> f[B, A]``.
+    update: ``update(state, data, key, iteration) -> (state, metrics)``: GAE, then ``num_epochs``
+      x minibatch steps on ``losses.ppo_loss`` (data as ``train_ppo``'s ``collect`` returns it).
+  """
+
+  def __init__(self, hyper: PPOHyper, input_dim: int, action_dim: int):
+    self.hyper, self.input_dim, self.action_dim = hyper, int(input_dim), int(action_dim)
+    self.model = networks.ActorCritic(
+      action_dim=self.action_dim,
+      hidden=tuple(hyper.hidden),
+      init_std=hyper.init_std,
+      activation=hyper.activation,
+      orthogonal_init=hyper.orthogonal_init,
+    )
+    self.tx = optimizer.make_optimizer(hyper.learning_rate, hyper.max_grad_norm)
+    apply = networks.make_apply(self.model)
+    model, tx, d = self.model, self.tx, self.input_dim
+
+    def init(key):
+      params = networks.init_params(model, key, d)
+      return PPOState(
+        params=params, opt_state=tx.init(params), obs_stats=networks.init_obs_stats(d)
+      )
+
+    def sample(state, x, k):
+      mean, log_std, value = apply(state.params, x, state.obs_stats)
+      a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
+      return {"action": a, "logp": losses.gaussian_log_prob(a, mean, log_std), "value": value}
+
+    def mean_action(state, x):
+      return apply(state.params, x, state.obs_stats)[0]
+
+    def update(state, data, k, iteration):
+      return _update(apply, tx, hyper, state, data, k, iteration)
+
+    self.init = jax.jit(init)
+    self.sample = jax.jit(sample)
+    self.mean_action = jax.jit(mean_action)
+    self.update = jax.jit(update)
+
+
+@functools.lru_cache(maxsize=8)
+def learner_for(hyper: PPOHyper, input_dim: int, action_dim: int) -> PPOLearner:
+  """The `PPOLearner` of these settings, built on the first call and kept (8 settings at most):
+  a sweep's cells with one setting compile PPO once.
+
+  Args:
+    hyper: the `PPOHyper` (frozen, hashable: the key with the sizes).
+    input_dim: D.
+    action_dim: A.
+
+  Returns:
+    The `PPOLearner`.
+  """
+  return PPOLearner(hyper, input_dim, action_dim)
+
+
+def _update(apply, tx, hyper: PPOHyper, state: PPOState, data, k, iteration):
+  """`PPOLearner.update` (traced under jit; ``apply``, ``tx`` and ``hyper`` are bound)."""
+  adv, ret = losses.compute_gae(
+    data["reward"], data["value"], data["done"], data["last_value"], hyper.gamma, hyper.lam
+  )
+  flat = {
+    n: jnp.reshape(v, (-1,) + v.shape[2:])
+    for n, v in dict(
+      x=data["x"], action=data["action"], logp=data["logp"], value=data["value"], adv=adv, ret=ret
+    ).items()
+  }
+  # The collection policy's Gaussian (params and input statistics are those it sampled with).
+  old_mean, old_log_std, _ = apply(state.params, flat["x"], state.obs_stats)
+  flat["old_mean"] = old_mean
+  flat["old_log_std"] = jnp.broadcast_to(old_log_std, old_mean.shape)
+  if hyper.normalize_advantages:
+    flat["adv"] = (flat["adv"] - flat["adv"].mean()) / (flat["adv"].std() + 1e-8)
+  m = flat["x"].shape[0]
+  mb = m // hyper.num_minibatches
+
+  def loss_fn(p, b):
+    fn = lambda pp, x: apply(pp, x, state.obs_stats)
+    return losses.ppo_loss(p, fn, b, hyper)
+
+  def epoch(carry, xs):
+    params, opt_state = carry
+    ek, e = xs
+    if hyper.schedule == "cos":
+      opt_state = optimizer.set_lr(
+        opt_state,
+        optimizer.cosine_lr(
+          hyper.learning_rate, iteration, e, hyper.num_epochs, hyper.num_iterations
+        ),
+      )
+    perm = jax.random.permutation(ek, m)[: mb * hyper.num_minibatches]
+    batches = jax.tree.map(
+      lambda v: v[perm].reshape((hyper.num_minibatches, mb) + v.shape[1:]), flat
+    )
+
+    def step(c, b):
+      p, o = c
+      (_, met), g = jax.value_and_grad(loss_fn, has_aux=True)(p, b)
+      if hyper.schedule == "adaptive":  # before this minibatch's step, as rsl_rl and brax
+        # brax writes the new lr into the state's hyperparams dict: give it a copy.
+        o, _ = brax_ppo_optimizer.adaptive_kl_learning_rate(
+          o._replace(hyperparams=dict(o.hyperparams)),
+          met["kl"],
+          hyper.desired_kl,
+          min_learning_rate=hyper.min_lr,
+          max_learning_rate=hyper.max_lr,
+        )
+      met["learning_rate"] = o.hyperparams["learning_rate"]
+      u, o = tx.update(g, o, p)
+      return (optax.apply_updates(p, u), o), met
+
+    (params, opt_state), mets = jax.lax.scan(step, (params, opt_state), batches)
+    return (params, opt_state), mets
+
+  (params, opt_state), mets = jax.lax.scan(
+    epoch,
+    (state.params, state.opt_state),
+    (jax.random.split(k, hyper.num_epochs), jnp.arange(hyper.num_epochs)),
+  )
+  met = jax.tree.map(jnp.mean, mets)
+  met["learning_rate"] = opt_state.hyperparams["learning_rate"]  # after the last step
+  met["lr_mean"] = jnp.mean(mets["learning_rate"])
+  return state.replace(params=params, opt_state=opt_state), met
+
+
 def train_ppo(
   collect: Callable,
   evaluate: Callable,
@@ -139,7 +280,9 @@ def train_ppo(
   std = sqrt(var + 1e-8)), updated after each iteration's update so that the update sees the
   statistics the data were collected with. Per-iteration metrics include ``learning_rate`` (after
   the update), ``kl`` (mean minibatch Gaussian KL) and ``mean_return`` (mean dense return of the
-  collected episodes); the best evaluation success is kept.
+  collected episodes); the best evaluation success is kept. The jitted pieces are those of
+  ``learner_for(hyper, input_dim, action_dim)``: a second call with the same settings and data
+  shapes compiles nothing.
 
   Args:
     collect: ``collect(iteration, policy_fn, key)`` -> dict of time-major arrays [T, E, ...]:
@@ -161,122 +304,24 @@ def train_ppo(
   """
   from tqdm.auto import tqdm
 
-  model = networks.ActorCritic(
-    action_dim=action_dim,
-    hidden=tuple(hyper.hidden),
-    init_std=hyper.init_std,
-    activation=hyper.activation,
-    orthogonal_init=hyper.orthogonal_init,
-  )
+  learner = learner_for(hyper, int(input_dim), int(action_dim))
   k_init, k_loop = jax.random.split(key)
-  params = model.init(
-    k_init, jnp.zeros((1, input_dim)), jnp.zeros((input_dim,)), jnp.ones((input_dim,))
-  )["params"]
-  # The lr is a hyperparameter in the optimizer state (inject_hyperparams): the schedules below
-  # change it inside the jitted update without recompiling.
-  tx = optax.inject_hyperparams(
-    lambda learning_rate: optax.chain(
-      optax.clip_by_global_norm(hyper.max_grad_norm), optax.adam(learning_rate)
-    )
-  )(learning_rate=hyper.learning_rate)
-  state = PPOState(
-    params=params, opt_state=tx.init(params), obs_stats=networks.init_obs_stats(input_dim)
-  )
-  apply = networks.make_apply(model)
-
-  @jax.jit
-  def sample(state, x, k):
-    mean, log_std, value = apply(state.params, x, state.obs_stats)
-    a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
-    return {"action": a, "logp": losses.gaussian_log_prob(a, mean, log_std), "value": value}
-
-  @jax.jit
-  def mean_action(state, x):
-    return apply(state.params, x, state.obs_stats)[0]
-
-  @jax.jit
-  def update(state, data, k, iteration):
-    adv, ret = losses.compute_gae(
-      data["reward"], data["value"], data["done"], data["last_value"], hyper.gamma, hyper.lam
-    )
-    flat = {
-      n: jnp.reshape(v, (-1,) + v.shape[2:])
-      for n, v in dict(
-        x=data["x"], action=data["action"], logp=data["logp"], value=data["value"], adv=adv, ret=ret
-      ).items()
-    }
-    # The collection policy's Gaussian (params and input statistics are those it sampled with).
-    old_mean, old_log_std, _ = apply(state.params, flat["x"], state.obs_stats)
-    flat["old_mean"] = old_mean
-    flat["old_log_std"] = jnp.broadcast_to(old_log_std, old_mean.shape)
-    if hyper.normalize_advantages:
-      flat["adv"] = (flat["adv"] - flat["adv"].mean()) / (flat["adv"].std() + 1e-8)
-    m = flat["x"].shape[0]
-    mb = m // hyper.num_minibatches
-
-    def loss_fn(p, b):
-      fn = lambda pp, x: apply(pp, x, state.obs_stats)
-      return losses.ppo_loss(p, fn, b, hyper)
-
-    def epoch(carry, xs):
-      params, opt_state = carry
-      ek, e = xs
-      if hyper.schedule == "cos":
-        opt_state = optimizer.set_lr(
-          opt_state,
-          optimizer.cosine_lr(
-            hyper.learning_rate, iteration, e, hyper.num_epochs, hyper.num_iterations
-          ),
-        )
-      perm = jax.random.permutation(ek, m)[: mb * hyper.num_minibatches]
-      batches = jax.tree.map(
-        lambda v: v[perm].reshape((hyper.num_minibatches, mb) + v.shape[1:]), flat
-      )
-
-      def step(c, b):
-        p, o = c
-        (_, met), g = jax.value_and_grad(loss_fn, has_aux=True)(p, b)
-        if hyper.schedule == "adaptive":  # before this minibatch's step, as rsl_rl and brax
-          # brax writes the new lr into the state's hyperparams dict: give it a copy.
-          o, _ = brax_ppo_optimizer.adaptive_kl_learning_rate(
-            o._replace(hyperparams=dict(o.hyperparams)),
-            met["kl"],
-            hyper.desired_kl,
-            min_learning_rate=hyper.min_lr,
-            max_learning_rate=hyper.max_lr,
-          )
-        met["learning_rate"] = o.hyperparams["learning_rate"]
-        u, o = tx.update(g, o, p)
-        return (optax.apply_updates(p, u), o), met
-
-      (params, opt_state), mets = jax.lax.scan(step, (params, opt_state), batches)
-      return (params, opt_state), mets
-
-    (params, opt_state), mets = jax.lax.scan(
-      epoch,
-      (state.params, state.opt_state),
-      (jax.random.split(k, hyper.num_epochs), jnp.arange(hyper.num_epochs)),
-    )
-    met = jax.tree.map(jnp.mean, mets)
-    met["learning_rate"] = opt_state.hyperparams["learning_rate"]  # after the last step
-    met["lr_mean"] = jnp.mean(mets["learning_rate"])
-    return state.replace(params=params, opt_state=opt_state), met
-
+  state = learner.init(k_init)
   success = np.zeros(hyper.num_iterations, np.float32)
   metrics = []
   for it in tqdm(range(hyper.num_iterations), desc=desc, disable=not progress, leave=False):
     k_c, k_u = jax.random.split(jax.random.fold_in(k_loop, it))
-    data = collect(it, lambda x, k, _s=state: sample(_s, x, k), k_c)
+    data = collect(it, lambda x, k, _s=state: learner.sample(_s, x, k), k_c)
     data = {n: jnp.asarray(v) for n, v in data.items()}
     # The update uses the normalisation the data were collected with (so the ratio starts at 1);
     # the running statistics then absorb this iteration's inputs for the next collection.
-    state, met = update(state, data, k_u, jnp.asarray(it, jnp.int32))
+    state, met = learner.update(state, data, k_u, jnp.asarray(it, jnp.int32))
     state = update_obs_stats(state, data["x"])
     met = {n: float(v) for n, v in met.items()}
     met["mean_return"] = float(jnp.mean(jnp.sum(data["reward"], 0)))
     if not all(np.isfinite(v) for v in met.values()):
       raise FloatingPointError(f"train_ppo ({desc}): non-finite metrics at iteration {it}: {met}")
-    ev = evaluate(it, lambda x, _s=state: mean_action(_s, x))
+    ev = evaluate(it, lambda x, _s=state: learner.mean_action(_s, x))
     if isinstance(ev, dict):  # {"success": rate, ...}: the rest lands in the metrics as eval_*
       met.update({f"eval_{n}": float(v) for n, v in ev.items() if n != "success"})
       ev = ev["success"]
