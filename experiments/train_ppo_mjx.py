@@ -30,7 +30,8 @@ def main(argv):
 
   verbosity.quiet()
   del argv
-  from vipro_jax.envs import mjx_compile, suites
+  from vipro_jax.envs import suites
+  from vipro_jax.envs.mjx import compile as mjx_compile
 
   config = _CONFIG.value
   # The cheap checks before any compile or output: the task, the settings the env reads.

@@ -3,7 +3,7 @@ candidate-pair list (`collision_driver.geom_pairs`) as the reference."""
 
 from mujoco.mjx._src import collision_driver
 
-from vipro_jax.envs import mjx_scene
+from vipro_jax.envs.mjx import scene as mjx_scene
 
 
 def candidate_pairs(model) -> set:

@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 import vipro_jax.envs as E
-from vipro_jax.envs import brax_compat, mjx_env
-from vipro_jax.envs import metaworld_jax as MJ
+from vipro_jax.envs.metaworld import jax_core as MJ
+from vipro_jax.envs.mjx import brax_compat
+from vipro_jax.envs.mjx import env as mjx_env
 
 SEEDS = [3, 4, 5, 6]
 

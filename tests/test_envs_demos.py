@@ -8,7 +8,7 @@ import pytest
 
 from data_prep import make_demos
 from vipro_jax.data import demos as demo_io
-from vipro_jax.envs import metaworld as M
+from vipro_jax.envs.metaworld import core as M
 
 TASK = "drawer-open"
 CAM = "left_cap2"

@@ -1,11 +1,11 @@
-"""Kitchen task core (vipro_jax.envs.kitchen): goals, solved/success rule, action map, resets, MJX
-adaptation. References are hand-computed from docs/protocol.md and the shipped XML's ranges."""
+"""Kitchen task core (vipro_jax.envs.kitchen.core): goals, solved/success rule, action map, resets,
+MJX adaptation. References are hand-computed from docs/protocol.md and the shipped XML's ranges."""
 
 import mujoco
 import numpy as np
 import pytest
 
-from vipro_jax.envs import kitchen as K
+from vipro_jax.envs.kitchen import core as K
 
 # joint ranges of the gymnasium-robotics 1.4.2 kitchen (docs/protocol.md), in TRACKED_JOINTS order
 RANGES = {

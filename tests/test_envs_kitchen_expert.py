@@ -1,7 +1,7 @@
-"""Scripted kitchen expert (vipro_jax.envs.kitchen_expert): it solves its tasks from fixed seeds
+"""Scripted kitchen expert (vipro_jax.envs.kitchen.expert): it solves its tasks from fixed seeds
 (native MuJoCo, no rendering; a 50-step episode = 2000 mj_steps), is deterministic, and its
 actions are valid for KitchenTask.set_action. The success rates over 50 starts are measured by
-``python -m vipro_jax.envs.kitchen_expert --task=all --episodes=50`` (BUILD_NOTES.md)."""
+``python -m vipro_jax.envs.kitchen.expert --task=all --episodes=50`` (BUILD_NOTES.md)."""
 
 import dataclasses
 
@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from vipro_jax.envs import kitchen as K
-from vipro_jax.envs import kitchen_expert as E
+from vipro_jax.envs.kitchen import core as K
+from vipro_jax.envs.kitchen import expert as E
 
 # tasks the expert solves at >= 90 % over 50 starts, with two seeds each
 SOLVED = [

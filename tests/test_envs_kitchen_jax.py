@@ -1,5 +1,6 @@
-"""JAX kitchen core (vipro_jax.envs.kitchen_jax) against the numpy core (vipro_jax.envs.kitchen),
-the reference, on states sampled along the scripted expert's native episodes of all five tasks.
+"""JAX kitchen core (vipro_jax.envs.kitchen.jax_core) against the numpy core
+(vipro_jax.envs.kitchen.core), the reference, on states sampled along the scripted expert's native
+episodes of all five tasks.
 
 Native MjData goes to MJX with `mjx.put_data` (no mjx.step, so no slow physics compile); the other
 states of an episode are written into that mjx.Data with `replace` (the physics fields the cores
@@ -15,10 +16,10 @@ import pytest
 from mujoco import mjx
 
 import vipro_jax.envs as E
-from vipro_jax.envs import kitchen as K
-from vipro_jax.envs import kitchen_jax as KJ
 from vipro_jax.envs.jax_task import JaxTask, TaskState, make_jax_task
-from vipro_jax.envs.kitchen_expert import make_kitchen_expert
+from vipro_jax.envs.kitchen import core as K
+from vipro_jax.envs.kitchen import jax_core as KJ
+from vipro_jax.envs.kitchen.expert import make_kitchen_expert
 
 SEED = 3
 # mjx.Data fields refreshed from each native state (everything the cores read, and more).

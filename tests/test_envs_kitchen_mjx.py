@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from vipro_jax.envs import kitchen as K
-from vipro_jax.envs.kitchen_expert import make_kitchen_expert
+from vipro_jax.envs.kitchen import core as K
+from vipro_jax.envs.kitchen.expert import make_kitchen_expert
 
 ENV_STEPS = 2
 

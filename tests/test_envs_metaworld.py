@@ -9,7 +9,7 @@ import pytest
 
 import vipro_jax.envs as E
 from vipro_jax.envs import experts, rendering
-from vipro_jax.envs import metaworld as M
+from vipro_jax.envs.metaworld import core as M
 
 TASKS = M.TASKS
 
@@ -200,7 +200,7 @@ def test_registry_and_config():
   assert E.list_cameras("metaworld") == ("top_cap2", "left_cap2", "right_cap2")
   cfg = E.default_config("metaworld", "hammer")
   assert cfg.horizon == 500 and cfg.image_size == 256 and cfg.proprio_dim == 4
-  assert E.SUITES["kitchen"].module == "vipro_jax.envs.kitchen"
+  assert E.SUITES["kitchen"].module == "vipro_jax.envs.kitchen.core"
   assert E.SUITES["kitchen"].factory == "KitchenTask"
   assert isinstance(M.MetaWorldTask("drawer-open"), E.TaskCore)
 

@@ -14,8 +14,8 @@ from metaworld.utils import reward_utils
 
 import vipro_jax.envs as E
 from vipro_jax.envs import experts
-from vipro_jax.envs import metaworld as M
-from vipro_jax.envs import metaworld_jax as MJ
+from vipro_jax.envs.metaworld import core as M
+from vipro_jax.envs.metaworld import jax_core as MJ
 
 # Fields of the native data the JAX observation/reward read (positions are forward-computed).
 _DATA_FIELDS = ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat", "xpos", "xquat", "site_xpos")

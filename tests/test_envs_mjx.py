@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 import vipro_jax.envs as E
-from vipro_jax.envs import experts, mjx_scene
-from vipro_jax.envs import metaworld as M
+from vipro_jax.envs import experts
+from vipro_jax.envs.metaworld import core as M
+from vipro_jax.envs.mjx import scene as mjx_scene
 
 # Tolerances from drawer-open / hammer (docs/measurements.md): MJX's convex-mesh collisions and
 # solver differ from native MuJoCo at ~1e-5 per step; errors grow through contacts.
@@ -98,7 +99,7 @@ def test_mjx_reset_matches_native_and_batches_model_fields():
 
 def test_mjx_pixels_are_rendered_on_the_host_only_when_asked():
   """Pure-JAX backend: no per-env host loop in step; reset pixels equal native's (same model)."""
-  from vipro_jax.envs import mjx_backend
+  from vipro_jax.envs.mjx import backend as mjx_backend
 
   seeds, kw = [3, 4], dict(num_envs=2, cameras=("top_cap2",), image_size=32)
   env = E.make("metaworld", "drawer-open", backend="mjx", **kw)

@@ -10,7 +10,7 @@ import sys
 import jax
 import pytest
 
-from vipro_jax.envs import mjx_compile
+from vipro_jax.envs.mjx import compile as mjx_compile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -22,7 +22,8 @@ import jax
 from jax import monitoring
 events = []
 monitoring.register_event_listener(lambda name, **kw: events.append(name))
-from vipro_jax.envs import mjx_compile, mjx_env
+from vipro_jax.envs.mjx import compile as mjx_compile
+from vipro_jax.envs.mjx import env as mjx_env
 mjx_compile.enable_cache(sys.argv[1])
 env = mjx_env.make_brax_env("metaworld", "drawer-open", seeds=[0, 1])
 keys = jax.random.split(jax.random.PRNGKey(0), 2)

@@ -8,8 +8,8 @@ import mujoco
 import pytest
 
 from tests import scene_checks
-from vipro_jax.envs import metaworld as mw
-from vipro_jax.envs import mjx_scene
+from vipro_jax.envs.metaworld import core as mw
+from vipro_jax.envs.mjx import scene as mjx_scene
 
 DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
 

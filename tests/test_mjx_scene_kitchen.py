@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from tests import scene_checks
-from vipro_jax.envs import kitchen as K
-from vipro_jax.envs import kitchen_expert, mjx_scene
+from vipro_jax.envs.kitchen import core as K
+from vipro_jax.envs.kitchen import expert as kitchen_expert
+from vipro_jax.envs.mjx import scene as mjx_scene
 
 DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
 SEEDS = range(20)
@@ -36,7 +37,7 @@ def test_kitchen_scene_collides_only_declared_pairs(task):
 
 def test_scene_reaches_both_backends():
   import vipro_jax.envs as E
-  from vipro_jax.envs import kitchen_jax
+  from vipro_jax.envs.kitchen import jax_core as kitchen_jax
 
   core = K.KitchenTask("light_on", for_mjx=True)
   assert core.build_spec().compile().opt.iterations == K.MJX_RECIPES["light_on"].iterations

@@ -1,11 +1,12 @@
-"""vipro_jax.envs.mujoco_compat: metaworld's weld reset on this mujoco, patched only where needed."""
+"""vipro_jax.envs.metaworld.mujoco_compat: metaworld's weld reset on this mujoco, patched only where
+needed."""
 
 import mujoco
 import numpy as np
 import pytest
 
-from vipro_jax.envs import metaworld as M
-from vipro_jax.envs import mujoco_compat
+from vipro_jax.envs.metaworld import core as M
+from vipro_jax.envs.metaworld import mujoco_compat
 
 # What metaworld 3.0.0's reset_mocap_welds writes into each weld row (anchor, relpose, torquescale).
 METAWORLD_WELD = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0]

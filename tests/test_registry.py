@@ -73,7 +73,8 @@ def test_methods_table_is_every_method_module_and_every_config_names_one():
 
 def test_every_suite_has_an_expert_and_its_lists_come_from_the_numpy_core():
   from experiments.configs import eval_bc
-  from vipro_jax.envs import kitchen, metaworld
+  from vipro_jax.envs.kitchen import core as kitchen
+  from vipro_jax.envs.metaworld import core as metaworld
 
   assert set(experts.EXPERTS) == set(suites.SUITES)
   with pytest.raises(ValueError, match="unknown suite 'nope'"):

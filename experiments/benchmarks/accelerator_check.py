@@ -435,7 +435,7 @@ def bench_mjx(args, acc, rows: list) -> None:
   import jax.numpy as jnp
 
   from vipro_jax import envs
-  from vipro_jax.envs import mjx_env
+  from vipro_jax.envs.mjx import env as mjx_env
 
   suite, task = "metaworld", args.mjx_task
   B, n_check, K = args.mjx_batch, min(args.mjx_check_envs, args.mjx_batch), args.mjx_check_steps

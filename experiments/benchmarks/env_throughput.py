@@ -154,7 +154,8 @@ def bench_mjx(suite, task, results, batches, steps):
   """
   import jax  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import mjx_compile, mjx_env  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import compile as mjx_compile  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import env as mjx_env
 
   results["jax_backend"] = jax.default_backend()
   results["jax_devices"] = [str(dv) for dv in jax.devices()]

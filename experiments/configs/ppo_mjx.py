@@ -39,7 +39,7 @@ def get_config(variant: str = "paper") -> ml_collections.ConfigDict:
   c.seed = 0
   c.num_train_starts = 4096  # start bank of training episodes: seeds seed*10**6 + [0, n)
   c.num_eval_starts = 128  # held-out starts: seeds seed*10**6 + 500_000 + [0, n)
-  # MJX env settings (vipro_jax.envs.mjx_env.default_config): 0 / "" keep the task's own.
+  # MJX env settings (vipro_jax.envs.mjx.env.default_config): 0 / "" keep the task's own.
   c.horizon = 0  # episode_length; 0 = the task's (MetaWorld 500), a truncation
   c.solver_iterations = 0  # 0 = the scene's (5)
   c.ls_iterations = 0  # 0 = the scene's (8)

@@ -18,8 +18,8 @@ import mujoco
 import numpy as np
 from absl import app, flags
 
-from vipro_jax.envs import kitchen as K
-from vipro_jax.envs import kitchen_expert
+from vipro_jax.envs.kitchen import core as K
+from vipro_jax.envs.kitchen import expert as kitchen_expert
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("mode", "survey", ["survey", "success"], "what to measure")

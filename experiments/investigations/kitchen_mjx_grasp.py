@@ -17,8 +17,8 @@ import time
 import mujoco
 import numpy as np
 
-from vipro_jax.envs import kitchen as K
-from vipro_jax.envs.kitchen_expert import make_kitchen_expert
+from vipro_jax.envs.kitchen import core as K
+from vipro_jax.envs.kitchen.expert import make_kitchen_expert
 
 TASK = "sdoor_open"
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION

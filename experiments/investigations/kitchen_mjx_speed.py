@@ -28,8 +28,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
-from vipro_jax.envs import kitchen as K  # noqa: E402
-from vipro_jax.envs import kitchen_jax, mjx_env  # noqa: E402
+from vipro_jax.envs.kitchen import core as K  # noqa: E402
+from vipro_jax.envs.kitchen import jax_core as kitchen_jax  # noqa: E402
+from vipro_jax.envs.mjx import env as mjx_env
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("task", "all", "kitchen task, comma list, or 'all'")

@@ -57,7 +57,7 @@ def describe_variant(task: str, variant: str) -> dict:
   """
   from mujoco.mjx._src import collision_driver  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import metaworld as mw  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.metaworld import core as mw  # pylint: disable=import-outside-toplevel
 
   patch_variant(task, variant)
   m = mw.build_spec(task, for_mjx=True).compile()
@@ -90,7 +90,7 @@ def measure(task: str, variant: str, mode: str, batches: list[int], steps: int, 
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mujoco.mjx._src import collision_driver  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import mjx_env  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import env as mjx_env  # pylint: disable=import-outside-toplevel
 
   patch_variant(task, variant)
   env = mjx_env.make_brax_env("metaworld", task, seeds=list(range(max(batches))))

@@ -67,8 +67,8 @@ def build_model(name: str):
   import mujoco
   import numpy as np
 
-  from vipro_jax.envs import metaworld as mw
-  from vipro_jax.envs import mjx_geometry
+  from vipro_jax.envs.metaworld import core as mw
+  from vipro_jax.envs.mjx import geometry as mjx_geometry
 
   if name == "scene":
     spec = mw.build_spec(TASK, for_mjx=True)  # the task's MJX scene (mjx_scene recipe)

@@ -54,7 +54,7 @@ def _state():
   import mujoco
   from metaworld.policies import ENV_POLICY_MAP
 
-  from vipro_jax.envs import metaworld as mw
+  from vipro_jax.envs.metaworld import core as mw
 
   model = mw.build_spec(TASK, for_mjx=True).compile()
   data = mujoco.MjData(model)

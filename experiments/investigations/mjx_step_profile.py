@@ -112,7 +112,7 @@ def main(argv):
   import jax  # pylint: disable=import-outside-toplevel
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import mjx_compile  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import compile as mjx_compile  # pylint: disable=import-outside-toplevel
 
   mj, what = load(FLAGS.suite, FLAGS.task, FLAGS.variant), FLAGS.variant
   m = mjx.put_model(mj)

@@ -18,8 +18,8 @@ def patch_variant(task: str, variant: str) -> None:
   """
   import mujoco  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import metaworld as mw  # pylint: disable=import-outside-toplevel
-  from vipro_jax.envs import mjx_geometry  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.metaworld import core as mw  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import geometry as mjx_geometry  # pylint: disable=import-outside-toplevel
 
   if variant not in VARIANTS:
     raise ValueError(f"unknown variant {variant!r}; valid: {list(VARIANTS)}")
@@ -47,7 +47,7 @@ def patch_variant(task: str, variant: str) -> None:
       spec.option.iterations, spec.option.ls_iterations = recipe.iterations, recipe.ls_iterations
       spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
       return spec
-    from vipro_jax.envs import mjx_scene  # pylint: disable=import-outside-toplevel
+    from vipro_jax.envs.mjx import scene as mjx_scene  # pylint: disable=import-outside-toplevel
 
     mjx_scene.apply_recipe(spec, r)
     if variant == "condim3":

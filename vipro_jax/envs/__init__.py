@@ -24,7 +24,7 @@ from vipro_jax.envs.registry import (  # noqa: E402
 
 
 def make_brax_env(suite: str, task: str, **kwargs):
-  """`vipro_jax.envs.mjx_env.make_brax_env` (imported on first use: it needs jax and brax).
+  """`vipro_jax.envs.mjx.env.make_brax_env` (imported on first use: it needs jax and brax).
 
   Args:
     suite: a suite with a pure-JAX core.
@@ -34,7 +34,7 @@ def make_brax_env(suite: str, task: str, **kwargs):
   Returns:
     The brax env (`mjx_env.MjxEnv`).
   """
-  from vipro_jax.envs import mjx_env  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import env as mjx_env  # pylint: disable=import-outside-toplevel
 
   return mjx_env.make_brax_env(suite, task, **kwargs)
 

@@ -60,7 +60,7 @@ class KitchenBatchExpert:
 
   def __init__(self, task: str, env: Any):
     try:
-      make_kitchen_expert = registry_load("vipro_jax.envs.kitchen_expert:make_kitchen_expert")
+      make_kitchen_expert = registry_load("vipro_jax.envs.kitchen.expert:make_kitchen_expert")
     except ImportError as e:
       raise NotImplementedError(f"kitchen expert unavailable: {e}") from e
     if env is None or not hasattr(env, "datas"):

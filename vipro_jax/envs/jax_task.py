@@ -178,7 +178,7 @@ def env_config(task: JaxTask, timestep: float) -> ml_collections.ConfigDict:
   Returns:
     ``ctrl_dt`` / ``sim_dt`` (s, informative: the scene sets them), ``episode_length`` (env
     steps; a truncation, not a terminal), ``impl`` ("jax" | "warp", for ``mjx.put_model``),
-    ``compile_mode`` ("fast_compile" | "xla_default", `vipro_jax.envs.mjx_compile`),
+    ``compile_mode`` ("fast_compile" | "xla_default", `vipro_jax.envs.mjx.compile`),
     ``iterations`` / ``ls_iterations`` (0 = the scene's own solver caps).
   """
   return ml_collections.ConfigDict(

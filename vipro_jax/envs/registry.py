@@ -117,7 +117,7 @@ def make(
       f"make({suite!r}, backend='mjx'): core_kwargs {sorted(kw)} do not apply to the pure-JAX "
       "task core (it always runs the task's MJX scene)"
     )
-  from vipro_jax.envs import mjx_backend  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import backend as mjx_backend  # pylint: disable=import-outside-toplevel
 
   return mjx_backend.MjxBatchedEnv(
     suite,

@@ -91,16 +91,16 @@ class SuiteInfo:
 SUITES: dict[str, SuiteInfo] = {
   "metaworld": SuiteInfo(
     name="metaworld",
-    module="vipro_jax.envs.metaworld",
+    module="vipro_jax.envs.metaworld.core",
     factory="MetaWorldTask",
-    jax_module="vipro_jax.envs.metaworld_jax",
+    jax_module="vipro_jax.envs.metaworld.jax_core",
     jax_factory="MetaWorldJaxTask",
   ),
   "kitchen": SuiteInfo(
     name="kitchen",
-    module="vipro_jax.envs.kitchen",
+    module="vipro_jax.envs.kitchen.core",
     factory="KitchenTask",
-    jax_module="vipro_jax.envs.kitchen_jax",
+    jax_module="vipro_jax.envs.kitchen.jax_core",
     jax_factory="KitchenJaxTask",
   ),
 }

@@ -71,7 +71,7 @@ def env_settings(config: ml_collections.ConfigDict) -> dict[str, Any]:
     config: the ppo_mjx config.
 
   Returns:
-    Keyword overrides of `vipro_jax.envs.mjx_env.default_config`.
+    Keyword overrides of `vipro_jax.envs.mjx.env.default_config`.
   """
   out = {}
   if int(config.horizon):
@@ -116,7 +116,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   Returns:
     The result dict written to WORKDIR/results/<cell_id>.json.
   """
-  from vipro_jax.envs import mjx_env  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.mjx import env as mjx_env  # pylint: disable=import-outside-toplevel
 
   os.makedirs(workdir, exist_ok=True)
   train_seeds, eval_seeds = start_seeds(config)
@@ -227,7 +227,8 @@ def _train(env, eval_env, p, seed: int, progress, checkpoint_dir: str) -> None:
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import train as ppo_train  # pylint: disable=import-outside-toplevel
 
-  from vipro_jax.envs import mjx_env  # pylint: disable=import-outside-toplevel (installs the shim)
+  # (installs the shim)
+  from vipro_jax.envs.mjx import env as mjx_env  # pylint: disable=import-outside-toplevel
 
   network_factory = functools.partial(
     ppo_networks.make_ppo_networks,

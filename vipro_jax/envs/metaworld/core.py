@@ -11,8 +11,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from vipro_jax.envs import mjx_geometry, mjx_scene
 from vipro_jax.envs.base import TaskCore
+from vipro_jax.envs.mjx import geometry as mjx_geometry
+from vipro_jax.envs.mjx import scene as mjx_scene
 
 TASKS = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "hammer")
 # R3M's MetaWorld cameras (docs/protocol.md): name -> position; all targetbody "tablelink".
@@ -81,7 +82,7 @@ def env_class(task: str) -> type:
   """
   from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
-  from vipro_jax.envs import mujoco_compat
+  from vipro_jax.envs.metaworld import mujoco_compat
 
   mujoco_compat.patch_metaworld()
   if task not in TASKS:
@@ -120,7 +121,7 @@ def build_spec(task: str, for_mjx: bool = False) -> mujoco.MjSpec:
   Args:
     task: one of `TASKS`.
     for_mjx: the task's MJX scene: `MJX_RECIPES` applied (`mjx_scene.apply_recipe`), then
-      `vipro_jax.envs.mjx_geometry.adapt_for_mjx` on what still collides.
+      `vipro_jax.envs.mjx.geometry.adapt_for_mjx` on what still collides.
 
   Returns:
     The `mujoco.MjSpec`.
@@ -209,7 +210,7 @@ class MetaWorldTask(TaskCore):
     env.reset()`` with metaworld's seeded rand vec), equal to what an unmodified metaworld env
     seeded the same way produces (`reference_reset`).
   * Model: the env's own XML plus R3M's cameras (`add_cameras`); ``for_mjx=True`` applies
-    `vipro_jax.envs.mjx_geometry.adapt_for_mjx`.
+    `vipro_jax.envs.mjx.geometry.adapt_for_mjx`.
   * Step (as `SawyerXYZEnv.step`): `set_action` (mocap xyz delta + gripper ctrl), the backend's
     ``mj_step(nstep=5)``, `post_step` (rnePostConstraint, target sites, mj_forward, obs,
     metaworld's ``evaluate_state``). proprio = obs[:4] (hand xyz, gripper), state = obs f32[39],

@@ -13,8 +13,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from vipro_jax.envs import mjx_scene
 from vipro_jax.envs.base import TaskCore
+from vipro_jax.envs.mjx import scene as mjx_scene
 
 SUITE = "kitchen"
 HORIZON = 50

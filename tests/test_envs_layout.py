@@ -1,0 +1,54 @@
+"""`vipro_jax.envs` laid out as its ideas: one folder per suite, the MJX backend in its own, the
+registry at the top. Every module path of the flat layout still imports, its names forwarding to
+their new home with a DeprecationWarning; the suite table names the new modules."""
+
+import importlib
+import os
+import warnings
+
+import pytest
+
+import vipro_jax
+from vipro_jax.envs import suites
+
+# old module -> (its new module, a name it held)
+MOVED = {
+  "vipro_jax.envs.metaworld": ("vipro_jax.envs.metaworld.core", "MetaWorldTask"),
+  "vipro_jax.envs.metaworld_jax": ("vipro_jax.envs.metaworld.jax_core", "MetaWorldJaxTask"),
+  "vipro_jax.envs.mujoco_compat": ("vipro_jax.envs.metaworld.mujoco_compat", "patch_metaworld"),
+  "vipro_jax.envs.kitchen": ("vipro_jax.envs.kitchen.core", "KitchenTask"),
+  "vipro_jax.envs.kitchen_jax": ("vipro_jax.envs.kitchen.jax_core", "KitchenJaxTask"),
+  "vipro_jax.envs.kitchen_expert": ("vipro_jax.envs.kitchen.expert", "make_kitchen_expert"),
+  "vipro_jax.envs.mjx_backend": ("vipro_jax.envs.mjx.backend", "MjxBatchedEnv"),
+  "vipro_jax.envs.mjx_env": ("vipro_jax.envs.mjx.env", "make_brax_env"),
+  "vipro_jax.envs.mjx_compile": ("vipro_jax.envs.mjx.compile", "source_fingerprint"),
+  "vipro_jax.envs.mjx_scene": ("vipro_jax.envs.mjx.scene", "SceneRecipe"),
+  "vipro_jax.envs.mjx_geometry": ("vipro_jax.envs.mjx.geometry", "adapt_for_mjx"),
+  "vipro_jax.envs.brax_compat": ("vipro_jax.envs.mjx.brax_compat", "install"),
+}
+
+
+@pytest.mark.parametrize("old", sorted(MOVED))
+def test_old_module_paths_forward_with_a_warning(old):
+  new, name = MOVED[old]
+  old_mod, new_mod = importlib.import_module(old), importlib.import_module(new)
+  with pytest.warns(DeprecationWarning, match=f"{old}.{name} moved to {new}.{name}"):
+    assert getattr(old_mod, name) is getattr(new_mod, name)
+  with pytest.raises(AttributeError, match="has no attribute 'nope'"):
+    _ = old_mod.nope
+
+
+def test_the_suite_table_and_experts_name_the_new_modules():
+  for name, info in suites.SUITES.items():
+    assert info.module == f"vipro_jax.envs.{name}.core"
+    assert info.jax_module == f"vipro_jax.envs.{name}.jax_core"
+    with warnings.catch_warnings():
+      warnings.simplefilter("error", DeprecationWarning)
+      assert info.load_factory().__module__ == info.module
+
+
+def test_the_source_fingerprint_still_covers_the_whole_package():
+  from vipro_jax.envs.mjx import compile as mjx_compile
+
+  root = os.path.dirname(os.path.abspath(vipro_jax.__file__))
+  assert mjx_compile.source_fingerprint() == mjx_compile.source_fingerprint(root)
