@@ -9,16 +9,26 @@ import warnings
 import pytest
 
 import vipro_jax
-from vipro_jax.envs import suites
+from vipro_jax.envs import experts, suites
 
-# old module -> (its new module, a name it held)
+# old module[:name] -> (the name's new module, the name)
 MOVED = {
   "vipro_jax.envs.metaworld": ("vipro_jax.envs.metaworld.core", "MetaWorldTask"),
+  "vipro_jax.envs.metaworld:MJX_RECIPES": ("vipro_jax.envs.metaworld.scene", "MJX_RECIPES"),
   "vipro_jax.envs.metaworld_jax": ("vipro_jax.envs.metaworld.jax_core", "MetaWorldJaxTask"),
   "vipro_jax.envs.mujoco_compat": ("vipro_jax.envs.metaworld.mujoco_compat", "patch_metaworld"),
   "vipro_jax.envs.kitchen": ("vipro_jax.envs.kitchen.core", "KitchenTask"),
+  "vipro_jax.envs.kitchen:adapt_geometry_for_mjx": (
+    "vipro_jax.envs.kitchen.scene",
+    "adapt_geometry_for_mjx",
+  ),
+  "vipro_jax.envs.experts:KitchenBatchExpert": (
+    "vipro_jax.envs.kitchen.expert",
+    "KitchenBatchExpert",
+  ),
   "vipro_jax.envs.kitchen_jax": ("vipro_jax.envs.kitchen.jax_core", "KitchenJaxTask"),
   "vipro_jax.envs.kitchen_expert": ("vipro_jax.envs.kitchen.expert", "make_kitchen_expert"),
+  "vipro_jax.envs.experts": ("vipro_jax.envs.metaworld.expert", "MetaWorldExpert"),
   "vipro_jax.envs.mjx_backend": ("vipro_jax.envs.mjx.backend", "MjxBatchedEnv"),
   "vipro_jax.envs.mjx_env": ("vipro_jax.envs.mjx.env", "make_brax_env"),
   "vipro_jax.envs.mjx_compile": ("vipro_jax.envs.mjx.compile", "source_fingerprint"),
@@ -31,6 +41,7 @@ MOVED = {
 @pytest.mark.parametrize("old", sorted(MOVED))
 def test_old_module_paths_forward_with_a_warning(old):
   new, name = MOVED[old]
+  old = old.partition(":")[0]
   old_mod, new_mod = importlib.import_module(old), importlib.import_module(new)
   with pytest.warns(DeprecationWarning, match=f"{old}.{name} moved to {new}.{name}"):
     assert getattr(old_mod, name) is getattr(new_mod, name)
@@ -45,6 +56,14 @@ def test_the_suite_table_and_experts_name_the_new_modules():
     with warnings.catch_warnings():
       warnings.simplefilter("error", DeprecationWarning)
       assert info.load_factory().__module__ == info.module
+      assert experts.EXPERTS.get(name).__module__ == f"vipro_jax.envs.{name}.expert"
+
+
+def test_a_suite_folder_holds_its_cores_scene_and_expert():
+  root = os.path.join(os.path.dirname(os.path.abspath(vipro_jax.__file__)), "envs")
+  for name in suites.SUITES:
+    files = set(os.listdir(os.path.join(root, name)))
+    assert {"core.py", "jax_core.py", "scene.py", "expert.py"} <= files, (name, files)
 
 
 def test_the_source_fingerprint_still_covers_the_whole_package():

@@ -13,6 +13,7 @@ import pytest
 import vipro_jax.envs as E
 from vipro_jax.envs import experts
 from vipro_jax.envs.metaworld import core as M
+from vipro_jax.envs.metaworld import scene as mw_scene
 from vipro_jax.envs.mjx import scene as mjx_scene
 
 # Tolerances from drawer-open / hammer (docs/measurements.md): MJX's convex-mesh collisions and
@@ -35,7 +36,7 @@ def test_colliding_cylinders_become_prisms(task):
 
   spec = M.build_spec(task, for_mjx=False)
   # The cylinders that still collide in the task's MJX scene are the ones made prisms.
-  mjx_scene.apply_recipe(spec, M.MJX_RECIPES[task])
+  mjx_scene.apply_recipe(spec, mw_scene.MJX_RECIPES[task])
   cyl = colliding_cylinders(spec)
   assert len(cyl) > 0
   spec2 = M.build_spec(task, for_mjx=True)

@@ -9,6 +9,7 @@ import pytest
 
 from tests import scene_checks
 from vipro_jax.envs.metaworld import core as mw
+from vipro_jax.envs.metaworld import scene as mw_scene
 from vipro_jax.envs.mjx import scene as mjx_scene
 
 DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
@@ -18,10 +19,10 @@ DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
 def test_metaworld_scene_collides_only_declared_pairs(task):
   stock = mw.build_spec(task)
   stock_model = mw.build_spec(task).compile()
-  changes = mjx_scene.apply_recipe(stock, mw.MJX_RECIPES[task])
+  changes = mjx_scene.apply_recipe(stock, mw_scene.MJX_RECIPES[task])
   scene = mw.build_spec(task, for_mjx=True).compile()
   got = scene_checks.check_only_declared_pairs(
-    stock_model, scene, changes, mw.MJX_RECIPES[task], task
+    stock_model, scene, changes, mw_scene.MJX_RECIPES[task], task
   )
   # The stock model is what the native backend and the protocol keep.
   assert stock_model.opt.iterations == 50
@@ -31,7 +32,7 @@ def test_metaworld_scene_collides_only_declared_pairs(task):
 def test_recipe_errors_name_what_and_where():
   spec = mw.build_spec("drawer-open")
   bad = mjx_scene.SceneRecipe(
-    name="metaworld/drawer-open", contacts=(("gripper", "drawer_lnk"),), groups=mw.MJX_GROUPS
+    name="metaworld/drawer-open", contacts=(("gripper", "drawer_lnk"),), groups=mw_scene.MJX_GROUPS
   )
   with pytest.raises(ValueError, match=r"drawer_lnk.*drawer_link"):
     mjx_scene.apply_recipe(spec, bad)
@@ -47,7 +48,7 @@ def test_recipe_errors_name_what_and_where():
   with pytest.raises(ValueError, match="cone"):
     mjx_scene.SceneRecipe(name="x/y", contacts=(("a", "b"),), cone="round")
   with pytest.raises(ValueError, match="valid tasks"):
-    mjx_scene.recipe_for(mw.MJX_RECIPES, "metaworld", "drawer-close")
+    mjx_scene.recipe_for(mw_scene.MJX_RECIPES, "metaworld", "drawer-close")
   with pytest.raises(ValueError, match="missing"):
     mjx_scene.check_recipes({}, ["drawer-open"], "metaworld")
 
@@ -69,10 +70,10 @@ def test_visual_geoms_cannot_be_selected():
 def test_every_metaworld_deviation_is_listed_in_the_docs():
   with open(DOCS) as f:
     doc = f.read()
-  for task, recipe in mw.MJX_RECIPES.items():
+  for task, recipe in mw_scene.MJX_RECIPES.items():
     for a, b in recipe.contacts:
       assert f"`{a}` x `{b}`" in doc, (task, a, b)
     assert f"| {task} |" in doc
-  for name, members in mw.MJX_GROUPS.items():
+  for name, members in mw_scene.MJX_GROUPS.items():
     assert f"`{name}`" in doc and all(m in doc for m in members)
   assert mujoco.mjtCone.mjCONE_PYRAMIDAL == mjx_scene.CONES["pyramidal"]

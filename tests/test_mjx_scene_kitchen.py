@@ -11,6 +11,7 @@ import pytest
 from tests import scene_checks
 from vipro_jax.envs.kitchen import core as K
 from vipro_jax.envs.kitchen import expert as kitchen_expert
+from vipro_jax.envs.kitchen import scene as kitchen_scene
 from vipro_jax.envs.mjx import scene as mjx_scene
 
 DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "protocol.md")
@@ -21,10 +22,10 @@ SEEDS = range(20)
 def test_kitchen_scene_collides_only_declared_pairs(task):
   stock_spec = K.KitchenTask(task).build_spec()
   stock_model = K.KitchenTask(task).build_spec().compile()
-  changes = mjx_scene.apply_recipe(stock_spec, K.MJX_RECIPES[task])
+  changes = mjx_scene.apply_recipe(stock_spec, kitchen_scene.MJX_RECIPES[task])
   scene = K.KitchenTask(task, for_mjx=True).build_spec().compile()
   got = scene_checks.check_only_declared_pairs(
-    stock_model, scene, changes, K.MJX_RECIPES[task], task
+    stock_model, scene, changes, kitchen_scene.MJX_RECIPES[task], task
   )
   visual = [g for g in range(stock_model.ngeom) if not stock_model.geom_contype[g]]
   assert len(visual) > 100  # the kitchen's look: most of its geoms
@@ -40,11 +41,13 @@ def test_scene_reaches_both_backends():
   from vipro_jax.envs.kitchen import jax_core as kitchen_jax
 
   core = K.KitchenTask("light_on", for_mjx=True)
-  assert core.build_spec().compile().opt.iterations == K.MJX_RECIPES["light_on"].iterations
+  assert (
+    core.build_spec().compile().opt.iterations == kitchen_scene.MJX_RECIPES["light_on"].iterations
+  )
   assert core.build_spec(for_mjx=False).compile().opt.iterations == 100
   assert K.KitchenTask("light_on").build_spec().compile().opt.iterations == 100
   nat = E.make("kitchen", "light_on", num_envs=1, render=False, core_kwargs={"for_mjx": True})
-  assert nat.model.opt.iterations == K.MJX_RECIPES["light_on"].iterations
+  assert nat.model.opt.iterations == kitchen_scene.MJX_RECIPES["light_on"].iterations
   nat.close()
   nat = E.make("kitchen", "light_on", num_envs=1, render=False)
   assert nat.model.opt.iterations == 100  # the native default stays the stock model
@@ -60,15 +63,15 @@ def test_scene_reaches_both_backends():
 def test_recipe_errors_name_what_and_where():
   spec = K.KitchenTask("knob1_on").build_spec()
   bad = mjx_scene.SceneRecipe(
-    name="kitchen/knob1_on", contacts=(("fingers", "knob1"),), groups=K.MJX_GROUPS
+    name="kitchen/knob1_on", contacts=(("fingers", "knob1"),), groups=kitchen_scene.MJX_GROUPS
   )
   with pytest.raises(ValueError, match=r"knob1.*knob 1"):
     mjx_scene.apply_recipe(spec, bad)
   with pytest.raises(ValueError, match="valid tasks"):
-    mjx_scene.recipe_for(K.MJX_RECIPES, "kitchen", "kettle_move")
+    mjx_scene.recipe_for(kitchen_scene.MJX_RECIPES, "kitchen", "kettle_move")
   # the desk's look is visual only: it cannot be selected
   bad = mjx_scene.SceneRecipe(
-    name="kitchen/x", contacts=(("fingers", "desk"),), groups=K.MJX_GROUPS
+    name="kitchen/x", contacts=(("fingers", "desk"),), groups=kitchen_scene.MJX_GROUPS
   )
   with pytest.raises(ValueError, match="matches no geom that collides"):
     mjx_scene.apply_recipe(spec, bad)
@@ -79,13 +82,13 @@ def test_every_kitchen_deviation_is_listed_in_the_docs():
     doc = f.read()
   section = doc[doc.index("## MJX scenes") :]
   section = section[: section.index("\n## ", 1)]
-  for task, recipe in K.MJX_RECIPES.items():
+  for task, recipe in kitchen_scene.MJX_RECIPES.items():
     row = next((line for line in section.splitlines() if line.startswith(f"| {task} |")), None)
     assert row is not None, task
     for a, b in recipe.contacts:
       assert f"`{a}` x `{b}`" in row, (task, a, b)
     assert f"{recipe.iterations} / {recipe.ls_iterations}" in row and recipe.cone in row, row
-  for name, members in K.MJX_GROUPS.items():
+  for name, members in kitchen_scene.MJX_GROUPS.items():
     assert f"`{name}`" in section and all(m in section for m in members)
 
 

@@ -145,7 +145,7 @@ def change_recipes(suite: str, changes: list[str]) -> dict:
   import dataclasses  # pylint: disable=import-outside-toplevel
   import importlib  # pylint: disable=import-outside-toplevel
 
-  mod = importlib.import_module(f"vipro_jax.envs.{suite}")
+  mod = importlib.import_module(f"vipro_jax.envs.{suite}.scene")
   fields = {}
   for c in changes:
     k, _, v = c.partition("=")

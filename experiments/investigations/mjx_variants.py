@@ -19,11 +19,12 @@ def patch_variant(task: str, variant: str) -> None:
   import mujoco  # pylint: disable=import-outside-toplevel
 
   from vipro_jax.envs.metaworld import core as mw  # pylint: disable=import-outside-toplevel
+  from vipro_jax.envs.metaworld import scene as mw_scene  # pylint: disable=import-outside-toplevel
   from vipro_jax.envs.mjx import geometry as mjx_geometry  # pylint: disable=import-outside-toplevel
 
   if variant not in VARIANTS:
     raise ValueError(f"unknown variant {variant!r}; valid: {list(VARIANTS)}")
-  recipe = mw.MJX_RECIPES[task]
+  recipe = mw_scene.MJX_RECIPES[task]
   original = mw.build_spec
 
   def build(t, for_mjx=False):

@@ -1,12 +1,23 @@
-"""Franka Kitchen, one folder: the numpy task core (`core`: tasks, goals, cameras, the MJX scene
-recipes, `KitchenTask`), its pure-JAX twin (`jax_core`) and the scripted expert (`expert`).
+"""Franka Kitchen, one folder: the numpy task core (`core`: tasks, goals, cameras, `KitchenTask`),
+its pure-JAX twin (`jax_core`), the MJX scene (`scene`: recipes, geometry edits) and the scripted
+expert (`expert`, `KitchenBatchExpert`).
 
 The names of the former module `vipro_jax.envs.kitchen` still work from here, with a
-DeprecationWarning (their home is `core`); this path goes in the next release.
+DeprecationWarning (their home is `core`, the MJX scene's `scene`); this path goes in the next
+release.
 """
 
 from vipro_jax import deprecation
 
+_SCENE_NAMES = [
+  "MJX_GROUPS",
+  "MJX_KETTLE",
+  "MJX_CONTACTS",
+  "MJX_SOLVER",
+  "MJX_SOLVER_DEFAULT",
+  "MJX_RECIPES",
+  "adapt_geometry_for_mjx",
+]
 _CORE_NAMES = [
   "SUITE",
   "HORIZON",
@@ -31,23 +42,22 @@ _CORE_NAMES = [
   "KitchenTaskSpec",
   "TASK_SPECS",
   "TASKS",
-  "MJX_GROUPS",
-  "MJX_KETTLE",
-  "MJX_CONTACTS",
-  "MJX_SOLVER",
-  "MJX_SOLVER_DEFAULT",
-  "MJX_RECIPES",
   "CAMERA_POSES",
   "CAMERAS",
   "SHIPPED_CAMERAS",
   "CAMERA_FOVY",
   "kitchen_model_path",
   "lookat_quat",
-  "adapt_geometry_for_mjx",
   "velocity_action_to_ctrl",
   "solved_from_qpos",
   "episode_success_rule",
   "KitchenTask",
 ]
 
-__getattr__ = deprecation.moved(__name__, "vipro_jax.envs.kitchen.core", _CORE_NAMES)
+__getattr__ = deprecation.moved_each(
+  __name__,
+  {
+    **{n: "vipro_jax.envs.kitchen.core" for n in _CORE_NAMES},
+    **{n: "vipro_jax.envs.kitchen.scene" for n in _SCENE_NAMES},
+  },
+)

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs.base import TaskCore
+from vipro_jax.envs.kitchen import scene
 from vipro_jax.envs.mjx import scene as mjx_scene
 
 SUITE = "kitchen"
@@ -80,38 +81,8 @@ TASK_SPECS = {
 }
 TASKS = tuple(TASK_SPECS)
 
-# The MJX scenes (docs/protocol.md, MJX scenes): the stock (adapted) model with only the contacts
-# each task needs, read off the stock model's contacts along the expert's episodes
-# (experiments/investigations/kitchen_mjx_contacts.py), and the solver capped. Every task keeps the
-# kettle standing on the oven (it is a free body: without that contact it falls for the whole
-# episode and its qpos / qvel, part of the state, run away). Dropped: the arm links' meshes, the
-# neighbouring knob and door the fingers brush, and every other body. The native backend keeps
-# the stock model unless ``KitchenTask(task, for_mjx=True)``.
-MJX_GROUPS = {"fingers": ("panda0_leftfinger", "panda0_rightfinger")}
-MJX_KETTLE = ("kettleroot/box", "ovenroot/box")
-MJX_CONTACTS = {
-  "knob1_on": (("fingers", "knob 1/box"), MJX_KETTLE),
-  "light_on": (("fingers", "lightswitchroot"), MJX_KETTLE),
-  "sdoor_open": (("fingers", "slidelink/capsule"), MJX_KETTLE),
-  "ldoor_open": (("fingers", "hingeleftdoor/capsule"), MJX_KETTLE),
-  "micro_open": (("fingers", "microdoorroot/capsule"), MJX_KETTLE),
-}
-# task -> (iterations, ls_iterations, cone) where the default fails the expert; 5 / 8 / pyramidal
-# keeps every task's success (docs/protocol.md, the table of kitchen scenes).
-MJX_SOLVER: dict[str, tuple[int, int, str]] = {}
-MJX_SOLVER_DEFAULT = (5, 8, "pyramidal")
-MJX_RECIPES = {
-  task: mjx_scene.SceneRecipe(
-    name=f"kitchen/{task}",
-    contacts=pairs,
-    groups=MJX_GROUPS,
-    iterations=MJX_SOLVER.get(task, MJX_SOLVER_DEFAULT)[0],
-    ls_iterations=MJX_SOLVER.get(task, MJX_SOLVER_DEFAULT)[1],
-    cone=MJX_SOLVER.get(task, MJX_SOLVER_DEFAULT)[2],
-  )
-  for task, pairs in MJX_CONTACTS.items()
-}
-mjx_scene.check_recipes(MJX_RECIPES, TASKS, SUITE)
+# Every task has its MJX scene recipe (`scene.MJX_RECIPES`).
+mjx_scene.check_recipes(scene.MJX_RECIPES, TASKS, SUITE)
 
 # name -> (position, look-at point), world frame (m). The desk's default pose puts the knobs at
 # (-0.13, 0.64, 2.23), the hinge cabinet handles at y 0.58 z 2.6, the microwave handle at z 1.79.
@@ -174,41 +145,6 @@ def lookat_quat(pos, target) -> np.ndarray:
   return quat
 
 
-def adapt_geometry_for_mjx(spec: mujoco.MjSpec) -> dict[str, int]:
-  """Edits `spec` in place so MJX 3.11 can collide it (applied on both backends by default).
-
-  Every collidable cylinder with half-height h >= radius r becomes a capsule of radius r and
-  half-length h - r (same axial extent); every collidable flat cylinder (h < r) becomes a box with
-  half-sizes (0.886 r, 0.886 r, h) (same face area and thickness); every geom's ``margin`` and
-  ``gap`` are set to 0. Visual-only geoms (contype = conaffinity = 0) keep their type.
-
-  Args:
-    spec: the kitchen `mujoco.MjSpec`, edited in place.
-
-  Returns:
-    Counts ``{"cylinder_to_capsule", "cylinder_to_box", "margin_gap_zeroed"}``.
-  """
-  counts = {"cylinder_to_capsule": 0, "cylinder_to_box": 0, "margin_gap_zeroed": 0}
-  for g in spec.geoms:
-    collidable = g.contype != 0 or g.conaffinity != 0
-    if collidable and g.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
-      r, h = float(g.size[0]), float(g.size[1])
-      if h >= r:
-        g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
-        g.size = [r, max(h - r, 1e-4), 0.0]
-        counts["cylinder_to_capsule"] += 1
-      else:
-        half = r * np.sqrt(np.pi) / 2.0  # square of the disc's area
-        g.type = mujoco.mjtGeom.mjGEOM_BOX
-        g.size = [half, half, h]
-        counts["cylinder_to_box"] += 1
-    if g.margin != 0.0 or g.gap != 0.0:
-      counts["margin_gap_zeroed"] += 1
-    g.margin = 0.0
-    g.gap = 0.0
-  return counts
-
-
 def velocity_action_to_ctrl(robot_qpos, action, ctrl_low, ctrl_high, dt: float, xp=np):
   """D4RL / gymnasium-robotics velocity action -> position-actuator targets (pure; np or jnp).
 
@@ -264,9 +200,9 @@ class KitchenTask(TaskCore):
     available). The ``desk`` body is placed per episode through the model field ``body_pos``
     (`per_episode_model_fields`); it is not a mocap body because MJX would not carry a mocap body's
     children with it.
-  * Geometry: `adapt_geometry_for_mjx` by default on both backends; ``adapt_geometry=False`` keeps
+  * Geometry: `scene.adapt_geometry_for_mjx` by default on both backends; ``adapt_geometry=False`` keeps
     the shipped geometry (native only). That adapted model is the stock model; ``for_mjx=True``
-    makes it the task's MJX scene (`MJX_RECIPES`: only the contacts the task needs, solver 5 / 8).
+    makes it the task's MJX scene (`scene.MJX_RECIPES`: only the contacts the task needs, solver 5 / 8).
   * Tasks (`TASKS`, task joint -> goal): knob1_on knob_Joint_1 -> -1.57, light_on light_switch ->
     -0.7, sdoor_open slide_cabinet -> 0.44, ldoor_open left_hinge_cabinet -> -1.25, micro_open
     microwave -> -1.25. The goal of every other tracked joint (`TRACKED_JOINTS`) is its keyframe
@@ -289,8 +225,8 @@ class KitchenTask(TaskCore):
 
   Args:
     task: one of `TASKS`.
-    adapt_geometry: apply `adapt_geometry_for_mjx` (required for MJX).
-    for_mjx: build the task's MJX scene (`MJX_RECIPES`) by default, on the native backend too
+    adapt_geometry: apply `scene.adapt_geometry_for_mjx` (required for MJX).
+    for_mjx: build the task's MJX scene (`scene.MJX_RECIPES`) by default, on the native backend too
       (``envs.make("kitchen", task, core_kwargs={"for_mjx": True})``).
   """
 
@@ -321,7 +257,7 @@ class KitchenTask(TaskCore):
     """See TaskCore.build_spec; the stock model is the adapted one (when ``adapt_geometry``).
 
     Args:
-      for_mjx: the task's MJX scene: the stock (adapted) model plus `MJX_RECIPES` applied by
+      for_mjx: the task's MJX scene: the stock (adapted) model plus `scene.MJX_RECIPES` applied by
         `mjx_scene.apply_recipe`; None uses the core's own ``for_mjx``. ValueError without
         ``adapt_geometry``.
 
@@ -341,9 +277,9 @@ class KitchenTask(TaskCore):
         name=name, pos=list(pos), quat=list(lookat_quat(pos, target)), fovy=CAMERA_FOVY
       )
     if self.adapt_geometry:
-      adapt_geometry_for_mjx(spec)
+      scene.adapt_geometry_for_mjx(spec)
     if for_mjx:
-      mjx_scene.apply_recipe(spec, MJX_RECIPES[self.task])
+      mjx_scene.apply_recipe(spec, scene.MJX_RECIPES[self.task])
     return spec
 
   def bind(self, model: mujoco.MjModel, data: Any = None) -> None:

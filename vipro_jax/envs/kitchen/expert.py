@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Sequence
+from typing import Any, Sequence
 
 import mujoco
 import numpy as np
@@ -480,6 +480,33 @@ def make_kitchen_expert(task: str) -> KitchenExpert:
 
 
 # ---------------------------------------------------------------------------- measurement
+class KitchenBatchExpert:
+  """Batches the per-env kitchen controller (`make_kitchen_expert`) over a native
+  BatchedEnv: it reads each env's TRUE state from the env's (model, data) pairs."""
+
+  def __init__(self, task: str, env: Any):
+    if env is None or not hasattr(env, "datas"):
+      raise ValueError(
+        "the kitchen expert reads the true state: pass the native BatchedEnv it "
+        "drives (make_expert('kitchen', task, env=env), backend='native')"
+      )
+    self.task = task
+    self.env = env
+    self.experts = [make_kitchen_expert(task) for _ in range(env.num_envs)]
+
+  def reset(self, obs: dict[str, Any]) -> None:
+    """See Expert.reset; resets each env's controller from the env's true state (`obs` unused)."""
+    del obs
+    seeds = getattr(self.env, "last_seeds", [0] * self.env.num_envs)
+    for ex, m, d, s in zip(self.experts, self.env.models, self.env.datas, seeds):
+      ex.reset(m, d, s)
+
+  def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+    del obs
+    acts = [ex.act(m, d) for ex, m, d in zip(self.experts, self.env.models, self.env.datas)]
+    return np.clip(np.stack(acts).astype(np.float32), -1.0, 1.0)
+
+
 def run_episode(
   task: str,
   seed: int | None,

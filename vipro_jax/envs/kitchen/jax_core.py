@@ -23,7 +23,7 @@ START_FIELDS = BANK_DATA_FIELDS
 
 class KitchenJaxTask:
   """`JaxTask` of one kitchen task; same rules and constants as `kitchen.KitchenTask`, on the
-  task's MJX scene (`kitchen.MJX_RECIPES`; ``scene=False``: the stock model).
+  task's MJX scene (`kitchen.scene.MJX_RECIPES`; ``scene=False``: the stock model).
 
   Step order (`vipro_jax.envs.jax_task`): `apply_action` -> frame_skip x mjx.step ->
   `after_physics` (counts the step) -> `observe` / `reward` / `solved`, the caller adds the flag to
@@ -43,7 +43,7 @@ class KitchenJaxTask:
   def __init__(self, task: str, scene: bool = True):
     self.core = K.KitchenTask(task)  # raises ValueError listing the valid tasks
     self.task = task
-    # The task's MJX scene (`kitchen.MJX_RECIPES`); scene=False keeps the stock (adapted) model,
+    # The task's MJX scene (`kitchen.scene.MJX_RECIPES`); scene=False keeps the stock (adapted) model,
     # for before/after measurements only (it compiles for many minutes on a CPU).
     self._model = self.core.build_spec(for_mjx=bool(scene)).compile()
     self._data = mujoco.MjData(self._model)

@@ -1,13 +1,20 @@
-"""MetaWorld v3, one folder: the numpy task core (`core`: tasks, cameras, the MJX scene recipes,
-`MetaWorldTask`), its pure-JAX twin (`jax_core`) and metaworld's weld reset on this mujoco
-(`mujoco_compat`).
+"""MetaWorld v3, one folder: the numpy task core (`core`: tasks, cameras, `MetaWorldTask`), its
+pure-JAX twin (`jax_core`), the MJX scene recipes (`scene`), the scripted expert (`expert`) and
+metaworld's weld reset on this mujoco (`mujoco_compat`).
 
 The names of the former module `vipro_jax.envs.metaworld` still work from here, with a
-DeprecationWarning (their home is `core`); this path goes in the next release.
+DeprecationWarning (their home is `core`, the MJX scene's `scene`); this path goes in the next
+release.
 """
 
 from vipro_jax import deprecation
 
+_SCENE_NAMES = [
+  "MJX_GROUPS",
+  "MJX_CONTACTS",
+  "MJX_CONES",
+  "MJX_RECIPES",
+]
 _CORE_NAMES = [
   "TASKS",
   "CAMERA_POSITIONS",
@@ -16,10 +23,6 @@ _CORE_NAMES = [
   "HORIZON",
   "PROPRIO_DIM",
   "STATE_DIM",
-  "MJX_GROUPS",
-  "MJX_CONTACTS",
-  "MJX_CONES",
-  "MJX_RECIPES",
   "env_class",
   "add_cameras",
   "build_spec",
@@ -29,4 +32,10 @@ _CORE_NAMES = [
   "MetaWorldTask",
 ]
 
-__getattr__ = deprecation.moved(__name__, "vipro_jax.envs.metaworld.core", _CORE_NAMES)
+__getattr__ = deprecation.moved_each(
+  __name__,
+  {
+    **{n: "vipro_jax.envs.metaworld.core" for n in _CORE_NAMES},
+    **{n: "vipro_jax.envs.metaworld.scene" for n in _SCENE_NAMES},
+  },
+)

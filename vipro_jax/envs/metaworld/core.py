@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 
 from vipro_jax.envs.base import TaskCore
+from vipro_jax.envs.metaworld import scene
 from vipro_jax.envs.mjx import geometry as mjx_geometry
 from vipro_jax.envs.mjx import scene as mjx_scene
 
@@ -28,47 +29,8 @@ HORIZON = 500
 PROPRIO_DIM = 4
 STATE_DIM = 39
 
-# The MJX scenes (docs/protocol.md, MJX backend): the stock model with only the contacts each task
-# needs, read off the stock model's contacts along the experts' episodes, and the solver capped
-# at 5 / 8 iterations with pyramidal cones (elliptic, the stock cone, where the expert needs it:
-# pressing the button with pyramidal cones, it slips off after ~60 solved steps). The native
-# backend keeps the stock model.
-MJX_GROUPS = {"gripper": ("rightclaw", "rightpad", "leftclaw", "leftpad")}
-MJX_CONTACTS = {
-  "assembly": (
-    ("gripper", "asmbly_peg"),
-    ("asmbly_peg", "tablelink"),
-    ("gripper", "tablelink"),
-  ),
-  "bin-picking": (
-    ("gripper", "objA"),
-    ("objA", "binA"),
-    ("objA", "binB"),
-  ),
-  "button-press-topdown": (
-    ("gripper", "button"),
-    ("button", "buttonbox"),
-    ("gripper", "buttonbox"),
-  ),
-  "drawer-open": (("gripper", "drawer_link/capsule"),),
-  "hammer": (
-    ("gripper", "hammer"),
-    ("hammer", "nail_link"),
-    ("hammerblock", "nail_link"),
-    ("hammer", "tablelink"),
-  ),
-}
-MJX_CONES = {"button-press-topdown": "elliptic"}
-MJX_RECIPES = {
-  task: mjx_scene.SceneRecipe(
-    name=f"metaworld/{task}",
-    contacts=pairs,
-    groups=MJX_GROUPS,
-    cone=MJX_CONES.get(task, "pyramidal"),
-  )
-  for task, pairs in MJX_CONTACTS.items()
-}
-mjx_scene.check_recipes(MJX_RECIPES, TASKS, "metaworld")
+# Every task has its MJX scene recipe (`scene.MJX_RECIPES`).
+mjx_scene.check_recipes(scene.MJX_RECIPES, TASKS, "metaworld")
 
 
 def env_class(task: str) -> type:
@@ -120,7 +82,7 @@ def build_spec(task: str, for_mjx: bool = False) -> mujoco.MjSpec:
 
   Args:
     task: one of `TASKS`.
-    for_mjx: the task's MJX scene: `MJX_RECIPES` applied (`mjx_scene.apply_recipe`), then
+    for_mjx: the task's MJX scene: `scene.MJX_RECIPES` applied (`mjx_scene.apply_recipe`), then
       `vipro_jax.envs.mjx.geometry.adapt_for_mjx` on what still collides.
 
   Returns:
@@ -132,7 +94,7 @@ def build_spec(task: str, for_mjx: bool = False) -> mujoco.MjSpec:
   spec = mujoco.MjSpec.from_file(path)
   add_cameras(spec)
   if for_mjx:
-    mjx_scene.apply_recipe(spec, MJX_RECIPES[task])
+    mjx_scene.apply_recipe(spec, scene.MJX_RECIPES[task])
     mjx_geometry.adapt_for_mjx(spec)
   return spec
 

@@ -270,7 +270,7 @@ class MetaWorldJaxTask:
     """A fresh copy of the task's MJX scene (base object/goal poses, metaworld's mocap welds).
 
     Returns:
-      A `mujoco.MjModel`, ``copy.copy`` of the scene (`metaworld.MJX_RECIPES`).
+      A `mujoco.MjModel`, ``copy.copy`` of the scene (`metaworld.scene.MJX_RECIPES`).
     """
     return copy.copy(self._model)
 
