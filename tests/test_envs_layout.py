@@ -1,14 +1,16 @@
 """`vipro_jax.envs` laid out as its ideas: one folder per suite, the MJX backend in its own, the
-registry at the top. Every module path of the flat layout still imports, its names forwarding to
+registry at the top; import-linter keeps the suites apart and the backends off them. Every module path of the flat layout still imports, its names forwarding to
 their new home with a DeprecationWarning; the suite table names the new modules."""
 
 import importlib
 import os
+import shutil
 import warnings
 
 import pytest
 
 import vipro_jax
+from tests import test_layers
 from vipro_jax.envs import experts, suites
 
 # old module[:name] -> (the name's new module, the name)
@@ -71,3 +73,36 @@ def test_the_source_fingerprint_still_covers_the_whole_package():
 
   root = os.path.dirname(os.path.abspath(vipro_jax.__file__))
   assert mjx_compile.source_fingerprint() == mjx_compile.source_fingerprint(root)
+
+
+@pytest.fixture
+def tree(tmp_path):
+  """The three packages' Python files and pyproject.toml, copied (as tests/test_layers.py)."""
+  for p in test_layers.PACKAGES:
+    shutil.copytree(os.path.join(test_layers.ROOT, p), tmp_path / p, ignore=test_layers._not_python)
+  shutil.copy(os.path.join(test_layers.ROOT, "pyproject.toml"), tmp_path)
+  return tmp_path
+
+
+@pytest.mark.parametrize(
+  "path,statement,report",
+  [
+    (
+      "vipro_jax/envs/kitchen/core.py",
+      "from vipro_jax.envs.metaworld import core",
+      "vipro_jax.envs.kitchen is not allowed to import vipro_jax.envs.metaworld",
+    ),
+    (
+      "vipro_jax/envs/mjx/env.py",
+      "from vipro_jax.envs.kitchen import core",
+      "vipro_jax.envs.mjx is not allowed to import vipro_jax.envs.kitchen",
+    ),
+  ],
+)
+def test_a_suite_importing_another_or_a_backend_importing_a_suite_is_reported(
+  tree, path, statement, report
+):
+  test_layers._add_function_import(tree, path, statement)
+  r = test_layers._lint(tree)
+  assert r.returncode == 1, r.stdout + r.stderr
+  assert report in " ".join(r.stdout.split()), r.stdout
