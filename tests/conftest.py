@@ -6,9 +6,13 @@
   running, is most of a test's time on tiny models; both compile faster (BUILD_NOTES.md, the suite
   budget). Real runs and benchmarks keep XLA's defaults.
 - Headless rendering over EGL unless the caller chose another backend.
+- Ctrl-C delivered as Python's KeyboardInterrupt even when the suite was started with SIGINT
+  ignored (a background job of a non-interactive shell, nohup): the interrupt tests send real
+  SIGINTs to this process and to the entry points they start, which inherit an ignored signal.
 """
 
 import os
+import signal
 
 TEST_XLA_FLAGS = (
   "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0"
@@ -22,6 +26,9 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 # Tests run on 2 cores; keep compiled functions across tests inside one process.
 os.environ.setdefault("JAX_ENABLE_COMPILATION_CACHE", "false")
+
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+  signal.signal(signal.SIGINT, signal.default_int_handler)
 
 import pytest  # noqa: E402
 
