@@ -134,3 +134,16 @@ def test_expert_succeeds_on_scene(task):
     f"scene {rates[True]:.2f}"
   )
   assert rates[True] >= 0.9 * rates[False], rates
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", K.TASKS)
+def test_mjx_replays_the_expert_on_the_scene(task):
+  """20 seeds: the kitchen expert's native actions on the scene, replayed open loop on MJX, keep
+  the final success flags and track the native rewards (Pearson r >= 0.98)."""
+  from experiments.investigations import mjx_scene_parity
+
+  res = mjx_scene_parity.task_parity("kitchen", task, 20)
+  assert res["scene_over_stock"] >= 0.9, res
+  assert res["final_flags_equal"] >= 0.9, res
+  assert res["reward_r_pooled"] >= 0.98, res
